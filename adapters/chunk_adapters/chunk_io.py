@@ -1,0 +1,115 @@
+"""VGGT-Long chunk files (``chunk_{i}.npy``: a pickled dict) and a lazy chunk store."""
+
+from __future__ import annotations
+
+import os
+import re
+import zipfile
+from collections import OrderedDict
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from .prediction import ChunkPrediction, ChunkValidationError
+
+__all__ = ["chunk_path", "load_chunk_file", "list_chunk_files", "ChunkStore", "ChunkFileError"]
+
+_CHUNK_RE = re.compile(r"^chunk_(\d+)\.npy$")
+
+
+class ChunkFileError(ChunkValidationError):
+    """A chunk file is missing, truncated or not a VGGT-Long chunk dict."""
+
+
+def chunk_path(folder: str | os.PathLike, index: int) -> Path:
+    return Path(folder) / f"chunk_{int(index)}.npy"
+
+
+def load_chunk_file(path: str | os.PathLike) -> dict:
+    """Load one VGGT-Long chunk dict.
+
+    :raises ChunkFileError: missing, truncated or malformed file (the message names it).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise ChunkFileError(f"chunk file not found: {path}")
+    try:
+        obj = np.load(path, allow_pickle=True)
+    except (EOFError, ValueError, OSError, zipfile.BadZipFile) as exc:
+        raise ChunkFileError(f"chunk file {path} is truncated or not a .npy file ({type(exc).__name__}: {exc})") from None
+    except Exception as exc:  # unpickling errors of a cut file
+        raise ChunkFileError(f"chunk file {path} cannot be read ({type(exc).__name__}: {exc})") from None
+    if isinstance(obj, np.ndarray) and obj.dtype == object and obj.shape == ():
+        obj = obj.item()
+    if not isinstance(obj, dict):
+        raise ChunkFileError(f"chunk file {path} does not hold a VGGT-Long chunk dict (got {type(obj).__name__})")
+    for key in ("world_points", "world_points_conf", "extrinsic"):
+        if key not in obj:
+            raise ChunkFileError(f"chunk file {path}: missing key '{key}'")
+    return obj
+
+
+def list_chunk_files(folder: str | os.PathLike) -> list[Path]:
+    """``chunk_0.npy .. chunk_{n-1}.npy`` of a folder, in order.
+
+    :raises ChunkFileError: when the folder is missing, has no chunk files or has a gap.
+    """
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise ChunkFileError(f"chunk folder not found: {folder}")
+    found = {}
+    for p in folder.iterdir():
+        m = _CHUNK_RE.match(p.name)
+        if m:
+            found[int(m.group(1))] = p
+    if not found:
+        raise ChunkFileError(f"no chunk_<i>.npy files in {folder}")
+    n = max(found) + 1
+    missing = [i for i in range(n) if i not in found]
+    if missing:
+        raise ChunkFileError(f"missing chunk file {chunk_path(folder, missing[0])} ({len(missing)} missing of {n})")
+    return [found[i] for i in range(n)]
+
+
+class ChunkStore:
+    """Loads chunks of a VGGT-Long run on demand as :class:`ChunkPrediction` (a small LRU cache).
+
+    :param folder: the host's ``result_unaligned_dir``.
+    :param chunk_indices: the host's ``[(start, end), ...]`` frame ranges.
+    :param capacity: chunks kept in memory (2 covers one pair).
+    """
+
+    def __init__(self, folder: str | os.PathLike, chunk_indices: Sequence[tuple[int, int]], capacity: int = 2):
+        self.folder = Path(folder)
+        self.chunk_indices = [tuple(map(int, r)) for r in chunk_indices]
+        self.capacity = max(1, int(capacity))
+        self._cache: "OrderedDict[int, ChunkPrediction]" = OrderedDict()
+
+    def __len__(self) -> int:
+        return len(self.chunk_indices)
+
+    def get(self, index: int) -> ChunkPrediction:
+        if index in self._cache:
+            self._cache.move_to_end(index)
+            return self._cache[index]
+        if not 0 <= index < len(self.chunk_indices):
+            raise IndexError(f"chunk {index} outside 0..{len(self.chunk_indices) - 1}")
+        a, b = self.chunk_indices[index]
+        data = load_chunk_file(chunk_path(self.folder, index))
+        try:
+            chunk = ChunkPrediction.from_vggt_long(data, range(a, b))
+        except ChunkValidationError as exc:
+            raise ChunkFileError(f"{chunk_path(self.folder, index)}: {exc}") from None
+        self._cache[index] = chunk
+        while len(self._cache) > self.capacity:
+            self._cache.popitem(last=False)
+        return chunk
+
+    __getitem__ = get
+
+    def put(self, index: int, chunk: ChunkPrediction) -> None:
+        """Cache an already-built chunk (hosts that keep chunks in memory)."""
+        self._cache[index] = chunk
+        while len(self._cache) > self.capacity:
+            self._cache.popitem(last=False)

@@ -1,0 +1,200 @@
+"""``vggt-align``: simulate, realign, eval and demo."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from pathlib import Path
+from typing import Sequence
+
+from . import __version__
+
+log = logging.getLogger("vggt_align")
+
+
+def _positive_int(text: str) -> int:
+    v = int(text)
+    if v <= 0:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text}")
+    return v
+
+
+def _nonneg_int(text: str) -> int:
+    v = int(text)
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {text}")
+    return v
+
+
+def _unit_float(text: str) -> float:
+    v = float(text)
+    if not 0.0 <= v <= 1.0:
+        raise argparse.ArgumentTypeError(f"must be in [0, 1], got {text}")
+    return v
+
+
+def _positive_float(text: str) -> float:
+    v = float(text)
+    if not v > 0:
+        raise argparse.ArgumentTypeError(f"must be a positive number, got {text}")
+    return v
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="vggt-align", description="Scale-drift correction (SGIA) and test-time "
+                                 "adaptation (TTA) for chunk-based long-sequence reconstruction.")
+    ap.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
+    ap.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv for debug)")
+    ap.add_argument("-q", "--quiet", action="store_true", help="warnings and errors only")
+    sub = ap.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("simulate", help="write simulated VGGT-Long chunk files from a KITTI trajectory",
+                       description="Predict every chunk of a sequence with the simulated VGGT (per-chunk scale, "
+                       "scale bias across chunks, noise, outliers, sky) and save VGGT-Long chunk files.")
+    p.add_argument("--gt", type=Path, default=None, help="KITTI pose file (12 numbers per line); default: the "
+                   "shipped KITTI sequence 07")
+    p.add_argument("--out", type=Path, required=True, help="output folder for chunk_<i>.npy")
+    p.add_argument("--chunk-size", type=_positive_int, default=60)
+    p.add_argument("--overlap", type=_nonneg_int, default=30)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--height", type=_positive_int, default=None, help="point-map height in pixels (default 56)")
+    p.add_argument("--width", type=_positive_int, default=None, help="point-map width in pixels (default 182)")
+    p.add_argument("--max-frames", type=_positive_int, default=None, help="use only the first N frames")
+    p.add_argument("--occlusion-ratio", type=_unit_float, default=0.0,
+                   help="fraction of chunks whose ground is hidden by a near obstacle")
+    p.add_argument("--noiseless", action="store_true", help="turn every error source off except the chunk scale")
+
+    p = sub.add_parser("realign", help="re-run alignment on cached VGGT-Long chunk files, no model needed",
+                       description="Re-run the VGGT-Long-style alignment on cached chunk files (chunk_0.npy, ...; "
+                       "chunk size from chunk_0), with or without SGIA. Writes camera_poses.txt, poses_kitti.txt "
+                       "and diagnostics.json to --out; never writes into CHUNK_DIR.")
+    p.add_argument("chunk_dir", type=Path)
+    p.add_argument("--overlap", type=_positive_int, default=30)
+    p.add_argument("--out", type=Path, required=True)
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--sgia", dest="sgia", action="store_true", help="anchor scale with SGIA")
+    g.add_argument("--no-sgia", dest="sgia", action="store_false", help="host alignment only (default)")
+    p.set_defaults(sgia=False)
+    p.add_argument("--se3", action="store_true", help="host alignment in SE(3) (using_sim3 False)")
+    p.add_argument("--alpha", type=_unit_float, default=None, help="SGIA blend weight, 1 = invariant scale only")
+    p.add_argument("--camera-height", type=_positive_float, default=None,
+                   help="known camera height in metres (KITTI 1.65): output in metres")
+    p.add_argument("--seed", type=int, default=0)
+
+    p = sub.add_parser("eval", help="ATE / RPE / per-chunk scale ratio of an estimate against ground truth",
+                       description="Evaluate an estimated trajectory (KITTI 12-number, VGGT-Long 16-number or TUM) "
+                       "against ground truth: ATE RMSE after Sim(3) Umeyama alignment, RPE, per-chunk scale ratio.")
+    p.add_argument("--gt", type=Path, required=True)
+    p.add_argument("--est", type=Path, required=True)
+    p.add_argument("--json", type=Path, default=None, help="write the metrics here")
+    p.add_argument("--plot", type=Path, default=None, help="write trajectory.png and scale_ratio.png here")
+    p.add_argument("--chunk-size", type=_positive_int, default=60, help="for the per-chunk scale ratio")
+    p.add_argument("--overlap", type=_nonneg_int, default=30)
+    p.add_argument("--se3", action="store_true", help="align with SE(3) instead of Sim(3) before the ATE")
+    p.add_argument("--scale-method", choices=("path", "displacement"), default="path",
+                   help="per-chunk scale ratio: path-length ratio (the paper's) or least-squares displacement fit")
+
+    p = sub.add_parser("demo", help="simulated drive on a real KITTI trajectory, with and without SGIA",
+                       description="Simulate a drive on a real KITTI trajectory (default: shipped sequence 07, "
+                       "1,101 frames), align it with IRLS only and with IRLS + SGIA, print the ATE table and "
+                       "write the plots.")
+    p.add_argument("--out", type=Path, default=Path("demo_out"))
+    p.add_argument("--gt", type=Path, default=None)
+    p.add_argument("--max-frames", type=_positive_int, default=None)
+    p.add_argument("--chunk-size", type=_positive_int, default=60)
+    p.add_argument("--overlap", type=_positive_int, default=30)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--no-plots", action="store_true")
+    return ap
+
+
+def _setup_logging(verbose: int, quiet: bool) -> None:
+    level = logging.WARNING if quiet else (logging.DEBUG if verbose > 1 else logging.INFO)
+    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
+
+
+def cmd_simulate(args) -> int:
+    from .simulate import SimConfig, load_trajectory, occlusion_windows
+    from .simulate_run import simulate_chunks
+
+    if args.overlap >= args.chunk_size:
+        raise ValueError(f"--overlap ({args.overlap}) must be less than --chunk-size ({args.chunk_size})")
+    cfg = SimConfig(seed=args.seed)
+    kw = {}
+    if args.height:
+        kw["height"] = args.height
+    if args.width:
+        kw["width"] = args.width
+    if args.occlusion_ratio:
+        n = len(load_trajectory(args.gt, max_frames=args.max_frames))
+        kw["occluded_frames"] = occlusion_windows(n, args.chunk_size, args.overlap, args.occlusion_ratio, args.seed)
+    from dataclasses import replace
+    cfg = replace(cfg, **kw)
+    if args.noiseless:
+        cfg = cfg.noiseless()
+    info = simulate_chunks(args.out, args.gt, args.chunk_size, args.overlap, cfg, max_frames=args.max_frames)
+    print(f"wrote {len(info['windows'])} chunks ({info['n_frames']} frames) to {args.out}")
+    return 0
+
+
+def cmd_realign(args) -> int:
+    from .realign import realign
+
+    res = realign(args.chunk_dir, args.out, overlap=args.overlap, sgia=args.sgia, se3=args.se3, alpha=args.alpha,
+                  camera_height=args.camera_height, seed=args.seed)
+    n_fb = sum(1 for p in res.pairs if str(p.get("source", "")).startswith("fallback"))
+    print(f"aligned {len(res.pairs)} pairs ({res.poses.shape[0]} frames) in {res.seconds:.2f} s"
+          f"{'; SGIA fell back on %d pairs' % n_fb if args.sgia else ''}; wrote {res.out_dir}")
+    return 0
+
+
+def cmd_eval(args) -> int:
+    from . import evaluation
+
+    res = evaluation.evaluate_files(args.gt, args.est, chunk_size=args.chunk_size, overlap=args.overlap,
+                                    with_scale=not args.se3, scale_ratio_method=args.scale_method)
+    print(evaluation.format_metrics(res))
+    if args.json:
+        from .atomic import atomic_write_json
+        atomic_write_json(args.json, res)
+    if args.plot:
+        from . import plots
+        from .pose_io import read_poses
+        gt, est = read_poses(args.gt), read_poses(args.est)
+        for path in plots.write_evaluation_plots(gt, {"estimate": est}, args.plot,
+                                                 chunk_ranges=evaluation.chunk_ranges(len(gt), args.chunk_size,
+                                                                                      args.overlap),
+                                                 title=str(args.est), scale_ratio_method=args.scale_method):
+            print(f"plot: {path}")
+    return 0
+
+
+def cmd_demo(args) -> int:
+    from .demo import format_table, run_demo
+
+    res = run_demo(args.out, gt_path=args.gt, max_frames=args.max_frames, chunk_size=args.chunk_size,
+                   overlap=args.overlap, seed=args.seed, plots=not args.no_plots)
+    print(f"\nSimulated drive: {res['n_frames']} frames, {res['n_chunks']} chunks of {res['chunk_size']} "
+          f"(overlap {res['overlap']}), seed {res['seed']}")
+    print(format_table(res["rows"]))
+    print(f"SGIA reduces ATE by {100 * res['ate_reduction']:.1f} %; total {res['total_seconds']:.1f} s")
+    for name, path in res.get("plots", {}).items():
+        print(f"{name} plot: {path}")
+    print(f"results: {Path(args.out) / 'demo_results.json'}")
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    _setup_logging(args.verbose, args.quiet)
+    handler = {"simulate": cmd_simulate, "realign": cmd_realign, "eval": cmd_eval, "demo": cmd_demo}[args.command]
+    try:
+        return handler(args)
+    except (ValueError, FileNotFoundError, RuntimeError) as exc:
+        print(f"vggt-align {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

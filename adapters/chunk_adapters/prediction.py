@@ -1,0 +1,249 @@
+"""The one data model every module uses: a chunk's prediction and a pair's overlap.
+
+Frames and units
+----------------
+Everything in a :class:`ChunkPrediction` is expressed in the chunk's own coordinate
+frame (VGGT puts the chunk's first camera at the origin) and in *chunk units*: each chunk
+has its own unknown scale.  ``cam_to_world`` maps camera coordinates to that chunk frame.
+
+Array shapes: F frames, H x W pixels.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+
+__all__ = [
+    "ChunkValidationError",
+    "ChunkPrediction",
+    "Overlap",
+    "finite_ratio",
+]
+
+
+class ChunkValidationError(ValueError):
+    """A chunk's arrays are malformed; the message names the field and the value."""
+
+
+def finite_ratio(a: np.ndarray) -> float:
+    """Fraction of finite entries of ``a`` (1.0 for an empty array)."""
+    a = np.asarray(a)
+    return float(np.isfinite(a).mean()) if a.size else 1.0
+
+
+def _as_float_array(name: str, value: Any) -> np.ndarray:
+    arr = np.asarray(value)
+    if arr.dtype == object:
+        raise ChunkValidationError(f"{name}: expected a numeric array, got dtype object")
+    if not (np.issubdtype(arr.dtype, np.floating) or np.issubdtype(arr.dtype, np.integer)):
+        raise ChunkValidationError(f"{name}: expected a float array, got dtype {arr.dtype}")
+    return arr
+
+
+def _check_shape(name: str, arr: np.ndarray, expected: Sequence[int | None]) -> None:
+    shape_txt = "(" + ",".join("*" if e is None else str(e) for e in expected) + ")"
+    if arr.ndim != len(expected) or any(e is not None and d != e for d, e in zip(arr.shape, expected)):
+        raise ChunkValidationError(f"{name}: expected shape {shape_txt}, got {tuple(arr.shape)}")
+
+
+@dataclass
+class ChunkPrediction:
+    """One chunk's model output in the chunk's own frame.
+
+    Attributes:
+        world_points: (F,H,W,3) float32 points, chunk frame, chunk units.
+        conf: (F,H,W) float32 confidence of ``world_points`` (VGGT: >= 1, larger is better).
+        cam_to_world: (F,4,4) float64 camera-to-chunk-frame poses.
+        frame_indices: (F,) int64 global frame numbers of the chunk's frames.
+        intrinsics: optional (F,3,3) pinhole matrices in pixels of the H x W maps.
+        depth: optional (F,H,W) depth along the camera z axis, chunk units.
+        depth_conf: optional (F,H,W) confidence of ``depth``.
+        images: optional (F,3,H,W) RGB in [0,1].
+        mask: optional (F,H,W) bool, True where a pixel is usable.
+    """
+
+    world_points: np.ndarray
+    conf: np.ndarray
+    cam_to_world: np.ndarray
+    frame_indices: np.ndarray
+    intrinsics: np.ndarray | None = None
+    depth: np.ndarray | None = None
+    depth_conf: np.ndarray | None = None
+    images: np.ndarray | None = None
+    mask: np.ndarray | None = None
+    meta: dict = field(default_factory=dict)
+
+    @property
+    def num_frames(self) -> int:
+        return int(self.world_points.shape[0])
+
+    @property
+    def image_shape(self) -> tuple[int, int]:
+        return int(self.world_points.shape[1]), int(self.world_points.shape[2])
+
+    @property
+    def camera_centers(self) -> np.ndarray:
+        """(F,3) camera centres in the chunk frame."""
+        return self.cam_to_world[:, :3, 3]
+
+    # ------------------------------------------------------------------ validation
+    def validate(self, max_nonfinite_ratio: float = 0.5, check_rigid: bool = True) -> "ChunkPrediction":
+        """Check shapes, dtypes, finiteness and pose rigidity; return ``self``.
+
+        Raises:
+            ChunkValidationError: naming the field, the expected and the actual value.
+        """
+        pts = _as_float_array("world_points", self.world_points)
+        if pts.ndim != 4 or pts.shape[-1] != 3:
+            raise ChunkValidationError(f"world_points: expected shape (F,H,W,3), got {tuple(pts.shape)}")
+        F, H, W, _ = pts.shape
+        if F == 0:
+            raise ChunkValidationError("world_points: the chunk is empty (0 frames)")
+        if H == 0 or W == 0:
+            raise ChunkValidationError(f"world_points: empty image size {H}x{W}")
+        conf = _as_float_array("conf", self.conf)
+        if conf.ndim == 4 and conf.shape[-1] == 1:
+            conf = conf[..., 0]
+        _check_shape("conf", conf, (F, H, W))
+        poses = _as_float_array("cam_to_world", self.cam_to_world)
+        _check_shape("cam_to_world", poses, (F, 4, 4))
+        idx = np.asarray(self.frame_indices)
+        if idx.shape != (F,):
+            raise ChunkValidationError(f"frame_indices: expected shape ({F},), got {tuple(idx.shape)}")
+        for name, arr, shape in (
+            ("intrinsics", self.intrinsics, (F, 3, 3)),
+            ("depth", self.depth, (F, H, W)),
+            ("depth_conf", self.depth_conf, (F, H, W)),
+            ("images", self.images, (F, 3, H, W)),
+            ("mask", self.mask, (F, H, W)),
+        ):
+            if arr is not None:
+                a = np.asarray(arr)
+                if name == "depth" and a.ndim == 4 and a.shape[-1] == 1:
+                    a = a[..., 0]
+                _check_shape(name, a, shape)
+
+        bad = 1.0 - finite_ratio(pts)
+        if bad > max_nonfinite_ratio:
+            raise ChunkValidationError(
+                f"world_points: {bad:.1%} of values are NaN/inf (limit {max_nonfinite_ratio:.0%})"
+            )
+        bad_c = 1.0 - finite_ratio(conf)
+        if bad_c > max_nonfinite_ratio:
+            raise ChunkValidationError(f"conf: {bad_c:.1%} of values are NaN/inf (limit {max_nonfinite_ratio:.0%})")
+        if not np.all(np.isfinite(poses)):
+            raise ChunkValidationError("cam_to_world: contains NaN/inf")
+        if check_rigid:
+            Rs = poses[:, :3, :3].astype(np.float64)
+            dets = np.linalg.det(Rs)
+            orth = np.abs(np.einsum("fji,fjk->fik", Rs, Rs) - np.eye(3)).max(axis=(1, 2))
+            worst = int(np.argmax(np.abs(dets - 1.0) + orth))
+            if abs(dets[worst] - 1.0) > 1e-3 or orth[worst] > 1e-3:
+                raise ChunkValidationError(
+                    f"cam_to_world[{worst}]: rotation block is not rigid (det={dets[worst]:.6f}, "
+                    f"max |R^T R - I|={orth[worst]:.2e})"
+                )
+            if np.abs(poses[:, 3, :] - np.array([0, 0, 0, 1.0])).max() > 1e-6:
+                raise ChunkValidationError("cam_to_world: last row is not [0, 0, 0, 1]")
+        return self
+
+    # --------------------------------------------------------------- conversions
+    @classmethod
+    def from_vggt_long(cls, data: Mapping[str, Any], frame_indices: Sequence[int] | None = None,
+                       validate: bool = True) -> "ChunkPrediction":
+        """From a VGGT-Long chunk dict (``chunk_{i}.npy``).
+
+        VGGT-Long keeps ``extrinsic`` as camera-to-world (F,4,4).  A (F,3,4) ``extrinsic``
+        is read as VGGT's raw world-to-camera output and inverted.
+        """
+        for key in ("world_points", "world_points_conf", "extrinsic"):
+            if key not in data:
+                raise ChunkValidationError(f"chunk dict: missing key '{key}' (have {sorted(data)})")
+        pts = np.asarray(data["world_points"])
+        conf = np.asarray(data["world_points_conf"])
+        if conf.ndim == 4 and conf.shape[-1] == 1:
+            conf = conf[..., 0]
+        ext = np.asarray(data["extrinsic"], dtype=np.float64)
+        if ext.ndim == 3 and ext.shape[1:] == (3, 4):
+            w2c = np.concatenate([ext, np.broadcast_to([[[0, 0, 0, 1.0]]], (ext.shape[0], 1, 4))], axis=1)
+            ext = np.linalg.inv(w2c)
+        F = pts.shape[0] if pts.ndim >= 1 else 0
+        idx = np.arange(F) if frame_indices is None else np.asarray(frame_indices, dtype=np.int64)
+        depth = data.get("depth")
+        if depth is not None:
+            depth = np.asarray(depth)
+            if depth.ndim == 4 and depth.shape[-1] == 1:
+                depth = depth[..., 0]
+        chunk = cls(
+            world_points=pts,
+            conf=conf,
+            cam_to_world=ext,
+            frame_indices=idx,
+            intrinsics=None if data.get("intrinsic") is None else np.asarray(data["intrinsic"]),
+            depth=depth,
+            depth_conf=None if data.get("depth_conf") is None else np.asarray(data["depth_conf"]),
+            images=None if data.get("images") is None else np.asarray(data["images"]),
+            mask=None if data.get("mask") is None else np.asarray(data["mask"]),
+        )
+        return chunk.validate() if validate else chunk
+
+    def to_vggt_long(self) -> dict:
+        """The VGGT-Long chunk dict (camera-to-world ``extrinsic``)."""
+        return {
+            "world_points": self.world_points.astype(np.float32, copy=False),
+            "world_points_conf": self.conf.astype(np.float32, copy=False),
+            "extrinsic": self.cam_to_world.astype(np.float64, copy=False),
+            "intrinsic": self.intrinsics,
+            "depth": self.depth,
+            "depth_conf": self.depth_conf,
+            "images": self.images,
+            "mask": self.mask,
+        }
+
+
+@dataclass
+class Overlap:
+    """The frames two adjacent chunks share, as the host aligned them.
+
+    ``points_a``/``conf_a`` are chunk a's last frames (chunk a's frame and units),
+    ``points_b``/``conf_b`` chunk b's first frames (chunk b's frame and units); pixel
+    (f, i, j) of both shows the same scene point.  ``conf_threshold`` is the host's.
+    """
+
+    points_a: np.ndarray
+    conf_a: np.ndarray
+    points_b: np.ndarray
+    conf_b: np.ndarray
+    conf_threshold: float
+    frame_indices: np.ndarray | None = None
+
+    @property
+    def num_frames(self) -> int:
+        return int(min(self.points_a.shape[0], self.points_b.shape[0]))
+
+    def valid_mask(self) -> np.ndarray:
+        """(O,H,W) pixels both chunks are confident about and that are finite."""
+        n = self.num_frames
+        m = (self.conf_a[:n] > self.conf_threshold) & (self.conf_b[:n] > self.conf_threshold)
+        m &= np.isfinite(self.points_a[:n]).all(-1) & np.isfinite(self.points_b[:n]).all(-1)
+        return m
+
+    def centroid_b(self) -> np.ndarray:
+        """(3,) confidence-weighted centroid of the valid overlap points, chunk b's frame.
+
+        Falls back to the plain mean of finite points when no pixel passes the threshold.
+        """
+        n = self.num_frames
+        m = self.valid_mask()
+        pts = self.points_b[:n][m].astype(np.float64)
+        if pts.shape[0] == 0:
+            allp = self.points_b[:n].reshape(-1, 3).astype(np.float64)
+            allp = allp[np.isfinite(allp).all(1)]
+            return allp.mean(0) if allp.shape[0] else np.zeros(3)
+        w = np.sqrt(np.clip(self.conf_a[:n][m], 0, None) * np.clip(self.conf_b[:n][m], 0, None)).astype(np.float64)
+        if not np.isfinite(w.sum()) or w.sum() <= 0:
+            return pts.mean(0)
+        return (w @ pts) / w.sum()

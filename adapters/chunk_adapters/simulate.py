@@ -1,0 +1,323 @@
+"""A simulated VGGT: VGGT-Long-format chunk predictions rendered from a real trajectory.
+
+No model weights can be downloaded here, so the loops, the tests, the demo and the
+benchmarks run on this model.  Given ground-truth camera-to-world poses (KITTI camera
+axes: x right, y down, z forward; metres), every frame is ray-cast against a simple
+street scene expressed in that frame's camera coordinates:
+
+* a ground plane ``camera_height`` (1.65 m) below the camera (+y),
+* building facades left and right, at lateral distances that vary slowly along the
+  path (their sum is the street width, the second scene invariant), ``facade_height`` tall,
+* sky above, at an inconsistent far depth with low confidence (as VGGT's sky is),
+* on request, a near full-width obstacle (a truck crossing) that hides the ground.
+
+A chunk's prediction is what VGGT would return for it: points and camera-to-world poses
+in the chunk's own frame (first camera at the origin) and in *chunk units*: the true
+geometry times an unknown per-chunk scale ``s_k``, times a scale bias that grows across
+the chunk (frame j of F is scaled by ``1 + b_k (j/(F-1) - 1/2)``; this is what makes the
+overlap scales drift by about ``b_k / 2`` per step), bent by a small yaw drift across the
+chunk, with multiplicative depth noise, pose noise and a fraction of gross outliers.
+
+Everything is seeded: the prediction of a chunk depends only on the configuration, the
+seed and the chunk's frames, so the same chunk predicted twice is bit-identical.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import re
+from dataclasses import asdict, dataclass, field, replace
+from importlib import resources
+from pathlib import Path
+from typing import Iterable, Sequence
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from .chunking import chunk_windows
+from .pose_io import read_poses
+
+log = logging.getLogger(__name__)
+
+__all__ = [
+    "SimConfig",
+    "SimulatedModel",
+    "default_trajectory_path",
+    "load_trajectory",
+    "chunk_windows",
+    "occlusion_windows",
+    "frame_number",
+]
+
+_FRAME_RE = re.compile(r"(\d+)(?!.*\d)")
+
+
+def default_trajectory_path() -> Path:
+    """The KITTI odometry sequence 07 ground truth shipped with the package (1,101 frames)."""
+    return Path(str(resources.files("chunk_adapters") / "data" / "kitti_07.txt"))
+
+
+def load_trajectory(path: str | os.PathLike | None = None, max_frames: int | None = None,
+                    stride: int = 1) -> np.ndarray:
+    """Camera-to-world (N,4,4) poses in metres from a pose file (default: the shipped KITTI 07)."""
+    T = read_poses(path or default_trajectory_path())
+    T = T[:: max(1, int(stride))]
+    return T[:max_frames] if max_frames else T
+
+
+def frame_number(path: str | os.PathLike) -> int:
+    """The frame number of an image path: the last run of digits of its name (``000123.png`` -> 123)."""
+    m = _FRAME_RE.search(Path(str(path)).stem)
+    if m is None:
+        raise ValueError(f"cannot read a frame number from image path {path!r}")
+    return int(m.group(1))
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """Scene and error model of the simulated VGGT.  Lengths in metres, angles in degrees."""
+
+    height: int = 56
+    width: int = 182
+    hfov_deg: float = 81.0                 # KITTI's colour cameras: fx ~ 718 px at 1241 px width
+    camera_height: float = 1.65
+    facade_distance: float = 7.0           # mean lateral distance of each facade from the camera
+    facade_amplitude: float = 0.5          # slow variation of that distance along the path
+    facade_period: float = 400.0           # metres of path per period of the variation
+    facade_height: float = 10.0
+    max_depth: float = 80.0
+    # unknown per-chunk scale: base * exp(N(0, jitter)); VGGT normalises scenes to ~unit depth
+    base_scale: float = 0.05
+    scale_jitter: float = 0.3
+    # scale bias across each chunk, b_k ~ N(mean, std): the per-step overlap bias is ~b_k / 2
+    scale_bias_mean: float = 0.04
+    scale_bias_std: float = 0.01
+    yaw_bend_std_deg: float = 0.2
+    depth_noise: float = 0.01              # multiplicative, per pixel
+    rot_noise_deg: float = 0.05            # per frame
+    trans_noise: float = 0.01              # metres per frame
+    outlier_ratio: float = 0.02
+    sky_conf: float = 1.05
+    occlusion_ratio: float = 0.0           # probability that a chunk-sized window is occluded
+    occluded_frames: tuple = ()            # explicit ((start, end), ...) frame ranges with the obstacle
+    seed: int = 0
+
+    def noiseless(self) -> "SimConfig":
+        """The same scene with every error source off (only the per-chunk scale remains)."""
+        return replace(self, scale_bias_mean=0.0, scale_bias_std=0.0, yaw_bend_std_deg=0.0, depth_noise=0.0,
+                       rot_noise_deg=0.0, trans_noise=0.0, outlier_ratio=0.0)
+
+    def validate(self) -> "SimConfig":
+        if self.height < 4 or self.width < 4:
+            raise ValueError(f"SimConfig: image size {self.height}x{self.width} is too small (min 4x4)")
+        for name in ("camera_height", "facade_distance", "facade_height", "max_depth", "base_scale"):
+            v = getattr(self, name)
+            if not np.isfinite(v) or v <= 0:
+                raise ValueError(f"SimConfig.{name} must be positive, got {v}")
+        if not 0.0 <= self.outlier_ratio < 1.0:
+            raise ValueError(f"SimConfig.outlier_ratio must be in [0, 1), got {self.outlier_ratio}")
+        if not 0.0 <= self.occlusion_ratio <= 1.0:
+            raise ValueError(f"SimConfig.occlusion_ratio must be in [0, 1], got {self.occlusion_ratio}")
+        return self
+
+
+def occlusion_windows(n_frames: int, chunk_size: int, overlap: int, ratio: float, seed: int = 0,
+                      skip_first: bool = True) -> tuple[tuple[int, int], ...]:
+    """Frame ranges that hide the ground in about ``ratio`` of the chunks.
+
+    Each chosen chunk gets the obstacle over its whole range, so its ground invariant is
+    unusable; neighbours see it in their overlap halves only.  The first chunk is kept
+    clear by default (it anchors the metric scale).
+    """
+    wins = chunk_windows(n_frames, chunk_size, overlap)
+    rng = np.random.default_rng([int(seed), 7919])
+    candidates = list(range(1 if skip_first else 0, len(wins)))
+    k = int(round(ratio * len(wins)))
+    chosen = sorted(rng.choice(candidates, size=min(k, len(candidates)), replace=False).tolist()) if k else []
+    return tuple(wins[i] for i in chosen)
+
+
+def _arc_length(T: np.ndarray) -> np.ndarray:
+    c = T[:, :3, 3]
+    d = np.linalg.norm(np.diff(c, axis=0), axis=1)
+    return np.concatenate([[0.0], np.cumsum(d)])
+
+
+class SimulatedModel:
+    """VGGT-Long-style model adapter: ``infer_chunk(image_paths) -> dict``.
+
+    The dict has VGGT-Long's chunk-file keys: world_points (F,H,W,3) float32,
+    world_points_conf (F,H,W), extrinsic (F,4,4) camera-to-chunk-frame, intrinsic (F,3,3),
+    depth (F,H,W), depth_conf (F,H,W), images (F,3,H,W) in [0,1], mask None, plus
+    ``sim_meta`` (the chunk's true scale, bias and bend) for evaluation.
+
+    :param gt_cam_to_world: (N,4,4) true camera-to-world poses, metres.
+    """
+
+    def __init__(self, gt_cam_to_world: np.ndarray, config: SimConfig | None = None):
+        T = np.asarray(gt_cam_to_world, dtype=np.float64)
+        if T.ndim != 3 or T.shape[1:] != (4, 4) or T.shape[0] < 2:
+            raise ValueError(f"SimulatedModel: expected (N>=2,4,4) poses, got shape {T.shape}")
+        if not np.all(np.isfinite(T)):
+            raise ValueError("SimulatedModel: ground-truth poses contain NaN/inf")
+        self.gt = T
+        self.config = (config or SimConfig()).validate()
+        self.model = None  # no torch module: TTA finds nothing to adapt
+        self._arc = _arc_length(T)
+        c = self.config
+        f = 0.5 * c.width / np.tan(np.radians(c.hfov_deg) / 2)
+        self.K = np.array([[f, 0, c.width / 2.0], [0, f, c.height / 2.0], [0, 0, 1.0]])
+        u, v = np.meshgrid(np.arange(c.width) + 0.5, np.arange(c.height) + 0.5)
+        self._rays = np.stack([(u - self.K[0, 2]) / f, (v - self.K[1, 2]) / f, np.ones_like(u)], -1)
+
+    @property
+    def num_frames(self) -> int:
+        return int(self.gt.shape[0])
+
+    # ------------------------------------------------------------------ scene
+    def _occluded(self, frame: int) -> bool:
+        return any(a <= frame < b for a, b in self.config.occluded_frames)
+
+    def render_frame(self, frame: int):
+        """True geometry of one frame in its camera coordinates.
+
+        :return: (depth (H,W) metres along z, label (H,W) int8: 0 ground, 1 facade, 2 sky,
+            3 obstacle)
+        """
+        c = self.config
+        d = self._rays
+        s = self._arc[frame]
+        phase = 2 * np.pi * s / c.facade_period
+        d_right = c.facade_distance + c.facade_amplitude * np.sin(phase)
+        d_left = c.facade_distance + c.facade_amplitude * np.cos(0.7 * phase + 1.0)
+        big = np.inf
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t_ground = np.where(d[..., 1] > 1e-9, c.camera_height / d[..., 1], big)
+            t_right = np.where(d[..., 0] > 1e-9, d_right / d[..., 0], big)
+            t_left = np.where(d[..., 0] < -1e-9, -d_left / d[..., 0], big)
+        t_wall = np.minimum(t_right, t_left)
+        wall_y = t_wall * d[..., 1]
+        t_wall = np.where(wall_y >= c.camera_height - c.facade_height, t_wall, big)
+        depth = np.minimum(t_ground, t_wall)
+        label = np.where(t_ground <= t_wall, 0, 1).astype(np.int8)
+        if self._occluded(frame):
+            z_occ = 3.0 + 2.0 * ((frame * 0.618) % 1.0)
+            occ_y = z_occ * d[..., 1]
+            hit = (occ_y >= c.camera_height - 3.5) & (z_occ < depth)
+            depth = np.where(hit, z_occ, depth)
+            label = np.where(hit, 3, label).astype(np.int8)
+        sky = ~np.isfinite(depth) | (depth > c.max_depth)
+        depth = np.where(sky, c.max_depth, depth)
+        label = np.where(sky, 2, label).astype(np.int8)
+        return depth, label
+
+    # ---------------------------------------------------------------- chunks
+    def chunk_rng(self, frames: Sequence[int]) -> np.random.Generator:
+        return np.random.default_rng([int(self.config.seed), int(frames[0]), int(len(frames))])
+
+    def chunk_truth(self, frames: Sequence[int]) -> dict:
+        """The simulator's hidden per-chunk parameters (true scale at the chunk centre, bias, bend)."""
+        c = self.config
+        rng = self.chunk_rng(frames)
+        s_k = c.base_scale * float(np.exp(rng.normal(0.0, c.scale_jitter)))
+        b_k = float(rng.normal(c.scale_bias_mean, c.scale_bias_std)) if c.scale_bias_std > 0 else c.scale_bias_mean
+        bend = float(rng.normal(0.0, c.yaw_bend_std_deg)) if c.yaw_bend_std_deg > 0 else 0.0
+        return {"scale": s_k, "bias": b_k, "bend_deg": bend, "first_frame": int(frames[0]),
+                "num_frames": int(len(frames)), "rng": rng}
+
+    def predict_chunk(self, frames: Sequence[int]) -> dict:
+        """VGGT-Long chunk dict for the given global frame numbers (consecutive)."""
+        frames = [int(f) for f in frames]
+        if not frames:
+            raise ValueError("predict_chunk: empty chunk (no frames)")
+        if min(frames) < 0 or max(frames) >= self.num_frames:
+            raise ValueError(f"predict_chunk: frames {frames[0]}..{frames[-1]} outside 0..{self.num_frames - 1}")
+        c = self.config
+        truth = self.chunk_truth(frames)
+        rng = truth.pop("rng")
+        F, H, W = len(frames), c.height, c.width
+        T0_inv = np.linalg.inv(self.gt[frames[0]])
+        denom = max(F - 1, 1)
+        pts = np.empty((F, H, W, 3), dtype=np.float32)
+        conf = np.empty((F, H, W), dtype=np.float32)
+        depth_out = np.empty((F, H, W), dtype=np.float32)
+        images = np.empty((F, 3, H, W), dtype=np.float32)
+        c2w = np.empty((F, 4, 4))
+        for j, fr in enumerate(frames):
+            depth, label = self.render_frame(fr)
+            # ---- per-pixel errors of the prediction
+            z = depth.copy()
+            sky = label == 2
+            z[sky] = rng.uniform(60.0, 250.0, size=int(sky.sum()))
+            if c.depth_noise > 0:
+                z = z * (1.0 + c.depth_noise * rng.standard_normal(z.shape))
+            if c.outlier_ratio > 0:
+                out = rng.random(z.shape) < c.outlier_ratio
+                z = np.where(out, z * rng.uniform(0.5, 1.6, size=z.shape), z)
+            P = self._rays * z[..., None]                      # camera coordinates, metres
+            # ---- the frame's pose in the chunk frame, with pose noise
+            T_rel = T0_inv @ self.gt[fr]
+            if j > 0 and (c.rot_noise_deg > 0 or c.trans_noise > 0):
+                dR = Rotation.from_rotvec(np.radians(c.rot_noise_deg) * rng.standard_normal(3)).as_matrix()
+                T_rel = T_rel.copy()
+                T_rel[:3, :3] = T_rel[:3, :3] @ dR
+                T_rel[:3, 3] += c.trans_noise * rng.standard_normal(3)
+            # ---- chunk-level distortions: scale with bias across the chunk, yaw bend
+            u = j / denom - 0.5
+            scale_j = truth["scale"] * (1.0 + truth["bias"] * u)
+            R_bend = Rotation.from_rotvec([0.0, np.radians(truth["bend_deg"]) * u, 0.0]).as_matrix()
+            R_pred = R_bend @ T_rel[:3, :3]
+            c_pred = scale_j * (R_bend @ T_rel[:3, 3])
+            pts[j] = (scale_j * P) @ R_pred.T + c_pred
+            c2w[j] = np.eye(4)
+            c2w[j, :3, :3] = R_pred
+            c2w[j, :3, 3] = c_pred
+            depth_out[j] = scale_j * z
+            # ---- confidence: high near, low far, sky lowest
+            cf = 1.0 + 20.0 * np.exp(-depth / 25.0) * rng.uniform(0.7, 1.3, size=depth.shape)
+            cf[sky] = c.sky_conf + 0.05 * rng.random(int(sky.sum()))
+            conf[j] = cf
+            images[j] = self._colour(fr, depth, label)
+        return {
+            "world_points": pts,
+            "world_points_conf": conf,
+            "extrinsic": c2w,
+            "intrinsic": np.repeat(self.K[None], F, axis=0),
+            "depth": depth_out,
+            "depth_conf": conf.copy(),
+            "images": images,
+            "mask": None,
+            "sim_meta": truth,
+        }
+
+    def _colour(self, frame: int, depth: np.ndarray, label: np.ndarray) -> np.ndarray:
+        """(3,H,W) RGB in [0,1]: textured road, facades, sky, obstacle."""
+        P = self._rays * depth[..., None]
+        Xw = P @ self.gt[frame][:3, :3].T + self.gt[frame][:3, 3]
+        checker = ((np.floor(Xw[..., 0] / 1.5) + np.floor(Xw[..., 2] / 1.5)) % 2).astype(np.float32)
+        g = 0.35 + 0.1 * checker
+        rgb = np.stack([g, g, g], 0)
+        fac = label == 1
+        rgb[:, fac] = np.array([0.6, 0.45, 0.35])[:, None] * (0.8 + 0.2 * checker[fac])
+        rgb[:, label == 2] = np.array([0.55, 0.7, 0.9])[:, None]
+        rgb[:, label == 3] = np.array([0.8, 0.8, 0.75])[:, None]
+        return rgb.astype(np.float32)
+
+    # -------------------------------------------------------------- adapters
+    def infer_chunk(self, image_paths: Sequence[str | os.PathLike]) -> dict:
+        """VGGT-Long's model-adapter call: frame numbers are read from the image names."""
+        if len(image_paths) == 0:
+            raise ValueError("infer_chunk: empty list of image paths")
+        return self.predict_chunk([frame_number(p) for p in image_paths])
+
+    def image_paths(self, root: str = "sim") -> list[str]:
+        """Virtual image paths, one per frame (``sim/000123.png``); they need not exist."""
+        return [f"{root}/{i:06d}.png" for i in range(self.num_frames)]
+
+    def true_chunk_scales(self, windows: Iterable[tuple[int, int]]) -> list[float]:
+        """True scale (chunk units per metre, at the chunk centre) of each chunk window."""
+        return [self.chunk_truth(list(range(a, b)))["scale"] for a, b in windows]
+
+    def describe(self) -> dict:
+        return {"num_frames": self.num_frames, **asdict(self.config)}

@@ -1,0 +1,48 @@
+"""Write a simulated VGGT-Long run to disk: chunk files, ground truth and the simulator's truth."""
+
+from __future__ import annotations
+
+import logging
+import os
+from pathlib import Path
+
+import numpy as np
+
+from .atomic import atomic_save_npy, atomic_write_json
+from .chunk_io import chunk_path
+from .pose_io import write_poses
+from .simulate import SimConfig, SimulatedModel, chunk_windows, load_trajectory
+
+log = logging.getLogger(__name__)
+
+__all__ = ["simulate_chunks"]
+
+
+def simulate_chunks(out_dir: str | os.PathLike, gt_path: str | os.PathLike | None = None, chunk_size: int = 60,
+                    overlap: int = 30, config: SimConfig | None = None, max_frames: int | None = None) -> dict:
+    """Predict every chunk of a sequence with the simulated model and save VGGT-Long chunk files.
+
+    Writes ``chunk_{i}.npy`` for each chunk, ``gt_poses_kitti.txt`` (the ground truth used,
+    camera-to-world, metres) and ``sim_truth.json`` (windows, true chunk scales and biases).
+
+    :return: the contents of ``sim_truth.json``.
+    """
+    config = (config or SimConfig()).validate()
+    gt = load_trajectory(gt_path, max_frames=max_frames)
+    windows = chunk_windows(len(gt), chunk_size, overlap)
+    model = SimulatedModel(gt, config)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    truth = []
+    for i, (a, b) in enumerate(windows):
+        d = model.predict_chunk(range(a, b))
+        truth.append(d["sim_meta"])
+        atomic_save_npy(chunk_path(out, i), d)
+        if (i + 1) % 10 == 0 or i + 1 == len(windows):
+            log.info("simulated chunk %d/%d", i + 1, len(windows))
+    write_poses(out / "gt_poses_kitti.txt", gt, fmt="kitti")
+    info = {"gt_path": str(gt_path) if gt_path else "kitti_07 (shipped)", "n_frames": len(gt),
+            "chunk_size": chunk_size, "overlap": overlap, "windows": windows, "chunks": truth,
+            "config": model.describe()}
+    atomic_write_json(out / "sim_truth.json", info)
+    return info

@@ -1,0 +1,227 @@
+"""Adapter for VGGT-Long ``VGGT_Long`` pipelines, the real host's and the in-tree loop's.
+
+Seams (all per instance; the host's class, module and source are untouched):
+
+* ``process_single_chunk`` is wrapped on the instance: before a *sequential* chunk
+  (``chunk_idx`` given, not a loop-closure chunk) ``pre_chunk_inference`` fires with the
+  chunk's image paths and the torch model, found lazily (the host loads it inside
+  ``run()``; VGGT-Long's model adapter holds the torch module as ``.model``).
+* ``process_long_sequence`` is wrapped on the instance so that, for the duration of the
+  run, ``sim3_list`` is a list whose ``append`` fires ``post_irls_alignment`` for each
+  sequential pair (index = the list's length) and stores the plugin's answer instead of
+  the host's; when the last sequential pair is in, ``post_sequential_alignment`` fires,
+  before loop optimisation and accumulation.  Loop-closure pairs go to
+  ``loop_sim3_list`` and are left alone.  The module-global ``weighted_align_point_maps``
+  is never touched, so the host deleting its model or calling the aligner through its
+  own globals makes no difference.
+
+Chunk data for the hooks is read from ``result_unaligned_dir/chunk_{i}.npy`` (the files
+the host has just written), each file once per pair at most (a 2-chunk cache).
+"""
+
+from __future__ import annotations
+
+import inspect
+import logging
+from typing import Any
+
+import numpy as np
+
+from .chunk_io import ChunkStore
+from .manager import Attachment, register_adapter_factory, valid_sim3, valid_sim3_list
+from .prediction import Overlap
+from .sim3 import Sim3
+
+log = logging.getLogger(__name__)
+
+__all__ = ["VGGTLongAdapter", "missing_vggt_long_attribute", "resolve_torch_model"]
+
+_REQUIRED = ("process_long_sequence", "process_single_chunk", "sim3_list", "overlap", "result_unaligned_dir")
+
+
+def missing_vggt_long_attribute(obj: Any) -> str | None:
+    """None when ``obj`` looks like a ``VGGT_Long``; else a text naming the missing attribute."""
+    for name in _REQUIRED:
+        if not hasattr(obj, name):
+            return f"missing attribute '{name}'"
+    if not callable(getattr(obj, "process_single_chunk")):
+        return "'process_single_chunk' is not callable"
+    return None
+
+
+def resolve_torch_model(obj: Any, depth: int = 3) -> Any:
+    """The torch module behind a host's model attribute (``obj`` itself, or ``obj.model``...)."""
+    for _ in range(depth + 1):
+        if obj is None:
+            return None
+        if callable(getattr(obj, "parameters", None)) and callable(getattr(obj, "named_modules", None)):
+            return obj
+        obj = getattr(obj, "model", None)
+    return None
+
+
+class _HookedSim3List(list):
+    """``sim3_list`` stand-in: each sequential ``append`` goes through the adapter first."""
+
+    def __init__(self, adapter: "VGGTLongAdapter", items=()):
+        super().__init__(items)
+        self._adapter = adapter
+
+    def append(self, item):  # noqa: D401 - list API
+        pair_index = len(self)
+        super().append(self._adapter.on_pair_aligned(pair_index, item))
+        self._adapter.maybe_finish_sequential(self)
+
+
+class VGGTLongAdapter:
+    """Installs the hook seams on one ``VGGT_Long`` instance; ``uninstall`` restores it."""
+
+    host_name = "VGGT-Long"
+
+    def __init__(self, pipeline: Any, attachment: Attachment):
+        self.pipeline = pipeline
+        self.att = attachment
+        self.pair_records: list[dict] = []
+        self._saved: dict[str, Any] = {}
+        self._installed = False
+        self._store: ChunkStore | None = None
+        self._finished = False
+
+    # -------------------------------------------------------------- install
+    def install(self) -> None:
+        if self._installed:
+            return
+        p = self.pipeline
+        inst = vars(p)
+        for name in ("process_single_chunk", "process_long_sequence"):
+            self._saved[name] = inst.get(name, _ABSENT)
+        orig_chunk = getattr(p, "process_single_chunk")
+        orig_seq = getattr(p, "process_long_sequence")
+        sig = inspect.signature(orig_chunk)
+
+        def process_single_chunk(*args, **kwargs):
+            try:
+                bound = sig.bind(*args, **kwargs)
+                bound.apply_defaults()
+                a = bound.arguments
+                self.before_chunk(a.get("range_1"), a.get("chunk_idx"), a.get("range_2"), a.get("is_loop", False))
+            except TypeError:
+                pass  # let the host raise its own error for a bad call
+            return orig_chunk(*args, **kwargs)
+
+        def process_long_sequence(*args, **kwargs):
+            original_list = p.sim3_list
+            hooked = _HookedSim3List(self, original_list)
+            p.sim3_list = hooked
+            self._store = None
+            self._finished = False
+            try:
+                return orig_seq(*args, **kwargs)
+            finally:
+                if p.sim3_list is hooked:  # the host failed before replacing it
+                    original_list[:] = list(hooked)
+                    p.sim3_list = original_list
+                self._store = None
+
+        process_single_chunk.__wrapped__ = orig_chunk  # type: ignore[attr-defined]
+        process_long_sequence.__wrapped__ = orig_seq  # type: ignore[attr-defined]
+        p.process_single_chunk = process_single_chunk
+        p.process_long_sequence = process_long_sequence
+        self._installed = True
+
+    def uninstall(self) -> None:
+        if not self._installed:
+            return
+        p = self.pipeline
+        for name, value in self._saved.items():
+            if value is _ABSENT:
+                vars(p).pop(name, None)
+            else:
+                setattr(p, name, value)
+        if isinstance(getattr(p, "sim3_list", None), _HookedSim3List):
+            p.sim3_list = list(p.sim3_list)
+        self._saved.clear()
+        self._installed = False
+
+    # ---------------------------------------------------------------- seams
+    def before_chunk(self, range_1, chunk_idx, range_2, is_loop) -> None:
+        if is_loop or range_2 is not None or chunk_idx is None or range_1 is None:
+            return
+        p = self.pipeline
+        start, end = int(range_1[0]), int(range_1[1])
+        img_list = getattr(p, "img_list", None) or []
+        self.att.guarded("pre_chunk_inference", chunk_idx, pipeline=p, chunk_index=int(chunk_idx),
+                         frame_indices=list(range(start, end)), images=list(img_list[start:end]),
+                         model=resolve_torch_model(getattr(p, "model", None)))
+
+    def chunk_store(self) -> ChunkStore:
+        if self._store is None:
+            self._store = ChunkStore(self.pipeline.result_unaligned_dir, self.pipeline.chunk_indices, capacity=2)
+        return self._store
+
+    def on_pair_aligned(self, pair_index: int, item: Any) -> Any:
+        """Called with the host's ``(s, R, t)`` of pair ``pair_index``; returns what to store."""
+        record = {"pair": pair_index, "s_host": None, "s_final": None, "replaced": False}
+        self.pair_records.append(record)
+        try:
+            host = Sim3.from_tuple(item)
+            record["s_host"] = record["s_final"] = host.s
+        except Exception as exc:  # noqa: BLE001 - the host's own value is kept as is
+            log.warning("pair %d: cannot read the host's transform (%s); left unchanged", pair_index, exc)
+            return item
+        if not self.att.pm.hook.post_irls_alignment.get_hookimpls():
+            return item
+        try:
+            store = self.chunk_store()
+            chunk_a = store.get(pair_index)
+            chunk_b = store.get(pair_index + 1)
+            ov = int(self.pipeline.overlap)
+            conf1, conf2 = chunk_a.conf[-ov:], chunk_b.conf[:ov]
+            overlap = Overlap(points_a=chunk_a.world_points[-ov:], conf_a=conf1, points_b=chunk_b.world_points[:ov],
+                              conf_b=conf2, conf_threshold=float(min(np.median(conf1), np.median(conf2)) * 0.1),
+                              frame_indices=chunk_b.frame_indices[:ov])
+        except Exception as exc:  # noqa: BLE001 - a missing or bad file must not stop the host
+            log.warning("pair %d: chunk data unavailable (%s); keeping the host's transform", pair_index, exc)
+            self.att.stats.record_fallback("post_irls_alignment", pair_index, f"chunk data: {exc}")
+            return item
+        result = self.att.guarded("post_irls_alignment", pair_index, validate=valid_sim3, pipeline=self.pipeline,
+                                  pair_index=pair_index, alignment=host, chunk_a=chunk_a, chunk_b=chunk_b,
+                                  overlap=overlap)
+        if result is None:
+            return item
+        record["s_final"] = result.s
+        record["replaced"] = True
+        return result.as_tuple()
+
+    def maybe_finish_sequential(self, lst: list) -> None:
+        """After the last sequential pair: fire ``post_sequential_alignment`` once."""
+        indices = getattr(self.pipeline, "chunk_indices", None)
+        if self._finished or indices is None or len(lst) != len(indices) - 1:
+            return
+        self._finished = True
+        if not self.att.pm.hook.post_sequential_alignment.get_hookimpls():
+            return
+        try:
+            current = [Sim3.from_tuple(x) for x in lst]
+        except Exception as exc:  # noqa: BLE001
+            log.warning("post_sequential_alignment skipped: unreadable transforms (%s)", exc)
+            return
+        result = self.att.guarded("post_sequential_alignment", None, validate=valid_sim3_list(len(current)),
+                                  pipeline=self.pipeline, alignments=current, chunk_store=self.chunk_store())
+        if result is None:
+            return
+        for i, T in enumerate(result):
+            list.__setitem__(lst, i, T.as_tuple())
+            if i < len(self.pair_records):
+                self.pair_records[i]["s_final"] = T.s
+                self.pair_records[i]["replaced"] = True
+
+
+class _Absent:
+    def __repr__(self) -> str:
+        return "<absent>"
+
+
+_ABSENT = _Absent()
+
+register_adapter_factory("VGGT-Long", VGGTLongAdapter, missing_vggt_long_attribute)

@@ -1,0 +1,252 @@
+"""A minimal in-tree VGGT-Long-style loop, with the host's names, call order and files.
+
+It is written from VGGT-Long's documented behaviour, so that the adapter that patches
+the real ``VGGT_Long`` is exercised here against the same seams:
+
+* ``run()`` lists images and calls ``process_long_sequence()``;
+* chunking: step = chunk_size - overlap, chunk i = [i*step, min(i*step+chunk_size, N));
+* ``process_single_chunk(range_1, chunk_idx)`` calls ``self.model.infer_chunk(paths)``,
+  saves ``<save_dir>/_tmp_results_unaligned/chunk_{i}.npy`` (VGGT-Long's dict keys,
+  camera-to-world ``extrinsic``) and appends ``(range, extrinsic)`` to ``all_camera_poses``;
+* after all chunks: the model is deleted, each adjacent pair is aligned on the last/first
+  ``overlap`` frames by the module-level :func:`weighted_align_point_maps` with
+  ``conf_threshold = 0.1 * min(median(conf1), median(conf2))`` and the result is appended
+  to ``self.sim3_list``;
+* ``accumulate_sim3_transforms`` chains them to chunk 0 and ``save_camera_poses()`` writes
+  ``camera_poses.txt`` (one camera-to-world 4x4 per line, 16 numbers).
+
+Differences, on purpose: no loop closure (``loop_enable`` must be False); the model may be
+given as an object or a zero-argument factory (called in ``run()``, as the host loads its
+model late); and when ``model`` is None and a chunk file already exists in
+``result_unaligned_dir`` it is reused instead of inferred, which is how ``vggt-align
+realign`` re-runs alignment on a cached run without touching the cached files.  Poses are
+written rigid (VGGT-Long writes ``S @ c2w`` with the scale left in the rotation block).
+"""
+
+from __future__ import annotations
+
+import copy
+import logging
+import os
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import numpy as np
+
+from .atomic import atomic_save_npy, atomic_write_text
+from .chunk_io import chunk_path, load_chunk_file
+from .irls import irls_config_from_host
+from .prediction import ChunkPrediction
+from .sim3 import Sim3
+from .simulate import chunk_windows
+
+log = logging.getLogger(__name__)
+
+__all__ = ["VGGT_Long", "default_config", "weighted_align_point_maps", "accumulate_sim3_transforms"]
+
+# The module-global the host calls; a user (or a wrapper) may rebind it, as in VGGT-Long.
+from .irls import weighted_align_point_maps  # noqa: E402
+
+
+def accumulate_sim3_transforms(transforms: Sequence[tuple]) -> list[tuple]:
+    """Chain relative ``(s, R, t)`` (entry i maps chunk i+1 into chunk i) into chunk i+1 -> chunk 0."""
+    out = []
+    acc = Sim3()
+    for srt in transforms:
+        acc = acc.compose(Sim3.from_tuple(srt))
+        out.append(acc.as_tuple())
+    return out
+
+
+def default_config(chunk_size: int = 60, overlap: int = 30, using_sim3: bool = True, **model: Any) -> dict:
+    """A VGGT-Long-shaped config dict with the host's defaults."""
+    cfg = {
+        "Model": {
+            "chunk_size": int(chunk_size),
+            "overlap": int(overlap),
+            "loop_enable": False,
+            "useDBoW": False,
+            "delete_temp_files": False,
+            "align_method": "sim3" if using_sim3 else "se3",
+            "IRLS": {"delta": 0.1, "max_iters": 5, "tol": "1e-9"},
+            "save_aligned": False,
+        }
+    }
+    cfg["Model"].update(model)
+    return cfg
+
+
+class VGGT_Long:  # noqa: N801 - the host's class name
+    """In-tree VGGT-Long-style pipeline.
+
+    :param image_dir: folder with the sequence's images (``*.png``/``*.jpg``), or None
+        when ``img_list`` is given.
+    :param save_dir: output folder (``camera_poses.txt``, ``_tmp_results_*``).
+    :param config: VGGT-Long config dict, see :func:`default_config`.
+    :param model: an object with ``infer_chunk(image_paths) -> dict`` (VGGT-Long's model
+        adapter; ``.model`` may hold the torch module), a zero-argument factory returning
+        one, or None to reuse cached chunk files.
+    :param img_list: image paths to use instead of listing ``image_dir``.
+    :param unaligned_dir: where chunk files live (default ``save_dir/_tmp_results_unaligned``).
+    """
+
+    def __init__(self, image_dir: str | os.PathLike | None, save_dir: str | os.PathLike, config: dict,
+                 model: Any = None, img_list: Sequence[str] | None = None,
+                 unaligned_dir: str | os.PathLike | None = None):
+        self.config = copy.deepcopy(config)
+        m = self.config.get("Model")
+        if not isinstance(m, dict):
+            raise ValueError("config: missing the 'Model' section")
+        for key in ("chunk_size", "overlap"):
+            if key not in m:
+                raise ValueError(f"config['Model']: missing '{key}'")
+        self.chunk_size = int(m["chunk_size"])
+        self.overlap = int(m["overlap"])
+        if self.chunk_size < 2:
+            raise ValueError(f"config['Model']['chunk_size'] must be >= 2, got {self.chunk_size}")
+        if self.overlap < 1:
+            raise ValueError(f"config['Model']['overlap'] must be >= 1 (pairs are aligned on it), got {self.overlap}")
+        if self.overlap >= self.chunk_size:
+            raise ValueError(f"[SETTING ERROR] Overlap ({self.overlap}) must be less than chunk size ({self.chunk_size})")
+        irls_config_from_host(self.config)  # validates the alignment settings early
+        self.loop_enable = bool(m.get("loop_enable", False))
+        if self.loop_enable:
+            raise ValueError("config['Model']['loop_enable']: the in-tree loop has no loop closure; set it False")
+        self.seed = 42
+        self.img_dir = None if image_dir is None else str(image_dir)
+        self.img_list = None if img_list is None else list(img_list)
+        self.output_dir = str(save_dir)
+        self.result_unaligned_dir = str(unaligned_dir) if unaligned_dir else os.path.join(self.output_dir, "_tmp_results_unaligned")
+        self.result_aligned_dir = os.path.join(self.output_dir, "_tmp_results_aligned")
+        self.result_loop_dir = os.path.join(self.output_dir, "_tmp_results_loop")
+        self.pcd_dir = os.path.join(self.output_dir, "pcd")
+        os.makedirs(self.output_dir, exist_ok=True)
+        self.all_camera_poses: list = []
+        self.all_camera_intrinsics: list = []
+        self.delete_temp_files = bool(m.get("delete_temp_files", False))
+        self._model_source = model
+        self.model: Any = None
+        self.chunk_indices: list[tuple[int, int]] | None = None
+        self.loop_list: list = []
+        self.sim3_list: list = []
+        self.loop_sim3_list: list = []
+        self.loop_predict_list: list = []
+
+    # ------------------------------------------------------------------ the host's steps
+    def run(self) -> None:
+        if self.img_list is None:
+            if self.img_dir is None:
+                raise ValueError("VGGT_Long: give image_dir or img_list")
+            if not os.path.isdir(self.img_dir):
+                raise FileNotFoundError(f"image folder not found: {self.img_dir}")
+            self.img_list = sorted(str(p) for p in Path(self.img_dir).iterdir()
+                                   if p.suffix.lower() in (".png", ".jpg", ".jpeg"))
+        if len(self.img_list) == 0:
+            raise ValueError(f"[DIR EMPTY] No images found in {self.img_dir}!")
+        src = self._model_source
+        self.model = src() if callable(src) and not hasattr(src, "infer_chunk") else src
+        self.process_long_sequence()
+
+    def process_single_chunk(self, range_1, chunk_idx=None, range_2=None, is_loop=False):
+        start_idx, end_idx = range_1
+        chunk_image_paths = self.img_list[start_idx:end_idx]
+        if range_2 is not None or is_loop:
+            raise ValueError("the in-tree loop has no loop-closure chunks")
+        if chunk_idx is None:
+            raise ValueError("chunk_idx must be provided when is_loop is False")
+        save_path = chunk_path(self.result_unaligned_dir, chunk_idx)
+        if self.model is None:
+            if not save_path.is_file():
+                raise FileNotFoundError(f"no model and no cached chunk file {save_path}")
+            predictions = load_chunk_file(save_path)
+        else:
+            predictions = dict(self.model.infer_chunk(chunk_image_paths))
+            for key, val in predictions.items():
+                if isinstance(val, np.ndarray) and key != "sim_meta" and val.ndim >= 1 and val.shape[0] == 1 \
+                        and len(chunk_image_paths) != 1:
+                    predictions[key] = val[0]  # squeeze a batch axis, as the host does
+            ChunkPrediction.from_vggt_long(predictions, range(start_idx, end_idx))  # validates shapes
+            atomic_save_npy(save_path, predictions)
+        chunk_range = self.chunk_indices[chunk_idx]
+        self.all_camera_poses.append((chunk_range, np.asarray(predictions["extrinsic"], dtype=np.float64)))
+        self.all_camera_intrinsics.append((chunk_range, predictions.get("intrinsic")))
+        return None
+
+    def process_long_sequence(self) -> None:
+        if self.overlap >= self.chunk_size:
+            raise ValueError(f"[SETTING ERROR] Overlap ({self.overlap}) must be less than chunk size ({self.chunk_size})")
+        self.chunk_indices = chunk_windows(len(self.img_list), self.chunk_size, self.overlap)
+        log.info("Processing %d images in %d chunks of size %d with %d overlap", len(self.img_list),
+                 len(self.chunk_indices), self.chunk_size, self.overlap)
+        for chunk_idx in range(len(self.chunk_indices)):
+            log.debug("[Progress]: %d/%d", chunk_idx, len(self.chunk_indices))
+            self.process_single_chunk(self.chunk_indices[chunk_idx], chunk_idx=chunk_idx)
+
+        del self.model  # as the host: the model is gone before alignment
+
+        for chunk_idx in range(len(self.chunk_indices) - 1):
+            chunk_data1 = load_chunk_file(chunk_path(self.result_unaligned_dir, chunk_idx))
+            chunk_data2 = load_chunk_file(chunk_path(self.result_unaligned_dir, chunk_idx + 1))
+            point_map1 = chunk_data1["world_points"][-self.overlap:]
+            point_map2 = chunk_data2["world_points"][: self.overlap]
+            conf1 = chunk_data1["world_points_conf"][-self.overlap:]
+            conf2 = chunk_data2["world_points_conf"][: self.overlap]
+            conf_threshold = min(np.median(conf1), np.median(conf2)) * 0.1
+            # Looked up in this module's globals at call time, as the host does.
+            s, R, t = globals()["weighted_align_point_maps"](point_map1, conf1, point_map2, conf2,
+                                                             conf_threshold=conf_threshold, config=self.config)
+            self.sim3_list.append((s, R, t))
+
+        self.sim3_list = accumulate_sim3_transforms(self.sim3_list)
+        if self.config["Model"].get("save_aligned", False):
+            self._save_aligned_chunks()
+        self.save_camera_poses()
+
+    def _save_aligned_chunks(self) -> None:
+        os.makedirs(self.result_aligned_dir, exist_ok=True)
+        for chunk_idx in range(len(self.chunk_indices)):
+            data = load_chunk_file(chunk_path(self.result_unaligned_dir, chunk_idx))
+            if chunk_idx > 0:
+                S = Sim3.from_tuple(self.sim3_list[chunk_idx - 1])
+                data["world_points"] = S.apply(data["world_points"])
+            atomic_save_npy(chunk_path(self.result_aligned_dir, chunk_idx), data)
+
+    def camera_poses(self) -> np.ndarray:
+        """(N,4,4) rigid camera-to-world poses of every frame in chunk 0's frame (chunk 0 units);
+        a frame in two chunks takes the later chunk's pose, as the host writes it."""
+        n = len(self.img_list)
+        poses = np.full((n, 4, 4), np.nan)
+        for chunk_idx, (rng_, c2w) in enumerate(self.all_camera_poses):
+            S = Sim3() if chunk_idx == 0 else Sim3.from_tuple(self.sim3_list[chunk_idx - 1])
+            poses[rng_[0]:rng_[1]] = S.apply_to_poses(c2w)
+        return poses
+
+    def save_camera_poses(self) -> Path:
+        poses = self.camera_poses()
+        if not np.all(np.isfinite(poses)):
+            missing = np.where(~np.isfinite(poses).all(axis=(1, 2)))[0]
+            raise RuntimeError(f"{len(missing)} frames have no pose (first: {missing[0]})")
+        text = "\n".join(" ".join(repr(float(x)) for x in p.reshape(-1)) for p in poses) + "\n"
+        path = atomic_write_text(os.path.join(self.output_dir, "camera_poses.txt"), text)
+        intr_lines = []
+        for rng_, K in self.all_camera_intrinsics:
+            if K is None:
+                continue
+            for i, _ in enumerate(range(*rng_)):
+                k = np.asarray(K)[i]
+                intr_lines.append((rng_[0] + i, f"{k[0, 0]} {k[1, 1]} {k[0, 2]} {k[1, 2]}"))
+        if intr_lines:
+            by_frame = dict(intr_lines)
+            atomic_write_text(os.path.join(self.output_dir, "intrinsic.txt"),
+                              "\n".join(by_frame[i] for i in sorted(by_frame)) + "\n")
+        return path
+
+    def close(self) -> None:
+        """Delete temporary chunk files when ``delete_temp_files`` is set (never cached inputs
+        given through ``unaligned_dir``)."""
+        if not self.delete_temp_files:
+            return
+        for d in (self.result_aligned_dir, self.result_loop_dir):
+            if os.path.isdir(d):
+                for name in os.listdir(d):
+                    os.remove(os.path.join(d, name))

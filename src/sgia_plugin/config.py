@@ -1,0 +1,200 @@
+"""SGIA configuration: one dataclass, paper defaults, validated on construction.
+
+Units: every length threshold is a *ratio* (unitless) because each chunk has its own
+unknown scale; the one absolute length is ``camera_height`` (metres), used only for the
+optional metric output.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, fields, replace
+from typing import Any, Mapping
+
+__all__ = ["SGIAConfig", "KITTI_CAMERA_HEIGHT_M"]
+
+#: Height of the KITTI odometry camera above the road, metres.
+KITTI_CAMERA_HEIGHT_M = 1.65
+
+
+@dataclass(frozen=True)
+class SGIAConfig:
+    """Every knob of SGIA.  Defaults are the paper's where it gives one.
+
+    Candidates
+        rho: fraction of image rows, counted from the bottom, searched for ground (0.3).
+        tau: confidence percentile; candidates need confidence >= this percentile (40).
+        candidate_budget: candidates kept per chunk after filtering (10 000).
+        sample_run_length: candidates are drawn as runs of this many horizontally
+            adjacent pixels (cache-friendly gathers; 1 = independent pixels).
+        draw_factor: over-draw factor before the confidence filter (>= 1).
+
+    Plane (RANSAC)
+        ransac_iterations: hypotheses, all scored in one vectorised batch (256).
+        ransac_threshold_ratio: inlier band half-width as a fraction of the rough
+            camera-to-ground distance (0.05: 8 cm for a 1.65 m camera).
+        ransac_score_points: hypotheses are first scored on this many candidates (a
+            random subset), None scores on all of them.
+        ransac_verify_top: the best-scoring ground-like hypotheses re-scored on all
+            candidates before the winner is chosen.
+        refit_iterations: SVD refits on the inliers (each re-selects the inliers).
+        max_normal_angle_deg: largest angle between the plane normal and the cameras'
+            up axis for a plane to count as ground (rejects walls, the back of a truck).
+        camera_down: the camera's "down" axis in camera coordinates; (0, 1, 0) for
+            OpenCV / KITTI / VGGT cameras (x right, y down, z forward).
+        min_candidates: fewer candidates than this -> 'too few candidates'.
+        min_ground_points: fewer plane inliers than this -> 'no plane'.
+        min_inlier_ratio: smaller inlier ratio than this -> 'no plane'.
+
+    Ground height g
+        min_frame_ratio: fraction of frames that must see ground (>= min_points_per_frame
+            inliers) above the plane; fewer -> 'ground seen in too few frames'.
+        min_points_per_frame: inliers a frame needs to count as seeing the ground.
+        max_height_spread: largest robust relative spread (1.4826 MAD / median) of the
+            per-frame camera heights; larger -> 'inconsistent camera heights'.
+        full_inlier_ratio: inlier ratio that earns full confidence.
+        min_confidence: a g or w with confidence below this is not used.
+
+    Road width w
+        use_width: estimate w and fuse it into the scale (True).
+        width_percentile: the lateral extent is taken between this percentile and its
+            complement, per frame, and divided by (1 - 2 p / 100) (exact for a uniformly
+            covered strip).
+        min_width_points_per_frame: ground inliers a frame needs for its own width.
+        max_width_spread: largest relative spread of the per-frame widths.
+        width_ratio_tolerance: the width ratio is dropped (ground only) when it differs
+            from the ground ratio by more than this relative amount; None never drops it.
+
+    Scale
+        lambda_g, lambda_w: fusion weights of the ground and width ratios (0.7 / 0.3),
+            each further multiplied by the pair's confidence of that invariant.
+        alpha: blend s = alpha s_sgia + (1 - alpha) s_host (1.0: pure SGIA, SE(3)-like).
+        adaptive_alpha: alpha = min_alpha + (max_alpha - min_alpha) * pair confidence.
+        min_alpha, max_alpha: bounds of the adaptive alpha.
+        max_host_deviation: SGIA's scale is rejected ('disagrees with the host') when
+            |log(s_sgia / s_host)| > log(1 + max_host_deviation); None disables.
+
+    Metric option
+        camera_height: the camera's real height above the ground in metres (KITTI: 1.65);
+            with it the plugin exposes ``metric_scale()``.  None: no metric output.
+
+    seed: seed of every random draw; same input + seed -> bit-identical output.
+    """
+
+    # candidates
+    rho: float = 0.3
+    tau: float = 40.0
+    candidate_budget: int = 10_000
+    sample_run_length: int = 4
+    draw_factor: float = 1.15
+    # plane
+    ransac_iterations: int = 256
+    ransac_threshold_ratio: float = 0.05
+    ransac_score_points: int | None = 2048
+    ransac_verify_top: int = 8
+    refit_iterations: int = 2
+    max_normal_angle_deg: float = 30.0
+    camera_down: tuple[float, float, float] = (0.0, 1.0, 0.0)
+    min_candidates: int = 100
+    min_ground_points: int = 100
+    min_inlier_ratio: float = 0.15
+    # ground height
+    min_frame_ratio: float = 0.5
+    min_points_per_frame: int = 3
+    max_height_spread: float = 0.15
+    full_inlier_ratio: float = 0.5
+    min_confidence: float = 0.2
+    # road width
+    use_width: bool = True
+    width_percentile: float = 5.0
+    min_width_points_per_frame: int = 20
+    max_width_spread: float = 0.25
+    width_ratio_tolerance: float | None = 0.1
+    # scale
+    lambda_g: float = 0.7
+    lambda_w: float = 0.3
+    alpha: float = 1.0
+    adaptive_alpha: bool = False
+    min_alpha: float = 0.5
+    max_alpha: float = 1.0
+    max_host_deviation: float | None = 0.3
+    # metric
+    camera_height: float | None = None
+    # determinism
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        def check(ok: bool, name: str, rule: str) -> None:
+            if not ok:
+                raise ValueError(f"SGIAConfig.{name}={getattr(self, name)!r}: must be {rule}")
+
+        def finite(x: Any) -> bool:
+            return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+
+        check(finite(self.rho) and 0.0 < self.rho <= 1.0, "rho", "in (0, 1]")
+        check(finite(self.tau) and 0.0 <= self.tau < 100.0, "tau", "in [0, 100)")
+        for name in ("candidate_budget", "ransac_iterations", "sample_run_length", "ransac_verify_top",
+                     "min_candidates", "min_ground_points", "min_points_per_frame",
+                     "min_width_points_per_frame"):
+            v = getattr(self, name)
+            check(isinstance(v, int) and not isinstance(v, bool) and v >= 1, name, "an integer >= 1")
+        check(self.candidate_budget >= 3, "candidate_budget", ">= 3")
+        check(isinstance(self.refit_iterations, int) and self.refit_iterations >= 0, "refit_iterations",
+              "an integer >= 0")
+        check(self.ransac_score_points is None
+              or (isinstance(self.ransac_score_points, int) and self.ransac_score_points >= 3),
+              "ransac_score_points", "None or an integer >= 3")
+        check(finite(self.draw_factor) and self.draw_factor >= 1.0, "draw_factor", ">= 1")
+        check(finite(self.ransac_threshold_ratio) and self.ransac_threshold_ratio > 0, "ransac_threshold_ratio",
+              "> 0")
+        check(finite(self.max_normal_angle_deg) and 0 < self.max_normal_angle_deg <= 90, "max_normal_angle_deg",
+              "in (0, 90]")
+        down = tuple(self.camera_down)
+        check(len(down) == 3 and all(finite(float(x)) for x in down) and math.hypot(*down) > 0, "camera_down",
+              "a non-zero 3-vector")
+        object.__setattr__(self, "camera_down", tuple(float(x) for x in down))
+        for name in ("min_inlier_ratio", "min_frame_ratio", "min_confidence"):
+            check(finite(getattr(self, name)) and 0.0 <= getattr(self, name) <= 1.0, name, "in [0, 1]")
+        check(finite(self.full_inlier_ratio) and 0.0 < self.full_inlier_ratio <= 1.0, "full_inlier_ratio",
+              "in (0, 1]")
+        for name in ("max_height_spread", "max_width_spread"):
+            check(finite(getattr(self, name)) and getattr(self, name) > 0, name, "> 0")
+        check(finite(self.width_percentile) and 0.0 <= self.width_percentile < 50.0, "width_percentile",
+              "in [0, 50)")
+        check(self.width_ratio_tolerance is None or (finite(self.width_ratio_tolerance)
+                                                     and self.width_ratio_tolerance > 0),
+              "width_ratio_tolerance", "None or > 0")
+        for name in ("lambda_g", "lambda_w"):
+            check(finite(getattr(self, name)) and getattr(self, name) >= 0, name, ">= 0")
+        check(self.lambda_g > 0, "lambda_g", "> 0 (the ground ratio is the primary invariant)")
+        check(finite(self.alpha) and 0.0 <= self.alpha <= 1.0, "alpha", "in [0, 1]")
+        check(finite(self.min_alpha) and 0.0 <= self.min_alpha <= 1.0, "min_alpha", "in [0, 1]")
+        check(finite(self.max_alpha) and self.min_alpha <= self.max_alpha <= 1.0, "max_alpha",
+              "in [min_alpha, 1]")
+        check(self.max_host_deviation is None or (finite(self.max_host_deviation) and self.max_host_deviation > 0),
+              "max_host_deviation", "None or > 0")
+        check(self.camera_height is None or (finite(self.camera_height) and self.camera_height > 0),
+              "camera_height", "None or a positive height in metres")
+        check(isinstance(self.seed, int) and not isinstance(self.seed, bool) and self.seed >= 0, "seed",
+              "an integer >= 0")
+
+    # ------------------------------------------------------------------ helpers
+    @classmethod
+    def from_mapping(cls, values: Mapping[str, Any] | None = None, **overrides: Any) -> "SGIAConfig":
+        """Build from a mapping and keyword overrides; unknown names raise ``TypeError``."""
+        merged = dict(values or {})
+        merged.update(overrides)
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(merged) - known)
+        if unknown:
+            raise TypeError(f"SGIAConfig: unknown field(s) {unknown}; known fields are {sorted(known)}")
+        return cls(**merged)
+
+    def with_(self, **overrides: Any) -> "SGIAConfig":
+        """A copy with some fields changed (validated)."""
+        return replace(self, **overrides)
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["camera_down"] = list(self.camera_down)
+        return d

@@ -1,0 +1,342 @@
+"""Scene invariants of one chunk: camera height above the ground g and road width w.
+
+Both are measured in the chunk's own units from one plane fit, so their ratios between
+two chunks are the relative scale of the chunks.
+
+* g: median over frames of the positive signed distances of the camera centres to the
+  ground plane.
+* w: per frame, the lateral extent (between the ``p`` and ``100 - p`` percentiles,
+  divided by ``1 - 2p/100``) of that frame's ground inliers along the in-plane axis
+  perpendicular to the motion direction, measured from the camera; then the median over
+  the frames that see enough ground.
+
+Each comes with a confidence in [0, 1] built from the plane's inlier ratio, the
+consistency of the per-frame values and the fraction of frames that contribute.
+:func:`estimate_invariants` never raises and never returns NaN: a failure is an
+:class:`Invariants` with ``g = None`` and a ``reason``.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from .candidates import Candidates, as_conf_map, select_candidates
+from .config import SGIAConfig
+from .plane import PlaneFit, fit_ground_plane
+
+log = logging.getLogger(__name__)
+
+__all__ = ["Invariants", "estimate_invariants", "camera_up_axis", "camera_heights", "road_width",
+           "rough_ground_distance"]
+
+_MAD_TO_SIGMA = 1.4826
+
+
+@dataclass(frozen=True)
+class Invariants:
+    """Invariants of one chunk (chunk units) and how much to trust them.
+
+    Attributes:
+        g: camera height above the ground plane, or None when it failed.
+        conf_g: confidence of g in [0, 1] (0 when failed).
+        w: road (visible ground) width, or None when not estimated / failed.
+        conf_w: confidence of w in [0, 1].
+        reason: why g failed ('too few candidates', 'no plane', 'plane not ground-like',
+            'cameras below the plane', ...), None when g is usable.
+        width_reason: why w is missing, None when usable.
+        inlier_ratio: plane inliers / candidates.
+        height_spread: robust relative spread of the per-frame camera heights.
+        frame_ratio: fraction of frames above the plane that see the ground.
+        width_spread: robust relative spread of the per-frame widths.
+        width_frame_ratio: fraction of frames with a width of their own.
+        n_candidates, n_inliers: candidate and inlier counts.
+        normal: (3,) plane normal (chunk frame) or None; offset: plane offset.
+        threshold: RANSAC inlier band (chunk units).
+        angle_deg: plane normal vs camera up axis.
+        ms: extraction time in milliseconds.
+    """
+
+    g: float | None = None
+    conf_g: float = 0.0
+    w: float | None = None
+    conf_w: float = 0.0
+    reason: str | None = None
+    width_reason: str | None = None
+    inlier_ratio: float = 0.0
+    height_spread: float | None = None
+    frame_ratio: float = 0.0
+    width_spread: float | None = None
+    width_frame_ratio: float = 0.0
+    n_candidates: int = 0
+    n_inliers: int = 0
+    normal: np.ndarray | None = field(default=None, repr=False)
+    offset: float | None = None
+    threshold: float | None = None
+    angle_deg: float | None = None
+    ms: float = 0.0
+
+    @property
+    def ok(self) -> bool:
+        """True when g is usable (finite, positive, confident enough)."""
+        return self.reason is None and self.g is not None
+
+    @property
+    def width_ok(self) -> bool:
+        return self.ok and self.width_reason is None and self.w is not None
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-friendly view (None instead of NaN, lists instead of arrays)."""
+        out: dict[str, Any] = {}
+        for k in ("g", "conf_g", "w", "conf_w", "reason", "width_reason", "inlier_ratio", "height_spread",
+                  "frame_ratio", "width_spread", "width_frame_ratio", "n_candidates", "n_inliers", "offset",
+                  "threshold", "angle_deg", "ms"):
+            out[k] = _clean(getattr(self, k))
+        out["normal"] = None if self.normal is None else [float(v) for v in self.normal]
+        return out
+
+
+def _clean(v: Any) -> Any:
+    if isinstance(v, (float, np.floating)):
+        return float(v) if math.isfinite(float(v)) else None
+    if isinstance(v, np.integer):
+        return int(v)
+    return v
+
+
+def _finite_or_none(v: float) -> float | None:
+    return float(v) if math.isfinite(v) else None
+
+
+def camera_up_axis(cam_to_world: np.ndarray, camera_down: tuple[float, float, float]) -> np.ndarray | None:
+    """(3,) unit mean up axis of the cameras in the chunk frame, or None when undefined.
+
+    Args:
+        cam_to_world: (F,4,4) camera-to-chunk poses.
+        camera_down: the down axis in camera coordinates ((0,1,0) for OpenCV cameras).
+    """
+    down_cam = np.asarray(camera_down, dtype=np.float64)
+    down_cam = down_cam / np.linalg.norm(down_cam)
+    downs = cam_to_world[:, :3, :3] @ down_cam               # (F,3)
+    up = -downs.mean(axis=0)
+    norm = float(np.linalg.norm(up))
+    if not math.isfinite(norm) or norm < 1e-6:
+        return None
+    return up / norm
+
+
+def rough_ground_distance(cand: Candidates, centers: np.ndarray, up: np.ndarray) -> float:
+    """Rough camera-to-ground distance (chunk units) before any plane is known.
+
+    The median, over candidates, of how far below their own camera (along the up axis)
+    they lie; when that is not positive (no ground below the cameras), the median
+    candidate distance, so that the RANSAC threshold still has the chunk's scale.
+    """
+    rel = cand.points - centers[cand.frames]
+    below = float(np.median(-(rel @ up)))
+    if math.isfinite(below) and below > 0:
+        return below
+    dist = float(np.median(np.linalg.norm(rel, axis=1)))
+    return dist if math.isfinite(dist) and dist > 0 else float("nan")
+
+
+def camera_heights(plane: PlaneFit, centers: np.ndarray) -> np.ndarray:
+    """(F,) signed heights of the camera centres above the plane (chunk units)."""
+    return centers @ plane.normal + plane.offset
+
+
+def _per_frame_extent(u: np.ndarray, frames: np.ndarray, num_frames: int, q: float,
+                      min_points: int) -> np.ndarray:
+    """Per-frame (percentile 100q .. 100(1-q)) extent of ``u``; NaN for frames with too few values.
+
+    Vectorised over frames: one lexsort, then linear-interpolated order statistics
+    (numpy's default 'linear' percentile).
+    """
+    order = np.lexsort((u, frames))
+    us, fs = u[order], frames[order]
+    counts = np.bincount(fs, minlength=num_frames)
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    good = counts >= max(min_points, 2)
+    out = np.full(num_frames, np.nan)
+    if not good.any():
+        return out
+    cnt = counts[good].astype(np.float64)
+    st = starts[good]
+
+    def quantile(p: float) -> np.ndarray:
+        pos = p * (cnt - 1.0)
+        lo = np.floor(pos).astype(np.int64)
+        hi = np.minimum(lo + 1, (cnt - 1).astype(np.int64))
+        frac = pos - lo
+        return us[st + lo] * (1.0 - frac) + us[st + hi] * frac
+
+    out[good] = quantile(1.0 - q) - quantile(q)
+    return out
+
+
+def road_width(cand: Candidates, plane: PlaneFit, cam_to_world: np.ndarray,
+               config: SGIAConfig) -> tuple[float | None, float, float | None, float, str | None]:
+    """Road width from the ground inliers.
+
+    Returns:
+        (w, conf_w, width_spread, width_frame_ratio, reason) with w in chunk units or None.
+    """
+    F = cand.num_frames
+    n = plane.normal
+    centers = cam_to_world[:, :3, 3]
+    # motion direction per frame (central differences), projected into the plane
+    if F >= 2:
+        motion = np.gradient(centers, axis=0)
+    else:
+        motion = np.zeros((F, 3))
+    motion = motion - np.outer(motion @ n, n)
+    fwd = cam_to_world[:, :3, 2]                          # camera z axis, for stationary frames
+    fwd = fwd - np.outer(fwd @ n, n)
+    mnorm = np.linalg.norm(motion, axis=1)
+    step_scale = 1e-3 * max(float(np.median(np.abs(camera_heights(plane, centers)))), 1e-300)
+    use_fwd = ~(mnorm > step_scale)
+    direction = np.where(use_fwd[:, None], fwd, motion)
+    dnorm = np.linalg.norm(direction, axis=1)
+    ok_dir = dnorm > 1e-12
+    direction = direction / np.where(ok_dir, dnorm, 1.0)[:, None]
+    lateral = np.cross(n, direction)                      # in-plane, perpendicular to motion
+    inl = plane.inliers
+    pts, fr = cand.points[inl], cand.frames[inl]
+    keep = ok_dir[fr]
+    pts, fr = pts[keep], fr[keep]
+    if pts.shape[0] == 0:
+        return None, 0.0, None, 0.0, "no ground inliers"
+    u = np.einsum("ij,ij->i", pts - centers[fr], lateral[fr])
+    q = config.width_percentile / 100.0
+    ext = _per_frame_extent(u, fr, F, q, config.min_width_points_per_frame) / (1.0 - 2.0 * q)
+    valid = np.isfinite(ext) & (ext > 0)
+    frame_ratio = float(valid.sum() / F) if F else 0.0
+    if not valid.any():
+        return None, 0.0, None, 0.0, "too few ground points per frame"
+    widths = ext[valid]
+    w = float(np.median(widths))
+    if not (math.isfinite(w) and w > 0):
+        return None, 0.0, None, frame_ratio, "degenerate width"
+    spread = float(_MAD_TO_SIGMA * np.median(np.abs(widths - w)) / w)
+    if frame_ratio < config.min_frame_ratio:
+        return w, 0.0, spread, frame_ratio, "width seen in too few frames"
+    if spread > config.max_width_spread:
+        return w, 0.0, spread, frame_ratio, "inconsistent widths"
+    q_in = min(1.0, plane.inlier_ratio / config.full_inlier_ratio)
+    conf = float(np.clip(q_in * (1.0 - spread / config.max_width_spread) * frame_ratio, 0.0, 1.0))
+    if conf < config.min_confidence:
+        return w, conf, spread, frame_ratio, "low width confidence"
+    return w, conf, spread, frame_ratio, None
+
+
+def _estimate(world_points: np.ndarray, conf: np.ndarray, cam_to_world: np.ndarray,
+              config: SGIAConfig) -> Invariants:
+    pts_map = np.asarray(world_points)
+    if pts_map.ndim != 4 or pts_map.shape[-1] != 3:
+        return Invariants(reason=f"bad world_points shape {pts_map.shape}")
+    F, H, W = (int(v) for v in pts_map.shape[:3])
+    try:
+        as_conf_map(conf, (F, H, W))
+    except ValueError as exc:
+        return Invariants(reason=f"bad conf shape ({exc})")
+    poses = np.asarray(cam_to_world, dtype=np.float64)
+    if poses.shape != (F, 4, 4):
+        return Invariants(reason=f"bad cam_to_world shape {poses.shape}")
+    if F == 0:
+        return Invariants(reason="empty chunk")
+    if not np.all(np.isfinite(poses)):
+        return Invariants(reason="non-finite camera poses")
+    up = camera_up_axis(poses, config.camera_down)
+    if up is None:
+        return Invariants(reason="camera up axis undefined")
+    centers = poses[:, :3, 3]
+
+    rng = np.random.default_rng(config.seed)
+    cand = select_candidates(pts_map, conf, config, rng)
+    n_c = len(cand)
+    if n_c < max(config.min_candidates, 3):
+        return Invariants(reason="too few candidates", n_candidates=n_c)
+
+    rough = rough_ground_distance(cand, centers, up)
+    if not math.isfinite(rough):
+        return Invariants(reason="too few candidates", n_candidates=n_c)
+    thr = config.ransac_threshold_ratio * rough
+    plane = fit_ground_plane(cand.points, up, centers, thr, config, rng)
+    base = dict(n_candidates=n_c, n_inliers=plane.n_inliers, inlier_ratio=plane.inlier_ratio,
+                threshold=float(thr), angle_deg=_finite_or_none(plane.angle_deg))
+    if not plane.ok:
+        return Invariants(reason=plane.reason, **base)
+    base.update(normal=plane.normal.copy(), offset=float(plane.offset))
+
+    heights = camera_heights(plane, centers)
+    above = heights > 0
+    if not above.any():
+        return Invariants(reason="cameras below the plane", **base)
+    g = float(np.median(heights[above]))
+    if not (math.isfinite(g) and g > 1e-6 * thr / config.ransac_threshold_ratio):
+        return Invariants(reason="degenerate camera height", **base)
+    spread = float(_MAD_TO_SIGMA * np.median(np.abs(heights[above] - g)) / g)
+    per_frame = np.bincount(cand.frames[plane.inliers], minlength=F)
+    sees = above & (per_frame >= config.min_points_per_frame)
+    frame_ratio = float(sees.sum() / F)
+    base.update(height_spread=spread, frame_ratio=frame_ratio)
+    if above.sum() < config.min_frame_ratio * F:
+        return Invariants(reason="cameras below the plane", **base)
+    if frame_ratio < config.min_frame_ratio:
+        return Invariants(reason="ground seen in too few frames", **base)
+    if spread > config.max_height_spread:
+        return Invariants(reason="inconsistent camera heights", **base)
+    q_in = min(1.0, plane.inlier_ratio / config.full_inlier_ratio)
+    conf_g = float(np.clip(q_in * (1.0 - spread / config.max_height_spread) * frame_ratio, 0.0, 1.0))
+    if conf_g < config.min_confidence:
+        return Invariants(reason="low ground confidence", conf_g=conf_g, **base)
+
+    if config.use_width:
+        w, conf_w, w_spread, w_ratio, w_reason = road_width(cand, plane, poses, config)
+    else:
+        w, conf_w, w_spread, w_ratio, w_reason = None, 0.0, None, 0.0, "width disabled"
+    return Invariants(g=g, conf_g=conf_g, w=w, conf_w=conf_w, width_reason=w_reason, width_spread=w_spread,
+                      width_frame_ratio=w_ratio, **base)
+
+
+def estimate_invariants(world_points: np.ndarray, conf: np.ndarray, cam_to_world: np.ndarray,
+                        config: SGIAConfig | None = None) -> Invariants:
+    """Estimate g and w of one chunk from one ground-plane fit.
+
+    Args:
+        world_points: (F,H,W,3) points in the chunk frame (not copied; NaN/inf allowed).
+        conf: (F,H,W) or (F,H,W,1) confidences; zero/negative/NaN pixels are ignored.
+        cam_to_world: (F,4,4) camera-to-chunk poses (OpenCV camera axes by default,
+            see ``SGIAConfig.camera_down``).
+        config: an :class:`SGIAConfig`; defaults when None.
+
+    Returns:
+        :class:`Invariants` (chunk units).  Never raises, never holds NaN: on failure
+        ``g`` is None and ``reason`` says why.
+    """
+    cfg = config or SGIAConfig()
+    t0 = time.perf_counter()
+    try:
+        with np.errstate(all="ignore"):
+            inv = _estimate(world_points, conf, cam_to_world, cfg)
+    except Exception as exc:  # noqa: BLE001 - never raise into the host
+        log.warning("SGIA invariant extraction failed (%s: %s)", type(exc).__name__, exc)
+        inv = Invariants(reason=f"error: {type(exc).__name__}: {exc}")
+    ms = (time.perf_counter() - t0) * 1e3
+    return _with_ms(inv, ms)
+
+
+def _with_ms(inv: Invariants, ms: float) -> Invariants:
+    from dataclasses import replace
+    inv = replace(inv, ms=float(ms))
+    # final guard: no NaN/inf escapes
+    if inv.g is not None and not (math.isfinite(inv.g) and inv.g > 0):
+        inv = replace(inv, g=None, conf_g=0.0, reason=inv.reason or "non-finite ground height")
+    if inv.w is not None and not (math.isfinite(inv.w) and inv.w > 0):
+        inv = replace(inv, w=None, conf_w=0.0, width_reason=inv.width_reason or "non-finite width")
+    return inv

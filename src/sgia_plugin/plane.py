@@ -1,0 +1,188 @@
+"""Ground-plane fit: batched RANSAC, SVD refit on the inliers, orientation toward the cameras.
+
+The plane is ``{x : n . x + d = 0}`` with ``n`` a unit normal pointing to the side the
+cameras are on, so ``n . c + d`` is a camera centre's height above the ground (chunk units).
+
+RANSAC draws every hypothesis at once from the seeded generator and scores them all in
+one matrix product (no per-hypothesis Python loop): first on a random subset of the
+candidates, then the best ground-like hypotheses are re-scored on all candidates
+(preemptive scoring, Nister 2003).  Hypotheses whose normal is more than
+``max_normal_angle_deg`` from the cameras' up axis are not ground and cannot win, so a
+wall or the back of a truck filling the bottom rows is not mistaken for the road.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .config import SGIAConfig
+
+__all__ = ["PlaneFit", "fit_ground_plane"]
+
+
+@dataclass(frozen=True)
+class PlaneFit:
+    """Result of :func:`fit_ground_plane`.
+
+    Attributes:
+        normal: (3,) unit normal toward the cameras (chunk frame); zeros when failed.
+        offset: d of ``n . x + d = 0`` (chunk units).
+        inliers: (n,) bool over the candidates, True within ``threshold`` of the plane.
+        threshold: inlier band half-width (chunk units).
+        angle_deg: angle between ``normal`` and the cameras' up axis.
+        reason: None when the plane is usable, else why not ('no plane', ...).
+    """
+
+    normal: np.ndarray
+    offset: float
+    inliers: np.ndarray
+    threshold: float
+    angle_deg: float
+    reason: str | None = None
+
+    @property
+    def ok(self) -> bool:
+        return self.reason is None
+
+    @property
+    def n_inliers(self) -> int:
+        return int(self.inliers.sum())
+
+    @property
+    def inlier_ratio(self) -> float:
+        n = int(self.inliers.size)
+        return float(self.n_inliers / n) if n else 0.0
+
+    def signed_distance(self, x: np.ndarray) -> np.ndarray:
+        """(...,) signed distance of points (...,3) to the plane (positive on the camera side)."""
+        return np.asarray(x, dtype=np.float64) @ self.normal + self.offset
+
+
+def _failed(n: int, threshold: float, reason: str, angle: float = float("nan"),
+            inliers: np.ndarray | None = None) -> PlaneFit:
+    return PlaneFit(np.zeros(3), 0.0, np.zeros(n, bool) if inliers is None else inliers, float(threshold),
+                    float(angle), reason)
+
+
+def _hypotheses(xc: np.ndarray, k: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``k`` planes through random triples of ``xc`` (n,3): unit normals (k,3), offsets (k,), valid (k,)."""
+    n = xc.shape[0]
+    idx = rng.integers(0, n, size=(k, 3))
+    a, b, c = xc[idx[:, 0]], xc[idx[:, 1]], xc[idx[:, 2]]
+    nrm = np.cross(b - a, c - a)
+    norm = np.linalg.norm(nrm, axis=1)
+    scale = float(np.abs(xc).max()) if n else 1.0
+    valid = (idx[:, 0] != idx[:, 1]) & (idx[:, 0] != idx[:, 2]) & (idx[:, 1] != idx[:, 2])
+    valid &= norm > 1e-12 * max(scale, 1e-300) ** 2
+    nrm = np.where(valid[:, None], nrm / np.where(norm > 0, norm, 1.0)[:, None], 0.0)
+    off = -np.einsum("ij,ij->i", nrm, a)
+    return nrm, off, valid
+
+
+def _count_inliers(x_aug: np.ndarray, planes: np.ndarray, threshold: float) -> np.ndarray:
+    """Inlier counts of every plane at once: ``x_aug`` (n,4) float32, ``planes`` (k,4)."""
+    dist = x_aug @ planes.T.astype(np.float32)            # (n,k) signed distances, one GEMM
+    np.abs(dist, out=dist)
+    return np.count_nonzero(dist <= np.float32(threshold), axis=0)
+
+
+def _refit(xc: np.ndarray, inliers: np.ndarray) -> tuple[np.ndarray, float] | None:
+    """Least-squares plane through ``xc[inliers]``: SVD of the 3x3 covariance."""
+    p = xc[inliers]
+    if p.shape[0] < 3:
+        return None
+    mu = p.mean(axis=0)
+    q = p - mu
+    cov = q.T @ q
+    if not np.all(np.isfinite(cov)):
+        return None
+    _, sv, vt = np.linalg.svd(cov)
+    if sv[1] <= 1e-12 * max(sv[0], 1e-300):     # collinear inliers: the normal is undefined
+        return None
+    nrm = vt[2]
+    return nrm, float(-nrm @ mu)
+
+
+def fit_ground_plane(points: np.ndarray, up: np.ndarray, camera_centers: np.ndarray, threshold: float,
+                     config: SGIAConfig, rng: np.random.Generator) -> PlaneFit:
+    """Fit the ground plane to candidate points.
+
+    Args:
+        points: (n,3) candidates, chunk frame.
+        up: (3,) unit up axis of the cameras (mean of their -down axes), chunk frame.
+        camera_centers: (F,3) camera centres, chunk frame; the normal is oriented to
+            their side.
+        threshold: inlier band half-width, chunk units (> 0).
+        config: ransac_iterations, ransac_score_points, ransac_verify_top,
+            refit_iterations, max_normal_angle_deg, min_ground_points, min_inlier_ratio.
+        rng: seeded generator.
+
+    Returns:
+        A :class:`PlaneFit`; ``reason`` is one of None, 'no plane', 'plane not
+        ground-like', 'cameras below the plane'.
+    """
+    x = np.asarray(points, dtype=np.float64)
+    n = int(x.shape[0])
+    if n < 3 or not (threshold > 0 and math.isfinite(threshold)):
+        return _failed(n, threshold, "no plane")
+    mu = x.mean(axis=0)
+    xc = x - mu                                             # centred: float32 scoring stays precise
+    cos_max = math.cos(math.radians(config.max_normal_angle_deg))
+    min_inl = max(config.min_ground_points, int(math.ceil(config.min_inlier_ratio * n)), 3)
+
+    nrm, off, valid = _hypotheses(xc, config.ransac_iterations, rng)
+    ground_like = valid & (np.abs(nrm @ up) >= cos_max - 1e-12)
+    planes = np.concatenate([nrm, off[:, None]], axis=1)
+    x_aug = np.empty((n, 4), dtype=np.float32)
+    x_aug[:, :3] = xc
+    x_aug[:, 3] = 1.0
+    m = n if config.ransac_score_points is None else min(n, config.ransac_score_points)
+    counts = _count_inliers(x_aug[:m], planes, threshold)   # all hypotheses, one batch
+    counts_g = np.where(ground_like, counts, -1)
+    if counts_g.max() < 0:
+        any_count = np.where(valid, counts, -1).max()
+        reason = "plane not ground-like" if any_count * n >= min_inl * m else "no plane"
+        return _failed(n, threshold, reason)
+    if m < n:
+        top = np.argsort(-counts_g, kind="stable")[: config.ransac_verify_top]
+        top = top[counts_g[top] >= 0]
+        full = _count_inliers(x_aug, planes[top], threshold)
+        best = int(top[int(np.argmax(full))])
+    else:
+        best = int(np.argmax(counts_g))
+
+    normal, offset = nrm[best], float(off[best])
+    inliers = np.abs(xc @ normal + offset) <= threshold
+    for _ in range(config.refit_iterations):
+        fit = _refit(xc, inliers)
+        if fit is None:
+            break
+        normal, offset = fit
+        new = np.abs(xc @ normal + offset) <= threshold
+        if new.sum() < 3:
+            break
+        if np.array_equal(new, inliers):
+            break
+        inliers = new
+
+    # orient toward the cameras (their mean centre), then back to uncentred coordinates
+    cc = np.asarray(camera_centers, dtype=np.float64).mean(axis=0) - mu
+    if float(cc @ normal + offset) < 0:
+        normal, offset = -normal, -offset
+    offset = offset - float(normal @ mu)
+    cos_up = float(np.clip(normal @ up, -1.0, 1.0))
+    angle = math.degrees(math.acos(cos_up))
+    n_in = int(inliers.sum())
+    if n_in < min_inl:
+        # the best ground-like plane is weak: say whether a non-ground plane dominates
+        any_best = np.where(valid, counts, -1).max()
+        reason = "plane not ground-like" if any_best * n >= min_inl * m else "no plane"
+        return _failed(n, threshold, reason, angle, inliers)
+    if cos_up < 0:
+        return PlaneFit(normal, offset, inliers, float(threshold), angle, "cameras below the plane")
+    if cos_up < cos_max - 1e-9:
+        return PlaneFit(normal, offset, inliers, float(threshold), angle, "plane not ground-like")
+    return PlaneFit(normal, offset, inliers, float(threshold), angle, None)

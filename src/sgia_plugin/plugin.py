@@ -1,0 +1,243 @@
+"""The SGIA pluggy plugin: ``post_irls_alignment``, per-chunk caching, diagnostics, install().
+
+The plugin never raises into the host: any failure returns None (the host's transform
+is kept) and is logged and recorded in :attr:`SGIAPlugin.diagnostics`.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+import zlib
+from typing import Any, Hashable
+
+import numpy as np
+from chunk_adapters.hookspecs import hookimpl
+from chunk_adapters.sim3 import Sim3
+
+from .config import SGIAConfig
+from .invariants import Invariants, estimate_invariants
+from .scale import ScaleDecision, decide_scale, inject_scale, scale_poses
+
+log = logging.getLogger(__name__)
+
+__all__ = ["SGIAPlugin", "install"]
+
+
+def _fingerprint(chunk: Any) -> Hashable:
+    """Cheap content key of a chunk: frame numbers, shape and a CRC of a strided sample."""
+    wp = np.asarray(chunk.world_points)
+    idx = np.asarray(getattr(chunk, "frame_indices", np.arange(wp.shape[0])))
+    sample = wp[:: max(1, wp.shape[0] // 4), :: max(1, wp.shape[1] // 7), :: max(1, wp.shape[2] // 11)]
+    crc = zlib.crc32(np.ascontiguousarray(sample).tobytes())
+    crc = zlib.crc32(np.ascontiguousarray(np.asarray(chunk.cam_to_world, dtype=np.float64)).tobytes(), crc)
+    return (tuple(int(v) for v in idx.reshape(-1)), tuple(wp.shape), str(wp.dtype), crc)
+
+
+def _num(v: Any) -> float | None:
+    if v is None:
+        return None
+    v = float(v)
+    return v if math.isfinite(v) else None
+
+
+class SGIAPlugin:
+    """Scale anchoring from scene invariants, as a ``vggt_align`` plugin.
+
+    Attributes:
+        config: the :class:`SGIAConfig`.
+        diagnostics: one dict per sequential pair, in call order: pair, s_host, s_sgia,
+            s_final, alpha, source, reason, g_a, g_b, w_a, w_b, conf_g_a, conf_g_b,
+            conf_w_a, conf_w_b, ratio_g, ratio_w, weight_g, weight_w, note, ms,
+            metric_scale (all JSON-friendly; None where undefined).
+        chunk_invariants: chunk index -> :class:`Invariants`.
+    """
+
+    def __init__(self, config: SGIAConfig | None = None, **overrides: Any) -> None:
+        base = config if config is not None else SGIAConfig()
+        self.config: SGIAConfig = base.with_(**overrides) if overrides else base
+        self.diagnostics: list[dict[str, Any]] = []
+        self.chunk_invariants: dict[int, Invariants] = {}
+        self._cache: dict[Hashable, Invariants] = {}
+        self._pipeline: Any = None
+
+    # ------------------------------------------------------------------ lifecycle
+    def install(self, pipeline: Any) -> "SGIAPlugin":
+        """Attach to ``pipeline`` (installs the host adapter on first use)."""
+        from chunk_adapters.manager import attach
+
+        attach(pipeline, self, name=f"sgia-{id(self):x}")
+        self._pipeline = pipeline
+        return self
+
+    def uninstall(self) -> None:
+        """Detach; the last plugin to detach restores the pipeline exactly."""
+        if self._pipeline is None:
+            return
+        from chunk_adapters.manager import detach
+
+        try:
+            detach(self._pipeline, self)
+        finally:
+            self._pipeline = None
+
+    @property
+    def installed(self) -> bool:
+        return self._pipeline is not None
+
+    def reset(self) -> None:
+        """Forget cached invariants and diagnostics (e.g. before re-running a sequence)."""
+        self.diagnostics.clear()
+        self.chunk_invariants.clear()
+        self._cache.clear()
+
+    # ------------------------------------------------------------------ invariants
+    def invariants_for(self, chunk: Any, index: int) -> Invariants:
+        """The chunk's invariants, extracted once per chunk content and cached."""
+        try:
+            key: Hashable = (int(index),) + _fingerprint(chunk)
+        except Exception:  # noqa: BLE001 - an odd chunk object: do not cache
+            key = None
+        if key is not None and key in self._cache:
+            inv = self._cache[key]
+        else:
+            inv = estimate_invariants(chunk.world_points, chunk.conf, chunk.cam_to_world, self.config)
+            if key is not None:
+                self._cache[key] = inv
+            if not inv.ok:
+                log.info("SGIA: chunk %d has no reliable ground height (%s)", index, inv.reason)
+        self.chunk_invariants[int(index)] = inv
+        return inv
+
+    # ------------------------------------------------------------------ hook
+    @hookimpl
+    def post_irls_alignment(self, pipeline: Any, pair_index: int, alignment: Any, chunk_a: Any, chunk_b: Any,
+                            overlap: Any) -> Sim3 | None:
+        """Replace the host's overlap scale by the invariant ratio (see :mod:`sgia_plugin.scale`)."""
+        t0 = time.perf_counter()
+        record: dict[str, Any] = {"pair": int(pair_index), "s_host": None, "s_sgia": None, "s_final": None,
+                                  "alpha": 0.0, "source": "fallback:error", "reason": None}
+        result: Sim3 | None = None
+        try:
+            host = alignment if isinstance(alignment, Sim3) else Sim3.from_tuple(alignment)
+            record["s_host"] = record["s_final"] = float(host.s)
+            inv_a = self.invariants_for(chunk_a, pair_index)
+            inv_b = self.invariants_for(chunk_b, pair_index + 1)
+            decision = decide_scale(host, inv_a, inv_b, self.config)
+            self._fill(record, decision, inv_a, inv_b)
+            if not decision.fallback:
+                c2 = np.asarray(overlap.centroid_b(), dtype=np.float64)
+                if not np.all(np.isfinite(c2)):
+                    raise ValueError("non-finite overlap centroid")
+                result = inject_scale(host, decision.s_final, c2)
+                if not result.is_finite():
+                    raise ValueError("non-finite corrected transform")
+            else:
+                log.info("SGIA pair %d: keeping the host transform (%s)", pair_index, decision.reason)
+        except Exception as exc:  # noqa: BLE001 - never raise into the host
+            log.warning("SGIA pair %s failed (%s: %s); keeping the host's transform", pair_index,
+                        type(exc).__name__, exc)
+            result = None
+            record["source"] = f"fallback:error: {type(exc).__name__}: {exc}"
+            record["reason"] = record["source"].split(":", 1)[1]
+            record["s_sgia"] = None
+            record["alpha"] = 0.0
+            record["s_final"] = record["s_host"]
+        record["ms"] = (time.perf_counter() - t0) * 1e3
+        self.diagnostics.append(record)
+        try:
+            record["metric_scale"] = self.metric_scale()
+        except Exception:  # noqa: BLE001
+            record["metric_scale"] = None
+        return result
+
+    @staticmethod
+    def _fill(record: dict[str, Any], d: ScaleDecision, inv_a: Invariants, inv_b: Invariants) -> None:
+        record.update(
+            s_sgia=_num(d.s_sgia), s_final=_num(d.s_final), alpha=float(d.alpha), source=d.source, reason=d.reason,
+            g_a=_num(inv_a.g), g_b=_num(inv_b.g), w_a=_num(inv_a.w), w_b=_num(inv_b.w),
+            conf_g_a=_num(inv_a.conf_g), conf_g_b=_num(inv_b.conf_g), conf_w_a=_num(inv_a.conf_w),
+            conf_w_b=_num(inv_b.conf_w), ratio_g=_num(d.ratio_g), ratio_w=_num(d.ratio_w),
+            weight_g=float(d.weight_g), weight_w=float(d.weight_w), note=d.note,
+        )
+
+    # ------------------------------------------------------------------ metric output
+    def metric_scale(self) -> float | None:
+        """Factor that puts chunk 0's frame (the accumulated trajectory) in metres.
+
+        ``camera_height / g_0`` with g_0 chunk 0's camera height.  When chunk 0 has no
+        reliable g, the first chunk k that has one is used with the cumulative scale of
+        the recorded pairs 0..k-1: ``camera_height / (g_k * prod s_final)``.  None when
+        ``camera_height`` is not set or no chunk has a usable g.
+        """
+        h = self.config.camera_height
+        if h is None:
+            return None
+        finals = {}
+        for rec in self.diagnostics:
+            if rec.get("s_final") is not None:
+                finals[rec["pair"]] = rec["s_final"]
+        cum = 1.0
+        for k in sorted(self.chunk_invariants):
+            inv = self.chunk_invariants[k]
+            if k > 0:
+                if any(j not in finals for j in range(k)):
+                    return None
+                cum = math.prod(finals[j] for j in range(k))
+            if inv.ok:
+                value = h / (inv.g * cum)
+                return value if math.isfinite(value) and value > 0 else None
+        return None
+
+    def to_metric(self, cam_to_world: np.ndarray) -> np.ndarray:
+        """Poses (...,4,4) in chunk 0's frame, translations scaled to metres.
+
+        Raises:
+            ValueError: when no metric scale is available (``camera_height`` unset or no
+                usable ground height).
+        """
+        m = self.metric_scale()
+        if m is None:
+            raise ValueError("SGIA metric scale unavailable (set camera_height; needs a chunk with a ground height)")
+        return scale_poses(cam_to_world, m)
+
+    # ------------------------------------------------------------------ reporting
+    def summary(self) -> dict[str, Any]:
+        """Counts of pairs by source and the mean extraction time."""
+        sources: dict[str, int] = {}
+        for rec in self.diagnostics:
+            key = "fallback" if str(rec["source"]).startswith("fallback") else rec["source"]
+            sources[key] = sources.get(key, 0) + 1
+        ms = [inv.ms for inv in self.chunk_invariants.values()]
+        return {"pairs": len(self.diagnostics), "sources": sources,
+                "fallback_reasons": [rec["reason"] for rec in self.diagnostics if rec.get("reason")],
+                "extract_ms_mean": float(np.mean(ms)) if ms else None, "metric_scale": self.metric_scale()}
+
+    def __repr__(self) -> str:
+        return f"SGIAPlugin(pairs={len(self.diagnostics)}, chunks={len(self.chunk_invariants)})"
+
+
+def install(pipeline: Any, config: SGIAConfig | None = None, **overrides: Any) -> SGIAPlugin:
+    """Install SGIA on a host pipeline (in-tree or real VGGT-Long-style loop).
+
+    Example::
+
+        import sgia_plugin
+        sgia = sgia_plugin.install(pipeline, camera_height=1.65)
+        pipeline.run()
+        sgia.uninstall()
+
+    Args:
+        pipeline: the host object; the adapter is found by duck typing.
+        config: an :class:`SGIAConfig`; keyword overrides are applied on top.
+
+    Raises:
+        TypeError: when ``pipeline`` is not a supported host, or a config name is unknown.
+        ValueError: when a config value is out of range.
+    """
+    if config is None:
+        config = SGIAConfig.from_mapping(overrides)
+    elif overrides:
+        config = config.with_(**overrides)
+    return SGIAPlugin(config).install(pipeline)

@@ -1,0 +1,1 @@
+"""TTA: test-time adaptation of normalisation layers before chunk inference."""
