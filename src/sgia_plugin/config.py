@@ -106,8 +106,8 @@ class SGIAConfig:
     min_confidence: float = 0.2
     # road width
     use_width: bool = True
-    width_percentile: float = 5.0
-    min_width_points_per_frame: int = 20
+    width_percentile: float = 1.0
+    min_width_points_per_frame: int = 30
     max_width_spread: float = 0.25
     width_ratio_tolerance: float | None = 0.1
     # scale

@@ -138,7 +138,7 @@ def rough_ground_distance(cand: Candidates, centers: np.ndarray, up: np.ndarray)
     candidate distance, so that the RANSAC threshold still has the chunk's scale.
     """
     rel = cand.points - centers[cand.frames]
-    below = float(np.median(-(rel @ up)))
+    below = float(np.median(-np.einsum("ij,j->i", rel, up)))
     if math.isfinite(below) and below > 0:
         return below
     dist = float(np.median(np.linalg.norm(rel, axis=1)))

@@ -58,7 +58,7 @@ class PlaneFit:
 
     def signed_distance(self, x: np.ndarray) -> np.ndarray:
         """(...,) signed distance of points (...,3) to the plane (positive on the camera side)."""
-        return np.asarray(x, dtype=np.float64) @ self.normal + self.offset
+        return np.einsum("...j,j->...", np.asarray(x, dtype=np.float64), self.normal) + self.offset
 
 
 def _failed(n: int, threshold: float, reason: str, angle: float = float("nan"),
@@ -82,11 +82,30 @@ def _hypotheses(xc: np.ndarray, k: int, rng: np.random.Generator) -> tuple[np.nd
     return nrm, off, valid
 
 
+#: multiply-adds per GEMM call below which OpenBLAS stays single-threaded; larger calls
+#: spawn threads that stall for milliseconds when the host keeps the other cores busy
+_GEMM_SINGLE_THREAD = 65536
+
+
 def _count_inliers(x_aug: np.ndarray, planes: np.ndarray, threshold: float) -> np.ndarray:
-    """Inlier counts of every plane at once: ``x_aug`` (n,4) float32, ``planes`` (k,4)."""
-    dist = x_aug @ planes.T.astype(np.float32)            # (n,k) signed distances, one GEMM
+    """Inlier counts of every plane at once: ``x_aug`` (n,4) float32, ``planes`` (k,4).
+
+    The (n,k) signed distances come from one matrix product, issued in row blocks small
+    enough for a single-threaded GEMM (robust to busy CPUs, bit-identical results).
+    """
+    n, k = x_aug.shape[0], planes.shape[0]
+    pt = np.ascontiguousarray(planes.T, dtype=np.float32)
+    dist = np.empty((n, k), dtype=np.float32)
+    rows = max(8, _GEMM_SINGLE_THREAD // max(k, 1))
+    for s in range(0, n, rows):
+        np.matmul(x_aug[s:s + rows], pt, out=dist[s:s + rows])
     np.abs(dist, out=dist)
     return np.count_nonzero(dist <= np.float32(threshold), axis=0)
+
+
+def _matvec(x: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """``x @ v`` for (n,3) x without BLAS (multi-threaded GEMV stalls on busy CPUs)."""
+    return np.einsum("ij,j->i", x, v)
 
 
 def _refit(xc: np.ndarray, inliers: np.ndarray) -> tuple[np.ndarray, float] | None:
@@ -96,7 +115,7 @@ def _refit(xc: np.ndarray, inliers: np.ndarray) -> tuple[np.ndarray, float] | No
         return None
     mu = p.mean(axis=0)
     q = p - mu
-    cov = q.T @ q
+    cov = np.einsum("ij,ik->jk", q, q)
     if not np.all(np.isfinite(cov)):
         return None
     _, sv, vt = np.linalg.svd(cov)
@@ -155,13 +174,13 @@ def fit_ground_plane(points: np.ndarray, up: np.ndarray, camera_centers: np.ndar
         best = int(np.argmax(counts_g))
 
     normal, offset = nrm[best], float(off[best])
-    inliers = np.abs(xc @ normal + offset) <= threshold
+    inliers = np.abs(_matvec(xc, normal) + offset) <= threshold
     for _ in range(config.refit_iterations):
         fit = _refit(xc, inliers)
         if fit is None:
             break
         normal, offset = fit
-        new = np.abs(xc @ normal + offset) <= threshold
+        new = np.abs(_matvec(xc, normal) + offset) <= threshold
         if new.sum() < 3:
             break
         if np.array_equal(new, inliers):

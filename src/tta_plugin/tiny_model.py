@@ -108,12 +108,16 @@ class TinyVGGT(nn.Module):
         a frame, odd ones across all frames); ``num_heads``: attention heads.
     :param init_depth: depth (m) the depth head predicts at initialisation.
     :param init_fov: field of view (radians) the pose head predicts at initialisation.
+    :param max_frames: size of the learned frame-index embedding added to every token of a
+        frame.  VGGT has no such embedding (only its first frame is special); a model this
+        small cannot learn frame order from content in a few hundred steps, so the tiny
+        model gets the hint.  Frames beyond ``max_frames`` reuse the last embedding.
     """
 
     patch_size = 14
 
     def __init__(self, embed_dim: int = 48, depth: int = 4, num_heads: int = 4, mlp_ratio: float = 2.0,
-                 init_depth: float = 10.0, init_fov: float = 1.0) -> None:
+                 init_depth: float = 10.0, init_fov: float = 1.0, max_frames: int = 128) -> None:
         super().__init__()
         D = embed_dim
         p = self.patch_size
@@ -121,6 +125,8 @@ class TinyVGGT(nn.Module):
         self.embed_norm = nn.LayerNorm(D)
         self.camera_token = nn.Parameter(torch.zeros(2, D))
         nn.init.normal_(self.camera_token, std=0.02)
+        self.frame_embed = nn.Parameter(torch.zeros(max_frames, D))
+        nn.init.normal_(self.frame_embed, std=0.02)
         self.blocks = nn.ModuleList([Block(D, num_heads, mlp_ratio) for _ in range(depth)])
         self.norm = nn.LayerNorm(D)
         self.camera_head = nn.Sequential(nn.LayerNorm(D), nn.Linear(D, D), nn.GELU(), nn.Linear(D, 9))
@@ -154,6 +160,8 @@ class TinyVGGT(nn.Module):
         cam = torch.cat((self.camera_token[:1].expand(1, -1), self.camera_token[1:].expand(S - 1, -1)), 0)
         cam = cam[None].expand(B, S, -1).reshape(B * S, 1, -1).to(tok.dtype)
         tok = torch.cat((cam, tok), dim=1)                                        # (B*S, 1+h*w, D)
+        idx = torch.arange(S, device=tok.device).clamp_max(self.frame_embed.shape[0] - 1)
+        tok = tok + self.frame_embed[idx].to(tok.dtype).repeat(B, 1)[:, None]
         N = tok.shape[1]
         for i, blk in enumerate(self.blocks):
             if i % 2 == 0:
