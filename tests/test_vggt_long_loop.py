@@ -6,7 +6,7 @@ import pytest
 from chunk_adapters.chunk_io import ChunkFileError, chunk_path, load_chunk_file
 from chunk_adapters.pose_io import read_poses
 from chunk_adapters.sim3 import umeyama
-from chunk_adapters.simulate import SimConfig, SimulatedModel, chunk_windows
+from chunk_adapters.simulate import SimConfig, SimulatedModel, chunk_windows, road_model
 from chunk_adapters.vggt_long_loop import VGGT_Long, default_config
 
 
@@ -81,7 +81,9 @@ def test_simulated_scene_has_ground_at_camera_height(kitti07_gt):
     ground = label == 0
     assert ground[-1].all() and not ground[0].any()  # bottom row road, top row not
     P = m._rays * depth[..., None]
-    assert np.allclose(P[ground][:, 1], 1.65)
+    down, height = road_model(kitti07_gt[:50], 1.65)
+    assert np.allclose(P[ground] @ down[10], height[10])  # on the road plane of frame 10
+    assert abs(height[10] - 1.65) < 0.05 and np.degrees(np.arccos(down[10][1])) < 3.0
     d = m.predict_chunk(range(0, 10))
     assert (label == 2).any() and d["world_points_conf"][0][label == 2].max() < 1.2  # low-confidence sky
     occ = SimulatedModel(kitti07_gt[:50], SimConfig(height=32, width=96, occluded_frames=((0, 50),)))

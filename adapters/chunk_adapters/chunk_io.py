@@ -7,13 +7,13 @@ import re
 import zipfile
 from collections import OrderedDict
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
 from .prediction import ChunkPrediction, ChunkValidationError
 
-__all__ = ["chunk_path", "load_chunk_file", "list_chunk_files", "ChunkStore", "ChunkFileError"]
+__all__ = ["chunk_path", "load_chunk_file", "list_chunk_files", "ChunkStore", "MemoryChunkStore", "ChunkFileError"]
 
 _CHUNK_RE = re.compile(r"^chunk_(\d+)\.npy$")
 
@@ -113,3 +113,60 @@ class ChunkStore:
         self._cache[index] = chunk
         while len(self._cache) > self.capacity:
             self._cache.popitem(last=False)
+
+
+class MemoryChunkStore:
+    """:class:`ChunkStore` for chunks a host keeps in memory instead of on disk.
+
+    Used for VGGT-Long's ``temp_files_location: cpu_memory`` (``temp_storage['chunk_{i}']``)
+    and SwiftVGGT's ``temporal_chunk_list``.  Same interface as :class:`ChunkStore`.
+
+    :param fetch: ``fetch(i) -> host dict`` of chunk i (raises KeyError/IndexError if absent).
+    :param chunk_indices: the host's ``[(start, end), ...]`` frame ranges.
+    :param convert: ``convert(host_dict, frame_range) -> ChunkPrediction`` (default:
+        :meth:`ChunkPrediction.from_vggt_long`).
+    :param capacity: converted chunks kept (2 covers one pair).
+    """
+
+    def __init__(self, fetch: Callable[[int], Mapping], chunk_indices: Sequence[tuple[int, int]],
+                 convert: Callable[[Mapping, range], ChunkPrediction] | None = None, capacity: int = 2,
+                 name: str = "host memory"):
+        self.fetch = fetch
+        self.chunk_indices = [tuple(map(int, r)) for r in chunk_indices]
+        self.convert = convert or (lambda d, rng: ChunkPrediction.from_vggt_long(d, rng))
+        self.capacity = max(1, int(capacity))
+        self.name = name
+        self._cache: "OrderedDict[int, ChunkPrediction]" = OrderedDict()
+
+    def __len__(self) -> int:
+        return len(self.chunk_indices)
+
+    def get(self, index: int) -> ChunkPrediction:
+        if index in self._cache:
+            self._cache.move_to_end(index)
+            return self._cache[index]
+        if not 0 <= index < len(self.chunk_indices):
+            raise IndexError(f"chunk {index} outside 0..{len(self.chunk_indices) - 1}")
+        a, b = self.chunk_indices[index]
+        try:
+            data = self.fetch(index)
+        except (KeyError, IndexError) as exc:
+            raise ChunkFileError(f"chunk {index} not found in {self.name} ({exc})") from None
+        try:
+            chunk = self.convert(data, range(a, b))
+        except ChunkValidationError as exc:
+            raise ChunkFileError(f"chunk {index} in {self.name}: {exc}") from None
+        self.put(index, chunk)
+        return chunk
+
+    __getitem__ = get
+
+    def put(self, index: int, chunk: ChunkPrediction) -> None:
+        self._cache[index] = chunk
+        self._cache.move_to_end(index)
+        while len(self._cache) > self.capacity:
+            self._cache.popitem(last=False)
+
+    def forget(self) -> None:
+        """Drop converted chunks (the host may have changed them in place)."""
+        self._cache.clear()

@@ -30,6 +30,7 @@ __all__ = [
     "Attachment",
     "HookStats",
     "register_adapter_factory",
+    "AlreadyInstalledError",
 ]
 
 
@@ -183,14 +184,21 @@ def select_adapter(pipeline: Any) -> tuple[str, Callable[..., Any]]:
     raise TypeError(f"unsupported pipeline object of type {type(pipeline).__name__}: " + "; ".join(reasons))
 
 
+class AlreadyInstalledError(RuntimeError):
+    """A second plugin of the same class was attached to one pipeline."""
+
+
 def attach(pipeline: Any, plugin: Any, name: str | None = None) -> Attachment:
     """Register ``plugin`` for ``pipeline``, installing the host adapter on first use.
 
-    Attaching the same plugin object twice is a no-op (never double-applied).
+    Attaching the same plugin object twice is a no-op (never double-applied).  A second,
+    different object of the same class is refused (two SGIA or two TTA plugins on one
+    pipeline would both act), unless the class sets ``allow_multiple = True``.
 
     Raises:
         TypeError: when ``pipeline`` is not a supported host (the message names the
             missing attribute).
+        AlreadyInstalledError: another plugin of the same class is attached already.
     """
     att = get_attachment(pipeline)
     if att is None:
@@ -201,6 +209,12 @@ def attach(pipeline: Any, plugin: Any, name: str | None = None) -> Attachment:
         _ATTACHMENTS[id(pipeline)] = att
     if any(p is plugin for p in att.plugins):
         return att
+    if not getattr(plugin, "allow_multiple", False):
+        same = [p for p in att.plugins if type(p) is type(plugin) and not isinstance(p, type)]
+        if same:
+            raise AlreadyInstalledError(
+                f"a {type(plugin).__name__} is already installed on this {att.host} pipeline; call .uninstall() on "
+                f"it before installing another (two would both act on every chunk/pair)")
     att.pm.register(plugin, name=name)
     att.plugins.append(plugin)
     return att

@@ -211,6 +211,9 @@ class Overlap:
     ``points_a``/``conf_a`` are chunk a's last frames (chunk a's frame and units),
     ``points_b``/``conf_b`` chunk b's first frames (chunk b's frame and units); pixel
     (f, i, j) of both shows the same scene point.  ``conf_threshold`` is the host's.
+    ``mask`` (optional, (O,H,W) bool) is the host's own pixel selection where it has
+    one that a single confidence threshold cannot express (SwiftVGGT's depth-agreement
+    and per-frame confidence mask; VGGT-Long's chunk masks); :meth:`valid_mask` ANDs it in.
     """
 
     points_a: np.ndarray
@@ -219,6 +222,7 @@ class Overlap:
     conf_b: np.ndarray
     conf_threshold: float
     frame_indices: np.ndarray | None = None
+    mask: np.ndarray | None = None
 
     @property
     def num_frames(self) -> int:
@@ -229,6 +233,8 @@ class Overlap:
         n = self.num_frames
         m = (self.conf_a[:n] > self.conf_threshold) & (self.conf_b[:n] > self.conf_threshold)
         m &= np.isfinite(self.points_a[:n]).all(-1) & np.isfinite(self.points_b[:n]).all(-1)
+        if self.mask is not None:
+            m &= np.asarray(self.mask, dtype=bool)[:n].reshape(m.shape)
         return m
 
     def centroid_b(self) -> np.ndarray:

@@ -5,7 +5,9 @@ benchmarks run on this model.  Given ground-truth camera-to-world poses (KITTI c
 axes: x right, y down, z forward; metres), every frame is ray-cast against a simple
 street scene expressed in that frame's camera coordinates:
 
-* a ground plane ``camera_height`` (1.65 m) below the camera (+y),
+* a ground plane ``camera_height`` (1.65 m) below the camera, containing the direction of
+  motion (KITTI's camera is pitched about a degree against the road, so this is not the
+  camera's y = h plane),
 * building facades left and right, at lateral distances that vary slowly along the
   path (their sum is the street width, the second scene invariant), ``facade_height`` tall,
 * sky above, at an inconsistent far depth with low confidence (as VGGT's sky is),
@@ -48,6 +50,7 @@ __all__ = [
     "chunk_windows",
     "occlusion_windows",
     "frame_number",
+    "road_model",
 ]
 
 _FRAME_RE = re.compile(r"(\d+)(?!.*\d)")
@@ -138,6 +141,49 @@ def occlusion_windows(n_frames: int, chunk_size: int, overlap: int, ratio: float
     return tuple(wins[i] for i in chosen)
 
 
+def _horizontal_arc(T: np.ndarray) -> np.ndarray:
+    """(N,) path length counting only motion across each camera's y axis (GPS/INS height
+    drift while the car stands still adds nothing)."""
+    c = T[:, :3, 3]
+    step = np.diff(c, axis=0)
+    up = T[1:, :3, 1]
+    horiz = step - np.einsum("ni,ni->n", step, up)[:, None] * up
+    return np.concatenate([[0.0], np.cumsum(np.linalg.norm(horiz, axis=1))])
+
+
+def road_model(T: np.ndarray, camera_height: float, baseline: float = 8.0, smooth: float = 3.0):
+    """Per-frame road plane: (down (N,3) unit normal in camera coordinates, pointing down;
+    height (N,) camera-to-road distance in metres).
+
+    The road contains the direction of motion (the chord between the points ``baseline/2``
+    metres of horizontal path before and after the frame; KITTI's camera is pitched about a
+    degree against it, so the road is not the camera's y = h plane) and passes
+    ``camera_height`` below the camera centre smoothed over ``smooth`` metres of path.  While
+    the car stands still the road stays put and the ground-truth height drift shows up as a
+    varying camera height, as it would on a real recording.
+    """
+    c = T[:, :3, 3]
+    n = len(c)
+    arc = _horizontal_arc(T)
+    ahead = np.clip(np.searchsorted(arc, arc + baseline / 2, side="left"), 0, n - 1)
+    behind = np.clip(np.searchsorted(arc, arc - baseline / 2, side="right") - 1, 0, n - 1)
+    fwd = c[ahead] - c[behind]
+    norm = np.linalg.norm(fwd, axis=1)
+    f_cam = np.einsum("nji,nj->ni", T[:, :3, :3], fwd)          # R^T v: world -> camera
+    f_cam = np.where(norm[:, None] > 1e-6, f_cam / np.maximum(norm, 1e-12)[:, None], [0.0, 0.0, 1.0])
+    ey = np.array([0.0, 1.0, 0.0])
+    down = ey - (f_cam @ ey)[:, None] * f_cam
+    down /= np.linalg.norm(down, axis=1, keepdims=True)
+    # camera centres averaged over +-smooth/2 metres of horizontal path (prefix sums)
+    lo = np.searchsorted(arc, arc - smooth / 2, side="left")
+    hi = np.searchsorted(arc, arc + smooth / 2, side="right")
+    csum = np.concatenate([np.zeros((1, 3)), np.cumsum(c, axis=0)])
+    c_smooth = (csum[hi] - csum[lo]) / (hi - lo)[:, None]
+    down_world = np.einsum("nij,nj->ni", T[:, :3, :3], down)
+    height = camera_height + np.einsum("ni,ni->n", c_smooth - c, down_world)
+    return down, height
+
+
 def _arc_length(T: np.ndarray) -> np.ndarray:
     c = T[:, :3, 3]
     d = np.linalg.norm(np.diff(c, axis=0), axis=1)
@@ -165,6 +211,7 @@ class SimulatedModel:
         self.config = (config or SimConfig()).validate()
         self.model = None  # no torch module: TTA finds nothing to adapt
         self._arc = _arc_length(T)
+        self._down, self._road_height = road_model(T, self.config.camera_height)
         c = self.config
         f = 0.5 * c.width / np.tan(np.radians(c.hfov_deg) / 2)
         self.K = np.array([[f, 0, c.width / 2.0], [0, f, c.height / 2.0], [0, 0, 1.0]])
@@ -192,8 +239,10 @@ class SimulatedModel:
         d_right = c.facade_distance + c.facade_amplitude * np.sin(phase)
         d_left = c.facade_distance + c.facade_amplitude * np.cos(0.7 * phase + 1.0)
         big = np.inf
+        down = self._down[frame]
+        along_down = d @ down
         with np.errstate(divide="ignore", invalid="ignore"):
-            t_ground = np.where(d[..., 1] > 1e-9, c.camera_height / d[..., 1], big)
+            t_ground = np.where(along_down > 1e-9, self._road_height[frame] / along_down, big)
             t_right = np.where(d[..., 0] > 1e-9, d_right / d[..., 0], big)
             t_left = np.where(d[..., 0] < -1e-9, -d_left / d[..., 0], big)
         t_wall = np.minimum(t_right, t_left)

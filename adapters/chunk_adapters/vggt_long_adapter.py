@@ -16,7 +16,9 @@ Seams (all per instance; the host's class, module and source are untouched):
   own globals makes no difference.
 
 Chunk data for the hooks is read from ``result_unaligned_dir/chunk_{i}.npy`` (the files
-the host has just written), each file once per pair at most (a 2-chunk cache).
+the host has just written), or from the host's ``temp_storage`` dict when it keeps chunks
+in memory (``temp_files_location: cpu_memory``), each chunk once per pair at most (a
+2-chunk cache).
 """
 
 from __future__ import annotations
@@ -27,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from .chunk_io import ChunkStore
+from .chunk_io import ChunkStore, MemoryChunkStore
 from .manager import Attachment, register_adapter_factory, valid_sim3, valid_sim3_list
 from .prediction import Overlap
 from .sim3 import Sim3
@@ -154,9 +156,17 @@ class VGGTLongAdapter:
                          frame_indices=list(range(start, end)), images=list(img_list[start:end]),
                          model=resolve_torch_model(getattr(p, "model", None)))
 
-    def chunk_store(self) -> ChunkStore:
+    def chunk_store(self) -> ChunkStore | MemoryChunkStore:
+        """Chunk files of the run, or VGGT-Long's in-memory ``temp_storage`` when the host
+        keeps chunks there (``config['Model']['temp_files_location'] == 'cpu_memory'``)."""
         if self._store is None:
-            self._store = ChunkStore(self.pipeline.result_unaligned_dir, self.pipeline.chunk_indices, capacity=2)
+            p = self.pipeline
+            storage = getattr(p, "temp_storage", None)
+            if getattr(p, "temp_files_location", "disk") == "cpu_memory" and isinstance(storage, dict):
+                self._store = MemoryChunkStore(lambda i: storage[f"chunk_{i}"], p.chunk_indices, capacity=2,
+                                               name="VGGT-Long temp_storage")
+            else:
+                self._store = ChunkStore(p.result_unaligned_dir, p.chunk_indices, capacity=2)
         return self._store
 
     def on_pair_aligned(self, pair_index: int, item: Any) -> Any:
@@ -177,9 +187,12 @@ class VGGTLongAdapter:
             chunk_b = store.get(pair_index + 1)
             ov = int(self.pipeline.overlap)
             conf1, conf2 = chunk_a.conf[-ov:], chunk_b.conf[:ov]
+            mask = None
+            if chunk_a.mask is not None and chunk_b.mask is not None:  # the host ANDs the chunks' masks
+                mask = np.asarray(chunk_a.mask[-ov:], dtype=bool) & np.asarray(chunk_b.mask[:ov], dtype=bool)
             overlap = Overlap(points_a=chunk_a.world_points[-ov:], conf_a=conf1, points_b=chunk_b.world_points[:ov],
                               conf_b=conf2, conf_threshold=float(min(np.median(conf1), np.median(conf2)) * 0.1),
-                              frame_indices=chunk_b.frame_indices[:ov])
+                              frame_indices=chunk_b.frame_indices[:ov], mask=mask)
         except Exception as exc:  # noqa: BLE001 - a missing or bad file must not stop the host
             log.warning("pair %d: chunk data unavailable (%s); keeping the host's transform", pair_index, exc)
             self.att.stats.record_fallback("post_irls_alignment", pair_index, f"chunk data: {exc}")

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .config import SGIAConfig
+from .stats import percentile
 
 __all__ = ["Candidates", "bottom_row_start", "as_conf_map", "select_candidates"]
 
@@ -33,7 +34,7 @@ class Candidates:
         frames: (n,) int64 frame number within the chunk (0..F-1) each point came from.
         conf: (n,) float64 confidences.
         n_drawn: pixels drawn from the bottom rows.
-        n_valid: drawn pixels with finite points and finite, positive confidence.
+        n_valid: drawn pixels with a finite, positive confidence.
         conf_threshold: the estimated tau-th percentile the candidates passed.
         num_frames: F, frames in the chunk.
     """
@@ -66,37 +67,39 @@ def as_conf_map(conf: np.ndarray, shape: tuple[int, int, int]) -> np.ndarray:
     return c
 
 
-def _draw_pixels(rng: np.random.Generator, F: int, H: int, W: int, r0: int, m: int,
-                 run: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(f, row, col) of about ``m`` pixels in rows ``r0..H-1``; all pixels when m covers them."""
+def _draw_pixels(rng: np.random.Generator, F: int, H: int, W: int, r0: int, m: int, run: int) -> np.ndarray:
+    """Flat indices into (F,H,W) of about ``m`` pixels in rows ``r0..H-1``, in memory order.
+
+    Pixels come in runs of ``run`` horizontally adjacent pixels (one cache line holds a
+    run's points), run starts uniform over the bottom rows; all pixels when ``m`` covers them.
+    """
     hb = H - r0
     total = F * hb * W
     if m >= total:
-        flat = np.arange(total, dtype=np.int64)
-        f, rem = np.divmod(flat, hb * W)
-        i, j = np.divmod(rem, W)
-        return f, i + r0, j
+        rows = np.arange(F * hb, dtype=np.int64)
+        row_base = ((rows // hb) * H + r0 + rows % hb) * W
+        return (row_base[:, None] + np.arange(W, dtype=np.int64)).reshape(-1)
     run = max(1, min(run, W))
     n_runs = max(1, -(-m // run))
-    fr = rng.integers(0, F * hb, size=n_runs, dtype=np.int64)
-    c0 = rng.integers(0, W - run + 1, size=n_runs, dtype=np.int64)
-    order = np.lexsort((c0, fr))          # memory order: better locality, deterministic
-    fr, c0 = fr[order], c0[order]
-    f, i = np.divmod(fr, hb)
-    offs = np.arange(run, dtype=np.int64)
-    f = np.repeat(f, run)
-    i = np.repeat(i + r0, run)
-    j = (c0[:, None] + offs).reshape(-1)
-    return f, i, j
+    span = W - run + 1
+    key = rng.integers(0, F * hb * span, size=n_runs, dtype=np.int64)
+    key.sort()                                          # memory order: locality, determinism
+    fr, c0 = np.divmod(key, span)
+    base = ((fr // hb) * H + r0 + fr % hb) * W + c0
+    return (base[:, None] + np.arange(run, dtype=np.int64)).reshape(-1)
 
 
-def _gather(arr: np.ndarray, f: np.ndarray, i: np.ndarray, j: np.ndarray) -> np.ndarray:
-    """``arr[f, i, j]`` for (F,H,W[,C]) arrays, via one flat ``np.take`` when contiguous."""
+def _gather(arr: np.ndarray, flat_idx: np.ndarray) -> np.ndarray:
+    """Entries ``flat_idx`` of the leading (F,H,W) axes of ``arr``, without copying ``arr``.
+
+    One flat ``np.take`` on a contiguous array; a multi-index gather otherwise.
+    """
     F, H, W = arr.shape[:3]
     if arr.flags.c_contiguous:
-        flat_idx = (f * H + i) * W + j
         flat = arr.reshape((F * H * W,) + arr.shape[3:])   # a view: contiguous
         return np.take(flat, flat_idx, axis=0)
+    f, rem = np.divmod(flat_idx, H * W)
+    i, j = np.divmod(rem, W)
     return arr[f, i, j]
 
 
@@ -111,8 +114,8 @@ def select_candidates(world_points: np.ndarray, conf: np.ndarray, config: SGIACo
         rng: the seeded generator of this chunk's extraction.
 
     Returns:
-        :class:`Candidates` with at most ``candidate_budget`` points: finite, confidence
-        finite, > 0 and >= the tau-th percentile of the drawn valid confidences.
+        :class:`Candidates` with at most ``candidate_budget`` points: finite, with a
+        finite confidence > 0 and >= the tau-th percentile of the drawn valid confidences.
     """
     pts_map = np.asarray(world_points)
     if pts_map.ndim != 4 or pts_map.shape[-1] != 3:
@@ -125,22 +128,30 @@ def select_candidates(world_points: np.ndarray, conf: np.ndarray, config: SGIACo
     r0 = bottom_row_start(H, config.rho)
     keep_frac = max(1e-3, 1.0 - config.tau / 100.0)
     m = int(math.ceil(config.candidate_budget * config.draw_factor / keep_frac))
-    f, i, j = _draw_pixels(rng, F, H, W, r0, m, config.sample_run_length)
+    flat = _draw_pixels(rng, F, H, W, r0, m, config.sample_run_length)
 
-    pts = _gather(pts_map, f, i, j).astype(np.float64, copy=False)
-    c = _gather(conf_map, f, i, j).astype(np.float64, copy=False)
+    # confidences first (4 bytes a pixel): threshold and subsample before touching any point
+    c = _gather(conf_map, flat).astype(np.float64, copy=False)
     with np.errstate(invalid="ignore"):
-        ok = np.isfinite(pts).all(axis=1) & (np.abs(pts).max(axis=1, initial=0.0) < _MAX_ABS_COORD)
-        ok &= np.isfinite(c) & (c > 0)
-    n_valid = int(ok.sum())
+        ok = (c > 0) & (c < np.inf)                          # False for NaN, inf, <= 0
+    n_valid = int(np.count_nonzero(ok))
     if n_valid == 0:
-        return Candidates(empty.points, empty.frames, empty.conf, int(f.size), 0, float("nan"), F)
+        return Candidates(empty.points, empty.frames, empty.conf, int(flat.size), 0, float("nan"), F)
     c_ok = c[ok]
-    thr = float(np.percentile(c_ok, config.tau)) if config.tau > 0 else float(c_ok.min())
-    sel = np.flatnonzero(ok & (c >= thr))
+    thr = percentile(c_ok, config.tau) if config.tau > 0 else float(c_ok.min())
+    with np.errstate(invalid="ignore"):
+        sel = np.flatnonzero(ok & (c >= thr))
     if sel.size > config.candidate_budget:
         pick = rng.choice(sel.size, size=config.candidate_budget, replace=False)
         pick.sort()
         sel = sel[pick]
-    return Candidates(points=pts[sel], frames=f[sel].astype(np.int64, copy=False), conf=c[sel],
-                      n_drawn=int(f.size), n_valid=n_valid, conf_threshold=thr, num_frames=F)
+    idx = flat[sel]
+    pts = _gather(pts_map, idx).astype(np.float64, copy=False)
+    with np.errstate(invalid="ignore"):
+        a = np.abs(pts)
+        fin = np.maximum(np.maximum(a[:, 0], a[:, 1]), a[:, 2]) < _MAX_ABS_COORD   # False for NaN, inf
+    cs = c[sel]
+    if not fin.all():
+        pts, idx, cs = pts[fin], idx[fin], cs[fin]
+    return Candidates(points=pts, frames=idx // (H * W), conf=cs,
+                      n_drawn=int(flat.size), n_valid=n_valid, conf_threshold=thr, num_frames=F)

@@ -42,6 +42,8 @@ class SGIAConfig:
             up axis for a plane to count as ground (rejects walls, the back of a truck).
         camera_down: the camera's "down" axis in camera coordinates; (0, 1, 0) for
             OpenCV / KITTI / VGGT cameras (x right, y down, z forward).
+        max_height_mismatch: the plane's inliers must lie, in the median, g (1 +- this)
+            below their own cameras along the up axis; otherwise -> 'plane not ground-like'.
         min_candidates: fewer candidates than this -> 'too few candidates'.
         min_ground_points: fewer plane inliers than this -> 'no plane'.
         min_inlier_ratio: smaller inlier ratio than this -> 'no plane'.
@@ -53,6 +55,8 @@ class SGIAConfig:
         max_height_spread: largest robust relative spread (1.4826 MAD / median) of the
             per-frame camera heights; larger -> 'inconsistent camera heights'.
         full_inlier_ratio: inlier ratio that earns full confidence.
+        precision_scale: relative standard error of an invariant's per-frame median at
+            which its confidence halves (confidence ~ 1 / (1 + (rel_se / precision_scale)^2)).
         min_confidence: a g or w with confidence below this is not used.
 
     Road width w
@@ -95,6 +99,7 @@ class SGIAConfig:
     refit_iterations: int = 2
     max_normal_angle_deg: float = 30.0
     camera_down: tuple[float, float, float] = (0.0, 1.0, 0.0)
+    max_height_mismatch: float = 0.5
     min_candidates: int = 100
     min_ground_points: int = 100
     min_inlier_ratio: float = 0.15
@@ -103,6 +108,7 @@ class SGIAConfig:
     min_points_per_frame: int = 3
     max_height_spread: float = 0.15
     full_inlier_ratio: float = 0.5
+    precision_scale: float = 0.01
     min_confidence: float = 0.2
     # road width
     use_width: bool = True
@@ -157,7 +163,7 @@ class SGIAConfig:
             check(finite(getattr(self, name)) and 0.0 <= getattr(self, name) <= 1.0, name, "in [0, 1]")
         check(finite(self.full_inlier_ratio) and 0.0 < self.full_inlier_ratio <= 1.0, "full_inlier_ratio",
               "in (0, 1]")
-        for name in ("max_height_spread", "max_width_spread"):
+        for name in ("max_height_spread", "max_width_spread", "precision_scale", "max_height_mismatch"):
             check(finite(getattr(self, name)) and getattr(self, name) > 0, name, "> 0")
         check(finite(self.width_percentile) and 0.0 <= self.width_percentile < 50.0, "width_percentile",
               "in [0, 50)")

@@ -29,13 +29,12 @@ import numpy as np
 from .candidates import Candidates, as_conf_map, select_candidates
 from .config import SGIAConfig
 from .plane import PlaneFit, fit_ground_plane
+from .stats import median, robust_spread
 
 log = logging.getLogger(__name__)
 
 __all__ = ["Invariants", "estimate_invariants", "camera_up_axis", "camera_heights", "road_width",
-           "rough_ground_distance"]
-
-_MAD_TO_SIGMA = 1.4826
+           "rough_ground_distance", "confidence", "relative_standard_error"]
 
 
 @dataclass(frozen=True)
@@ -133,16 +132,34 @@ def camera_up_axis(cam_to_world: np.ndarray, camera_down: tuple[float, float, fl
 def rough_ground_distance(cand: Candidates, centers: np.ndarray, up: np.ndarray) -> float:
     """Rough camera-to-ground distance (chunk units) before any plane is known.
 
-    The median, over candidates, of how far below their own camera (along the up axis)
-    they lie; when that is not positive (no ground below the cameras), the median
-    candidate distance, so that the RANSAC threshold still has the chunk's scale.
+    The median, over candidates, of how far below their own camera (along the cameras'
+    up axis) they lie.  Not positive when most candidates are above the cameras (sky,
+    a ceiling, a wrong ``camera_down``): there is no ground to fit.
     """
-    rel = cand.points - centers[cand.frames]
-    below = float(np.median(-np.einsum("ij,j->i", rel, up)))
-    if math.isfinite(below) and below > 0:
-        return below
-    dist = float(np.median(np.linalg.norm(rel, axis=1)))
-    return dist if math.isfinite(dist) and dist > 0 else float("nan")
+    x = cand.points
+    height_of_camera = (centers @ up)[cand.frames]
+    below = float(median(height_of_camera - (x[:, 0] * up[0] + x[:, 1] * up[1] + x[:, 2] * up[2])))
+    return below if math.isfinite(below) else float("nan")
+
+
+def relative_standard_error(spread: float, n: int) -> float:
+    """Relative standard error of a median of ``n`` values with robust relative spread ``spread``.
+
+    ``sqrt(pi / 2) * spread / sqrt(n)`` (the median's efficiency for Gaussian scatter).
+    """
+    return float(1.2533 * spread / math.sqrt(max(n, 1)))
+
+
+def confidence(inlier_ratio: float, frame_ratio: float, rel_se: float, config: SGIAConfig) -> float:
+    """Confidence in [0, 1] of an invariant.
+
+    ``min(1, inlier_ratio / full_inlier_ratio) * frame_ratio / (1 + (rel_se / precision_scale)^2)``:
+    plane support, coverage of the chunk's frames, and the precision of the per-frame median.
+    """
+    q_in = min(1.0, inlier_ratio / config.full_inlier_ratio)
+    q_prec = 1.0 / (1.0 + (rel_se / config.precision_scale) ** 2)
+    value = q_in * frame_ratio * q_prec
+    return float(min(1.0, max(0.0, value))) if math.isfinite(value) else 0.0
 
 
 def camera_heights(plane: PlaneFit, centers: np.ndarray) -> np.ndarray:
@@ -154,15 +171,19 @@ def _per_frame_extent(u: np.ndarray, frames: np.ndarray, num_frames: int, q: flo
                       min_points: int) -> np.ndarray:
     """Per-frame (percentile 100q .. 100(1-q)) extent of ``u``; NaN for frames with too few values.
 
-    Vectorised over frames: one lexsort, then linear-interpolated order statistics
-    (numpy's default 'linear' percentile).
+    Vectorised over frames: one sort of ``u`` shifted by a per-frame offset larger than
+    its range (so the frames' blocks never mix), then linear-interpolated order
+    statistics (numpy's default 'linear' percentile).
     """
-    order = np.lexsort((u, frames))
-    us, fs = u[order], frames[order]
-    counts = np.bincount(fs, minlength=num_frames)
+    out = np.full(num_frames, np.nan)
+    if u.size == 0:
+        return out
+    span = float(np.max(np.abs(u)))
+    shift = 4.0 * span if span > 0 else 1.0
+    key = np.sort(u + frames * shift)
+    counts = np.bincount(frames, minlength=num_frames)
     starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
     good = counts >= max(min_points, 2)
-    out = np.full(num_frames, np.nan)
     if not good.any():
         return out
     cnt = counts[good].astype(np.float64)
@@ -173,9 +194,9 @@ def _per_frame_extent(u: np.ndarray, frames: np.ndarray, num_frames: int, q: flo
         lo = np.floor(pos).astype(np.int64)
         hi = np.minimum(lo + 1, (cnt - 1).astype(np.int64))
         frac = pos - lo
-        return us[st + lo] * (1.0 - frac) + us[st + hi] * frac
+        return key[st + lo] * (1.0 - frac) + key[st + hi] * frac
 
-    out[good] = quantile(1.0 - q) - quantile(q)
+    out[good] = quantile(1.0 - q) - quantile(q)     # the shifts cancel within a frame
     return out
 
 
@@ -205,13 +226,14 @@ def road_width(cand: Candidates, plane: PlaneFit, cam_to_world: np.ndarray,
     ok_dir = dnorm > 1e-12
     direction = direction / np.where(ok_dir, dnorm, 1.0)[:, None]
     lateral = np.cross(n, direction)                      # in-plane, perpendicular to motion
-    inl = plane.inliers
-    pts, fr = cand.points[inl], cand.frames[inl]
-    keep = ok_dir[fr]
-    pts, fr = pts[keep], fr[keep]
+    sel = plane.inliers & ok_dir[cand.frames]
+    pts, fr = cand.points[sel], cand.frames[sel]
     if pts.shape[0] == 0:
         return None, 0.0, None, 0.0, "no ground inliers"
-    u = np.einsum("ij,ij->i", pts - centers[fr], lateral[fr])
+    # lateral coordinate from the frame's own camera: x . l_f - c_f . l_f, column by column
+    lat = lateral[fr]
+    u = pts[:, 0] * lat[:, 0] + pts[:, 1] * lat[:, 1] + pts[:, 2] * lat[:, 2]
+    u -= np.einsum("ij,ij->i", centers, lateral)[fr]
     q = config.width_percentile / 100.0
     ext = _per_frame_extent(u, fr, F, q, config.min_width_points_per_frame) / (1.0 - 2.0 * q)
     valid = np.isfinite(ext) & (ext > 0)
@@ -219,16 +241,16 @@ def road_width(cand: Candidates, plane: PlaneFit, cam_to_world: np.ndarray,
     if not valid.any():
         return None, 0.0, None, 0.0, "too few ground points per frame"
     widths = ext[valid]
-    w = float(np.median(widths))
+    w = median(widths)
     if not (math.isfinite(w) and w > 0):
         return None, 0.0, None, frame_ratio, "degenerate width"
-    spread = float(_MAD_TO_SIGMA * np.median(np.abs(widths - w)) / w)
+    spread = robust_spread(widths, w)
     if frame_ratio < config.min_frame_ratio:
         return w, 0.0, spread, frame_ratio, "width seen in too few frames"
     if spread > config.max_width_spread:
         return w, 0.0, spread, frame_ratio, "inconsistent widths"
-    q_in = min(1.0, plane.inlier_ratio / config.full_inlier_ratio)
-    conf = float(np.clip(q_in * (1.0 - spread / config.max_width_spread) * frame_ratio, 0.0, 1.0))
+    rse = relative_standard_error(spread, int(valid.sum()))
+    conf = confidence(plane.inlier_ratio, frame_ratio, rse, config)
     if conf < config.min_confidence:
         return w, conf, spread, frame_ratio, "low width confidence"
     return w, conf, spread, frame_ratio, None
@@ -265,6 +287,8 @@ def _estimate(world_points: np.ndarray, conf: np.ndarray, cam_to_world: np.ndarr
     rough = rough_ground_distance(cand, centers, up)
     if not math.isfinite(rough):
         return Invariants(reason="too few candidates", n_candidates=n_c)
+    if rough <= 0:
+        return Invariants(reason="no ground below the cameras", n_candidates=n_c)
     thr = config.ransac_threshold_ratio * rough
     plane = fit_ground_plane(cand.points, up, centers, thr, config, rng)
     base = dict(n_candidates=n_c, n_inliers=plane.n_inliers, inlier_ratio=plane.inlier_ratio,
@@ -277,10 +301,18 @@ def _estimate(world_points: np.ndarray, conf: np.ndarray, cam_to_world: np.ndarr
     above = heights > 0
     if not above.any():
         return Invariants(reason="cameras below the plane", **base)
-    g = float(np.median(heights[above]))
+    g = median(heights[above])
     if not (math.isfinite(g) and g > 1e-6 * thr / config.ransac_threshold_ratio):
         return Invariants(reason="degenerate camera height", **base)
-    spread = float(_MAD_TO_SIGMA * np.median(np.abs(heights[above] - g)) / g)
+    # the inliers must lie about g below their own cameras (a tilted plane through sky
+    # or facade points can pass the angle test but not this)
+    inl_frames = cand.frames[plane.inliers]
+    x_in = cand.points[plane.inliers]
+    depth_below = (centers @ up)[inl_frames] - (x_in[:, 0] * up[0] + x_in[:, 1] * up[1] + x_in[:, 2] * up[2])
+    below_in = median(depth_below)
+    if not (math.isfinite(below_in) and abs(below_in / g - 1.0) <= config.max_height_mismatch):
+        return Invariants(reason="plane not ground-like", **base)
+    spread = robust_spread(heights[above], g)
     per_frame = np.bincount(cand.frames[plane.inliers], minlength=F)
     sees = above & (per_frame >= config.min_points_per_frame)
     frame_ratio = float(sees.sum() / F)
@@ -291,8 +323,7 @@ def _estimate(world_points: np.ndarray, conf: np.ndarray, cam_to_world: np.ndarr
         return Invariants(reason="ground seen in too few frames", **base)
     if spread > config.max_height_spread:
         return Invariants(reason="inconsistent camera heights", **base)
-    q_in = min(1.0, plane.inlier_ratio / config.full_inlier_ratio)
-    conf_g = float(np.clip(q_in * (1.0 - spread / config.max_height_spread) * frame_ratio, 0.0, 1.0))
+    conf_g = confidence(plane.inlier_ratio, frame_ratio, relative_standard_error(spread, int(above.sum())), config)
     if conf_g < config.min_confidence:
         return Invariants(reason="low ground confidence", conf_g=conf_g, **base)
 

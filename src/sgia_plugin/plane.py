@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .config import SGIAConfig
+from .stats import column_mean
 
 __all__ = ["PlaneFit", "fit_ground_plane"]
 
@@ -103,19 +104,32 @@ def _count_inliers(x_aug: np.ndarray, planes: np.ndarray, threshold: float) -> n
     return np.count_nonzero(dist <= np.float32(threshold), axis=0)
 
 
-def _matvec(x: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """``x @ v`` for (n,3) x without BLAS (multi-threaded GEMV stalls on busy CPUs)."""
-    return np.einsum("ij,j->i", x, v)
 
 
-def _refit(xc: np.ndarray, inliers: np.ndarray) -> tuple[np.ndarray, float] | None:
-    """Least-squares plane through ``xc[inliers]``: SVD of the 3x3 covariance."""
-    p = xc[inliers]
-    if p.shape[0] < 3:
+def _moments(xa: np.ndarray, inliers: np.ndarray) -> np.ndarray:
+    """``(w * xa).T @ xa`` (4,4) for (k,4) ``xa = [x, 1]`` and 0/1 weights ``inliers``.
+
+    Scatter, sums and count of the inliers in one pass, summed over row blocks small
+    enough for single-threaded GEMMs (no boolean-index copy, no multi-threading stalls).
+    """
+    w = inliers.astype(np.float64)
+    rows = max(8, _GEMM_SINGLE_THREAD // 16)
+    out = np.zeros((4, 4))
+    for s in range(0, xa.shape[0], rows):
+        blk = xa[s:s + rows]
+        out += (blk * w[s:s + rows, None]).T @ blk
+    return out
+
+
+def _refit(xa: np.ndarray, inliers: np.ndarray) -> tuple[np.ndarray, float] | None:
+    """Least-squares plane through the inliers of ``xa = [x, 1]`` (n,4): SVD of the 3x3 covariance."""
+    M = _moments(xa, inliers)
+    k = M[3, 3]
+    if k < 3:
         return None
-    mu = p.mean(axis=0)
-    q = p - mu
-    cov = np.einsum("ij,ik->jk", q, q)
+    s1 = M[:3, 3]
+    mu = s1 / k
+    cov = M[:3, :3] - np.outer(s1, mu)     # x is centred on the candidates' mean: no cancellation
     if not np.all(np.isfinite(cov)):
         return None
     _, sv, vt = np.linalg.svd(cov)
@@ -123,6 +137,11 @@ def _refit(xc: np.ndarray, inliers: np.ndarray) -> tuple[np.ndarray, float] | No
         return None
     nrm = vt[2]
     return nrm, float(-nrm @ mu)
+
+
+def _matvec(x: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """``x[:, :3] @ v`` by columns (a multi-threaded GEMV stalls on busy CPUs)."""
+    return x[:, 0] * v[0] + x[:, 1] * v[1] + x[:, 2] * v[2]
 
 
 def fit_ground_plane(points: np.ndarray, up: np.ndarray, camera_centers: np.ndarray, threshold: float,
@@ -147,7 +166,7 @@ def fit_ground_plane(points: np.ndarray, up: np.ndarray, camera_centers: np.ndar
     n = int(x.shape[0])
     if n < 3 or not (threshold > 0 and math.isfinite(threshold)):
         return _failed(n, threshold, "no plane")
-    mu = x.mean(axis=0)
+    mu = column_mean(x)
     xc = x - mu                                             # centred: float32 scoring stays precise
     cos_max = math.cos(math.radians(config.max_normal_angle_deg))
     min_inl = max(config.min_ground_points, int(math.ceil(config.min_inlier_ratio * n)), 3)
@@ -155,34 +174,39 @@ def fit_ground_plane(points: np.ndarray, up: np.ndarray, camera_centers: np.ndar
     nrm, off, valid = _hypotheses(xc, config.ransac_iterations, rng)
     ground_like = valid & (np.abs(nrm @ up) >= cos_max - 1e-12)
     planes = np.concatenate([nrm, off[:, None]], axis=1)
-    x_aug = np.empty((n, 4), dtype=np.float32)
-    x_aug[:, :3] = xc
-    x_aug[:, 3] = 1.0
+    xa = np.empty((n, 4))
+    xa[:, :3] = xc
+    xa[:, 3] = 1.0
+    x_aug = xa.astype(np.float32)
     m = n if config.ransac_score_points is None else min(n, config.ransac_score_points)
-    counts = _count_inliers(x_aug[:m], planes, threshold)   # all hypotheses, one batch
-    counts_g = np.where(ground_like, counts, -1)
-    if counts_g.max() < 0:
-        any_count = np.where(valid, counts, -1).max()
-        reason = "plane not ground-like" if any_count * n >= min_inl * m else "no plane"
-        return _failed(n, threshold, reason)
+
+    def dominant_non_ground() -> bool:
+        # only on failure: does a plane that is not ground-like hold enough inliers?
+        others = np.flatnonzero(valid & ~ground_like)
+        if others.size == 0:
+            return False
+        best_other = int(_count_inliers(x_aug[:m], planes[others], threshold).max())
+        return best_other * n >= min_inl * m
+
+    cand_idx = np.flatnonzero(ground_like)
+    if cand_idx.size == 0:
+        return _failed(n, threshold, "plane not ground-like" if dominant_non_ground() else "no plane")
+    counts = _count_inliers(x_aug[:m], planes[cand_idx], threshold)   # every ground-like hypothesis, one batch
     if m < n:
-        top = np.argsort(-counts_g, kind="stable")[: config.ransac_verify_top]
-        top = top[counts_g[top] >= 0]
-        full = _count_inliers(x_aug, planes[top], threshold)
-        best = int(top[int(np.argmax(full))])
+        top = np.argsort(-counts, kind="stable")[: config.ransac_verify_top]
+        full = _count_inliers(x_aug, planes[cand_idx[top]], threshold)
+        best = int(cand_idx[top[int(np.argmax(full))]])
     else:
-        best = int(np.argmax(counts_g))
+        best = int(cand_idx[int(np.argmax(counts))])
 
     normal, offset = nrm[best], float(off[best])
     inliers = np.abs(_matvec(xc, normal) + offset) <= threshold
     for _ in range(config.refit_iterations):
-        fit = _refit(xc, inliers)
+        fit = _refit(xa, inliers)
         if fit is None:
             break
         normal, offset = fit
         new = np.abs(_matvec(xc, normal) + offset) <= threshold
-        if new.sum() < 3:
-            break
         if np.array_equal(new, inliers):
             break
         inliers = new
@@ -197,11 +221,10 @@ def fit_ground_plane(points: np.ndarray, up: np.ndarray, camera_centers: np.ndar
     n_in = int(inliers.sum())
     if n_in < min_inl:
         # the best ground-like plane is weak: say whether a non-ground plane dominates
-        any_best = np.where(valid, counts, -1).max()
-        reason = "plane not ground-like" if any_best * n >= min_inl * m else "no plane"
+        reason = "plane not ground-like" if dominant_non_ground() else "no plane"
         return _failed(n, threshold, reason, angle, inliers)
+    if abs(cos_up) < cos_max - 1e-9:
+        return PlaneFit(normal, offset, inliers, float(threshold), angle, "plane not ground-like")
     if cos_up < 0:
         return PlaneFit(normal, offset, inliers, float(threshold), angle, "cameras below the plane")
-    if cos_up < cos_max - 1e-9:
-        return PlaneFit(normal, offset, inliers, float(threshold), angle, "plane not ground-like")
     return PlaneFit(normal, offset, inliers, float(threshold), angle, None)

@@ -1,0 +1,298 @@
+"""Adapter for SwiftVGGT ``SwiftVGGT`` pipelines, the real host's and the in-tree loop's.
+
+Where the host keeps what the hooks need
+----------------------------------------
+SwiftVGGT aligns each temporal chunk to the previous one *inside*
+``run_single_temporal_chunk(patch_tokens_chunk, images_chunk, chunk_idx, start_idx, end_idx)``:
+it fits ``umeyama_sim3(cur_overlap, prev_overlap)`` and appends ``(s, R, t)`` to
+``self.sim3_list`` *before* it appends the current chunk's dict to
+``self.temporal_chunk_list``.  At the moment of the ``sim3_list`` append the current
+chunk exists only in local variables; the first moment both chunks of pair k-1 and the
+pair's transform are reachable from the object is when ``run_single_temporal_chunk``
+returns.  ``sim3_list`` is only read later, by ``self.loop_optimizer.optimize(...)`` in
+``run()``, so a value replaced then is what the rest of the run uses.
+
+Seam (one, per instance; the class, the module and its globals are untouched)
+------------------------------------------------------------------------------
+``run_single_temporal_chunk`` is wrapped on the instance:
+
+* before the call: ``pre_chunk_inference`` with ``images = images_chunk`` (the host's
+  (F,3,H,W) tensor) and ``model`` = the torch module found from ``pipeline.model`` at
+  that moment (SwiftVGGT's ``self.model`` is the VGGT module itself);
+* after the call: when the call appended one transform and one chunk, the pair
+  (chunk_idx - 1, chunk_idx) goes through ``post_irls_alignment`` and a replacement is
+  written back into ``sim3_list`` in place; after the last temporal chunk
+  ``post_sequential_alignment`` fires, before loop optimisation.
+
+Working from the lists' growth during the call (not from their absolute lengths) makes the
+seam indifferent to the order of the two appends and to a host that runs twice.
+Loop-centric chunks (``run_single_loop_centric_chunks``) and loop transforms
+(``loop_sim3_list``) are left alone.
+
+Chunk data for the hooks comes from ``temporal_chunk_list`` (SwiftVGGT keeps every chunk in
+memory): world-to-camera ``extrinsic`` (F,3,4) is inverted to camera-to-world,
+``points_3d`` becomes ``world_points``, ``depth_conf`` the confidence.  The
+:class:`~chunk_adapters.prediction.Overlap` carries the host's own pixel selection
+(:func:`~chunk_adapters.swiftvggt_loop.overlap_mask` with the host's ``args``) as ``mask``.
+"""
+
+from __future__ import annotations
+
+import inspect
+import logging
+from typing import Any, Mapping
+
+import numpy as np
+
+from .chunk_io import MemoryChunkStore
+from .manager import Attachment, register_adapter_factory, valid_sim3, valid_sim3_list
+from .prediction import ChunkPrediction, Overlap
+from .sim3 import Sim3
+from .swiftvggt_loop import overlap_mask
+from .vggt_long_adapter import resolve_torch_model
+
+log = logging.getLogger(__name__)
+
+__all__ = ["SwiftVGGTAdapter", "missing_swiftvggt_attribute", "chunk_from_swiftvggt", "swiftvggt_overlap"]
+
+_REQUIRED = ("run_single_temporal_chunk", "temporal_chunk_list", "sim3_list", "chunk_list", "args")
+
+
+def missing_swiftvggt_attribute(obj: Any) -> str | None:
+    """None when ``obj`` looks like a ``SwiftVGGT``; else a text naming the missing attribute."""
+    for name in _REQUIRED:
+        if not hasattr(obj, name):
+            return f"missing attribute '{name}'"
+    if not callable(getattr(obj, "run_single_temporal_chunk")):
+        return "'run_single_temporal_chunk' is not callable"
+    for name in ("chunk_size", "overlap_size"):
+        if not hasattr(obj.args, name):
+            return f"missing attribute 'args.{name}'"
+    return None
+
+
+def chunk_from_swiftvggt(data: Mapping[str, Any], frame_indices: Any = None, validate: bool = True) -> ChunkPrediction:
+    """A :class:`ChunkPrediction` from one ``temporal_chunk_list`` dict.
+
+    Keys: ``points_3d`` (F,H,W,3) chunk-frame points, ``depth_conf`` (F,H,W), ``extrinsic``
+    (F,3,4) or (F,4,4) world-to-camera, ``intrinsic`` (F,3,3), ``depth_map`` (F,H,W).
+    """
+    for key in ("points_3d", "depth_conf", "extrinsic"):
+        if key not in data:
+            from .prediction import ChunkValidationError
+
+            raise ChunkValidationError(f"SwiftVGGT chunk dict: missing key '{key}' (have {sorted(data)})")
+    pts = np.asarray(data["points_3d"])
+    if pts.dtype != np.float32:
+        pts = pts.astype(np.float32)
+    conf = np.asarray(data["depth_conf"], dtype=np.float32)
+    E = np.asarray(data["extrinsic"], dtype=np.float64)
+    w2c = np.tile(np.eye(4), (E.shape[0], 1, 1))
+    w2c[:, :3, :4] = E[:, :3, :4]
+    depth = data.get("depth_map")
+    if depth is not None:
+        depth = np.asarray(depth)
+        if depth.ndim == 4:
+            depth = depth[..., 0]
+    idx = np.arange(pts.shape[0]) if frame_indices is None else np.asarray(list(frame_indices), dtype=np.int64)
+    chunk = ChunkPrediction(world_points=pts, conf=conf, cam_to_world=np.linalg.inv(w2c), frame_indices=idx,
+                            intrinsics=None if data.get("intrinsic") is None else np.asarray(data["intrinsic"]),
+                            depth=depth, depth_conf=conf)
+    return chunk.validate() if validate else chunk
+
+
+def swiftvggt_overlap(chunk_a: ChunkPrediction, chunk_b: ChunkPrediction, args: Any) -> Overlap:
+    """The overlap SwiftVGGT aligned: chunk a's frames from ``chunk_size - overlap_size`` on,
+    chunk b's first ``overlap_size`` frames, and the host's mask (depth agreement and
+    per-frame relative confidence, see :func:`overlap_mask`)."""
+    cut = int(args.chunk_size) - int(args.overlap_size)
+    ov = int(args.overlap_size)
+    da = chunk_a.depth[cut:] if chunk_a.depth is not None else None
+    db = chunk_b.depth[:ov] if chunk_b.depth is not None else None
+    ca, cb = chunk_a.conf[cut:], chunk_b.conf[:ov]
+    mask = None
+    if da is not None and db is not None and da.shape == db.shape:
+        mask = overlap_mask(da, ca, db, cb, float(getattr(args, "depth_diff_threshold", 0.2)),
+                            float(getattr(args, "conf_threshold", 0.5)),
+                            int(getattr(args, "min_overlap_pixels", 20000)))
+    start_b = int(chunk_b.frame_indices[0]) if len(chunk_b.frame_indices) else 0
+    # SwiftVGGT has no single confidence threshold: the mask carries its selection.
+    return Overlap(points_a=chunk_a.world_points[cut:], conf_a=ca, points_b=chunk_b.world_points[:ov], conf_b=cb,
+                   conf_threshold=0.0, frame_indices=np.arange(start_b, start_b + ov), mask=mask)
+
+
+class SwiftVGGTAdapter:
+    """Installs the hook seam on one ``SwiftVGGT`` instance; ``uninstall`` restores it."""
+
+    host_name = "SwiftVGGT"
+
+    def __init__(self, pipeline: Any, attachment: Attachment):
+        self.pipeline = pipeline
+        self.att = attachment
+        self.pair_records: list[dict] = []
+        self._saved: Any = _ABSENT
+        self._installed = False
+        self._sim_base = 0
+        self._chunk_base = 0
+        self._done: set[int] = set()
+        self._finished = False
+        self._store: MemoryChunkStore | None = None
+
+    # -------------------------------------------------------------- install
+    def install(self) -> None:
+        if self._installed:
+            return
+        p = self.pipeline
+        self._saved = vars(p).get("run_single_temporal_chunk", _ABSENT)
+        orig = getattr(p, "run_single_temporal_chunk")
+        sig = inspect.signature(orig)
+
+        def run_single_temporal_chunk(*args, **kwargs):
+            try:
+                a = sig.bind(*args, **kwargs).arguments
+                chunk_idx = int(a["chunk_idx"])
+            except (TypeError, KeyError, ValueError):
+                return orig(*args, **kwargs)  # an unexpected call: let the host handle it
+            n_sim, n_chunks = len(p.sim3_list), len(p.temporal_chunk_list)
+            if chunk_idx == 0:
+                self.start_run(n_sim, n_chunks)
+            self.before_temporal_chunk(chunk_idx, a.get("start_idx"), a.get("end_idx"), a.get("images_chunk"))
+            result = orig(*args, **kwargs)
+            self.after_temporal_chunk(chunk_idx, n_sim, n_chunks)
+            return result
+
+        run_single_temporal_chunk.__wrapped__ = orig  # type: ignore[attr-defined]
+        p.run_single_temporal_chunk = run_single_temporal_chunk
+        self._installed = True
+
+    def uninstall(self) -> None:
+        if not self._installed:
+            return
+        if self._saved is _ABSENT:
+            vars(self.pipeline).pop("run_single_temporal_chunk", None)
+        else:
+            self.pipeline.run_single_temporal_chunk = self._saved
+        self._saved = _ABSENT
+        self._store = None
+        self._installed = False
+
+    # ---------------------------------------------------------------- seams
+    def start_run(self, n_sim: int, n_chunks: int) -> None:
+        """A run starts (chunk 0): remember where its entries begin in the host's lists."""
+        self._sim_base, self._chunk_base = n_sim, n_chunks
+        self.pair_records = []
+        self._done = set()
+        self._finished = False
+        self._store = None
+
+    def num_chunks(self) -> int:
+        p = self.pipeline
+        n = getattr(p, "num_chunks", None)
+        return int(n) if n is not None else len(p.chunk_list)
+
+    def before_temporal_chunk(self, chunk_idx: int, start_idx: Any, end_idx: Any, images: Any) -> None:
+        p = self.pipeline
+        try:
+            start, end = int(start_idx), int(end_idx)
+        except (TypeError, ValueError):
+            start, end = (int(x) for x in p.chunk_list[chunk_idx])
+        self.att.guarded("pre_chunk_inference", chunk_idx, pipeline=p, chunk_index=chunk_idx,
+                         frame_indices=list(range(start, end)), images=images,
+                         model=resolve_torch_model(getattr(p, "model", None)))
+
+    def chunk_store(self) -> MemoryChunkStore:
+        """This run's chunks, converted from ``temporal_chunk_list`` on demand."""
+        if self._store is None:
+            p = self.pipeline
+            base = self._chunk_base
+            self._store = MemoryChunkStore(lambda i: p.temporal_chunk_list[base + i][1],
+                                           [tuple(r) for r in p.chunk_list], convert=chunk_from_swiftvggt,
+                                           capacity=2, name="SwiftVGGT temporal_chunk_list")
+        return self._store
+
+    def after_temporal_chunk(self, chunk_idx: int, n_sim_before: int, n_chunks_before: int) -> None:
+        p = self.pipeline
+        pair = chunk_idx - 1
+        grew_sim = len(p.sim3_list) - n_sim_before
+        grew_chunks = len(p.temporal_chunk_list) - n_chunks_before
+        if chunk_idx > 0 and pair not in self._done:
+            if grew_sim == 1 and grew_chunks == 1:
+                self._done.add(pair)
+                pos = len(p.sim3_list) - 1
+                p.sim3_list[pos] = self.on_pair_aligned(pair, p.sim3_list[pos])
+            else:
+                log.warning("SwiftVGGT chunk %d appended %d transforms and %d chunks (expected 1 and 1); "
+                            "pair %d left to the host", chunk_idx, grew_sim, grew_chunks, pair)
+                self.att.stats.record_fallback("post_irls_alignment", pair, "unexpected host list growth")
+        if chunk_idx == self.num_chunks() - 1:
+            self.finish_sequential()
+
+    def on_pair_aligned(self, pair_index: int, item: Any) -> Any:
+        """The host's ``(s, R, t)`` of pair ``pair_index`` -> what to store in ``sim3_list``."""
+        record = {"pair": pair_index, "s_host": None, "s_final": None, "replaced": False}
+        self.pair_records.append(record)
+        try:
+            host = Sim3.from_tuple(item)
+            record["s_host"] = record["s_final"] = host.s
+        except Exception as exc:  # noqa: BLE001 - the host's own value is kept as is
+            log.warning("pair %d: cannot read the host's transform (%s); left unchanged", pair_index, exc)
+            return item
+        if not self.att.pm.hook.post_irls_alignment.get_hookimpls():
+            return item
+        try:
+            store = self.chunk_store()
+            chunk_a = store.get(pair_index)
+            chunk_b = store.get(pair_index + 1)
+            overlap = swiftvggt_overlap(chunk_a, chunk_b, self.pipeline.args)
+        except Exception as exc:  # noqa: BLE001 - bad chunk data must not stop the host
+            log.warning("pair %d: chunk data unavailable (%s); keeping the host's transform", pair_index, exc)
+            self.att.stats.record_fallback("post_irls_alignment", pair_index, f"chunk data: {exc}")
+            return item
+        result = self.att.guarded("post_irls_alignment", pair_index, validate=valid_sim3, pipeline=self.pipeline,
+                                  pair_index=pair_index, alignment=host, chunk_a=chunk_a, chunk_b=chunk_b,
+                                  overlap=overlap)
+        if result is None:
+            return item
+        record["s_final"] = result.s
+        record["replaced"] = True
+        return result.as_tuple()
+
+    def finish_sequential(self) -> None:
+        """After the last temporal chunk: ``post_sequential_alignment`` once, before loop optimisation."""
+        if self._finished:
+            return
+        self._finished = True
+        p = self.pipeline
+        n_pairs = self.num_chunks() - 1
+        if n_pairs < 1 or not self.att.pm.hook.post_sequential_alignment.get_hookimpls():
+            return
+        base = self._sim_base
+        if len(p.sim3_list) - base != n_pairs:
+            log.warning("post_sequential_alignment skipped: %d transforms for %d pairs", len(p.sim3_list) - base,
+                        n_pairs)
+            return
+        try:
+            current = [Sim3.from_tuple(x) for x in p.sim3_list[base:base + n_pairs]]
+        except Exception as exc:  # noqa: BLE001
+            log.warning("post_sequential_alignment skipped: unreadable transforms (%s)", exc)
+            return
+        result = self.att.guarded("post_sequential_alignment", None, validate=valid_sim3_list(n_pairs),
+                                  pipeline=p, alignments=current, chunk_store=self.chunk_store())
+        if result is None:
+            return
+        for i, T in enumerate(result):
+            p.sim3_list[base + i] = T.as_tuple()
+            for rec in self.pair_records:
+                if rec["pair"] == i:
+                    rec["s_final"] = T.s
+                    rec["replaced"] = True
+
+
+class _Absent:
+    def __repr__(self) -> str:
+        return "<absent>"
+
+
+_ABSENT = _Absent()
+
+register_adapter_factory("SwiftVGGT", SwiftVGGTAdapter, missing_swiftvggt_attribute)

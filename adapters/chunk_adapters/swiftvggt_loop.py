@@ -1,0 +1,465 @@
+"""A minimal in-tree SwiftVGGT-style loop, with the host's names, call order and data.
+
+Written from SwiftVGGT's documented behaviour (``swiftvggt.py``, class ``SwiftVGGT``), so
+that the adapter that patches the real host is exercised here against the same seams:
+
+* ``SwiftVGGT(args, device, dtype)``: ``load_model``, ``load_images`` (all frames into
+  ``self.vgg_input``, (N,3,H,W)), ``get_idx_list(chunk_size, overlap_size)`` ->
+  ``self.num_chunks, self.chunk_list`` (``[[start, end], ...]``); the lists
+  ``camera_extrinsics``, ``camera_intrinsics``, ``temporal_chunk_list``, ``sim3_list``,
+  ``loop_prediction_list``, ``loop_sim3_list``;
+* ``run()``: ``run_loop_detection(args)`` computes the patch tokens of *all* frames once
+  (in batches of 64) and returns ``(patch_tokens, loop_results)``;
+  ``run_temporal_chunks(patch_tokens)`` calls, per chunk,
+  ``run_single_temporal_chunk(patch_tokens_chunk, images_chunk, chunk_idx, start_idx, end_idx)``;
+  then ``self.loop_optimizer.optimize(self.sim3_list, self.loop_sim3_list)``,
+  :func:`accumulate_sim3_transforms` and :func:`save_camera_poses` (module globals);
+* ``run_single_temporal_chunk`` runs the model, keeps ``extrinsic`` as world-to-camera
+  (F,3,4), aligns every frame's depth to the *first chunk's* first intrinsics
+  (:func:`align_intrinsics_and_depth`), unprojects points from depth
+  (:func:`unproject_depth_map_to_point_map`), and for chunk k > 0 builds the overlap mask
+  (:func:`overlap_mask`: depths agree within ``depth_diff_threshold`` and both depth
+  confidences exceed ``conf_threshold`` times their frame's mean; retried 0.05 looser when
+  fewer than 20 000 pixels pass), fits the module-level :func:`umeyama_sim3` ``(cur, prev)``
+  -- no IRLS -- and appends ``(s, R, t)`` to ``self.sim3_list`` *before* appending
+  ``((start, end), {'extrinsic', 'intrinsic', 'depth_map', 'depth_conf', 'points_3d'})``
+  to ``self.temporal_chunk_list`` and ``(chunk range, extrinsic)`` to ``camera_extrinsics``.
+
+Differences, on purpose: no loop detection (``loop_results`` is empty; there is no DINO
+descriptor to compute with a simulated model) and no point-cloud export; the model is
+pluggable (see :class:`SimulatedSwiftModel` for the protocol: ``load_images``,
+``patch_tokens``, ``infer_temporal_chunk``), given as an object or a zero-argument factory;
+``camera_poses.txt`` is written rigid (SwiftVGGT writes ``(S @ c2w)[:3]`` with the chunk
+scale left in the rotation block) in its 12-number KITTI layout; the accumulated transforms
+are kept as ``self.aligned_sim3_list`` (the host keeps them in a local variable).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+
+from .atomic import atomic_write_text
+from .sim3 import Sim3, umeyama
+
+log = logging.getLogger(__name__)
+
+__all__ = [
+    "SwiftVGGT", "SimulatedSwiftModel", "Sim3LoopOptimizer", "make_args", "DEFAULT_ARGS",
+    "align_intrinsics_and_depth", "unproject_depth_map_to_point_map", "overlap_mask", "umeyama_sim3",
+    "accumulate_sim3_transforms", "apply_sim3_direct", "save_camera_poses",
+]
+
+#: SwiftVGGT's command-line defaults (run.py), plus the in-tree ``min_overlap_pixels``.
+DEFAULT_ARGS: dict[str, Any] = {
+    "image_dir": None,
+    "output_path": None,
+    "ckpt": None,
+    "save_points": False,
+    "chunk_size": 75,
+    "overlap_size": 30,
+    "topk": 8,
+    "similarity_threshold": 0.98,
+    "neighbor_threshold": 100,
+    "depth_diff_threshold": 0.2,
+    "conf_threshold": 0.5,
+    "loop_max_iteration": 1000,
+    "loop_lambda_init": 1e-6,
+    "point_conf_threshold": 0.75,
+    "sampling_ratio": 0.15,
+    "min_overlap_pixels": 20000,
+}
+
+
+def make_args(args: Any = None, **overrides: Any) -> argparse.Namespace:
+    """SwiftVGGT's ``args`` namespace: defaults, then ``args`` (Namespace or mapping), then overrides."""
+    values = dict(DEFAULT_ARGS)
+    if args is not None:
+        values.update(vars(args) if isinstance(args, argparse.Namespace) else dict(args))
+    values.update(overrides)
+    return argparse.Namespace(**values)
+
+
+# --------------------------------------------------------------------------- geometry
+def align_intrinsics_and_depth(Ks: np.ndarray, K_ref: np.ndarray, depths: np.ndarray):
+    """Give every frame the reference focal lengths and principal point; rescale its depth
+    by the mean focal ratio ``(fx_ref/fx + fy_ref/fy) / 2`` (SwiftVGGT's rule).
+
+    :param Ks: (N,3,3) intrinsics.  :param K_ref: (3,3).  :param depths: (N,H,W).
+    :return: (Ks_aligned (N,3,3), depths_aligned (N,H,W)), same dtypes as the inputs.
+    """
+    Ks = np.asarray(Ks)
+    depths = np.asarray(depths)
+    K_ref = np.asarray(K_ref)
+    ratio = 0.5 * (K_ref[0, 0] / Ks[:, 0, 0] + K_ref[1, 1] / Ks[:, 1, 1])
+    Ks_new = Ks.copy()
+    Ks_new[:, 0, 0] = K_ref[0, 0]
+    Ks_new[:, 1, 1] = K_ref[1, 1]
+    Ks_new[:, 0, 2] = K_ref[0, 2]
+    Ks_new[:, 1, 2] = K_ref[1, 2]
+    return Ks_new, (depths * ratio[:, None, None]).astype(depths.dtype, copy=False)
+
+
+def unproject_depth_map_to_point_map(depth_map: np.ndarray, extrinsics_cam: np.ndarray,
+                                     intrinsics_cam: np.ndarray) -> np.ndarray:
+    """World points (S,H,W,3) from depth (S,H,W[,1]), world-to-camera (S,3,4) and (S,3,3).
+
+    Pixel (i, j) is at image coordinates (u, v) = (j, i), VGGT's convention (pixel centres
+    on integers).  Points are in the frame the extrinsics map from (the chunk frame).
+    """
+    d = np.asarray(depth_map, dtype=np.float64)
+    if d.ndim == 4:
+        d = d[..., 0]
+    E = np.asarray(extrinsics_cam, dtype=np.float64)[:, :3, :4]
+    K = np.asarray(intrinsics_cam, dtype=np.float64)
+    S, H, W = d.shape
+    u, v = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
+    fx, fy = K[:, 0, 0][:, None, None], K[:, 1, 1][:, None, None]
+    cx, cy = K[:, 0, 2][:, None, None], K[:, 1, 2][:, None, None]
+    cam = np.stack([(u[None] - cx) / fx * d, (v[None] - cy) / fy * d, d], axis=-1)     # (S,H,W,3)
+    R, t = E[:, :, :3], E[:, :, 3]
+    # x_cam = R x_world + t  ->  x_world = R^T (x_cam - t)
+    world = np.einsum("sji,shwj->shwi", R, cam - t[:, None, None, :])
+    return world.astype(np.float32)
+
+
+def overlap_mask(depth_prev: np.ndarray, conf_prev: np.ndarray, depth_cur: np.ndarray, conf_cur: np.ndarray,
+                 depth_diff_threshold: float = 0.2, conf_threshold: float = 0.5,
+                 min_pixels: int = 20000) -> np.ndarray:
+    """SwiftVGGT's overlap selection, (O,H,W) bool.
+
+    A pixel is kept when the two chunks' depths agree within ``depth_diff_threshold`` and
+    each confidence exceeds ``conf_threshold`` times the mean confidence of its frame; when
+    fewer than ``min_pixels`` pass, the depth tolerance is widened by 0.05 once.
+    """
+    conf_ok = (conf_prev > conf_prev.mean(axis=(1, 2), keepdims=True) * conf_threshold) \
+        & (conf_cur > conf_cur.mean(axis=(1, 2), keepdims=True) * conf_threshold)
+    diff = np.abs(depth_prev - depth_cur)
+    mask = (diff < depth_diff_threshold) & conf_ok
+    if int(mask.sum()) < min_pixels:
+        mask = (diff < depth_diff_threshold + 0.05) & conf_ok
+    return mask
+
+
+def umeyama_sim3(X: np.ndarray, Y: np.ndarray, with_scale: bool = True, weights: np.ndarray | None = None):
+    """Least-squares similarity with ``Y ~ s R X + t`` (SwiftVGGT's argument order).
+
+    SwiftVGGT calls it as ``umeyama_sim3(cur_overlap, prev_overlap)``: the result maps the
+    current chunk (b) into the previous one (a).  Returns the host's tuple ``(s, R, t)``.
+
+    :raises ValueError: fewer than 3 points, mismatched shapes or degenerate points.
+    """
+    T = umeyama(np.asarray(X, dtype=np.float64).reshape(-1, 3), np.asarray(Y, dtype=np.float64).reshape(-1, 3),
+                weights=weights, with_scale=with_scale)
+    return T.s, T.R, T.t
+
+
+def accumulate_sim3_transforms(transforms: Sequence[tuple]) -> list[tuple]:
+    """Chain relative ``(s, R, t)`` (entry i maps chunk i+1 into chunk i) into chunk i+1 -> chunk 0."""
+    out, acc = [], Sim3()
+    for srt in transforms:
+        acc = acc.compose(Sim3.from_tuple(srt))
+        out.append(acc.as_tuple())
+    return out
+
+
+def apply_sim3_direct(point_maps: np.ndarray, s: float, R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """``s R x + t`` over a (..., 3) array."""
+    return Sim3(s, R, t).apply(point_maps)
+
+
+def _w2c_to_c2w(extrinsic: np.ndarray) -> np.ndarray:
+    E = np.asarray(extrinsic, dtype=np.float64)
+    w2c = np.tile(np.eye(4), (E.shape[0], 1, 1))
+    w2c[:, :3, :4] = E[:, :3, :4]
+    return np.linalg.inv(w2c)
+
+
+def camera_poses_from_chunks(all_camera_extrinsics: Sequence, sim3_list: Sequence, num_imgs: int) -> np.ndarray:
+    """(N,4,4) rigid camera-to-world poses in chunk 0's frame from per-chunk world-to-camera
+    extrinsics and accumulated transforms; a frame in two chunks takes the later chunk's."""
+    poses = np.full((int(num_imgs), 4, 4), np.nan)
+    for chunk_idx, (rng, ext) in enumerate(all_camera_extrinsics):
+        c2w = _w2c_to_c2w(ext)
+        S = Sim3() if chunk_idx == 0 else Sim3.from_tuple(sim3_list[chunk_idx - 1])
+        poses[int(rng[0]):int(rng[1])] = S.apply_to_poses(c2w)
+    return poses
+
+
+def save_camera_poses(all_camera_extrinsics: Sequence, all_camera_intrinsics: Sequence, sim3_list: Sequence,
+                      output_path: str | os.PathLike, num_imgs: int) -> Path:
+    """Write ``camera_poses.txt`` (12 numbers per frame, camera-to-world ``[R | t]``, chunk 0's
+    frame) and ``intrinsic.txt`` (``fx fy cx cy``) as SwiftVGGT does; poses rigid."""
+    poses = camera_poses_from_chunks(all_camera_extrinsics, sim3_list, num_imgs)
+    if not np.all(np.isfinite(poses)):
+        missing = np.where(~np.isfinite(poses).all(axis=(1, 2)))[0]
+        raise RuntimeError(f"{len(missing)} frames have no pose (first: {missing[0]})")
+    out = Path(output_path)
+    out.mkdir(parents=True, exist_ok=True)
+    text = "\n".join(" ".join(repr(float(x)) for x in p[:3].reshape(-1)) for p in poses) + "\n"
+    path = atomic_write_text(out / "camera_poses.txt", text)
+    by_frame = {}
+    for rng, K in all_camera_intrinsics:
+        K = np.asarray(K)
+        for i, f in enumerate(range(int(rng[0]), int(rng[1]))):
+            by_frame[f] = f"{K[i, 0, 0]} {K[i, 1, 1]} {K[i, 0, 2]} {K[i, 1, 2]}"
+    atomic_write_text(out / "intrinsic.txt", "\n".join(by_frame[i] for i in sorted(by_frame)) + "\n")
+    return path
+
+
+def _to_numpy(x: Any) -> np.ndarray:
+    if hasattr(x, "detach"):  # a torch tensor
+        return x.detach().cpu().float().numpy()
+    return np.asarray(x)
+
+
+def _concat(parts: list) -> Any:
+    if parts and hasattr(parts[0], "detach"):
+        import torch
+
+        return torch.cat(parts, dim=0)
+    return np.concatenate(parts, axis=0)
+
+
+# --------------------------------------------------------------------------- optimiser
+class Sim3LoopOptimizer:
+    """Stand-in for SwiftVGGT's loop optimiser: returns a new list of the sequential
+    transforms unchanged (the in-tree loop detects no loops)."""
+
+    def __init__(self, args: Any = None):
+        self.args = args
+
+    def optimize(self, sim3_list: Sequence, loop_sim3_list: Sequence) -> list:
+        if len(loop_sim3_list):
+            raise NotImplementedError("the in-tree SwiftVGGT loop has no loop-closure optimiser")
+        return [tuple(x) for x in sim3_list]
+
+
+# --------------------------------------------------------------------------- simulated model
+class SimulatedSwiftModel:
+    """The simulated VGGT behind SwiftVGGT's interface (SwiftVGGT-like outputs).
+
+    Protocol of a model for the in-tree :class:`SwiftVGGT`:
+
+    * ``load_images(image_paths) -> (N,3,H,W)`` float32 RGB in [0,1] (here rendered from the
+      frame number in each path's name);
+    * ``patch_tokens(images, frame_indices) -> (F, ...)`` tokens of each frame, computed
+      once for the whole sequence (stand-in for DINOv2 patch tokens; here (F,1,1) holding
+      the frame number);
+    * ``infer_temporal_chunk(patch_tokens_chunk, images_chunk) -> dict`` with a batch axis:
+      ``extrinsic`` (1,F,3,4) world-to-camera (world = the chunk's first camera),
+      ``intrinsic`` (1,F,3,3), ``depth`` (1,F,H,W,1), ``depth_conf`` (1,F,H,W), as
+      ``pose_encoding_to_extri_intri`` and VGGT's depth head give them.
+
+    Intrinsics use VGGT's pixel convention (pixel centres at integer coordinates), so that
+    unprojecting the returned depth reproduces the simulator's points exactly.
+
+    :param sim: a :class:`~chunk_adapters.simulate.SimulatedModel`.
+    :param torch_module: optional torch module exposed as ``.model`` (what a TTA plugin
+        adapts); it does not change the predictions.
+    """
+
+    def __init__(self, sim: Any, torch_module: Any = None):
+        self.sim = sim
+        self.model = torch_module
+
+    @property
+    def num_frames(self) -> int:
+        return self.sim.num_frames
+
+    def image_paths(self, root: str = "sim") -> list[str]:
+        return self.sim.image_paths(root)
+
+    def intrinsics(self) -> np.ndarray:
+        K = np.array(self.sim.K, dtype=np.float64)
+        K[0, 2] -= 0.5
+        K[1, 2] -= 0.5
+        return K
+
+    def load_images(self, image_paths: Sequence[str | os.PathLike]) -> np.ndarray:
+        from .simulate import frame_number
+
+        frames = [frame_number(p) for p in image_paths]
+        c = self.sim.config
+        out = np.empty((len(frames), 3, c.height, c.width), dtype=np.float32)
+        colour = getattr(self.sim, "_colour", None)
+        for i, fr in enumerate(frames):
+            depth, label = self.sim.render_frame(fr)
+            out[i] = colour(fr, depth, label) if colour is not None else 0.5
+        return out
+
+    def patch_tokens(self, images: Any, frame_indices: Sequence[int]) -> np.ndarray:
+        return np.asarray(list(frame_indices), dtype=np.float32).reshape(-1, 1, 1)
+
+    def infer_temporal_chunk(self, patch_tokens_chunk: Any, images_chunk: Any) -> dict:
+        frames = [int(round(float(x))) for x in _to_numpy(patch_tokens_chunk).reshape(len(patch_tokens_chunk), -1)[:, 0]]
+        d = self.sim.predict_chunk(frames)
+        w2c = np.linalg.inv(np.asarray(d["extrinsic"], dtype=np.float64))[:, :3, :4]
+        F = len(frames)
+        K = np.repeat(self.intrinsics()[None], F, axis=0)
+        return {
+            "extrinsic": w2c[None].astype(np.float32),
+            "intrinsic": K[None].astype(np.float32),
+            "depth": np.asarray(d["depth"], dtype=np.float32)[None, ..., None],
+            "depth_conf": np.asarray(d["depth_conf"], dtype=np.float32)[None],
+            "sim_meta": d.get("sim_meta"),
+        }
+
+
+# --------------------------------------------------------------------------- the loop
+class SwiftVGGT:
+    """In-tree SwiftVGGT-style pipeline.
+
+    :param args: SwiftVGGT's argument namespace (or a mapping); see :data:`DEFAULT_ARGS`.
+        ``output_path`` is required; ``image_dir`` unless ``image_paths`` is given.
+    :param device: kept for the host's signature (``'cpu'``).
+    :param dtype: kept for the host's signature.
+    :param model: a model object following :class:`SimulatedSwiftModel`'s protocol, or a
+        zero-argument factory returning one.
+    :param image_paths: image paths to use instead of listing ``args.image_dir``.
+    """
+
+    def __init__(self, args: Any, device: str = "cpu", dtype: Any = None, model: Any = None,
+                 image_paths: Sequence[str] | None = None):
+        self.args = make_args(args)
+        self.device = device
+        self.dtype = dtype
+        cs, ov = int(self.args.chunk_size), int(self.args.overlap_size)
+        if cs < 2:
+            raise ValueError(f"args.chunk_size must be >= 2, got {cs}")
+        if not 1 <= ov < cs:
+            raise ValueError(f"args.overlap_size ({ov}) must be in [1, chunk_size={cs}) (pairs are aligned on it)")
+        if self.args.output_path is None:
+            raise ValueError("args.output_path is required")
+        self.load_model(model)
+        self.load_images(self.args.image_dir, image_paths)
+        self.num_chunks, self.chunk_list = self.get_idx_list(cs, ov)
+        self.loop_optimizer = Sim3LoopOptimizer(self.args)
+        self.camera_extrinsics: list = []
+        self.camera_intrinsics: list = []
+        self.temporal_chunk_list: list = []
+        self.sim3_list: list = []
+        self.loop_prediction_list: list = []
+        self.loop_sim3_list: list = []
+        self.aligned_sim3_list: list | None = None
+
+    # ------------------------------------------------------------------ setup
+    def load_model(self, model: Any = None) -> None:
+        if model is None:
+            raise ValueError("the in-tree SwiftVGGT needs a model (e.g. SimulatedSwiftModel(SimulatedModel(gt)))")
+        if callable(model) and not hasattr(model, "infer_temporal_chunk"):
+            model = model()
+        for name in ("load_images", "patch_tokens", "infer_temporal_chunk"):
+            if not callable(getattr(model, name, None)):
+                raise TypeError(f"model {type(model).__name__} lacks '{name}()' (see SimulatedSwiftModel)")
+        self.model = model
+
+    def load_images(self, image_dir: str | os.PathLike | None, image_paths: Sequence[str] | None = None) -> None:
+        if image_paths is None:
+            if image_dir is None or not os.path.isdir(image_dir):
+                raise FileNotFoundError(f"image folder not found: {image_dir}")
+            image_paths = sorted(str(p) for p in Path(image_dir).iterdir()
+                                 if p.suffix.lower() in (".png", ".jpg", ".jpeg"))
+        self.image_paths = list(image_paths)
+        if not self.image_paths:
+            raise ValueError(f"no images found in {image_dir}")
+        images = np.asarray(self.model.load_images(self.image_paths), dtype=np.float32)
+        if images.ndim != 4 or images.shape[0] != len(self.image_paths) or images.shape[1] != 3:
+            raise ValueError(f"model.load_images returned shape {images.shape}, expected ({len(self.image_paths)},3,H,W)")
+        try:
+            import torch
+
+            self.vgg_input = torch.from_numpy(images)
+        except ImportError:  # torch is optional: SGIA and the simulated model need only numpy
+            self.vgg_input = images
+
+    def get_idx_list(self, chunk_size: int, overlap_size: int):
+        """``(num_chunks, [[start, end], ...])``: SwiftVGGT's chunking (the last chunk ends at N)."""
+        n = len(self.image_paths)
+        step = chunk_size - overlap_size
+        idx_list = []
+        for start_idx in range(0, n, step):
+            end_idx = min(start_idx + chunk_size, n)
+            idx_list.append([start_idx, end_idx])
+            if end_idx == n:
+                break
+        return len(idx_list), idx_list
+
+    # ------------------------------------------------------------------ the host's steps
+    def run_loop_detection(self, args: Any):
+        """Patch tokens of every frame, once, in batches of 64; no loop detection in-tree."""
+        parts = []
+        n = len(self.image_paths)
+        for start in range(0, n, 64):
+            end = min(start + 64, n)
+            parts.append(self.model.patch_tokens(self.vgg_input[start:end], range(start, end)))
+        return _concat(parts), []
+
+    def run_single_temporal_chunk(self, patch_tokens_chunk, images_chunk, chunk_idx, start_idx, end_idx):
+        prediction_chunk = self.model.infer_temporal_chunk(patch_tokens_chunk, images_chunk)
+        extrinsic = _to_numpy(prediction_chunk["extrinsic"]).squeeze(0).astype(np.float32)
+        intrinsic = _to_numpy(prediction_chunk["intrinsic"]).squeeze(0).astype(np.float32)
+        depth_map = _to_numpy(prediction_chunk["depth"]).squeeze(0).astype(np.float32)
+        depth_conf = _to_numpy(prediction_chunk["depth_conf"]).squeeze(0).astype(np.float32)
+        del prediction_chunk
+        if depth_map.ndim == 4:
+            depth_map = depth_map[..., 0]
+
+        if chunk_idx == 0:
+            self.intrinsic_ref = intrinsic[0]
+        intrinsic, depth_map = align_intrinsics_and_depth(intrinsic, self.intrinsic_ref, depth_map)
+        points_3d = unproject_depth_map_to_point_map(depth_map[..., None], extrinsic, intrinsic)
+
+        if chunk_idx != 0:
+            prev = self.temporal_chunk_list[-1][1]
+            cut = self.args.chunk_size - self.args.overlap_size
+            ov = self.args.overlap_size
+            mask = overlap_mask(prev["depth_map"][cut:], prev["depth_conf"][cut:], depth_map[:ov], depth_conf[:ov],
+                                self.args.depth_diff_threshold, self.args.conf_threshold,
+                                int(getattr(self.args, "min_overlap_pixels", 20000)))
+            prev_overlap = prev["points_3d"][cut:][mask]
+            cur_overlap = points_3d[:ov][mask]
+            try:
+                s, R, t = umeyama_sim3(cur_overlap, prev_overlap)
+            except ValueError as exc:
+                raise RuntimeError(f"chunk {chunk_idx}: cannot align on the overlap ({int(mask.sum())} pixels "
+                                   f"selected): {exc}") from None
+            self.sim3_list.append((s, R, t))
+
+        prediction_chunk = {"extrinsic": extrinsic, "intrinsic": intrinsic, "depth_map": depth_map,
+                            "depth_conf": depth_conf, "points_3d": points_3d}
+        self.camera_extrinsics.append((self.chunk_list[chunk_idx], extrinsic))
+        self.camera_intrinsics.append((self.chunk_list[chunk_idx], intrinsic))
+        self.temporal_chunk_list.append(((start_idx, end_idx), prediction_chunk))
+
+    def run_temporal_chunks(self, patch_tokens) -> None:
+        for chunk_idx in range(self.num_chunks):
+            start_idx, end_idx = self.chunk_list[chunk_idx]
+            log.debug("chunk %d/%d: images %d to %d", chunk_idx + 1, self.num_chunks, start_idx, end_idx - 1)
+            patch_tokens_chunk = patch_tokens[start_idx:end_idx]
+            images_chunk = self.vgg_input[start_idx:end_idx]
+            self.run_single_temporal_chunk(patch_tokens_chunk, images_chunk, chunk_idx, start_idx, end_idx)
+
+    def run(self) -> None:
+        patch_tokens, loop_results = self.run_loop_detection(self.args)
+        self.run_temporal_chunks(patch_tokens)
+        sim3_list = self.loop_optimizer.optimize(self.sim3_list, self.loop_sim3_list)
+        sim3_list = accumulate_sim3_transforms(sim3_list)
+        self.aligned_sim3_list = sim3_list
+        save_camera_poses(self.camera_extrinsics, self.camera_intrinsics, sim3_list, self.args.output_path,
+                          num_imgs=len(self.image_paths))
+
+    # ------------------------------------------------------------------ results
+    def camera_poses(self) -> np.ndarray:
+        """(N,4,4) rigid camera-to-world poses in chunk 0's frame (after :meth:`run`)."""
+        if self.aligned_sim3_list is None:
+            raise RuntimeError("run() first")
+        return camera_poses_from_chunks(self.camera_extrinsics, self.aligned_sim3_list, len(self.image_paths))
+
+    def chunk_windows(self) -> list[tuple[int, int]]:
+        return [(int(a), int(b)) for a, b in self.chunk_list]

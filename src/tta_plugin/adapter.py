@@ -1,0 +1,413 @@
+"""The adaptation loop: T optimiser steps on the normalisation parameters of a model.
+
+``TestTimeAdapter.adapt(images)`` selects and resizes the frames, runs the model, decodes
+its outputs, computes the self-supervised loss and takes ``config.steps`` optimiser steps
+on the normalisation layers' affine parameters only.  It never raises: any failure is
+recorded in the chunk's :class:`ChunkStats` (``skip_reason``) and the parameters are put
+back to their last good values, because the host may have spent hours on earlier chunks.
+
+Guards:
+- NaN/inf in the loss, the gradients or the updated parameters: the step is skipped and
+  the last good parameters are restored; the remaining steps are still tried.
+- Out of memory: retried with fewer frames (down to ``oom_min_frames``), then at the
+  lower widths of ``oom_resolutions``; if every rung fails the chunk is skipped.
+On CUDA, the forward pass runs under ``torch.autocast`` (bfloat16 where supported, else
+float16 with a gradient scaler) and the model's blocks are gradient-checkpointed.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import math
+import time
+import weakref
+from dataclasses import asdict, dataclass, field
+from typing import Any, Callable, Iterator
+
+import torch
+from torch import nn
+
+from .checkpointing import gradient_checkpointing
+from .config import TTAConfig
+from .decoding import OutputAdapter, decode_vggt_outputs
+from .frames import PreparedFrames, prepare_frames
+from .losses import LossTerms, compute_losses
+from .params import NormParameters, ParameterSnapshot, frozen_except, select_norm_parameters
+
+log = logging.getLogger(__name__)
+
+__all__ = ["ChunkStats", "TestTimeAdapter", "is_out_of_memory", "ModelForward"]
+
+ModelForward = Callable[[nn.Module, torch.Tensor], Any]
+"""``forward(model, images)`` with images (1,S,3,H,W) in [0,1]; returns the raw outputs."""
+
+
+def _default_forward(model: nn.Module, images: torch.Tensor) -> Any:
+    return model(images)
+
+
+def is_out_of_memory(exc: BaseException) -> bool:
+    """True for CUDA/CPU allocator out-of-memory errors."""
+    oom_type = getattr(torch, "OutOfMemoryError", None) or getattr(torch.cuda, "OutOfMemoryError", None)
+    if oom_type is not None and isinstance(exc, oom_type):
+        return True
+    return isinstance(exc, RuntimeError) and "out of memory" in str(exc).lower()
+
+
+@dataclass
+class ChunkStats:
+    """What happened when the model was adapted before one chunk's inference.
+
+    Attributes:
+        chunk: index of the chunk about to be inferred (the hook's ``chunk_index``).
+        source_chunk: the chunk whose frames were adapted on (chunk - 1 under the
+            'previous' protocol), or None.
+        steps: optimiser steps actually taken.
+        skipped_steps: steps skipped by the NaN/inf guard.
+        loss_before: total loss at the parameters before the first step (None if never
+            evaluated).
+        loss_after: total loss after the last step (needs ``measure_after``).
+        terms_before / terms_after: the unweighted photo / geo / smooth terms.
+        seconds: wall time of the adaptation.
+        skip_reason: None when all steps ran; otherwise why steps were skipped or the
+            chunk was not adapted ('warmup', 'no previous chunk', 'no model',
+            'non-finite loss', 'out of memory ...', 'error: ...').
+        n_frames, image_hw: frames and (H, W) actually used (after any OOM fallback).
+        frame_indices: global frame numbers of the frames used.
+        oom_retries: rungs of the out-of-memory ladder that failed.
+        grad_norm: global gradient norm (before clipping) of the last step taken.
+    """
+
+    chunk: int
+    source_chunk: int | None = None
+    steps: int = 0
+    skipped_steps: int = 0
+    loss_before: float | None = None
+    loss_after: float | None = None
+    terms_before: dict[str, float] = field(default_factory=dict)
+    terms_after: dict[str, float] = field(default_factory=dict)
+    seconds: float = 0.0
+    skip_reason: str | None = None
+    n_frames: int = 0
+    image_hw: tuple[int, int] | None = None
+    frame_indices: list[int] = field(default_factory=list)
+    oom_retries: int = 0
+    grad_norm: float | None = None
+
+    @property
+    def adapted(self) -> bool:
+        return self.steps > 0
+
+    def note(self, reason: str) -> None:
+        """Record a skip reason (the first one is kept, later ones are appended once)."""
+        if self.skip_reason is None:
+            self.skip_reason = reason
+        elif reason not in self.skip_reason:
+            self.skip_reason = f"{self.skip_reason}; {reason}"
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-friendly (non-finite floats become None)."""
+        def clean(v: Any) -> Any:
+            if isinstance(v, float) and not math.isfinite(v):
+                return None
+            if isinstance(v, dict):
+                return {k: clean(x) for k, x in v.items()}
+            if isinstance(v, (list, tuple)):
+                return [clean(x) for x in v]
+            return v
+        return clean(asdict(self))
+
+
+class TestTimeAdapter:
+    """Adapts one model's normalisation parameters with self-supervised losses.
+
+    :param model: the torch module (VGGT or any model whose output the output adapter
+        decodes).  Its parameters' values and requires_grad flags at construction are
+        the originals that :meth:`restore` puts back.
+    :param config: :class:`TTAConfig` (paper defaults when None).
+    :param output_adapter: ``adapter(outputs, image_hw) -> DecodedOutputs``; default
+        :func:`~tta_plugin.decoding.decode_vggt_outputs`.
+    :param forward: ``forward(model, images (1,S,3,H,W)) -> outputs``; default ``model(images)``.
+    :param weak: hold the model through a weak reference, so that a host that deletes its
+        model (VGGT-Long does, after the last chunk) really frees it.
+    """
+
+    __test__ = False  # not a pytest test class
+
+    def __init__(self, model: nn.Module, config: TTAConfig | None = None,
+                 output_adapter: OutputAdapter | None = None, forward: ModelForward | None = None,
+                 weak: bool = False) -> None:
+        self.config = config or TTAConfig()
+        self.output_adapter: OutputAdapter = output_adapter or decode_vggt_outputs
+        self.forward: ModelForward = forward or _default_forward
+        self._model_strong = None if weak else model
+        self._model_ref = weakref.ref(model)
+        self.norm: NormParameters = select_norm_parameters(model)
+        self.original: ParameterSnapshot = self.norm.snapshot()
+        self.optimizer = self._make_optimizer()
+        self.stats: list[ChunkStats] = []
+        self.last_grad_norms: dict[str, float] = {}
+        self._last_good: ParameterSnapshot | None = None
+        if not len(self.norm):
+            log.warning("TTA: %s has no normalisation parameters; adaptation will do nothing",
+                        type(model).__name__)
+
+    # ------------------------------------------------------------------ state
+    @property
+    def model(self) -> nn.Module | None:
+        return self._model_ref()
+
+    def _make_optimizer(self) -> torch.optim.Optimizer | None:
+        cfg = self.config
+        params = self.norm.params
+        if not params:
+            return None
+        if cfg.optimizer == "adam":
+            return torch.optim.Adam(params, lr=cfg.lr, betas=cfg.betas, weight_decay=cfg.weight_decay)
+        if cfg.optimizer == "adamw":
+            return torch.optim.AdamW(params, lr=cfg.lr, betas=cfg.betas, weight_decay=cfg.weight_decay)
+        return torch.optim.SGD(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+
+    def reset(self) -> None:
+        """Original parameter values and a fresh optimiser (flags untouched)."""
+        self.original.restore_values()
+        self.optimizer = self._make_optimizer()
+
+    def restore(self) -> None:
+        """Original values and requires_grad flags, fresh optimiser (uninstall)."""
+        self.original.restore()
+        self.optimizer = self._make_optimizer()
+
+    def optimizer_steps(self) -> int:
+        """Steps the optimiser has taken since it was (re)created (Adam's step counter)."""
+        if self.optimizer is None or not self.norm.params:
+            return 0
+        state = self.optimizer.state.get(self.norm.params[0], {})
+        step = state.get("step", 0)
+        return int(step.item() if isinstance(step, torch.Tensor) else step)
+
+    # --------------------------------------------------------------- devices
+    def _device(self, model: nn.Module) -> torch.device:
+        for p in self.norm.params:
+            return p.device
+        for p in model.parameters():
+            return p.device
+        return torch.device("cpu")
+
+    def _use_autocast(self, device: torch.device) -> bool:
+        mp = self.config.mixed_precision
+        return device.type == "cuda" if mp == "auto" else bool(mp)
+
+    def _use_checkpointing(self, device: torch.device) -> bool:
+        gc = self.config.gradient_checkpointing
+        return device.type == "cuda" if gc == "auto" else bool(gc)
+
+    def _autocast_dtype(self, device: torch.device) -> torch.dtype:
+        if device.type == "cuda":
+            return torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
+        return torch.bfloat16
+
+    @contextlib.contextmanager
+    def _autocast(self, device: torch.device) -> Iterator[None]:
+        if self._use_autocast(device):
+            with torch.autocast(device_type=device.type, dtype=self._autocast_dtype(device)):
+                yield
+        else:
+            yield
+
+    # --------------------------------------------------------------- losses
+    def _loss(self, model: nn.Module, frames: PreparedFrames, device: torch.device) -> LossTerms:
+        cfg = self.config
+        with self._autocast(device):
+            outputs = self.forward(model, frames.images[None])
+            decoded = self.output_adapter(outputs, frames.image_hw)
+        return compute_losses(frames.images[None], decoded, w_photo=cfg.w_photo, w_geo=cfg.w_geo,
+                              w_smooth=cfg.w_smooth, ssim_weight=cfg.ssim_weight, ssim_window=cfg.ssim_window,
+                              ssim_win_size=cfg.ssim_win_size, ssim_sigma=cfg.ssim_sigma,
+                              normalise_scale=cfg.normalise_scale)
+
+    def evaluate(self, images: Any, n_frames: int | None = None, resolution: int | None = None) -> LossTerms:
+        """The self-supervised loss at the current parameters (no grad, no update).
+
+        :param images: paths or a (F,3,H,W) tensor, as for :meth:`adapt`.
+        """
+        model = self.model
+        if model is None:
+            raise RuntimeError("the model has been deleted")
+        cfg = self.config
+        device = self._device(model)
+        frames = prepare_frames(images, n_frames or cfg.n_frames, resolution or cfg.resolution,
+                                cfg.frame_selection, cfg.frame_stride, device)
+        modes = [(m, m.training) for m in model.modules()]
+        try:
+            model.eval()
+            with torch.no_grad():
+                return self._loss(model, frames, device)
+        finally:
+            for m, mode in modes:
+                m.training = mode
+
+    # ------------------------------------------------------------------ adapt
+    def ladder(self) -> list[tuple[int, int]]:
+        """(n_frames, width) rungs tried in order: fewer frames, then lower resolution."""
+        cfg = self.config
+        rungs = [(n, cfg.resolution) for n in range(cfg.n_frames, cfg.oom_min_frames - 1, -1)]
+        rungs += [(cfg.oom_min_frames, r) for r in cfg.oom_resolutions if r < cfg.resolution]
+        return rungs
+
+    def adapt(self, images: Any, chunk_index: int = 0, frame_indices: Any = None,
+              source_chunk: int | None = None) -> ChunkStats:
+        """Adapt on ``images`` (paths or a (F,3,H,W) tensor); never raises.
+
+        :param chunk_index: the chunk about to be inferred (for the record and warm-up).
+        :param frame_indices: global frame numbers of ``images`` (for the record).
+        :param source_chunk: the chunk ``images`` belong to (default ``chunk_index``).
+        :return: this chunk's :class:`ChunkStats` (also appended to ``self.stats``).
+        """
+        st = ChunkStats(chunk=int(chunk_index), source_chunk=chunk_index if source_chunk is None else source_chunk)
+        t0 = time.perf_counter()
+        self._last_good: ParameterSnapshot | None = None
+        try:
+            self._adapt(images, frame_indices, st)
+        except Exception as exc:  # noqa: BLE001 - never raise into the host
+            st.note(f"error: {type(exc).__name__}: {exc}")
+            log.warning("TTA: adaptation before chunk %s failed (%s: %s); continuing with the last good "
+                        "parameters", chunk_index, type(exc).__name__, exc)
+            with contextlib.suppress(Exception):
+                if self._last_good is not None:
+                    self._last_good.restore_values()
+                if self.optimizer is not None:
+                    self.optimizer.zero_grad(set_to_none=True)
+        finally:
+            st.seconds = time.perf_counter() - t0
+            self.stats.append(st)
+        log.info("TTA chunk %s: %d steps, loss %s -> %s, %.2fs%s", st.chunk, st.steps, _fmt(st.loss_before),
+                 _fmt(st.loss_after), st.seconds, f" ({st.skip_reason})" if st.skip_reason else "")
+        return st
+
+    def _adapt(self, images: Any, frame_indices: Any, st: ChunkStats) -> None:
+        cfg = self.config
+        model = self.model
+        if model is None:
+            st.note("no model (it was deleted)")
+            return
+        if st.chunk < cfg.warmup_chunks:
+            st.note("warmup")
+            return
+        if self.optimizer is None:
+            st.note("no normalisation parameters")
+            return
+        if cfg.steps == 0:
+            st.note("steps=0")
+            return
+        if not cfg.accumulate:
+            self.reset()
+        device = self._device(model)
+        self._last_good = self.norm.snapshot()
+        with frozen_except(model, self.norm.params), \
+                gradient_checkpointing(model, self._use_checkpointing(device)):
+            for n, width in self.ladder():
+                try:
+                    frames = prepare_frames(images, n, width, cfg.frame_selection, cfg.frame_stride, device)
+                    if frames.images.shape[0] < 2:
+                        st.note(f"fewer than 2 frames ({frames.images.shape[0]})")
+                        return
+                    st.n_frames = int(frames.images.shape[0])
+                    st.image_hw = frames.image_hw
+                    st.frame_indices = _global_indices(frame_indices, frames.positions)
+                    self._run_steps(model, frames, device, st)
+                    if cfg.measure_after and st.steps > 0:
+                        with torch.no_grad():
+                            after = self._loss(model, frames, device)
+                        st.loss_after = float(after.total.detach())
+                        st.terms_after = after.as_floats()
+                    elif st.steps == 0 and st.loss_before is not None:
+                        st.loss_after = st.loss_before
+                    return
+                except Exception as exc:  # noqa: BLE001
+                    if not is_out_of_memory(exc):
+                        raise
+                    st.oom_retries += 1
+                    self._free_after_oom(device)
+                    log.info("TTA chunk %s: out of memory with %d frames at width %d; trying the next rung",
+                             st.chunk, n, width)
+        st.note("out of memory at every rung of the ladder (skipped)")
+
+    def _free_after_oom(self, device: torch.device) -> None:
+        if self.optimizer is not None:
+            self.optimizer.zero_grad(set_to_none=True)
+        if self._last_good is not None:
+            self._last_good.restore_values()
+        if device.type == "cuda":
+            torch.cuda.empty_cache()
+
+    def _run_steps(self, model: nn.Module, frames: PreparedFrames, device: torch.device, st: ChunkStats) -> None:
+        """Take the remaining steps of ``config.steps``; ``self._last_good`` follows each good step."""
+        cfg = self.config
+        opt = self.optimizer
+        assert opt is not None
+        params = self.norm.params
+        use_scaler = (self._use_autocast(device) and device.type == "cuda"
+                      and self._autocast_dtype(device) == torch.float16)
+        scaler = torch.amp.GradScaler("cuda") if use_scaler else None
+        while st.steps + st.skipped_steps < cfg.steps:
+            opt.zero_grad(set_to_none=True)
+            terms = self._loss(model, frames, device)
+            if st.loss_before is None and st.steps == 0:
+                st.loss_before = float(terms.total.detach())
+                st.terms_before = terms.as_floats()
+            if not terms.is_finite():
+                self._skip(st, "non-finite loss")
+                continue
+            if scaler is not None:
+                scaler.scale(terms.total).backward()
+                scaler.unscale_(opt)
+            else:
+                terms.total.backward()
+            grads = [p.grad if p.grad is not None else torch.zeros_like(p) for p in params]
+            norms = torch.stack([g.detach().float().norm() for g in grads])
+            total_norm = float(norms.norm())
+            if not math.isfinite(total_norm):
+                self._skip(st, "non-finite gradient")
+                if scaler is not None:
+                    scaler.update()
+                continue
+            self.last_grad_norms = dict(zip(self.norm.names, norms.tolist()))
+            if cfg.grad_clip is not None:
+                torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
+            if scaler is not None:
+                scaler.step(opt)
+                scaler.update()
+            else:
+                opt.step()
+            if not self.norm.all_finite():
+                self._skip(st, "non-finite parameters after the step")
+                continue
+            st.steps += 1
+            st.grad_norm = total_norm
+            self._last_good = self.norm.snapshot()
+        opt.zero_grad(set_to_none=True)
+
+    def _skip(self, st: ChunkStats, reason: str) -> None:
+        st.skipped_steps += 1
+        st.note(reason)
+        if self.optimizer is not None:
+            self.optimizer.zero_grad(set_to_none=True)
+        if self._last_good is not None:
+            self._last_good.restore_values()
+        log.warning("TTA chunk %s: %s; step skipped, last good parameters kept", st.chunk, reason)
+
+
+def _global_indices(frame_indices: Any, positions: list[int]) -> list[int]:
+    if frame_indices is None:
+        return list(positions)
+    try:
+        seq = list(frame_indices)
+        return [int(seq[p]) for p in positions]
+    except Exception:  # noqa: BLE001
+        return list(positions)
+
+
+def _fmt(x: float | None) -> str:
+    return "n/a" if x is None else f"{x:.4g}"

@@ -1,0 +1,208 @@
+"""The ``pre_chunk_inference`` hook implementation and ``install`` / ``uninstall``.
+
+Protocol (``config.source``):
+
+- 'previous' (default, the paper's): before chunk k is inferred, the model is adapted on
+  the frames of chunk k-1, which the plugin kept from the previous hook call.  Chunk 0
+  is inferred with the original model.
+- 'current': before chunk k is inferred, the model is adapted on chunk k's own frames.
+
+The plugin never raises into the host: every failure becomes a ``skip_reason`` in
+``stats`` and a logged warning.  Loop-closure inferences do not call the hook, so they
+see the model as the last sequential adaptation left it.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+from typing import Any, Sequence
+
+import torch
+from torch import nn
+
+from chunk_adapters.hookspecs import hookimpl
+
+from .adapter import ChunkStats, ModelForward, TestTimeAdapter
+from .config import TTAConfig
+from .decoding import OutputAdapter
+from .frames import prepare_frames
+
+log = logging.getLogger(__name__)
+
+__all__ = ["TTAPlugin", "install", "find_model"]
+
+
+def find_model(pipeline: Any, hook_model: Any = None) -> nn.Module | None:
+    """The torch model to adapt: ``pipeline.model.model`` (VGGT-Long's adapter object holds
+    the torch VGGT as ``.model``), else ``pipeline.model`` if it is a module, else the
+    hook's ``model`` argument."""
+    host_model = getattr(pipeline, "model", None)
+    inner = getattr(host_model, "model", None) if host_model is not None else None
+    if isinstance(inner, nn.Module):
+        return inner
+    if isinstance(host_model, nn.Module):
+        return host_model
+    if isinstance(hook_model, nn.Module):
+        return hook_model
+    return None
+
+
+@dataclass
+class _HeldChunk:
+    """What the plugin keeps of the last chunk for the 'previous' protocol."""
+
+    chunk_index: int
+    images: Any                  # list of paths, or prepared (n,3,H,W) frames
+    frame_indices: list[int]
+
+
+class TTAPlugin:
+    """Test-time adaptation as a ``vggt_align`` plugin.
+
+    :param config: :class:`TTAConfig`; keyword ``overrides`` replace its fields.
+    :param model: the torch model to adapt; None looks it up at every hook call (see
+        :func:`find_model`), so a model the host loads inside ``run()`` is found.
+    :param output_adapter: decoder for a non-VGGT output format.
+    :param forward: ``forward(model, images (1,S,3,H,W)) -> outputs`` for a model that is
+        not called as ``model(images)``.
+
+    Attributes:
+        stats: one :class:`~tta_plugin.adapter.ChunkStats` per hook call, in order.
+        pipeline: the host the plugin is installed on (None when used directly).
+    """
+
+    def __init__(self, config: TTAConfig | None = None, model: nn.Module | None = None,
+                 output_adapter: OutputAdapter | None = None, forward: ModelForward | None = None,
+                 **overrides: Any) -> None:
+        cfg = config or TTAConfig()
+        self.config = cfg.replace(**overrides) if overrides else cfg
+        self.model = model
+        self.output_adapter = output_adapter
+        self.forward = forward
+        self.pipeline: Any = None
+        self.stats: list[ChunkStats] = []
+        self._adapters: list[TestTimeAdapter] = []
+        self._held: _HeldChunk | None = None
+
+    # -------------------------------------------------------------- adapters
+    @property
+    def adapter(self) -> TestTimeAdapter | None:
+        """The adapter of the most recently seen model (None before the first hook call)."""
+        for ad in reversed(self._adapters):
+            if ad.model is not None:
+                return ad
+        return None
+
+    def adapter_for(self, model: nn.Module) -> TestTimeAdapter:
+        """The adapter of ``model``, created (and its originals snapshotted) on first sight."""
+        for ad in self._adapters:
+            if ad.model is model:
+                return ad
+        ad = TestTimeAdapter(model, self.config, output_adapter=self.output_adapter, forward=self.forward,
+                             weak=self.model is None)
+        self._adapters.append(ad)
+        return ad
+
+    def resolve_model(self, pipeline: Any, hook_model: Any = None) -> nn.Module | None:
+        if self.model is not None:
+            return self.model
+        return find_model(pipeline, hook_model)
+
+    # ------------------------------------------------------------------ hook
+    @hookimpl
+    def pre_chunk_inference(self, pipeline: Any, chunk_index: int, frame_indices: Sequence[int], images: Any,
+                            model: Any) -> None:
+        """Adapt the model before the host infers chunk ``chunk_index``; never raises."""
+        t0 = time.perf_counter()
+        try:
+            self._on_chunk(pipeline, int(chunk_index), frame_indices, images, model)
+        except Exception as exc:  # noqa: BLE001 - a plugin must never break the host
+            st = ChunkStats(chunk=int(chunk_index), skip_reason=f"error: {type(exc).__name__}: {exc}",
+                            seconds=time.perf_counter() - t0)
+            self.stats.append(st)
+            log.warning("TTA: pre_chunk_inference failed at chunk %s (%s: %s); the host continues unadapted",
+                        chunk_index, type(exc).__name__, exc)
+        return None
+
+    def _on_chunk(self, pipeline: Any, chunk_index: int, frame_indices: Sequence[int], images: Any,
+                  hook_model: Any) -> None:
+        cfg = self.config
+        indices = [int(i) for i in frame_indices] if frame_indices is not None else []
+        if self._held is not None and chunk_index <= self._held.chunk_index:
+            self._held = None  # a new run (or a re-run) of the host
+        model = self.resolve_model(pipeline, hook_model)
+        try:
+            if model is None:
+                self.stats.append(ChunkStats(chunk=chunk_index, skip_reason="no model found"))
+                return
+            adapter = self.adapter_for(model)
+            if cfg.source == "current":
+                self.stats.append(adapter.adapt(images, chunk_index, indices, source_chunk=chunk_index))
+            elif self._held is None:
+                self.stats.append(ChunkStats(chunk=chunk_index, skip_reason="no previous chunk"))
+            else:
+                held = self._held
+                self.stats.append(adapter.adapt(held.images, chunk_index, held.frame_indices,
+                                                source_chunk=held.chunk_index))
+        finally:
+            if cfg.source == "previous":
+                self._held = _HeldChunk(chunk_index, self._keep(images), indices)
+
+    def _keep(self, images: Any) -> Any:
+        """Paths are kept as a list; a tensor is reduced now to the frames adaptation uses."""
+        if isinstance(images, torch.Tensor):
+            cfg = self.config
+            frames = prepare_frames(images, cfg.n_frames, cfg.resolution, cfg.frame_selection, cfg.frame_stride)
+            return frames.images.detach().clone()
+        return list(images)
+
+    # ------------------------------------------------------------- lifecycle
+    def restore(self) -> None:
+        """Put every adapted model back to its original values and requires_grad flags."""
+        for ad in self._adapters:
+            ad.restore()
+
+    def uninstall(self) -> None:
+        """Detach from the host (if installed) and restore the model(s) bit-exactly."""
+        if self.pipeline is not None:
+            from chunk_adapters.manager import detach
+            try:
+                detach(self.pipeline, self)
+            finally:
+                self.pipeline = None
+        self.restore()
+        self._held = None
+
+    def summary(self) -> dict[str, Any]:
+        """Counts over ``stats``: chunks adapted, steps, skips by reason, total seconds."""
+        reasons: dict[str, int] = {}
+        for st in self.stats:
+            if st.skip_reason:
+                reasons[st.skip_reason] = reasons.get(st.skip_reason, 0) + 1
+        return {"chunks": len(self.stats), "adapted": sum(st.adapted for st in self.stats),
+                "steps": sum(st.steps for st in self.stats), "seconds": sum(st.seconds for st in self.stats),
+                "skips": reasons}
+
+
+def install(pipeline: Any, model: nn.Module | None = None, *, config: TTAConfig | None = None,
+            output_adapter: OutputAdapter | None = None, forward: ModelForward | None = None,
+            **config_fields: Any) -> TTAPlugin:
+    """Attach test-time adaptation to a host pipeline (VGGT-Long / SwiftVGGT, real or in-tree).
+
+    :param model: the torch model; None finds it at hook time (``pipeline.model.model``,
+        then ``pipeline.model``, then the model the adapter passes).
+    :param config_fields: :class:`TTAConfig` fields, e.g. ``steps=3, lr=1e-4``.
+    :return: the plugin; ``plugin.uninstall()`` detaches it and restores the model.
+
+    Raises:
+        TypeError: when ``pipeline`` is not a supported host, or a field name is unknown.
+        ValueError: for an invalid config value.
+    """
+    from chunk_adapters.manager import attach
+
+    plugin = TTAPlugin(config, model=model, output_adapter=output_adapter, forward=forward, **config_fields)
+    attach(pipeline, plugin)
+    plugin.pipeline = pipeline
+    return plugin
