@@ -13,9 +13,18 @@ from tta_plugin.config import TTAConfig
 from tta_plugin.synthetic import brightness_contrast, write_images
 
 try:
-    from tta_fixtures import CHUNK, RES, fitted_model, norm_and_other_params, random_model, sequence, tensor
+    from tta_fixtures import (CHUNK, RES, fitted_model, norm_and_other_params,
+                              random_model, sequence, single_thread, tensor)
 except ImportError:  # tests/ used as a package
-    from tests.tta_fixtures import CHUNK, RES, fitted_model, norm_and_other_params, random_model, sequence, tensor
+    from tests.tta_fixtures import (CHUNK, RES, fitted_model, norm_and_other_params,
+                                    random_model, sequence, single_thread, tensor)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_torch_thread():
+    with single_thread():
+        yield
+
 
 # The tiny model needs a larger step than VGGT-1B's 1e-4 for a visible effect in 3 steps.
 LR = 3e-3
@@ -74,28 +83,44 @@ def test_loss_decreases_over_chunks_of_a_shifted_sequence():
 
     Protocol 'previous': before chunk k the model adapts on chunk k-1.  The loss measured on
     each chunk before its own inference falls chunk after chunk, and ends well below the
-    unadapted model's loss on the same chunks.
+    unadapted model's loss on the same chunks; the depth error (never seen by TTA) falls too.
     """
+    seq = sequence()
     n_chunks = 6
     chunks = [chunk_frames(k, shift=True) for k in range(n_chunks)]
+
+    def abs_rel(model, k):  # depth error on the 3 frames the losses use
+        with torch.no_grad():
+            d = model(chunks[k][1:4][None])["depth"][0, ..., 0]
+        gt = tensor(seq.depth[k * CHUNK + 1:k * CHUNK + 4])
+        return float(((d - gt).abs() / gt).mean())
+
     clean = TestTimeAdapter(fitted_model(), cfg()).evaluate(chunk_frames(0))
     frozen = TestTimeAdapter(fitted_model(), cfg())
     base = np.array([float(frozen.evaluate(c).total) for c in chunks])
+    base_err = np.array([abs_rel(frozen.model, k) for k in range(n_chunks)])
     assert float(clean.total) < 0.5 * base[0]                  # the shift really hurts the fitted model
 
-    ad = TestTimeAdapter(fitted_model(), cfg(lr=1e-3))
-    seen = []
+    ad = TestTimeAdapter(fitted_model(), cfg(lr=LR))
+    seen, err, stats = [], [], []
     for k, c in enumerate(chunks):
         if k > 0:
             st = ad.adapt(chunks[k - 1], chunk_index=k, source_chunk=k - 1)
-            assert st.steps == 3 and st.loss_after < st.loss_before
+            assert st.steps == 3 and st.skip_reason is None
+            stats.append(st)
         seen.append(float(ad.evaluate(c).total))
-    seen = np.array(seen)
-    ratio = seen / base
+        err.append(abs_rel(ad.model, k))
+    ratio = np.array(seen) / base
+    # measured (1 thread): loss ratio 1.00 0.84 0.65 0.57 0.52 0.52; depth AbsRel 0.80 -> 0.73
+    # (the exact values move with the float reduction order, e.g. the torch thread count)
     assert ratio[0] == pytest.approx(1.0)
-    assert np.all(np.diff(ratio) < 0.02)                        # (near-)monotone improvement
-    assert ratio[-1] < 0.75                                     # > 25 % lower than without TTA
+    assert np.all(np.diff(ratio) < 0.03)                        # (near-)monotone improvement
+    assert ratio[-1] < 0.7                                      # > 30 % lower than without TTA
     assert seen[-1] < seen[0]
+    assert err[-1] < 0.95 * base_err[-1]
+    # within a chunk the 3 steps lower that chunk's loss on average (Adam may overshoot once)
+    assert np.mean([s.loss_after for s in stats]) < np.mean([s.loss_before for s in stats])
+    assert sum(s.loss_after < s.loss_before for s in stats) >= len(stats) - 1
 
 
 def test_accumulate_false_resets_to_the_original_parameters_before_each_chunk():

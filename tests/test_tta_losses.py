@@ -17,9 +17,16 @@ from tta_plugin.ssim import ssim, ssim_map
 from tta_plugin.synthetic import relative_to_first
 
 try:
-    from tta_fixtures import HW, random_model, sequence, tensor, truth_outputs
+    from tta_fixtures import (HW, random_model, sequence, single_thread, tensor, truth_outputs)
 except ImportError:  # tests/ used as a package
-    from tests.tta_fixtures import HW, random_model, sequence, tensor, truth_outputs
+    from tests.tta_fixtures import (HW, random_model, sequence, single_thread, tensor, truth_outputs)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_torch_thread():
+    with single_thread():
+        yield
+
 
 
 def random_rotations(n: int, seed: int = 0) -> torch.Tensor:
@@ -135,7 +142,8 @@ def test_ssim_matches_scikit_image(window, kw, sk_kw):
 def test_ssim_map_is_one_for_identical_images_and_differentiable():
     x = torch.rand(1, 3, 20, 30, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
     assert torch.allclose(ssim_map(x, x), torch.ones_like(x))
-    y = (x + 0.1 * torch.rand(x.shape, generator=torch.Generator().manual_seed(1), dtype=torch.float64)).requires_grad_()
+    noise = torch.rand(x.shape, generator=torch.Generator().manual_seed(1), dtype=torch.float64)
+    y = (x + 0.1 * noise).requires_grad_()
     ssim(x, y, window="uniform", win_size=3).sum().backward()
     assert torch.isfinite(y.grad).all() and y.grad.abs().sum() > 0
 
@@ -158,8 +166,9 @@ def test_photometric_loss_near_zero_with_true_depth_and_pose_and_larger_with_wro
     wrong_pose = seq.cam_from_world[:3].copy()
     wrong_pose[1:, 0, 3] += 0.5          # 0.5 m lateral error on frames 1, 2
     bad = dict(out)
-    bad["pose_enc"] = extri_intri_to_pose_encoding(tensor(relative_to_first(wrong_pose), torch.float64),
-                                                   tensor(seq.intrinsics[:3], torch.float64), seq.image_hw).float()[None]
+    enc = extri_intri_to_pose_encoding(tensor(relative_to_first(wrong_pose), torch.float64),
+                                       tensor(seq.intrinsics[:3], torch.float64), seq.image_hw)
+    bad["pose_enc"] = enc.float()[None]
     wrong_loss, _ = photometric_loss(imgs, decode_vggt_outputs(bad))
     wrong_depth = dict(out, depth=out["depth"] * 1.4)
     wrong_d_loss, _ = photometric_loss(imgs, decode_vggt_outputs(wrong_depth))
@@ -220,7 +229,7 @@ def test_every_loss_finite_and_nonzero_on_vggt_format_outputs_of_a_model():
     for name in ("photo", "geo", "smooth", "total"):
         v = float(getattr(terms, name).detach())
         assert math.isfinite(v) and v > 1e-6, (name, v)
-    assert float(terms.total) == pytest.approx(float(terms.photo) + 0.5 * float(terms.geo)
-                                               + 0.1 * float(terms.smooth), rel=1e-6)
+    t = terms.as_floats()
+    assert t["total"] == pytest.approx(t["photo"] + 0.5 * t["geo"] + 0.1 * t["smooth"], rel=1e-6)
     terms.total.backward()
     assert all(p.grad is not None for n, p in model.named_parameters() if "norm" in n)

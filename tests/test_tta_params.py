@@ -14,9 +14,16 @@ from tta_plugin.params import frozen_except, select_norm_parameters
 from tta_plugin.synthetic import write_images
 
 try:
-    from tta_fixtures import random_model, sequence, tensor
+    from tta_fixtures import (random_model, sequence, single_thread, tensor)
 except ImportError:  # tests/ used as a package
-    from tests.tta_fixtures import random_model, sequence, tensor
+    from tests.tta_fixtures import (random_model, sequence, single_thread, tensor)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_torch_thread():
+    with single_thread():
+        yield
+
 
 
 # ---------------------------------------------------------------------------------- config

@@ -6,8 +6,9 @@ only slow parts) and seeded, so every test sees the same bytes.
 
 from __future__ import annotations
 
+import contextlib
 import functools
-from typing import Any
+from typing import Any, Iterator
 
 import numpy as np
 import torch
@@ -21,6 +22,21 @@ RES = HW[1]             # TTAConfig.resolution that keeps HW
 SEQ_LEN = 48            # frames of the session's rendered drive
 FIT_STEPS = 200         # supervised steps of the tiny model's brief fit
 CHUNK = 6               # frames per chunk in the sequence tests
+
+
+@contextlib.contextmanager
+def single_thread() -> Iterator[None]:
+    """Run torch on one intra-op thread, restoring the previous setting.
+
+    The tiny model's tensors are far too small to gain from two threads, and on a shared
+    2-core machine the second thread's spin-waiting makes a run up to 10x slower.
+    """
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 @functools.lru_cache(maxsize=None)
@@ -43,8 +59,9 @@ def random_model(seed: int = 0, **kw: Any) -> TinyVGGT:
 def _fitted_state() -> dict[str, torch.Tensor]:
     seq = sequence()
     model = random_model(0)
-    fit_to_scene(model, tensor(seq.images), tensor(seq.depth), tensor(seq.cam_from_world, torch.float64),
-                 tensor(seq.intrinsics), steps=FIT_STEPS, lr=3e-3, seed=0)
+    with single_thread():
+        fit_to_scene(model, tensor(seq.images), tensor(seq.depth), tensor(seq.cam_from_world, torch.float64),
+                     tensor(seq.intrinsics), steps=FIT_STEPS, lr=3e-3, seed=0)
     return {k: v.detach().clone() for k, v in model.state_dict().items()}
 
 

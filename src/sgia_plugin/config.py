@@ -38,6 +38,8 @@ class SGIAConfig:
         ransac_verify_top: the best-scoring ground-like hypotheses re-scored on all
             candidates before the winner is chosen.
         refit_iterations: SVD refits on the inliers (each re-selects the inliers).
+        refit_shrink: after refit k the inlier band is ``threshold * refit_shrink**(k+1)``
+            (coarse to fine; 1.0 keeps the RANSAC band).
         max_normal_angle_deg: largest angle between the plane normal and the cameras'
             up axis for a plane to count as ground (rejects walls, the back of a truck).
         camera_down: the camera's "down" axis in camera coordinates; (0, 1, 0) for
@@ -49,6 +51,15 @@ class SGIAConfig:
         min_inlier_ratio: smaller inlier ratio than this -> 'no plane'.
 
     Ground height g
+        local_refine: measure each camera's height above its own local ground plane
+            (fitted to the frame's ground candidates, seeded by the chunk plane) instead of
+            above the one chunk plane; robust to slope changes within a chunk (True).
+        local_hypotheses: RANSAC hypotheses per frame for the local planes (all frames
+            scored in one batch); the local planes then refit like the chunk plane.
+        local_window: frame f's plane is refit on the ground inliers of frames
+            f - local_window .. f + local_window (0: the frame's own points only).
+        min_local_points: ground candidates a frame needs for a local plane.
+        max_local_tilt_deg: largest angle between a local plane and the chunk plane.
         min_frame_ratio: fraction of frames that must see ground (>= min_points_per_frame
             inliers) above the plane; fewer -> 'ground seen in too few frames'.
         min_points_per_frame: inliers a frame needs to count as seeing the ground.
@@ -96,7 +107,8 @@ class SGIAConfig:
     ransac_threshold_ratio: float = 0.05
     ransac_score_points: int | None = 2048
     ransac_verify_top: int = 8
-    refit_iterations: int = 2
+    refit_iterations: int = 3
+    refit_shrink: float = 0.7
     max_normal_angle_deg: float = 30.0
     camera_down: tuple[float, float, float] = (0.0, 1.0, 0.0)
     max_height_mismatch: float = 0.5
@@ -104,6 +116,11 @@ class SGIAConfig:
     min_ground_points: int = 100
     min_inlier_ratio: float = 0.15
     # ground height
+    local_refine: bool = True
+    local_hypotheses: int = 32
+    local_window: int = 5
+    min_local_points: int = 10
+    max_local_tilt_deg: float = 15.0
     min_frame_ratio: float = 0.5
     min_points_per_frame: int = 3
     max_height_spread: float = 0.15
@@ -141,19 +158,24 @@ class SGIAConfig:
         check(finite(self.tau) and 0.0 <= self.tau < 100.0, "tau", "in [0, 100)")
         for name in ("candidate_budget", "ransac_iterations", "sample_run_length", "ransac_verify_top",
                      "min_candidates", "min_ground_points", "min_points_per_frame",
-                     "min_width_points_per_frame"):
+                     "min_width_points_per_frame", "local_hypotheses", "min_local_points"):
             v = getattr(self, name)
             check(isinstance(v, int) and not isinstance(v, bool) and v >= 1, name, "an integer >= 1")
         check(self.candidate_budget >= 3, "candidate_budget", ">= 3")
         check(isinstance(self.refit_iterations, int) and self.refit_iterations >= 0, "refit_iterations",
               "an integer >= 0")
+        check(isinstance(self.local_window, int) and not isinstance(self.local_window, bool)
+              and self.local_window >= 0, "local_window", "an integer >= 0")
         check(self.ransac_score_points is None
               or (isinstance(self.ransac_score_points, int) and self.ransac_score_points >= 3),
               "ransac_score_points", "None or an integer >= 3")
+        check(finite(self.refit_shrink) and 0.0 < self.refit_shrink <= 1.0, "refit_shrink", "in (0, 1]")
         check(finite(self.draw_factor) and self.draw_factor >= 1.0, "draw_factor", ">= 1")
         check(finite(self.ransac_threshold_ratio) and self.ransac_threshold_ratio > 0, "ransac_threshold_ratio",
               "> 0")
         check(finite(self.max_normal_angle_deg) and 0 < self.max_normal_angle_deg <= 90, "max_normal_angle_deg",
+              "in (0, 90]")
+        check(finite(self.max_local_tilt_deg) and 0 < self.max_local_tilt_deg <= 90, "max_local_tilt_deg",
               "in (0, 90]")
         down = tuple(self.camera_down)
         check(len(down) == 3 and all(finite(float(x)) for x in down) and math.hypot(*down) > 0, "camera_down",

@@ -28,6 +28,7 @@ import numpy as np
 
 from .candidates import Candidates, as_conf_map, select_candidates
 from .config import SGIAConfig
+from .local import fit_local_planes
 from .plane import PlaneFit, fit_ground_plane
 from .stats import median, robust_spread
 
@@ -200,33 +201,36 @@ def _per_frame_extent(u: np.ndarray, frames: np.ndarray, num_frames: int, q: flo
     return out
 
 
-def road_width(cand: Candidates, plane: PlaneFit, cam_to_world: np.ndarray,
-               config: SGIAConfig) -> tuple[float | None, float, float | None, float, str | None]:
+def road_width(cand: Candidates, ground: np.ndarray, normals: np.ndarray, cam_to_world: np.ndarray,
+               inlier_ratio: float, config: SGIAConfig
+               ) -> tuple[float | None, float, float | None, float, str | None]:
     """Road width from the ground inliers.
+
+    Args:
+        cand: the chunk's candidates.
+        ground: (n,) bool, candidates on the ground (local or chunk plane inliers).
+        normals: (F,3) ground normal per frame (chunk frame).
+        cam_to_world: (F,4,4) poses.
+        inlier_ratio: the chunk plane's support ratio (enters the confidence).
 
     Returns:
         (w, conf_w, width_spread, width_frame_ratio, reason) with w in chunk units or None.
     """
     F = cand.num_frames
-    n = plane.normal
     centers = cam_to_world[:, :3, 3]
-    # motion direction per frame (central differences), projected into the plane
-    if F >= 2:
-        motion = np.gradient(centers, axis=0)
-    else:
-        motion = np.zeros((F, 3))
-    motion = motion - np.outer(motion @ n, n)
-    fwd = cam_to_world[:, :3, 2]                          # camera z axis, for stationary frames
-    fwd = fwd - np.outer(fwd @ n, n)
+    # motion direction per frame (central differences), projected into the frame's ground
+    motion = np.gradient(centers, axis=0) if F >= 2 else np.zeros((F, 3))
+    motion = motion - np.einsum("fi,fi->f", motion, normals)[:, None] * normals
+    fwd = cam_to_world[:, :3, 2]                          # camera z axis, for standing frames
+    fwd = fwd - np.einsum("fi,fi->f", fwd, normals)[:, None] * normals
     mnorm = np.linalg.norm(motion, axis=1)
-    step_scale = 1e-3 * max(float(np.median(np.abs(camera_heights(plane, centers)))), 1e-300)
-    use_fwd = ~(mnorm > step_scale)
-    direction = np.where(use_fwd[:, None], fwd, motion)
+    step_floor = 1e-3 * max(float(np.median(mnorm)) if F else 0.0, 1e-300)
+    direction = np.where((mnorm > step_floor)[:, None] & (mnorm[:, None] > 0), motion, fwd)
     dnorm = np.linalg.norm(direction, axis=1)
     ok_dir = dnorm > 1e-12
     direction = direction / np.where(ok_dir, dnorm, 1.0)[:, None]
-    lateral = np.cross(n, direction)                      # in-plane, perpendicular to motion
-    sel = plane.inliers & ok_dir[cand.frames]
+    lateral = np.cross(normals, direction)                # in the ground, perpendicular to motion
+    sel = ground & ok_dir[cand.frames]
     pts, fr = cand.points[sel], cand.frames[sel]
     if pts.shape[0] == 0:
         return None, 0.0, None, 0.0, "no ground inliers"
@@ -250,7 +254,7 @@ def road_width(cand: Candidates, plane: PlaneFit, cam_to_world: np.ndarray,
     if spread > config.max_width_spread:
         return w, 0.0, spread, frame_ratio, "inconsistent widths"
     rse = relative_standard_error(spread, int(valid.sum()))
-    conf = confidence(plane.inlier_ratio, frame_ratio, rse, config)
+    conf = confidence(inlier_ratio, frame_ratio, rse, config)
     if conf < config.min_confidence:
         return w, conf, spread, frame_ratio, "low width confidence"
     return w, conf, spread, frame_ratio, None
@@ -297,38 +301,50 @@ def _estimate(world_points: np.ndarray, conf: np.ndarray, cam_to_world: np.ndarr
         return Invariants(reason=plane.reason, **base)
     base.update(normal=plane.normal.copy(), offset=float(plane.offset))
 
-    heights = camera_heights(plane, centers)
-    above = heights > 0
-    if not above.any():
+    # the chunk plane must be a ground: the cameras above it, and its inliers about g
+    # below their own cameras (a tilted plane through sky or facade points can pass the
+    # angle test but not this)
+    plane_heights = camera_heights(plane, centers)
+    above = plane_heights > 0
+    if above.sum() < config.min_frame_ratio * F:
         return Invariants(reason="cameras below the plane", **base)
-    g = median(heights[above])
-    if not (math.isfinite(g) and g > 1e-6 * thr / config.ransac_threshold_ratio):
+    g_plane = median(plane_heights[above])
+    if not (math.isfinite(g_plane) and g_plane > 1e-6 * rough):
         return Invariants(reason="degenerate camera height", **base)
-    # the inliers must lie about g below their own cameras (a tilted plane through sky
-    # or facade points can pass the angle test but not this)
     inl_frames = cand.frames[plane.inliers]
     x_in = cand.points[plane.inliers]
     depth_below = (centers @ up)[inl_frames] - (x_in[:, 0] * up[0] + x_in[:, 1] * up[1] + x_in[:, 2] * up[2])
     below_in = median(depth_below)
-    if not (math.isfinite(below_in) and abs(below_in / g - 1.0) <= config.max_height_mismatch):
+    if not (math.isfinite(below_in) and abs(below_in / g_plane - 1.0) <= config.max_height_mismatch):
         return Invariants(reason="plane not ground-like", **base)
-    spread = robust_spread(heights[above], g)
-    per_frame = np.bincount(cand.frames[plane.inliers], minlength=F)
-    sees = above & (per_frame >= config.min_points_per_frame)
+
+    if config.local_refine:
+        local = fit_local_planes(cand, plane, centers, thr, config, rng)
+        heights, ground, normals = local.heights, local.inliers, local.normals
+        sees = local.valid & (local.counts >= config.min_points_per_frame)
+    else:
+        heights, ground, normals = plane_heights, plane.inliers, np.tile(plane.normal, (F, 1))
+        per_frame = np.bincount(cand.frames[plane.inliers], minlength=F)
+        sees = above & (per_frame >= config.min_points_per_frame)
     frame_ratio = float(sees.sum() / F)
-    base.update(height_spread=spread, frame_ratio=frame_ratio)
-    if above.sum() < config.min_frame_ratio * F:
-        return Invariants(reason="cameras below the plane", **base)
+    base.update(frame_ratio=frame_ratio)
     if frame_ratio < config.min_frame_ratio:
         return Invariants(reason="ground seen in too few frames", **base)
+    h = heights[sees]
+    g = median(h)
+    if not (math.isfinite(g) and g > 1e-6 * rough):
+        return Invariants(reason="degenerate camera height", **base)
+    spread = robust_spread(h, g)
+    base.update(height_spread=spread)
     if spread > config.max_height_spread:
         return Invariants(reason="inconsistent camera heights", **base)
-    conf_g = confidence(plane.inlier_ratio, frame_ratio, relative_standard_error(spread, int(above.sum())), config)
+    conf_g = confidence(plane.inlier_ratio, frame_ratio, relative_standard_error(spread, int(sees.sum())), config)
     if conf_g < config.min_confidence:
         return Invariants(reason="low ground confidence", conf_g=conf_g, **base)
 
     if config.use_width:
-        w, conf_w, w_spread, w_ratio, w_reason = road_width(cand, plane, poses, config)
+        w, conf_w, w_spread, w_ratio, w_reason = road_width(cand, ground, normals, poses, plane.inlier_ratio,
+                                                            config)
     else:
         w, conf_w, w_spread, w_ratio, w_reason = None, 0.0, None, 0.0, "width disabled"
     return Invariants(g=g, conf_g=conf_g, w=w, conf_w=conf_w, width_reason=w_reason, width_spread=w_spread,

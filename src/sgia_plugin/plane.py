@@ -32,7 +32,9 @@ class PlaneFit:
         normal: (3,) unit normal toward the cameras (chunk frame); zeros when failed.
         offset: d of ``n . x + d = 0`` (chunk units).
         inliers: (n,) bool over the candidates, True within ``threshold`` of the plane.
-        threshold: inlier band half-width (chunk units).
+        threshold: the final (narrowest) inlier band half-width (chunk units).
+        support: candidates within the RANSAC band of the final plane (the plane's
+            support, used for the inlier ratio and the minimum-points test).
         angle_deg: angle between ``normal`` and the cameras' up axis.
         reason: None when the plane is usable, else why not ('no plane', ...).
     """
@@ -43,6 +45,7 @@ class PlaneFit:
     threshold: float
     angle_deg: float
     reason: str | None = None
+    support: int = 0
 
     @property
     def ok(self) -> bool:
@@ -54,8 +57,9 @@ class PlaneFit:
 
     @property
     def inlier_ratio(self) -> float:
+        """Support / candidates (the RANSAC band's inlier ratio of the final plane)."""
         n = int(self.inliers.size)
-        return float(self.n_inliers / n) if n else 0.0
+        return float(self.support / n) if n else 0.0
 
     def signed_distance(self, x: np.ndarray) -> np.ndarray:
         """(...,) signed distance of points (...,3) to the plane (positive on the camera side)."""
@@ -201,15 +205,25 @@ def fit_ground_plane(points: np.ndarray, up: np.ndarray, camera_centers: np.ndar
 
     normal, offset = nrm[best], float(off[best])
     inliers = np.abs(_matvec(xc, normal) + offset) <= threshold
-    for _ in range(config.refit_iterations):
+    band = threshold
+    for k in range(config.refit_iterations):
         fit = _refit(xa, inliers)
         if fit is None:
             break
         normal, offset = fit
-        new = np.abs(_matvec(xc, normal) + offset) <= threshold
+        # coarse to fine: each refit re-selects its inliers in a narrower band, so points
+        # at the foot of walls and vehicles (inside the RANSAC band, but all above the
+        # road) stop tilting the plane
+        band_k = threshold * config.refit_shrink ** (k + 1)
+        new = np.abs(_matvec(xc, normal) + offset) <= band_k
+        if int(np.count_nonzero(new)) < 3:
+            break
+        band = band_k
         if np.array_equal(new, inliers):
             break
         inliers = new
+    ransac_band, threshold = threshold, band
+    support = int(np.count_nonzero(np.abs(_matvec(xc, normal) + offset) <= ransac_band))
 
     # orient toward the cameras (their mean centre), then back to uncentred coordinates
     cc = np.asarray(camera_centers, dtype=np.float64).mean(axis=0) - mu
@@ -218,13 +232,12 @@ def fit_ground_plane(points: np.ndarray, up: np.ndarray, camera_centers: np.ndar
     offset = offset - float(normal @ mu)
     cos_up = float(np.clip(normal @ up, -1.0, 1.0))
     angle = math.degrees(math.acos(cos_up))
-    n_in = int(inliers.sum())
-    if n_in < min_inl:
+    if support < min_inl:
         # the best ground-like plane is weak: say whether a non-ground plane dominates
         reason = "plane not ground-like" if dominant_non_ground() else "no plane"
-        return _failed(n, threshold, reason, angle, inliers)
+        return PlaneFit(np.zeros(3), 0.0, inliers, float(threshold), angle, reason, support)
     if abs(cos_up) < cos_max - 1e-9:
-        return PlaneFit(normal, offset, inliers, float(threshold), angle, "plane not ground-like")
+        return PlaneFit(normal, offset, inliers, float(threshold), angle, "plane not ground-like", support)
     if cos_up < 0:
-        return PlaneFit(normal, offset, inliers, float(threshold), angle, "cameras below the plane")
-    return PlaneFit(normal, offset, inliers, float(threshold), angle, None)
+        return PlaneFit(normal, offset, inliers, float(threshold), angle, "cameras below the plane", support)
+    return PlaneFit(normal, offset, inliers, float(threshold), angle, None, support)

@@ -148,15 +148,22 @@ class TTAPlugin:
                                                 source_chunk=held.chunk_index))
         finally:
             if cfg.source == "previous":
-                self._held = _HeldChunk(chunk_index, self._keep(images), indices)
+                try:
+                    self._held = self._keep(chunk_index, images, indices)
+                except Exception as exc:  # noqa: BLE001
+                    self._held = None
+                    log.warning("TTA: cannot keep chunk %s's frames for the next chunk (%s: %s)",
+                                chunk_index, type(exc).__name__, exc)
 
-    def _keep(self, images: Any) -> Any:
-        """Paths are kept as a list; a tensor is reduced now to the frames adaptation uses."""
+    def _keep(self, chunk_index: int, images: Any, indices: list[int]) -> _HeldChunk:
+        """Paths are kept as a list; a tensor is reduced now to the frames adaptation uses
+        (so the host's full-resolution chunk is not held alive)."""
         if isinstance(images, torch.Tensor):
             cfg = self.config
             frames = prepare_frames(images, cfg.n_frames, cfg.resolution, cfg.frame_selection, cfg.frame_stride)
-            return frames.images.detach().clone()
-        return list(images)
+            kept = [indices[p] for p in frames.positions] if len(indices) == images.shape[-4] else []
+            return _HeldChunk(chunk_index, frames.images.detach().clone(), kept)
+        return _HeldChunk(chunk_index, list(images), indices)
 
     # ------------------------------------------------------------- lifecycle
     def restore(self) -> None:

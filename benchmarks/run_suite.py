@@ -1,0 +1,241 @@
+"""The benchmark suite: SGIA against the hosts' own alignment, on real KITTI trajectories.
+
+One command, JSON + a markdown table (also printed)::
+
+    python benchmarks/run_suite.py            # full suite, about 10 minutes on 2 cores
+    python benchmarks/run_suite.py --quick    # 1-2 minutes: a subset, one seed
+    python benchmarks/run_suite.py --tiny     # seconds: what the test runs
+
+Per KITTI odometry sequence in ``../shared/data/kitti_odometry_gt`` (a missing one is
+skipped with a message), the simulated VGGT (``chunk_adapters.simulate``) predicts the
+chunks of the sequence once per seed; both loops then align exactly those chunks, with the
+host's alignment alone and with SGIA (ground only, ground + width, adaptive blending):
+
+* the VGGT-Long-style loop through ``chunk_adapters.realign.realign`` (IRLS),
+* the SwiftVGGT-style loop (``chunk_adapters.swiftvggt_loop``, Umeyama) with
+  ``sgia_plugin.install``.
+
+Robustness cases on one sequence (see ``suite_cases.py``): the ground occluded in 30 % of
+the chunks, slopes, stops.  Reported: ATE RMSE (Sim(3)-aligned), the per-chunk scale-ratio
+sigma, the host aligner's and SGIA's milliseconds, frames per second of the alignment.
+Seeds are fixed; where a sequence runs several seeds the tables give mean ± sd.
+
+Outputs (atomic): ``--out``/suite.json (every run, the aggregates, the settings) and
+``--out``/suite.md (the tables; the README includes them).  docs/benchmarks.md explains it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as _dt
+import logging
+import os
+import platform
+import shutil
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parent
+if str(HERE) not in sys.path:
+    sys.path.insert(0, str(HERE))
+
+import numpy as np  # noqa: E402
+
+from chunk_adapters.atomic import atomic_write_json, atomic_write_text  # noqa: E402
+from chunk_adapters.pose_io import read_poses, write_poses  # noqa: E402
+from chunk_adapters.simulate import SimConfig, load_trajectory  # noqa: E402
+from chunk_adapters.simulate_run import simulate_chunks  # noqa: E402
+
+from suite_cases import CASES, build_case  # noqa: E402
+from suite_report import aggregate, format_markdown, speed_summary  # noqa: E402
+from suite_runners import LOOPS, METHODS, run_swiftvggt, run_vggt_long, swiftvggt_status  # noqa: E402
+
+log = logging.getLogger("benchmarks.suite")
+
+DEFAULT_GT_DIR = ROOT.parent / "shared" / "data" / "kitti_odometry_gt"
+DEFAULT_OUT = HERE / "results"
+SUITE_VERSION = 1
+
+
+@dataclass(frozen=True)
+class Unit:
+    """One simulated sequence (sequence, frames, case, seed) aligned by every loop and method."""
+
+    sequence: str
+    case: str
+    seed: int
+    max_frames: int | None = None
+    loops: tuple = LOOPS
+    methods: tuple = tuple(METHODS)
+
+
+@dataclass
+class Plan:
+    height: int
+    width: int
+    units: list = field(default_factory=list)
+    chunk_size: int = 60
+    overlap: int = 30
+
+
+def _units(seq: str, seeds, cases=("baseline",), max_frames=None, **kw) -> list[Unit]:
+    return [Unit(seq, c, s, max_frames, **kw) for c in cases for s in seeds]
+
+
+def make_plan(mode: str) -> Plan:
+    """The fixed plans.  Seeds 0, 1, 2 where a run is short enough to repeat; the long
+    sequences 00 and 05 run one seed (their many chunks already average the per-chunk noise)."""
+    robust = ("occluded", "slope", "stops")
+    if mode == "full":
+        p = Plan(height=42, width=136)
+        p.units += _units("00", [0])
+        p.units += _units("03", [0, 1, 2])
+        p.units += _units("04", [0, 1, 2])
+        p.units += _units("05", [0])
+        p.units += _units("07", [0, 1, 2])
+        p.units += _units("07", [0, 1, 2], robust)
+        return p
+    if mode == "quick":
+        p = Plan(height=42, width=136)
+        p.units += _units("04", [0])
+        p.units += _units("07", [0])
+        p.units += _units("07", [0], robust, max_frames=400)
+        return p
+    if mode == "tiny":
+        p = Plan(height=28, width=91)
+        p.units += _units("07", [0], max_frames=200)
+        p.units += _units("07", [0], robust, max_frames=200, loops=("vggt_long",), methods=("host", "ground"))
+        return p
+    raise ValueError(f"unknown mode {mode!r}")
+
+
+def run_unit(unit: Unit, plan: Plan, gt_path: Path, work: Path, swift_ok: bool) -> list[dict]:
+    """Simulate one unit's chunks, align them with every loop and method; the run records."""
+    base_gt = load_trajectory(gt_path, max_frames=unit.max_frames)
+    cfg = SimConfig(height=plan.height, width=plan.width, seed=unit.seed)
+    gt, cfg, case_info = build_case(unit.case, base_gt, cfg, plan.chunk_size, plan.overlap, unit.seed)
+    d = work / f"{unit.sequence}_{unit.case}_{unit.seed}"
+    shutil.rmtree(d, ignore_errors=True)
+    d.mkdir(parents=True)
+    try:
+        gt_file = write_poses(d / "gt.txt", gt, fmt="kitti")
+        t = time.perf_counter()
+        truth = simulate_chunks(d / "chunks", gt_file, plan.chunk_size, plan.overlap, cfg)
+        sim_s = time.perf_counter() - t
+        gt = read_poses(d / "chunks" / "gt_poses_kitti.txt")
+        windows = [tuple(w) for w in truth["windows"]]
+        records = []
+        for loop in unit.loops:
+            if loop == "swiftvggt" and not swift_ok:
+                continue
+            for method in unit.methods:
+                if loop == "vggt_long":
+                    rec = run_vggt_long(d / "chunks", d / f"out_{method}", gt, windows, plan.overlap, method,
+                                        unit.seed)
+                else:
+                    rec = run_swiftvggt(d / "chunks", d / f"swift_{method}", truth, gt, windows, plan.overlap,
+                                        method, unit.seed)
+                rec.update(sequence=unit.sequence, case=unit.case, seed=unit.seed, n_chunks=len(windows),
+                           simulate_seconds=sim_s, case_info=case_info)
+                records.append(rec)
+                log.info("  %s %s %-13s %-12s ATE %7.3f m  sigma %.4f  %.1f s", unit.sequence, unit.case, loop,
+                         method, rec["ate_rmse"], rec["scale_ratio_std"] or float("nan"), rec["seconds"])
+        return records
+    finally:
+        shutil.rmtree(d, ignore_errors=True)
+
+
+def run_suite(mode: str = "full", out_dir: Path | None = DEFAULT_OUT, gt_dir: Path = DEFAULT_GT_DIR,
+              sequences: list[str] | None = None, command: str | None = None, loops: list[str] | None = None) -> dict:
+    """Run a plan, write suite.json and suite.md to ``out_dir`` (None: write nothing)."""
+    t0 = time.perf_counter()
+    plan = make_plan(mode)
+    swift_ok, swift_reason = swiftvggt_status()
+    if not swift_ok:
+        log.warning("SwiftVGGT-style loop not available (%s): its rows are marked TODO", swift_reason)
+    skipped, runs = [], []
+    units = [u for u in plan.units if sequences is None or u.sequence in sequences]
+    if loops is not None:
+        units = [Unit(u.sequence, u.case, u.seed, u.max_frames, tuple(x for x in u.loops if x in loops), u.methods)
+                 for u in units]
+    missing = set()
+    load_start = os.getloadavg() if hasattr(os, "getloadavg") else None
+    with tempfile.TemporaryDirectory(prefix="vggt_suite_") as tmp:
+        for i, u in enumerate(units):
+            gt_path = Path(gt_dir) / f"{u.sequence}.txt"
+            if not gt_path.is_file():
+                if u.sequence not in missing:
+                    msg = f"sequence {u.sequence}: {gt_path} not found, skipped"
+                    log.warning(msg)
+                    print(f"[suite] {msg}", file=sys.stderr)
+                    skipped.append(msg)
+                    missing.add(u.sequence)
+                continue
+            log.info("[%d/%d] sequence %s, case %s, seed %d%s (%.0f s so far)", i + 1, len(units), u.sequence,
+                     u.case, u.seed, f", first {u.max_frames} frames" if u.max_frames else "",
+                     time.perf_counter() - t0)
+            runs += run_unit(u, plan, gt_path, Path(tmp), swift_ok)
+    result = {
+        "suite_version": SUITE_VERSION,
+        "mode": mode,
+        "command": command or f"python benchmarks/run_suite.py{'' if mode == 'full' else ' --' + mode}",
+        "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        "machine": {"platform": platform.platform(), "python": platform.python_version(),
+                    "numpy": np.__version__, "cpus": os.cpu_count(),
+                    "loadavg_start": [round(x, 2) for x in load_start] if load_start else None,
+                    "loadavg_end": [round(x, 2) for x in os.getloadavg()] if load_start else None},
+        "settings": {"height": plan.height, "width": plan.width, "chunk_size": plan.chunk_size,
+                     "overlap": plan.overlap, "gt_dir": str(gt_dir), "methods": {k: v for k, v in METHODS.items()},
+                     "cases": list(CASES), "camera_height_m": 1.65},
+        "swiftvggt": {"available": swift_ok, "reason": swift_reason},
+        "skipped": skipped,
+        "runs": runs,
+        "summary": {"accuracy": aggregate(runs), "speed": speed_summary(runs)},
+    }
+    result["seconds"] = time.perf_counter() - t0
+    result["markdown"] = format_markdown(result)
+    if out_dir is not None:
+        out = Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        atomic_write_json(out / "suite.json", result)
+        atomic_write_text(out / "suite.md", result["markdown"])
+    return result
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    g = ap.add_mutually_exclusive_group()
+    g.add_argument("--quick", action="store_true", help="a 1-2 minute subset (sequences 04, 07; one seed)")
+    g.add_argument("--tiny", action="store_true", help="seconds: 200 frames of 07, one seed (the test)")
+    ap.add_argument("--out", type=Path, default=DEFAULT_OUT, help="folder for suite.json and suite.md "
+                    "(default: benchmarks/results)")
+    ap.add_argument("--gt-dir", type=Path, default=DEFAULT_GT_DIR,
+                    help="folder with KITTI odometry pose files NN.txt (default: ../shared/data/kitti_odometry_gt)")
+    ap.add_argument("--sequences", nargs="+", help="only these sequences (e.g. 07 04)")
+    ap.add_argument("--loops", nargs="+", choices=list(LOOPS), help="only these loops")
+    ap.add_argument("-v", "--verbose", action="store_true")
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    if not args.verbose:
+        for name in ("chunk_adapters", "sgia_plugin"):
+            logging.getLogger(name).setLevel(logging.ERROR)
+    mode = "quick" if args.quick else "tiny" if args.tiny else "full"
+    cmd = "python benchmarks/run_suite.py" + ("" if mode == "full" else f" --{mode}")
+    if args.sequences:
+        cmd += " --sequences " + " ".join(args.sequences)
+    if args.loops:
+        cmd += " --loops " + " ".join(args.loops)
+    res = run_suite(mode, args.out, args.gt_dir, args.sequences, command=cmd, loops=args.loops)
+    print(res["markdown"])
+    print(f"[suite] {len(res['runs'])} runs in {res['seconds']:.0f} s; wrote {args.out / 'suite.json'} and "
+          f"{args.out / 'suite.md'}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,154 @@
+"""Aggregation of the suite's runs (mean and spread over seeds) and the markdown tables."""
+
+from __future__ import annotations
+
+import math
+from collections import OrderedDict
+from typing import Any, Iterable, Sequence
+
+import numpy as np
+
+from suite_cases import CASE_LABELS
+from suite_runners import LOOP_LABELS, METHOD_LABELS, METHODS
+
+__all__ = ["aggregate", "speed_summary", "format_markdown", "stat"]
+
+_METRICS = ("ate_rmse", "scale_ratio_std", "rpe_trans_pct", "metric_scale_error", "sgia_pairs_used")
+
+
+def stat(values: Iterable[Any]) -> dict | None:
+    """mean, sd (n - 1 in the denominator; 0 for one value), min, max, n of the finite values."""
+    v = np.array([float(x) for x in values if x is not None and math.isfinite(float(x))])
+    if v.size == 0:
+        return None
+    return {"mean": float(v.mean()), "sd": float(v.std(ddof=1)) if v.size > 1 else 0.0,
+            "min": float(v.min()), "max": float(v.max()), "n": int(v.size)}
+
+
+def aggregate(runs: Sequence[dict]) -> list[dict]:
+    """One entry per (sequence, case, loop, method) with the stats over seeds of each metric."""
+    groups: "OrderedDict[tuple, list[dict]]" = OrderedDict()
+    for r in runs:
+        groups.setdefault((r["sequence"], r["case"], r["loop"], r["method"]), []).append(r)
+    out = []
+    for (seq, case, loop, method), rs in groups.items():
+        entry = {"sequence": seq, "case": case, "loop": loop, "method": method,
+                 "n_frames": rs[0]["n_frames"], "seeds": [r["seed"] for r in rs]}
+        for m in _METRICS:
+            entry[m] = stat(r.get(m) for r in rs)
+        out.append(entry)
+    return out
+
+
+def speed_summary(runs: Sequence[dict]) -> list[dict]:
+    """Per loop and method, over all baseline runs: host aligner ms per pair, SGIA ms per
+    chunk and per pair (totals / counts), alignment frames per second (total frames /
+    total seconds)."""
+    out = []
+    for loop in LOOP_LABELS:
+        for method in METHODS:
+            rs = [r for r in runs if r["loop"] == loop and r["method"] == method and r["case"] == "baseline"]
+            if not rs:
+                continue
+            pairs = sum(r["n_pairs"] for r in rs)
+            chunks = sum(r["n_pairs"] + 1 for r in rs)
+            host = [r for r in rs if r.get("host_ms_per_pair") is not None]
+            sg = [r for r in rs if r.get("sgia_ms_per_chunk") is not None]
+            out.append({
+                "loop": loop, "method": method, "runs": len(rs), "frames": sum(r["n_frames"] for r in rs),
+                "pairs": pairs,
+                "host_ms_per_pair": (sum(r["host_ms_per_pair"] * r["n_pairs"] for r in host)
+                                     / max(1, sum(r["n_pairs"] for r in host))) if host else None,
+                "sgia_ms_per_chunk": (sum(r["sgia_ms_per_chunk"] * (r["n_pairs"] + 1) for r in sg)
+                                      / max(1, sum(r["n_pairs"] + 1 for r in sg))) if sg else None,
+                "sgia_ms_per_pair": (sum(r["sgia_ms_per_pair"] * r["n_pairs"] for r in sg)
+                                     / max(1, pairs)) if sg else None,
+                "fps": sum(r["n_frames"] for r in rs) / sum(r["seconds"] for r in rs),
+                "chunks": chunks,
+            })
+    return out
+
+
+# --------------------------------------------------------------------------- markdown
+def _pm(s: dict | None, digits: int) -> str:
+    if s is None:
+        return "n/a"
+    if s["n"] > 1:
+        return f"{s['mean']:.{digits}f} ± {s['sd']:.{digits}f}"
+    return f"{s['mean']:.{digits}f}"
+
+
+def _num(x: float | None, digits: int) -> str:
+    return "n/a" if x is None else f"{x:.{digits}f}"
+
+
+def _accuracy_table(entries: Sequence[dict], key_cols: Sequence[str], row_keys: Sequence[tuple],
+                    unavailable: dict[str, str]) -> list[str]:
+    methods = list(METHODS)
+    head = list(key_cols) + ["loop", "seeds"] + [f"ATE [m] {METHOD_LABELS[m]}" for m in methods] \
+        + [f"σ {METHOD_LABELS[m]}" for m in methods]
+    lines = ["| " + " | ".join(head) + " |", "|" + "|".join("---" for _ in head) + "|"]
+    index = {(e["sequence"], e["case"], e["loop"], e["method"]): e for e in entries}
+    for key_values, seq, case in row_keys:
+        for loop in LOOP_LABELS:
+            cells = list(key_values) + [LOOP_LABELS[loop]]
+            if loop in unavailable:
+                lines.append("| " + " | ".join(cells + [f"TODO: not available ({unavailable[loop]})"]
+                                               + [""] * (len(head) - len(cells) - 1)) + " |")
+                continue
+            es = [index.get((seq, case, loop, m)) for m in methods]
+            if all(e is None for e in es):
+                continue
+            n_seeds = max(len(e["seeds"]) for e in es if e is not None)
+            cells.append(str(n_seeds))
+            cells += [_pm(e["ate_rmse"] if e else None, 3) for e in es]
+            cells += [_pm(e["scale_ratio_std"] if e else None, 4) for e in es]
+            lines.append("| " + " | ".join(cells) + " |")
+    return lines
+
+
+def format_markdown(result: dict) -> str:
+    """The suite's markdown: settings, accuracy per sequence, robustness, speed."""
+    s = result["settings"]
+    entries = result["summary"]["accuracy"]
+    unavailable = {} if result["swiftvggt"]["available"] else {"swiftvggt": result["swiftvggt"]["reason"]}
+    lines = [
+        f"Generated by `{result['command']}` ({result['mode']} mode, {result['seconds']:.0f} s on "
+        f"{result['machine']['cpus']} CPU cores). Simulated VGGT chunk predictions "
+        f"({s['height']}x{s['width']} px, chunks of {s['chunk_size']} frames with {s['overlap']} overlap) along "
+        "real KITTI odometry trajectories; ATE RMSE after Sim(3) Umeyama alignment, σ = standard deviation "
+        "of the per-chunk scale ratio; mean ± sd over seeds where there are several. "
+        "\"IRLS only\" is the host's own alignment: VGGT-Long's IRLS, SwiftVGGT's plain Umeyama Sim(3).",
+        "",
+    ]
+    seqs = []
+    for e in entries:
+        if e["case"] == "baseline" and e["sequence"] not in [x[0] for x in seqs]:
+            seqs.append((e["sequence"], e["n_frames"]))
+    lines.append("**Per sequence**")
+    lines.append("")
+    lines += _accuracy_table(entries, ["sequence", "frames"],
+                             [((seq, str(n)), seq, "baseline") for seq, n in seqs], unavailable)
+    rob = []
+    for e in entries:
+        if e["case"] != "baseline" and (e["sequence"], e["case"]) not in [(x[1], x[2]) for x in rob]:
+            rob.append(((f"{e['sequence']}: {CASE_LABELS.get(e['case'], e['case'])}", str(e["n_frames"])),
+                        e["sequence"], e["case"]))
+    if rob:
+        lines += ["", "**Robustness**", ""]
+        lines += _accuracy_table(entries, ["case", "frames"], rob, unavailable)
+    speed = result["summary"]["speed"]
+    if speed:
+        lines += ["", "**Speed** (all baseline runs; wall time on this machine, shared with other work: "
+                  f"load average {result['machine']['loadavg_start']} at the start)", "",
+                  "| loop | method | host aligner [ms/pair] | SGIA [ms/chunk] | alignment [frames/s] |",
+                  "|---|---|---|---|---|"]
+        for r in speed:
+            lines.append(f"| {LOOP_LABELS[r['loop']]} | {METHOD_LABELS[r['method']]} | "
+                         f"{_num(r['host_ms_per_pair'], 1)} | {_num(r['sgia_ms_per_chunk'], 1)} | "
+                         f"{_num(r['fps'], 0)} |")
+        if unavailable:
+            lines.append(f"| SwiftVGGT | TODO: not available ({unavailable['swiftvggt']}) | | | |")
+    if result.get("skipped"):
+        lines += ["", "Skipped: " + "; ".join(result["skipped"])]
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,225 @@
+"""The two loops of the benchmark suite, each run with and without SGIA on the same chunks.
+
+* **VGGT-Long-style**: :func:`chunk_adapters.realign.realign` on the simulated chunk files
+  (the in-tree ``VGGT_Long`` loop, its IRLS ``weighted_align_point_maps``, SGIA through
+  ``sgia_options``).
+* **SwiftVGGT-style**: the in-tree ``SwiftVGGT`` loop (plain Umeyama Sim(3) on the host's
+  overlap mask, no IRLS), SGIA installed with :func:`sgia_plugin.install`.  Its model is
+  :class:`CachedSwiftModel`: the simulated model's SwiftVGGT interface, serving the chunk
+  files already written for the VGGT-Long loop (the simulated model is deterministic, so
+  these are the predictions :class:`~chunk_adapters.swiftvggt_loop.SimulatedSwiftModel`
+  would compute again; tests check one chunk bit for bit).  Both loops therefore align
+  exactly the same predictions.
+
+Timing: the host's aligner (``weighted_align_point_maps`` / ``umeyama_sim3``, looked up in
+the loops' module globals at call time) is wrapped by a timer for the duration of a run
+and restored afterwards; SGIA's time per pair is the plugin's own ``ms`` record (one new
+chunk's invariants are extracted per pair, the other is cached, so this is SGIA's time per
+chunk); ``fps`` is frames / wall time of the whole alignment run (VGGT-Long: reading the
+chunk files, IRLS, SGIA, writing the poses).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import importlib
+import logging
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from chunk_adapters import evaluation
+from chunk_adapters.chunk_io import chunk_path, load_chunk_file
+from chunk_adapters.realign import realign
+
+log = logging.getLogger("benchmarks.suite")
+
+__all__ = ["METHODS", "METHOD_LABELS", "LOOPS", "LOOP_LABELS", "run_vggt_long", "run_swiftvggt",
+           "swiftvggt_status", "CachedSwiftModel", "timed_global"]
+
+#: method key -> SGIA options (None: the host's alignment alone).
+METHODS: dict[str, dict | None] = {
+    "host": None,
+    "ground": {"use_width": False, "adaptive_alpha": False},
+    "ground_width": {"use_width": True, "adaptive_alpha": False},
+    "adaptive": {"use_width": True, "adaptive_alpha": True},
+}
+METHOD_LABELS = {
+    "host": "IRLS only",
+    "ground": "SGIA ground",
+    "ground_width": "SGIA ground+width",
+    "adaptive": "SGIA adaptive",
+}
+LOOPS = ("vggt_long", "swiftvggt")
+LOOP_LABELS = {"vggt_long": "VGGT-Long", "swiftvggt": "SwiftVGGT"}
+
+CAMERA_HEIGHT_M = 1.65
+
+
+@contextlib.contextmanager
+def timed_global(module_name: str, attr: str):
+    """Wrap ``module.attr`` with a timer for the duration of the block; yields the list of
+    call durations in milliseconds.  The original is restored on exit."""
+    mod = importlib.import_module(module_name)
+    orig = getattr(mod, attr)
+    times: list[float] = []
+
+    def timed(*args, **kwargs):
+        t = time.perf_counter()
+        try:
+            return orig(*args, **kwargs)
+        finally:
+            times.append((time.perf_counter() - t) * 1e3)
+
+    setattr(mod, attr, timed)
+    try:
+        yield times
+    finally:
+        setattr(mod, attr, orig)
+
+
+def _sgia_summary(pairs: list[dict]) -> dict:
+    sources: dict[str, int] = {}
+    for p in pairs:
+        src = str(p.get("source", "host"))
+        key = "fallback" if src.startswith("fallback") else src
+        sources[key] = sources.get(key, 0) + 1
+    ms = [float(p["ms"]) for p in pairs if p.get("ms") is not None]
+    used = sum(v for k, v in sources.items() if k not in ("host", "fallback"))
+    # every chunk's invariants are extracted once (cached for the next pair): total / chunks
+    return {"sources": sources, "sgia_pairs_used": used,
+            "sgia_ms_per_pair": float(np.mean(ms)) if ms else None,
+            "sgia_ms_per_chunk": float(np.sum(ms)) / (len(pairs) + 1) if ms else None}
+
+
+def _metrics(gt: np.ndarray, poses: np.ndarray, windows: list) -> dict:
+    ev = evaluation.evaluate_trajectory(gt, poses, chunk_ranges=windows)
+    return {"ate_rmse": ev["ate_rmse"], "scale_ratio_std": ev["scale_ratio_std"],
+            "rpe_trans_pct": ev["rpe_trans_pct"], "rpe_rot_deg_per_100m": ev["rpe_rot_deg_per_100m"],
+            "alignment_scale": ev["alignment_scale"]}
+
+
+# --------------------------------------------------------------------------- VGGT-Long
+def run_vggt_long(chunk_dir: Path, out_dir: Path, gt: np.ndarray, windows: list, overlap: int, method: str,
+                  seed: int) -> dict:
+    """One realign run of the VGGT-Long-style loop; metrics, SGIA usage and timings."""
+    opts = METHODS[method]
+    kwargs: dict[str, Any] = {}
+    if opts is not None:
+        kwargs = {"sgia": True, "camera_height": CAMERA_HEIGHT_M, "sgia_options": dict(opts)}
+    with timed_global("chunk_adapters.vggt_long_loop", "weighted_align_point_maps") as host_ms:
+        res = realign(chunk_dir, out_dir, overlap=overlap, seed=seed, progress_every=10 ** 9, **kwargs)
+    rec = {"loop": "vggt_long", "method": method, **_metrics(gt, res.poses, windows),
+           "n_frames": int(len(gt)), "n_pairs": len(res.pairs), "seconds": res.seconds,
+           "fps": len(gt) / res.seconds if res.seconds > 0 else None,
+           "host_ms_per_pair": float(np.mean(host_ms)) if host_ms else None,
+           "hook_fallbacks": int(sum(res.stats["fallbacks"].values()))}
+    if opts is not None:
+        rec.update(_sgia_summary(res.pairs))
+        # realign put the poses in metres (camera_height / g_0): the residual scale is SGIA's metric error
+        rec["metric_scale_error"] = rec["alignment_scale"] - 1.0 if res.metric_scale is not None else None
+    return rec
+
+
+# --------------------------------------------------------------------------- SwiftVGGT
+def swiftvggt_status() -> tuple[bool, str]:
+    """(available, reason): whether the in-tree SwiftVGGT loop and its adapter import."""
+    try:
+        from chunk_adapters import swiftvggt_adapter  # noqa: F401  (registers the adapter)
+        from chunk_adapters import swiftvggt_loop
+        for name in ("SwiftVGGT", "SimulatedSwiftModel", "umeyama_sim3"):
+            if not hasattr(swiftvggt_loop, name):
+                return False, f"chunk_adapters.swiftvggt_loop has no {name}"
+    except Exception as exc:  # noqa: BLE001 - reported in the output
+        return False, f"{type(exc).__name__}: {exc}"
+    return True, "ok"
+
+
+class _ChunkFileSim:
+    """The parts of :class:`~chunk_adapters.simulate.SimulatedModel` that
+    :class:`~chunk_adapters.swiftvggt_loop.SimulatedSwiftModel` uses, served from the chunk
+    files a :func:`~chunk_adapters.simulate_run.simulate_chunks` run wrote."""
+
+    def __init__(self, chunk_dir: Path, truth: dict):
+        self.chunk_dir = Path(chunk_dir)
+        self.windows = [tuple(int(x) for x in w) for w in truth["windows"]]
+        self._by_start = {w[0]: i for i, w in enumerate(self.windows)}
+        cfg = truth["config"]
+        self._n = int(truth["n_frames"])
+        self.config = type("Cfg", (), {"height": int(cfg["height"]), "width": int(cfg["width"])})()
+        self.K = np.asarray(load_chunk_file(chunk_path(self.chunk_dir, 0))["intrinsic"][0], dtype=np.float64)
+
+    @property
+    def num_frames(self) -> int:
+        return self._n
+
+    def image_paths(self, root: str = "sim") -> list[str]:
+        return [f"{root}/{i:06d}.png" for i in range(self._n)]
+
+    def predict_chunk(self, frames) -> dict:
+        frames = [int(f) for f in frames]
+        i = self._by_start.get(frames[0])
+        if i is None or self.windows[i][1] - self.windows[i][0] != len(frames):
+            raise KeyError(f"no cached chunk for frames {frames[0]}..{frames[-1]}")
+        return load_chunk_file(chunk_path(self.chunk_dir, i))
+
+
+def _cached_swift_model_class():
+    from chunk_adapters.swiftvggt_loop import SimulatedSwiftModel
+
+    class CachedSwiftModel(SimulatedSwiftModel):
+        """SimulatedSwiftModel over cached chunk files; images are zeros (nothing in the
+        SwiftVGGT loop or SGIA reads them; TTA, which would, is not benchmarked here)."""
+
+        def __init__(self, chunk_dir: Path, truth: dict):
+            super().__init__(_ChunkFileSim(chunk_dir, truth))
+
+        def load_images(self, image_paths):
+            c = self.sim.config
+            return np.zeros((len(image_paths), 3, c.height, c.width), dtype=np.float32)
+
+    return CachedSwiftModel
+
+
+def CachedSwiftModel(chunk_dir: Path, truth: dict):  # noqa: N802 - a factory that reads like the class
+    return _cached_swift_model_class()(chunk_dir, truth)
+
+
+def run_swiftvggt(chunk_dir: Path, out_dir: Path, truth: dict, gt: np.ndarray, windows: list, overlap: int,
+                  method: str, seed: int) -> dict:
+    """One run of the SwiftVGGT-style loop on the cached chunks; metrics, SGIA usage, timings."""
+    from chunk_adapters.swiftvggt_loop import SwiftVGGT
+
+    opts = METHODS[method]
+    chunk_size = int(truth["chunk_size"])
+    model = CachedSwiftModel(chunk_dir, truth)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    pipeline = SwiftVGGT({"output_path": str(out_dir), "chunk_size": chunk_size, "overlap_size": overlap},
+                         model=model, image_paths=model.image_paths())
+    if [tuple(w) for w in pipeline.chunk_windows()] != [tuple(w) for w in windows]:
+        raise RuntimeError("SwiftVGGT's chunking differs from the cached VGGT-Long chunks")
+    plugin = None
+    if opts is not None:
+        import sgia_plugin
+
+        plugin = sgia_plugin.install(pipeline, camera_height=CAMERA_HEIGHT_M, seed=seed, **opts)
+    try:
+        with timed_global("chunk_adapters.swiftvggt_loop", "umeyama_sim3") as host_ms:
+            pipeline.run()
+        seconds = time.perf_counter() - t0
+        poses = pipeline.camera_poses()
+        pairs = list(plugin.diagnostics) if plugin is not None else []
+        metric = plugin.metric_scale() if plugin is not None else None
+    finally:
+        if plugin is not None:
+            plugin.uninstall()
+    rec = {"loop": "swiftvggt", "method": method, **_metrics(gt, poses, windows), "n_frames": int(len(gt)),
+           "n_pairs": len(windows) - 1, "seconds": seconds, "fps": len(gt) / seconds if seconds > 0 else None,
+           "host_ms_per_pair": float(np.mean(host_ms)) if host_ms else None}
+    if opts is not None:
+        rec.update(_sgia_summary(pairs))
+        rec["metric_scale_error"] = rec["alignment_scale"] / metric - 1.0 if metric else None
+    return rec
