@@ -82,27 +82,96 @@ def reference_invariants(world_points: np.ndarray, conf: np.ndarray, cam_to_worl
         return {"g": None, "w": None, "reason": "no plane"}
     normal, d = best
     inliers = np.abs(cand @ normal + d) <= thr
-    for _ in range(cfg.refit_iterations):
+    band = thr
+    for k in range(cfg.refit_iterations):
         P = cand[inliers]
         mu = P.mean(axis=0)
         _, _, vt = np.linalg.svd(P - mu, full_matrices=False)
         normal = vt[2]
         d = -normal @ mu
-        inliers = np.abs(cand @ normal + d) <= thr
+        band = thr * cfg.refit_shrink ** (k + 1)
+        inliers = np.abs(cand @ normal + d) <= band
     if (centers.mean(axis=0) @ normal + d) < 0:
         normal, d = -normal, -d
-    if inliers.sum() < max(cfg.min_ground_points, cfg.min_inlier_ratio * n):
+    support = int(np.sum(np.abs(cand @ normal + d) <= thr))
+    if support < max(cfg.min_ground_points, cfg.min_inlier_ratio * n):
         return {"g": None, "w": None, "reason": "no plane"}
 
-    # 4. heights, frame by frame
+    # 4. camera heights, frame by frame: each frame's own ground plane (RANSAC on the
+    # frame's candidates near the chunk plane's orientation, refits in a narrowing band,
+    # normal averaged over the neighbouring frames), or the chunk plane
+    cos_tilt = math.cos(math.radians(cfg.max_local_tilt_deg))
+    frame_normals = [normal] * F
+    frame_points = [cand[cand_f == f] for f in range(F)]
+    frame_ok = [False] * F
+    frame_d = [0.0] * F
+    if cfg.local_refine:
+        for f in range(F):
+            pf = frame_points[f]
+            if len(pf) < cfg.min_local_points:
+                continue
+            best_f, best_count = None, -1
+            for _ in range(cfg.local_hypotheses):
+                i, j, k = rng.integers(0, len(pf), size=3)
+                nf = np.cross(pf[j] - pf[i], pf[k] - pf[i])
+                if np.linalg.norm(nf) == 0:
+                    continue
+                nf = nf / np.linalg.norm(nf)
+                if nf @ normal < 0:
+                    nf = -nf
+                if nf @ normal < cos_tilt:
+                    continue
+                count = int(np.sum(np.abs((pf - pf[i]) @ nf) <= thr))
+                if count > best_count:
+                    best_f, best_count = (nf, -nf @ pf[i]), count
+            if best_f is not None and best_count >= cfg.min_local_points:
+                frame_normals[f], frame_d[f] = best_f
+                frame_ok[f] = True
+        band = thr
+        for k in range(cfg.refit_iterations):
+            fitted = [None] * F
+            for f in range(F):
+                if not frame_ok[f]:
+                    continue
+                pf = frame_points[f]
+                on = pf[np.abs(pf @ frame_normals[f] + frame_d[f]) <= band]
+                if len(on) < cfg.min_local_points:
+                    frame_ok[f] = False
+                    continue
+                mu = on.mean(axis=0)
+                _, _, vt = np.linalg.svd(on - mu, full_matrices=False)
+                nf = vt[2] if vt[2] @ normal >= 0 else -vt[2]
+                if nf @ normal < cos_tilt:
+                    frame_ok[f] = False
+                    continue
+                fitted[f] = (nf, mu, len(on))
+            for f in range(F):
+                if not frame_ok[f]:
+                    continue
+                acc = np.zeros(3)
+                for g2 in range(max(0, f - cfg.local_window), min(F, f + cfg.local_window + 1)):
+                    if frame_ok[g2] and fitted[g2] is not None:
+                        acc += fitted[g2][2] * fitted[g2][0]
+                nf = acc / np.linalg.norm(acc)
+                frame_normals[f], frame_d[f] = nf, -nf @ fitted[f][1]
+            band = thr * cfg.refit_shrink ** (k + 1)
     heights = []
     for f in range(F):
-        h = centers[f] @ normal + d
+        if cfg.local_refine and not frame_ok[f]:
+            continue
+        h = centers[f] @ frame_normals[f] + (frame_d[f] if cfg.local_refine else d)
         if h > 0:
             heights.append(h)
     if not heights:
         return {"g": None, "w": None, "reason": "cameras below the plane"}
     g = float(np.median(heights))
+    if cfg.local_refine:
+        # ground membership for the width: each frame's points on its own plane
+        inliers = np.zeros(n, bool)
+        for f in range(F):
+            if frame_ok[f]:
+                mine = cand_f == f
+                inliers[mine] = np.abs(cand[mine] @ frame_normals[f] + frame_d[f]) <= band / cfg.refit_shrink
 
     # 5. width, frame by frame: lateral axis perpendicular to the motion, percentiles
     q = cfg.width_percentile
@@ -113,11 +182,12 @@ def reference_invariants(world_points: np.ndarray, conf: np.ndarray, cam_to_worl
             motion = (centers[b] - centers[a]) / (b - a)
         else:
             motion = cam_to_world[f, :3, 2]
-        motion = motion - (motion @ normal) * normal
-        if np.linalg.norm(motion) <= 1e-3 * g:
-            motion = cam_to_world[f, :3, 2] - (cam_to_world[f, :3, 2] @ normal) * normal
+        nf = frame_normals[f]
+        motion = motion - (motion @ nf) * nf
+        if np.linalg.norm(motion) <= 1e-6 * g:
+            motion = cam_to_world[f, :3, 2] - (cam_to_world[f, :3, 2] @ nf) * nf
         motion /= np.linalg.norm(motion)
-        lateral = np.cross(normal, motion)
+        lateral = np.cross(nf, motion)
         mine = inliers & (cand_f == f)
         if mine.sum() < cfg.min_width_points_per_frame:
             continue

@@ -35,8 +35,16 @@ import shutil
 import sys
 import tempfile
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
+
+# Single-threaded BLAS, set before numpy loads when run as a script (and so in its worker
+# processes): on a 2-core machine shared with other work, OpenBLAS's worker threads spin
+# against the other processes and make timings 2-4x slower and erratic.  An explicit
+# setting in the environment wins; an importer (the tests) keeps its own.
+if __name__ in ("__main__", "__mp_main__"):
+    for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(_var, "1")
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
@@ -47,7 +55,7 @@ import numpy as np  # noqa: E402
 
 from chunk_adapters.atomic import atomic_write_json, atomic_write_text  # noqa: E402
 from chunk_adapters.pose_io import read_poses, write_poses  # noqa: E402
-from chunk_adapters.simulate import SimConfig, load_trajectory  # noqa: E402
+from chunk_adapters.simulate import SimConfig, default_trajectory_path, load_trajectory  # noqa: E402
 from chunk_adapters.simulate_run import simulate_chunks  # noqa: E402
 
 from suite_cases import CASES, build_case  # noqa: E402
@@ -71,6 +79,10 @@ class Unit:
     max_frames: int | None = None
     loops: tuple = LOOPS
     methods: tuple = tuple(METHODS)
+    swift_methods: tuple | None = None      # the SwiftVGGT loop's methods (None: ``methods``)
+
+    def methods_for(self, loop: str) -> tuple:
+        return self.methods if loop != "swiftvggt" or self.swift_methods is None else self.swift_methods
 
 
 @dataclass
@@ -88,7 +100,8 @@ def _units(seq: str, seeds, cases=("baseline",), max_frames=None, **kw) -> list[
 
 def make_plan(mode: str) -> Plan:
     """The fixed plans.  Seeds 0, 1, 2 where a run is short enough to repeat; the long
-    sequences 00 and 05 run one seed (their many chunks already average the per-chunk noise)."""
+    sequences 00 and 05 run one seed (their 90-150 chunks already average the per-chunk
+    noise); the robustness cases run on the first 600 frames of 07 (19 chunks)."""
     robust = ("occluded", "slope", "stops")
     if mode == "full":
         p = Plan(height=42, width=136)
@@ -97,7 +110,7 @@ def make_plan(mode: str) -> Plan:
         p.units += _units("04", [0, 1, 2])
         p.units += _units("05", [0])
         p.units += _units("07", [0, 1, 2])
-        p.units += _units("07", [0, 1, 2], robust)
+        p.units += _units("07", [0, 1, 2], robust, max_frames=600)
         return p
     if mode == "quick":
         p = Plan(height=42, width=136)
@@ -107,7 +120,7 @@ def make_plan(mode: str) -> Plan:
         return p
     if mode == "tiny":
         p = Plan(height=28, width=91)
-        p.units += _units("07", [0], max_frames=200)
+        p.units += _units("07", [0], max_frames=200, swift_methods=("host", "ground"))
         p.units += _units("07", [0], robust, max_frames=200, loops=("vggt_long",), methods=("host", "ground"))
         return p
     raise ValueError(f"unknown mode {mode!r}")
@@ -122,9 +135,9 @@ def run_unit(unit: Unit, plan: Plan, gt_path: Path, work: Path, swift_ok: bool) 
     shutil.rmtree(d, ignore_errors=True)
     d.mkdir(parents=True)
     try:
-        gt_file = write_poses(d / "gt.txt", gt, fmt="kitti")
+        gt_txt = write_poses(d / "gt.txt", gt, fmt="kitti")
         t = time.perf_counter()
-        truth = simulate_chunks(d / "chunks", gt_file, plan.chunk_size, plan.overlap, cfg)
+        truth = simulate_chunks(d / "chunks", gt_txt, plan.chunk_size, plan.overlap, cfg)
         sim_s = time.perf_counter() - t
         gt = read_poses(d / "chunks" / "gt_poses_kitti.txt")
         windows = [tuple(w) for w in truth["windows"]]
@@ -132,53 +145,124 @@ def run_unit(unit: Unit, plan: Plan, gt_path: Path, work: Path, swift_ok: bool) 
         for loop in unit.loops:
             if loop == "swiftvggt" and not swift_ok:
                 continue
-            for method in unit.methods:
-                if loop == "vggt_long":
-                    rec = run_vggt_long(d / "chunks", d / f"out_{method}", gt, windows, plan.overlap, method,
-                                        unit.seed)
-                else:
-                    rec = run_swiftvggt(d / "chunks", d / f"swift_{method}", truth, gt, windows, plan.overlap,
-                                        method, unit.seed)
+            for method in unit.methods_for(loop):
+                try:
+                    if loop == "vggt_long":
+                        rec = run_vggt_long(d / "chunks", d / f"out_{method}", gt, windows, plan.overlap, method,
+                                            unit.seed)
+                    else:
+                        rec = run_swiftvggt(d / "chunks", d / f"swift_{method}", truth, gt, windows, plan.overlap,
+                                            method, unit.seed)
+                except Exception as exc:  # noqa: BLE001 - a run that raises is a result (its error goes to the JSON)
+                    rec = {"loop": loop, "method": method, "error": f"{type(exc).__name__}: {exc}",
+                           "n_frames": int(len(gt)), "n_pairs": len(windows) - 1}
+                    log.warning("  %s %s %-13s %-12s FAILED: %s", unit.sequence, unit.case, loop, method,
+                                rec["error"])
                 rec.update(sequence=unit.sequence, case=unit.case, seed=unit.seed, n_chunks=len(windows),
                            simulate_seconds=sim_s, case_info=case_info)
                 records.append(rec)
-                log.info("  %s %s %-13s %-12s ATE %7.3f m  sigma %.4f  %.1f s", unit.sequence, unit.case, loop,
-                         method, rec["ate_rmse"], rec["scale_ratio_std"] or float("nan"), rec["seconds"])
+                if "error" not in rec:
+                    log.info("  %s %s %-13s %-12s ATE %7.3f m  sigma %.4f  %.1f s", unit.sequence, unit.case,
+                             loop, method, rec["ate_rmse"], rec["scale_ratio_std"] or float("nan"), rec["seconds"])
         return records
     finally:
         shutil.rmtree(d, ignore_errors=True)
 
 
+def gt_file(sequence: str, gt_dir: Path) -> Path | None:
+    """``gt_dir/NN.txt``; for 07 the package's shipped copy (the same file) when it is not
+    there; None when missing."""
+    p = Path(gt_dir) / f"{sequence}.txt"
+    if p.is_file():
+        return p
+    if sequence == "07":
+        return default_trajectory_path()
+    return None
+
+
+def _unit_frames(u: Unit, gt_dir: Path) -> int:
+    """Rough cost of a unit (frames it aligns), to start the longest first."""
+    try:
+        with open(gt_file(u.sequence, gt_dir) or "") as f:
+            n = sum(1 for line in f if line.strip())
+    except OSError:
+        return 0
+    return min(n, u.max_frames or n) * sum(len(u.methods_for(loop)) for loop in u.loops)
+
+
+def _worker_init(level: int) -> None:
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    logging.getLogger("chunk_adapters").setLevel(level)
+    logging.getLogger("sgia_plugin").setLevel(level)
+
+
+def _run_unit_job(args):
+    unit, plan, gt_path, tmp, swift_ok = args
+    return run_unit(unit, plan, Path(gt_path), Path(tmp), swift_ok)
+
+
 def run_suite(mode: str = "full", out_dir: Path | None = DEFAULT_OUT, gt_dir: Path = DEFAULT_GT_DIR,
-              sequences: list[str] | None = None, command: str | None = None, loops: list[str] | None = None) -> dict:
-    """Run a plan, write suite.json and suite.md to ``out_dir`` (None: write nothing)."""
+              sequences: list[str] | None = None, command: str | None = None, loops: list[str] | None = None,
+              jobs: int = 1) -> dict:
+    """Run a plan, write suite.json and suite.md to ``out_dir`` (None: write nothing).
+
+    :param jobs: worker processes (each single-threaded); units (one simulated sequence and
+        all its alignment runs) are spread over them, the longest first.
+    """
     t0 = time.perf_counter()
     plan = make_plan(mode)
     swift_ok, swift_reason = swiftvggt_status()
     if not swift_ok:
         log.warning("SwiftVGGT-style loop not available (%s): its rows are marked TODO", swift_reason)
-    skipped, runs = [], []
+    skipped: list[str] = []
     units = [u for u in plan.units if sequences is None or u.sequence in sequences]
     if loops is not None:
-        units = [Unit(u.sequence, u.case, u.seed, u.max_frames, tuple(x for x in u.loops if x in loops), u.methods)
-                 for u in units]
-    missing = set()
+        units = [replace(u, loops=tuple(x for x in u.loops if x in loops)) for u in units]
+    present, gt_files = [], {}
+    for u in units:
+        gt_path = gt_file(u.sequence, gt_dir)
+        if gt_path is not None:
+            present.append(u)
+            gt_files[u.sequence] = gt_path
+            msg = f"sequence {u.sequence}: not in {gt_dir}, used the copy shipped with the package"
+            if gt_path.parent != Path(gt_dir) and msg not in skipped:
+                log.warning(msg)
+                skipped.append(msg)
+            continue
+        msg = f"sequence {u.sequence}: {Path(gt_dir) / (u.sequence + '.txt')} not found, skipped"
+        if msg not in skipped:
+            log.warning(msg)
+            print(f"[suite] {msg}", file=sys.stderr)
+            skipped.append(msg)
+    order = sorted(range(len(present)), key=lambda i: -_unit_frames(present[i], gt_dir))
     load_start = os.getloadavg() if hasattr(os, "getloadavg") else None
+    results: dict[int, list[dict]] = {}
+    jobs = max(1, min(int(jobs), len(present) or 1))
     with tempfile.TemporaryDirectory(prefix="vggt_suite_") as tmp:
-        for i, u in enumerate(units):
-            gt_path = Path(gt_dir) / f"{u.sequence}.txt"
-            if not gt_path.is_file():
-                if u.sequence not in missing:
-                    msg = f"sequence {u.sequence}: {gt_path} not found, skipped"
-                    log.warning(msg)
-                    print(f"[suite] {msg}", file=sys.stderr)
-                    skipped.append(msg)
-                    missing.add(u.sequence)
-                continue
-            log.info("[%d/%d] sequence %s, case %s, seed %d%s (%.0f s so far)", i + 1, len(units), u.sequence,
-                     u.case, u.seed, f", first {u.max_frames} frames" if u.max_frames else "",
-                     time.perf_counter() - t0)
-            runs += run_unit(u, plan, gt_path, Path(tmp), swift_ok)
+        tasks = {i: (present[i], plan, str(gt_files[present[i].sequence]), tmp, swift_ok)
+                 for i in order}
+        if jobs == 1:
+            for n, i in enumerate(order):
+                u = present[i]
+                log.info("[%d/%d] sequence %s, case %s, seed %d%s (%.0f s so far)", n + 1, len(order), u.sequence,
+                         u.case, u.seed, f", first {u.max_frames} frames" if u.max_frames else "",
+                         time.perf_counter() - t0)
+                results[i] = _run_unit_job(tasks[i])
+        else:
+            import multiprocessing as mp
+            from concurrent.futures import ProcessPoolExecutor, as_completed
+
+            level = logging.getLogger("chunk_adapters").getEffectiveLevel()
+            with ProcessPoolExecutor(jobs, mp_context=mp.get_context("spawn"), initializer=_worker_init,
+                                     initargs=(level,)) as ex:
+                futs = {ex.submit(_run_unit_job, tasks[i]): i for i in order}
+                for n, f in enumerate(as_completed(futs)):
+                    i = futs[f]
+                    results[i] = f.result()
+                    u = present[i]
+                    log.info("[%d/%d done] sequence %s, case %s, seed %d (%.0f s so far)", n + 1, len(order),
+                             u.sequence, u.case, u.seed, time.perf_counter() - t0)
+    runs = [r for i in range(len(present)) for r in results[i]]
     result = {
         "suite_version": SUITE_VERSION,
         "mode": mode,
@@ -188,7 +272,8 @@ def run_suite(mode: str = "full", out_dir: Path | None = DEFAULT_OUT, gt_dir: Pa
                     "numpy": np.__version__, "cpus": os.cpu_count(),
                     "loadavg_start": [round(x, 2) for x in load_start] if load_start else None,
                     "loadavg_end": [round(x, 2) for x in os.getloadavg()] if load_start else None},
-        "settings": {"height": plan.height, "width": plan.width, "chunk_size": plan.chunk_size,
+        "settings": {"height": plan.height, "width": plan.width, "chunk_size": plan.chunk_size, "jobs": jobs,
+                     "blas_threads": os.environ.get("OPENBLAS_NUM_THREADS"),
                      "overlap": plan.overlap, "gt_dir": str(gt_dir), "methods": {k: v for k, v in METHODS.items()},
                      "cases": list(CASES), "camera_height_m": 1.65},
         "swiftvggt": {"available": swift_ok, "reason": swift_reason},
@@ -218,19 +303,35 @@ def main(argv: list[str] | None = None) -> int:
                     help="folder with KITTI odometry pose files NN.txt (default: ../shared/data/kitti_odometry_gt)")
     ap.add_argument("--sequences", nargs="+", help="only these sequences (e.g. 07 04)")
     ap.add_argument("--loops", nargs="+", choices=list(LOOPS), help="only these loops")
+    ap.add_argument("--jobs", type=int, default=None,
+                    help="worker processes, each single-threaded (default: 2 for the full and quick suites "
+                    "on a machine with 2 or more cores, 1 for --tiny)")
     ap.add_argument("-v", "--verbose", action="store_true")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
-    if not args.verbose:
-        for name in ("chunk_adapters", "sgia_plugin"):
-            logging.getLogger(name).setLevel(logging.ERROR)
+    quiet = {} if args.verbose else {name: logging.getLogger(name) for name in ("chunk_adapters", "sgia_plugin")}
+    saved = {name: (lg.level, lg.getEffectiveLevel()) for name, lg in quiet.items()}
+    suite_log_level = log.level
+    log.setLevel(logging.INFO)
+    for lg in quiet.values():
+        lg.setLevel(logging.ERROR)
+    try:
+        return _main(args)
+    finally:  # leave the caller's logging as it was (main() is also called from the tests)
+        for name, lg in quiet.items():
+            lg.setLevel(saved[name][0])
+        log.setLevel(suite_log_level)
+
+
+def _main(args) -> int:
     mode = "quick" if args.quick else "tiny" if args.tiny else "full"
     cmd = "python benchmarks/run_suite.py" + ("" if mode == "full" else f" --{mode}")
     if args.sequences:
         cmd += " --sequences " + " ".join(args.sequences)
     if args.loops:
         cmd += " --loops " + " ".join(args.loops)
-    res = run_suite(mode, args.out, args.gt_dir, args.sequences, command=cmd, loops=args.loops)
+    jobs = args.jobs if args.jobs is not None else (1 if mode == "tiny" else min(2, os.cpu_count() or 1))
+    res = run_suite(mode, args.out, args.gt_dir, args.sequences, command=cmd, loops=args.loops, jobs=jobs)
     print(res["markdown"])
     print(f"[suite] {len(res['runs'])} runs in {res['seconds']:.0f} s; wrote {args.out / 'suite.json'} and "
           f"{args.out / 'suite.md'}", file=sys.stderr)

@@ -36,7 +36,7 @@ from chunk_adapters.realign import realign
 
 log = logging.getLogger("benchmarks.suite")
 
-__all__ = ["METHODS", "METHOD_LABELS", "LOOPS", "LOOP_LABELS", "run_vggt_long", "run_swiftvggt",
+__all__ = ["METHODS", "METHOD_LABELS", "METHOD_SHORT", "HOST_ALIGNER", "LOOPS", "LOOP_LABELS", "run_vggt_long", "run_swiftvggt",
            "swiftvggt_status", "CachedSwiftModel", "timed_global"]
 
 #: method key -> SGIA options (None: the host's alignment alone).
@@ -47,11 +47,15 @@ METHODS: dict[str, dict | None] = {
     "adaptive": {"use_width": True, "adaptive_alpha": True},
 }
 METHOD_LABELS = {
-    "host": "IRLS only",
+    "host": "host only",
     "ground": "SGIA ground",
     "ground_width": "SGIA ground+width",
     "adaptive": "SGIA adaptive",
 }
+#: short column names of the markdown tables
+METHOD_SHORT = {"host": "host", "ground": "ground", "ground_width": "g+w", "adaptive": "adaptive"}
+#: the host's own aligner, per loop
+HOST_ALIGNER = {"vggt_long": "IRLS", "swiftvggt": "Umeyama"}
 LOOPS = ("vggt_long", "swiftvggt")
 LOOP_LABELS = {"vggt_long": "VGGT-Long", "swiftvggt": "SwiftVGGT"}
 
@@ -96,7 +100,10 @@ def _sgia_summary(pairs: list[dict]) -> dict:
 
 def _metrics(gt: np.ndarray, poses: np.ndarray, windows: list) -> dict:
     ev = evaluation.evaluate_trajectory(gt, poses, chunk_ranges=windows)
+    disp = evaluation.chunk_scale_ratios(gt, poses, windows, method="displacement")
+    disp = disp[np.isfinite(disp)]
     return {"ate_rmse": ev["ate_rmse"], "scale_ratio_std": ev["scale_ratio_std"],
+            "scale_ratio_std_displacement": float(disp.std()) if disp.size else None,
             "rpe_trans_pct": ev["rpe_trans_pct"], "rpe_rot_deg_per_100m": ev["rpe_rot_deg_per_100m"],
             "alignment_scale": ev["alignment_scale"]}
 
@@ -134,6 +141,10 @@ def swiftvggt_status() -> tuple[bool, str]:
                 return False, f"chunk_adapters.swiftvggt_loop has no {name}"
     except Exception as exc:  # noqa: BLE001 - reported in the output
         return False, f"{type(exc).__name__}: {exc}"
+    try:  # the loop converts images to a torch tensor when torch is there: import it before timing
+        import torch  # noqa: F401
+    except ImportError:
+        pass
     return True, "ok"
 
 

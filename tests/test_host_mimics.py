@@ -39,7 +39,7 @@ class Recorder:
     def pre_chunk_inference(self, pipeline, chunk_index, frame_indices, images, model):
         host_model = getattr(pipeline, "model", None)
         self.chunks.append({"index": chunk_index, "frames": list(frame_indices), "images": images, "model": model,
-                            "host_model": host_model})
+                            "host_model": host_model, "grad": torch.is_grad_enabled()})
 
     @hookimpl
     def post_irls_alignment(self, pipeline, pair_index, alignment, chunk_a, chunk_b, overlap):
@@ -248,6 +248,7 @@ def test_swiftvggt_hooks_fire_once_per_temporal_chunk_and_pair(tmp_path, sim):
         assert c["frames"] == list(range(a, b))
         assert isinstance(c["images"], torch.Tensor) and torch.equal(c["images"], p.vgg_input[a:b])
         assert c["model"] is p.model and isinstance(c["model"], torch.nn.Module)
+        assert c["grad"]                  # autograd on for the hook, although run() is @torch.no_grad()
     assert [q["index"] for q in rec.pairs] == [0, 1, 2, 3]
     for q, (s, R, t) in zip(rec.pairs, ref.sim3_list):
         i = q["index"]
@@ -349,3 +350,21 @@ def test_swiftvggt_failing_plugin_keeps_host_result(tmp_path, sim):
     for (s1, R1, t1), (s2, R2, t2) in zip(ref.sim3_list, p.sim3_list):
         assert s1 == s2 and np.array_equal(R1, R2) and np.array_equal(t1, t2)
     assert (tmp_path / "fail" / "camera_poses.txt").read_text() == (tmp_path / "ref" / "camera_poses.txt").read_text()
+
+
+# =========================================================================== the real TTA plugin
+def test_tta_plugin_finds_the_lazily_loaded_model_and_never_breaks_the_host(tmp_path, sim):
+    tta_plugin = pytest.importorskip("tta_plugin")
+    if not hasattr(tta_plugin, "install"):
+        pytest.skip("tta_plugin.install not available")
+    ref = make_vggt_long(tmp_path, sim, "ref")
+    ref.run()
+    p = make_vggt_long(tmp_path, sim, "tta")
+    plugin = tta_plugin.install(p, steps=1, n_frames=2, resolution=56)
+    p.run()                                  # the mimic's files are empty and its net is no VGGT: TTA must skip
+    stats = list(plugin.stats)
+    plugin.uninstall()
+    assert len(stats) == 5
+    assert not any("no model found" in str(getattr(s, "skip_reason", "")) for s in stats)
+    assert (tmp_path / "tta" / "camera_poses.txt").read_text() == (tmp_path / "ref" / "camera_poses.txt").read_text()
+    assert "process_single_chunk" not in vars(p)

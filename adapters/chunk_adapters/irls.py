@@ -39,10 +39,22 @@ class IRLSConfig:
 def irls_config_from_host(config: Mapping[str, Any] | None) -> IRLSConfig:
     """Read a VGGT-Long config dict: ``Model.IRLS.{delta,max_iters,tol}`` and either
     ``Model.align_method`` ('sim3' | 'se3') or the older ``Model.using_sim3`` flag."""
-    model = dict((config or {}).get("Model", {}))
-    irls = dict(model.get("IRLS", {}))
-    tol = irls.get("tol", 1e-9)
-    tol = float(eval(tol, {"__builtins__": {}}) if isinstance(tol, str) else tol)  # VGGT-Long stores '1e-9'
+    if config is not None and not isinstance(config, Mapping):
+        raise ValueError(f"config: expected a VGGT-Long config dict, got {type(config).__name__}")
+    model = (config or {}).get("Model", {})
+    if not isinstance(model, Mapping):
+        raise ValueError(f"config['Model']: expected a mapping, got {type(model).__name__}")
+    model = dict(model)
+    irls = model.get("IRLS", {})
+    if irls is None:
+        irls = {}
+    if not isinstance(irls, Mapping):
+        raise ValueError(f"config['Model']['IRLS']: expected a mapping, got {type(irls).__name__}")
+    irls = dict(irls)
+    # VGGT-Long's YAML stores tol as the string '1e-9': parsed as a number, never evaluated
+    tol = _config_number(irls, "tol", 1e-9, lambda v: v >= 0, ">= 0")
+    delta = _config_number(irls, "delta", 0.1, lambda v: v > 0, "> 0")
+    max_iters = _config_number(irls, "max_iters", 5, lambda v: v >= 0 and v == int(v), "an integer >= 0")
     if "align_method" in model:
         method = str(model["align_method"])
         if method not in ("sim3", "se3"):
@@ -50,8 +62,21 @@ def irls_config_from_host(config: Mapping[str, Any] | None) -> IRLSConfig:
         with_scale = method == "sim3"
     else:
         with_scale = bool(model.get("using_sim3", True))
-    return IRLSConfig(delta=float(irls.get("delta", 0.1)), max_iters=int(irls.get("max_iters", 5)), tol=tol,
-                      with_scale=with_scale)
+    return IRLSConfig(delta=delta, max_iters=int(max_iters), tol=tol, with_scale=with_scale)
+
+
+def _config_number(section: Mapping[str, Any], key: str, default: float, ok, rule: str) -> float:
+    """``config['Model']['IRLS'][key]`` as a finite float (numbers and numeric strings)."""
+    raw = section.get(key, default)
+    try:
+        if isinstance(raw, bool):
+            raise TypeError
+        v = float(raw.strip()) if isinstance(raw, str) else float(raw)
+    except (TypeError, ValueError):
+        raise ValueError(f"config['Model']['IRLS']['{key}'] must be a number, got {raw!r}") from None
+    if not np.isfinite(v) or not ok(v):
+        raise ValueError(f"config['Model']['IRLS']['{key}'] must be {rule}, got {raw!r}")
+    return v
 
 
 def overlap_correspondences(point_map1: np.ndarray, conf1: np.ndarray, point_map2: np.ndarray, conf2: np.ndarray,

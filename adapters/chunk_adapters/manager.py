@@ -18,6 +18,7 @@ import pluggy
 
 from . import hookspecs
 from .hookspecs import ENTRY_POINT_GROUP, PROJECT_NAME
+from .sim3 import is_rotation
 
 log = logging.getLogger(__name__)
 
@@ -31,6 +32,10 @@ __all__ = [
     "HookStats",
     "register_adapter_factory",
     "AlreadyInstalledError",
+    "call_guarded",
+    "valid_sim3",
+    "valid_sim3_list",
+    "sim3_problem",
 ]
 
 
@@ -52,7 +57,13 @@ def load_entry_point_plugins(pm: pluggy.PluginManager, name: str | None = None) 
 
 @dataclass
 class HookStats:
-    """Counts of hook calls and of the fallbacks to the host's own result."""
+    """Counts of hook calls and of the fallbacks to the host's own result.
+
+    ``calls[hook]`` counts the adapter's calls of a hook, ``fallbacks[hook]`` the answers
+    that were discarded (one per failing plugin: an exception, or an answer the adapter's
+    validator rejected, or chunk data the adapter could not build for the call), and
+    ``events`` lists each fallback as ``{"hook", "index", "plugin", "reason"}``.
+    """
 
     calls: dict[str, int] = field(default_factory=dict)
     fallbacks: dict[str, int] = field(default_factory=dict)
@@ -61,13 +72,23 @@ class HookStats:
     def record_call(self, hook: str) -> None:
         self.calls[hook] = self.calls.get(hook, 0) + 1
 
-    def record_fallback(self, hook: str, index: int | None, reason: str) -> None:
+    def record_fallback(self, hook: str, index: int | None, reason: str, plugin: str | None = None) -> None:
         self.fallbacks[hook] = self.fallbacks.get(hook, 0) + 1
-        self.events.append({"hook": hook, "index": index, "reason": reason})
+        self.events.append({"hook": hook, "index": index, "plugin": plugin, "reason": reason})
+
+    @property
+    def total_fallbacks(self) -> int:
+        return int(sum(self.fallbacks.values()))
 
     def summary(self) -> str:
-        parts = [f"{h}: {n} calls, {self.fallbacks.get(h, 0)} fallbacks" for h, n in sorted(self.calls.items())]
+        hooks = sorted(set(self.calls) | set(self.fallbacks))
+        parts = [f"{h}: {self.calls.get(h, 0)} calls, {self.fallbacks.get(h, 0)} fallbacks" for h in hooks]
         return "; ".join(parts) if parts else "no hook calls"
+
+    def to_dict(self) -> dict:
+        """JSON-friendly copy: calls, fallbacks and events."""
+        return {"calls": dict(self.calls), "fallbacks": dict(self.fallbacks),
+                "events": [dict(e) for e in self.events]}
 
 
 def _sim3_is_finite(value: Any) -> bool:
@@ -75,43 +96,132 @@ def _sim3_is_finite(value: Any) -> bool:
     return bool(fin()) if callable(fin) else False
 
 
-def call_guarded(pm: pluggy.PluginManager, stats: HookStats, hook: str, index: int | None,
-                 validate: Callable[[Any], bool] | None = None, **kwargs: Any) -> Any:
-    """Call ``pm.hook.<hook>(**kwargs)``; on an exception or an invalid answer return None.
+def _is_wrapper(impl: Any) -> bool:
+    return bool(getattr(impl, "wrapper", False) or getattr(impl, "hookwrapper", False))
 
-    A failure is logged as a warning naming the hook and the chunk/pair ``index``, and
-    counted in ``stats``; the caller then keeps the host's own result.
-    """
-    stats.record_call(hook)
+
+def _explain(validate: Callable[[Any], bool], result: Any) -> str:
+    explain = getattr(validate, "explain", None)
+    if callable(explain):
+        try:
+            why = explain(result)
+        except Exception as exc:  # noqa: BLE001
+            why = f"{type(exc).__name__}: {exc}"
+        if why:
+            return f"invalid result: {why}"
+    return "invalid or non-finite result"
+
+
+def _call_checked(caller: Any, stats: HookStats, hook: str, index: int | None, validate: Callable[[Any], bool] | None,
+                  plugin: str | None, alone: bool, kwargs: dict) -> tuple[bool, Any]:
+    """One pluggy call; ``(ok, result)``.  A failure is logged, counted and gives ``(False, None)``."""
+    who = f" in plugin {plugin!r}" if plugin else ""
+    keep = "keeping the host's result" if alone else "ignoring that plugin's answer"
     try:
-        result = getattr(pm.hook, hook)(**kwargs)
+        result = caller(**kwargs)
     except Exception as exc:  # noqa: BLE001 - a plugin must never break the host
-        log.warning("%s failed at index %s (%s: %s); keeping the host's result",
-                    hook, index, type(exc).__name__, exc)
-        stats.record_fallback(hook, index, f"{type(exc).__name__}: {exc}")
-        return None
+        log.warning("%s failed at index %s%s (%s: %s); %s", hook, index, who, type(exc).__name__, exc, keep)
+        stats.record_fallback(hook, index, f"{type(exc).__name__}: {exc}", plugin)
+        return False, None
     if result is not None and validate is not None:
-        ok = False
         try:
             ok = bool(validate(result))
         except Exception:  # noqa: BLE001
             ok = False
         if not ok:
-            log.warning("%s returned an invalid or non-finite result at index %s; keeping the host's result",
-                        hook, index)
-            stats.record_fallback(hook, index, "invalid or non-finite result")
-            return None
-    return result
+            reason = _explain(validate, result)
+            log.warning("%s returned an %s at index %s%s; %s", hook, reason, index, who, keep)
+            stats.record_fallback(hook, index, reason, plugin)
+            return False, None
+    return True, result
+
+
+def call_guarded(pm: pluggy.PluginManager, stats: HookStats, hook: str, index: int | None,
+                 validate: Callable[[Any], bool] | None = None, **kwargs: Any) -> Any:
+    """Call ``pm.hook.<hook>(**kwargs)``, each plugin inside its own guard.
+
+    A plugin that raises, or whose answer ``validate`` rejects, is logged as a warning
+    naming the hook, the chunk/pair ``index`` and the plugin, and counted in ``stats``;
+    its answer is dropped.  With several plugins each implementation is called on its
+    own (wrappers around every call), in pluggy's order, so one broken plugin never
+    stops another: a ``firstresult`` hook returns the first valid non-None answer, a
+    plain hook the list of the answers that did not fail.  None means: keep the host's
+    own result.  ``KeyboardInterrupt`` and ``SystemExit`` are not caught.
+    """
+    stats.record_call(hook)
+    caller = getattr(pm.hook, hook)
+    impls = [i for i in caller.get_hookimpls() if not _is_wrapper(i)]
+    if len(impls) <= 1:
+        name = impls[0].plugin_name if impls else None
+        return _call_checked(caller, stats, hook, index, validate, name, True, kwargs)[1]
+    spec = getattr(caller, "spec", None)
+    firstresult = bool(spec is not None and spec.opts.get("firstresult"))
+    try:
+        subsets = [(impl.plugin_name, pm.subset_hook_caller(hook, [j.plugin for j in impls if j is not impl]))
+                   for impl in reversed(impls)]          # pluggy calls the last-registered first
+    except Exception:  # noqa: BLE001 - e.g. an unhashable plugin object: one guard for the whole call
+        return _call_checked(caller, stats, hook, index, validate, None, True, kwargs)[1]
+    answers = []
+    for name, sub in subsets:
+        ok, result = _call_checked(sub, stats, hook, index, validate, name, False, kwargs)
+        if not ok:
+            continue
+        if firstresult:
+            if result is not None:
+                return result
+        else:
+            answers.extend(result or [])
+    return None if firstresult else answers
+
+
+def sim3_problem(value: Any) -> str | None:
+    """Why ``value`` is not a usable ``post_irls_alignment`` answer, or None when it is:
+    a :class:`~chunk_adapters.sim3.Sim3` (anything with ``s``, ``R``, ``t``, ``is_finite``)
+    with a finite positive scale, a rotation ``R`` (orthonormal, det +1) and a finite ``t``."""
+    if not all(hasattr(value, a) for a in ("s", "R", "t")) or not callable(getattr(value, "is_finite", None)):
+        return f"expected a Sim3, got {type(value).__name__}"
+    try:
+        s = float(value.s)
+    except Exception:  # noqa: BLE001
+        return f"scale {value.s!r} is not a number"
+    if not math.isfinite(s) or s <= 0:
+        return f"scale s={s} is not a finite positive number"
+    if not _sim3_is_finite(value):
+        return "R or t contains NaN/inf"
+    R = np.asarray(value.R, dtype=np.float64)
+    if not is_rotation(R, atol=1e-4):
+        det = float(np.linalg.det(R)) if R.shape == (3, 3) else float("nan")
+        return f"R is not a rotation (det={det:.6g})"
+    if np.asarray(value.t).shape != (3,):
+        return f"t has shape {np.asarray(value.t).shape}, expected (3,)"
+    return None
 
 
 def valid_sim3(value: Any) -> bool:
-    """Validator for ``post_irls_alignment`` answers: a finite Sim3 with positive scale."""
-    return _sim3_is_finite(value) and value.s > 0 and math.isfinite(value.s)
+    """Validator for ``post_irls_alignment`` answers: a finite Sim3 with positive scale and
+    a rotation block (see :func:`sim3_problem`)."""
+    return sim3_problem(value) is None
+
+
+valid_sim3.explain = sim3_problem  # type: ignore[attr-defined]
 
 
 def valid_sim3_list(expected_len: int) -> Callable[[Any], bool]:
+    def _problem(value: Any) -> str | None:
+        if not isinstance(value, (list, tuple)):
+            return f"expected a list of {expected_len} Sim3, got {type(value).__name__}"
+        if len(value) != expected_len:
+            return f"expected {expected_len} transforms, got {len(value)}"
+        for i, v in enumerate(value):
+            why = sim3_problem(v)
+            if why:
+                return f"entry {i}: {why}"
+        return None
+
     def _check(value: Any) -> bool:
-        return isinstance(value, (list, tuple)) and len(value) == expected_len and all(valid_sim3(v) for v in value)
+        return _problem(value) is None
+
+    _check.explain = _problem  # type: ignore[attr-defined]
     return _check
 
 

@@ -90,12 +90,8 @@ class ChunkPrediction:
         return self.cam_to_world[:, :3, 3]
 
     # ------------------------------------------------------------------ validation
-    def validate(self, max_nonfinite_ratio: float = 0.5, check_rigid: bool = True) -> "ChunkPrediction":
-        """Check shapes, dtypes, finiteness and pose rigidity; return ``self``.
-
-        Raises:
-            ChunkValidationError: naming the field, the expected and the actual value.
-        """
+    def _structure(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Shape and dtype checks; the (points, conf (F,H,W), poses) arrays."""
         pts = _as_float_array("world_points", self.world_points)
         if pts.ndim != 4 or pts.shape[-1] != 3:
             raise ChunkValidationError(f"world_points: expected shape (F,H,W,3), got {tuple(pts.shape)}")
@@ -125,17 +121,61 @@ class ChunkPrediction:
                 if name == "depth" and a.ndim == 4 and a.shape[-1] == 1:
                     a = a[..., 0]
                 _check_shape(name, a, shape)
+        return pts, conf, poses
 
-        bad = 1.0 - finite_ratio(pts)
-        if bad > max_nonfinite_ratio:
+    def validate_structure(self) -> "ChunkPrediction":
+        """Shapes and dtypes only (NaN/inf, confidences and poses are not looked at); ``self``.
+
+        Raises:
+            ChunkValidationError: naming the field, the expected and the actual shape/dtype.
+        """
+        self._structure()
+        return self
+
+    def validate(self, max_nonfinite_ratio: float = 0.5, check_rigid: bool = True,
+                 require_usable: bool = True) -> "ChunkPrediction":
+        """Check shapes, dtypes, finiteness, confidences and pose rigidity; return ``self``.
+
+        :param max_nonfinite_ratio: largest tolerated fraction of NaN/inf values in
+            ``world_points`` and in ``conf``.
+        :param check_rigid: camera rotations must be orthonormal with det +1 (1e-3) and
+            the last row [0, 0, 0, 1].
+        :param require_usable: False accepts a chunk without a usable pixel (any NaN/inf
+            ratio, every confidence 0): its pairs then fall back.  Camera poses must still
+            be finite and confidences non-negative.
+
+        Raises:
+            ChunkValidationError: naming the field, the expected and the actual value.
+        """
+        pts, conf, poses = self._structure()
+        if require_usable:
+            bad = 1.0 - finite_ratio(pts)
+            if bad > max_nonfinite_ratio:
+                raise ChunkValidationError(
+                    f"world_points: {bad:.1%} of values are NaN/inf (limit {max_nonfinite_ratio:.0%})"
+                )
+            bad_c = 1.0 - finite_ratio(conf)
+            if bad_c > max_nonfinite_ratio:
+                raise ChunkValidationError(
+                    f"conf: {bad_c:.1%} of values are NaN/inf (limit {max_nonfinite_ratio:.0%})")
+        with np.errstate(invalid="ignore"):
+            neg = conf < 0
+        n_neg = int(np.count_nonzero(neg))
+        if n_neg:
             raise ChunkValidationError(
-                f"world_points: {bad:.1%} of values are NaN/inf (limit {max_nonfinite_ratio:.0%})"
+                f"conf: {n_neg} of {conf.size} values are negative (min {float(np.min(conf[neg])):.6g}); "
+                f"confidences must be >= 0 (VGGT's are >= 1)"
             )
-        bad_c = 1.0 - finite_ratio(conf)
-        if bad_c > max_nonfinite_ratio:
-            raise ChunkValidationError(f"conf: {bad_c:.1%} of values are NaN/inf (limit {max_nonfinite_ratio:.0%})")
-        if not np.all(np.isfinite(poses)):
-            raise ChunkValidationError("cam_to_world: contains NaN/inf")
+        if require_usable:
+            finite_c = conf[np.isfinite(conf)]
+            if finite_c.size and not np.any(finite_c > 0):
+                raise ChunkValidationError(
+                    f"conf: no pixel has a positive confidence (all {finite_c.size} finite values are 0)")
+        finite_pose = np.isfinite(poses).all(axis=(1, 2))
+        if not finite_pose.all():
+            first = int(np.argmin(finite_pose))
+            raise ChunkValidationError(
+                f"cam_to_world[{first}]: contains NaN/inf ({int((~finite_pose).sum())} of {len(poses)} poses)")
         if check_rigid:
             Rs = poses[:, :3, :3].astype(np.float64)
             dets = np.linalg.det(Rs)
@@ -146,8 +186,11 @@ class ChunkPrediction:
                     f"cam_to_world[{worst}]: rotation block is not rigid (det={dets[worst]:.6f}, "
                     f"max |R^T R - I|={orth[worst]:.2e})"
                 )
-            if np.abs(poses[:, 3, :] - np.array([0, 0, 0, 1.0])).max() > 1e-6:
-                raise ChunkValidationError("cam_to_world: last row is not [0, 0, 0, 1]")
+            last = np.abs(poses[:, 3, :] - np.array([0, 0, 0, 1.0])).max(axis=1)
+            if last.max() > 1e-6:
+                k = int(np.argmax(last))
+                raise ChunkValidationError(
+                    f"cam_to_world[{k}]: last row is {poses[k, 3, :].tolist()}, expected [0, 0, 0, 1]")
         return self
 
     # --------------------------------------------------------------- conversions

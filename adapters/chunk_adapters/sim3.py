@@ -17,7 +17,7 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
-__all__ = ["Sim3", "umeyama", "accumulate", "is_rotation"]
+__all__ = ["Sim3", "umeyama", "accumulate", "is_rotation", "align_poses"]
 
 
 def is_rotation(R: np.ndarray, atol: float = 1e-5) -> bool:
@@ -216,3 +216,56 @@ def _umeyama_from_moments(mu_s, mu_d, cov, var_s, with_scale: bool = True) -> Si
         s = 1.0
     t = mu_d - s * (R @ mu_s)
     return Sim3(s, R, t)
+
+
+def align_poses(src_cam_to_world: np.ndarray, dst_cam_to_world: np.ndarray, with_scale: bool = True,
+                min_motion: float = 1e-9) -> tuple[Sim3, str | None]:
+    """The similarity that maps the poses ``src`` onto ``dst`` (the same cameras in two frames).
+
+    For camera-to-world poses of the same frames predicted in two chunks (``src`` in chunk
+    b's frame, ``dst`` in chunk a's), ``T`` with ``T.apply_to_poses(src) ~ dst``:
+    ``R`` is the chordal mean of ``R_dst_i R_src_i^T`` (SVD projection onto SO(3)), ``s``
+    the least-squares ratio of the camera-centre displacements about their means (with ``R``
+    fixed) and ``t = mean(c_dst) - s R mean(c_src)``.  This needs no point map, so it is the
+    fallback when a pair's point maps cannot be aligned (no usable pixel, a lost chunk file).
+
+    :param with_scale: False fixes s = 1 (SE(3)).
+    :param min_motion: below this mean squared centre displacement (relative to the
+        centres' magnitude) the scale is unobservable and s = 1 is used.
+    :return: ``(T, note)``; ``note`` says when the scale could not be measured, else None.
+    :raises ValueError: on mismatched shapes, no poses, or non-finite input.
+    """
+    A = np.asarray(src_cam_to_world, dtype=np.float64)
+    B = np.asarray(dst_cam_to_world, dtype=np.float64)
+    if A.ndim != 3 or A.shape[1:] != (4, 4) or A.shape != B.shape:
+        raise ValueError(f"align_poses expects two (N,4,4) pose arrays of equal shape, got {A.shape} and {B.shape}")
+    if A.shape[0] == 0:
+        raise ValueError("align_poses: no poses")
+    if not (np.all(np.isfinite(A)) and np.all(np.isfinite(B))):
+        raise ValueError("align_poses: poses contain NaN/inf")
+    Ra, Rb = A[:, :3, :3], B[:, :3, :3]
+    M = np.einsum("nij,nkj->ik", Rb, Ra)                  # sum_i R_dst_i R_src_i^T
+    U, _, Vt = np.linalg.svd(M)
+    S = np.ones(3)
+    if np.linalg.det(U) * np.linalg.det(Vt) < 0:
+        S[2] = -1.0
+    R = (U * S) @ Vt
+    ca, cb = A[:, :3, 3], B[:, :3, 3]
+    ma, mb = ca.mean(0), cb.mean(0)
+    da, db = ca - ma, cb - mb
+    note = None
+    s = 1.0
+    if with_scale:
+        var = float(np.einsum("ij,ij->", da, da)) / A.shape[0]
+        ref = max(float(np.einsum("ij,ij->", ca, ca)) / A.shape[0], float(np.einsum("ij,ij->", cb, cb)) / A.shape[0],
+                  1e-300)
+        if var > min_motion * ref and var > 0:
+            s_ls = float(np.einsum("ij,ij->", db, da @ R.T)) / (var * A.shape[0])
+            if np.isfinite(s_ls) and s_ls > 0:
+                s = s_ls
+            else:
+                note = f"scale not measurable (least-squares scale {s_ls:.3g}); s = 1"
+        else:
+            note = "scale not measurable (the cameras hardly move); s = 1"
+    t = mb - s * (R @ ma)
+    return Sim3(s, R, t), note

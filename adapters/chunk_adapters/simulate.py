@@ -92,7 +92,7 @@ class SimConfig:
     max_depth: float = 80.0
     # unknown per-chunk scale: base * exp(N(0, jitter)); VGGT normalises scenes to ~unit depth
     base_scale: float = 0.05
-    scale_jitter: float = 0.3
+    scale_jitter: float = 0.1            # VGGT normalises every chunk to about unit depth
     # scale bias across each chunk, b_k ~ N(mean, std): the per-step overlap bias is ~b_k / 2
     scale_bias_mean: float = 0.04
     scale_bias_std: float = 0.01

@@ -18,7 +18,8 @@ Seam (one, per instance; the class, the module and its globals are untouched)
 
 * before the call: ``pre_chunk_inference`` with ``images = images_chunk`` (the host's
   (F,3,H,W) tensor) and ``model`` = the torch module found from ``pipeline.model`` at
-  that moment (SwiftVGGT's ``self.model`` is the VGGT module itself);
+  that moment (SwiftVGGT's ``self.model`` is the VGGT module itself), with autograd
+  enabled for the hook (``run()`` is ``@torch.no_grad()`` in SwiftVGGT);
 * after the call: when the call appended one transform and one chunk, the pair
   (chunk_idx - 1, chunk_idx) goes through ``post_irls_alignment`` and a replacement is
   written back into ``sim3_list`` in place; after the last temporal chunk
@@ -38,8 +39,10 @@ memory): world-to-camera ``extrinsic`` (F,3,4) is inverted to camera-to-world,
 
 from __future__ import annotations
 
+import contextlib
 import inspect
 import logging
+import sys
 from typing import Any, Mapping
 
 import numpy as np
@@ -121,6 +124,17 @@ def swiftvggt_overlap(chunk_a: ChunkPrediction, chunk_b: ChunkPrediction, args: 
                    conf_threshold=0.0, frame_indices=np.arange(start_b, start_b + ov), mask=mask)
 
 
+def grad_enabled():
+    """``torch.enable_grad()`` when the host uses torch (already imported), else a no-op.
+
+    SwiftVGGT decorates ``run()`` with ``@torch.no_grad()``, so its temporal chunks, and
+    the hook called before each, would otherwise run with autograd off.  The host's own
+    inference is unaffected: grad mode is restored when the hook returns.
+    """
+    torch = sys.modules.get("torch")
+    return torch.enable_grad() if torch is not None else contextlib.nullcontext()
+
+
 class SwiftVGGTAdapter:
     """Installs the hook seam on one ``SwiftVGGT`` instance; ``uninstall`` restores it."""
 
@@ -196,9 +210,10 @@ class SwiftVGGTAdapter:
             start, end = int(start_idx), int(end_idx)
         except (TypeError, ValueError):
             start, end = (int(x) for x in p.chunk_list[chunk_idx])
-        self.att.guarded("pre_chunk_inference", chunk_idx, pipeline=p, chunk_index=chunk_idx,
-                         frame_indices=list(range(start, end)), images=images,
-                         model=resolve_torch_model(getattr(p, "model", None)))
+        with grad_enabled():  # SwiftVGGT's run() is @torch.no_grad(); adaptation needs gradients
+            self.att.guarded("pre_chunk_inference", chunk_idx, pipeline=p, chunk_index=chunk_idx,
+                             frame_indices=list(range(start, end)), images=images,
+                             model=resolve_torch_model(getattr(p, "model", None)))
 
     def chunk_store(self) -> MemoryChunkStore:
         """This run's chunks, converted from ``temporal_chunk_list`` on demand."""

@@ -29,6 +29,7 @@ Differences, on purpose: no loop detection (``loop_results`` is empty; there is 
 descriptor to compute with a simulated model) and no point-cloud export; the model is
 pluggable (see :class:`SimulatedSwiftModel` for the protocol: ``load_images``,
 ``patch_tokens``, ``infer_temporal_chunk``), given as an object or a zero-argument factory;
+``run()`` runs under ``torch.no_grad()`` when torch is installed, as the host's does;
 ``camera_poses.txt`` is written rigid (SwiftVGGT writes ``(S @ c2w)[:3]`` with the chunk
 scale left in the rotation block) in its 12-number KITTI layout; the accumulated transforms
 are kept as ``self.aligned_sim3_list`` (the host keeps them in a local variable).
@@ -37,10 +38,11 @@ are kept as ``self.aligned_sim3_list`` (the host keeps them in a local variable)
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
 import os
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any, Sequence
 
 import numpy as np
 
@@ -216,6 +218,14 @@ def _to_numpy(x: Any) -> np.ndarray:
     if hasattr(x, "detach"):  # a torch tensor
         return x.detach().cpu().float().numpy()
     return np.asarray(x)
+
+
+def _no_grad():
+    try:
+        import torch
+    except ImportError:
+        return contextlib.nullcontext()
+    return torch.no_grad()
 
 
 def _concat(parts: list) -> Any:
@@ -446,6 +456,10 @@ class SwiftVGGT:
             self.run_single_temporal_chunk(patch_tokens_chunk, images_chunk, chunk_idx, start_idx, end_idx)
 
     def run(self) -> None:
+        with _no_grad():  # SwiftVGGT's run() is @torch.no_grad()
+            self._run()
+
+    def _run(self) -> None:
         patch_tokens, loop_results = self.run_loop_detection(self.args)
         self.run_temporal_chunks(patch_tokens)
         sim3_list = self.loop_optimizer.optimize(self.sim3_list, self.loop_sim3_list)

@@ -71,8 +71,19 @@ class _HookedSim3List(list):
 
     def append(self, item):  # noqa: D401 - list API
         pair_index = len(self)
-        super().append(self._adapter.on_pair_aligned(pair_index, item))
-        self._adapter.maybe_finish_sequential(self)
+        try:
+            value = self._adapter.on_pair_aligned(pair_index, item)
+        except Exception as exc:  # noqa: BLE001 - the host's transform must reach its list
+            log.warning("pair %d: adapter error (%s: %s); keeping the host's transform", pair_index,
+                        type(exc).__name__, exc)
+            self._adapter.att.stats.record_fallback("post_irls_alignment", pair_index, f"adapter: {exc}")
+            value = item
+        super().append(value)
+        try:
+            self._adapter.maybe_finish_sequential(self)
+        except Exception as exc:  # noqa: BLE001
+            log.warning("post_sequential_alignment skipped: adapter error (%s: %s)", type(exc).__name__, exc)
+            self._adapter.att.stats.record_fallback("post_sequential_alignment", None, f"adapter: {exc}")
 
 
 class VGGTLongAdapter:
@@ -106,9 +117,15 @@ class VGGTLongAdapter:
                 bound = sig.bind(*args, **kwargs)
                 bound.apply_defaults()
                 a = bound.arguments
-                self.before_chunk(a.get("range_1"), a.get("chunk_idx"), a.get("range_2"), a.get("is_loop", False))
             except TypeError:
-                pass  # let the host raise its own error for a bad call
+                a = None  # let the host raise its own error for a bad call
+            if a is not None:
+                try:
+                    self.before_chunk(a.get("range_1"), a.get("chunk_idx"), a.get("range_2"), a.get("is_loop", False))
+                except Exception as exc:  # noqa: BLE001 - the adapter must never break the host
+                    log.warning("pre_chunk_inference skipped for chunk %s: adapter error (%s: %s)",
+                                a.get("chunk_idx"), type(exc).__name__, exc)
+                    self.att.stats.record_fallback("pre_chunk_inference", a.get("chunk_idx"), f"adapter: {exc}")
             return orig_chunk(*args, **kwargs)
 
         def process_long_sequence(*args, **kwargs):
@@ -124,6 +141,9 @@ class VGGTLongAdapter:
                     original_list[:] = list(hooked)
                     p.sim3_list = original_list
                 self._store = None
+                if self.att.stats.total_fallbacks:  # the end-of-run summary
+                    log.warning("VGGT-Long run: %d hook fallbacks to the host's result (%s)",
+                                self.att.stats.total_fallbacks, self.att.stats.summary())
 
         process_single_chunk.__wrapped__ = orig_chunk  # type: ignore[attr-defined]
         process_long_sequence.__wrapped__ = orig_seq  # type: ignore[attr-defined]

@@ -21,6 +21,17 @@ model late); and when ``model`` is None and a chunk file already exists in
 ``result_unaligned_dir`` it is reused instead of inferred, which is how ``vggt-align
 realign`` re-runs alignment on a cached run without touching the cached files.  Poses are
 written rigid (VGGT-Long writes ``S @ c2w`` with the scale left in the rotation block).
+
+Faults, as the host handles them (the default): a model output with the wrong shapes
+raises at once; one with NaN/inf points or poses is saved with a warning (the host saves
+whatever the model returns, so the remaining chunks are still inferred and cached); a
+pair whose alignment fails (no usable pixel: 'No matching point pairs were found!', a
+chunk file lost since it was written) raises, naming the pair.  With
+``align_fallback=True`` (``vggt-align realign`` sets it) such a pair is aligned on the
+overlap frames' camera poses instead (:func:`~chunk_adapters.sim3.align_poses`, from the
+poses the loop keeps in memory), a warning is logged and the pair is recorded in
+``align_fallbacks``; the run completes with one finite pose per frame whenever every
+chunk's own poses are finite.
 """
 
 from __future__ import annotations
@@ -36,8 +47,8 @@ import numpy as np
 from .atomic import atomic_save_npy, atomic_write_text
 from .chunk_io import chunk_path, load_chunk_file
 from .irls import irls_config_from_host
-from .prediction import ChunkPrediction
-from .sim3 import Sim3
+from .prediction import ChunkPrediction, finite_ratio
+from .sim3 import Sim3, align_poses
 from .simulate import chunk_windows
 
 log = logging.getLogger(__name__)
@@ -76,6 +87,38 @@ def default_config(chunk_size: int = 60, overlap: int = 30, using_sim3: bool = T
     return cfg
 
 
+def _config_int(model: dict, key: str) -> int:
+    """``config['Model'][key]`` as an int (an int, or an integral float/str such as 60.0 or '60')."""
+    v = model[key]
+    if isinstance(v, bool):
+        raise ValueError(f"config['Model']['{key}'] must be an integer, got {v!r}")
+    try:
+        f = float(v)
+    except (TypeError, ValueError):
+        raise ValueError(f"config['Model']['{key}'] must be an integer, got {v!r}") from None
+    if not np.isfinite(f) or f != int(f):
+        raise ValueError(f"config['Model']['{key}'] must be an integer, got {v!r}")
+    return int(f)
+
+
+def _with_pair(exc: Exception, chunk_idx: int) -> Exception:
+    """``exc`` of the same type with the pair named in front of its message (or ``exc`` itself)."""
+    try:
+        return type(exc)(f"aligning chunk {chunk_idx + 1} to chunk {chunk_idx} failed: {exc}")
+    except Exception:  # noqa: BLE001 - an exception type with another constructor
+        return exc
+
+
+def _warn_nonfinite(chunk: ChunkPrediction, chunk_idx: int) -> None:
+    bad_pts = 1.0 - finite_ratio(chunk.world_points)
+    bad_conf = 1.0 - finite_ratio(chunk.conf)
+    bad_pose = not np.all(np.isfinite(chunk.cam_to_world))
+    if bad_pts > 0.5 or bad_conf > 0.5 or bad_pose:
+        log.warning("chunk %d: the model returned %.1f%% NaN/inf world_points, %.1f%% NaN/inf conf%s; saved as "
+                    "returned (the alignment of its pairs may fail)", chunk_idx, 100 * bad_pts, 100 * bad_conf,
+                    ", NaN/inf camera poses" if bad_pose else "")
+
+
 class VGGT_Long:  # noqa: N801 - the host's class name
     """In-tree VGGT-Long-style pipeline.
 
@@ -88,11 +131,16 @@ class VGGT_Long:  # noqa: N801 - the host's class name
         one, or None to reuse cached chunk files.
     :param img_list: image paths to use instead of listing ``image_dir``.
     :param unaligned_dir: where chunk files live (default ``save_dir/_tmp_results_unaligned``).
+    :param align_fallback: when a pair's alignment fails, align it on the overlap frames'
+        camera poses instead of raising (not the host's behaviour; ``vggt-align realign``
+        uses it); each such pair is logged and listed in ``align_fallbacks``.
     """
 
     def __init__(self, image_dir: str | os.PathLike | None, save_dir: str | os.PathLike, config: dict,
                  model: Any = None, img_list: Sequence[str] | None = None,
-                 unaligned_dir: str | os.PathLike | None = None):
+                 unaligned_dir: str | os.PathLike | None = None, align_fallback: bool = False):
+        if not isinstance(config, dict):
+            raise ValueError(f"config: expected a VGGT-Long config dict, got {type(config).__name__}")
         self.config = copy.deepcopy(config)
         m = self.config.get("Model")
         if not isinstance(m, dict):
@@ -100,8 +148,8 @@ class VGGT_Long:  # noqa: N801 - the host's class name
         for key in ("chunk_size", "overlap"):
             if key not in m:
                 raise ValueError(f"config['Model']: missing '{key}'")
-        self.chunk_size = int(m["chunk_size"])
-        self.overlap = int(m["overlap"])
+        self.chunk_size = _config_int(m, "chunk_size")
+        self.overlap = _config_int(m, "overlap")
         if self.chunk_size < 2:
             raise ValueError(f"config['Model']['chunk_size'] must be >= 2, got {self.chunk_size}")
         if self.overlap < 1:
@@ -131,6 +179,8 @@ class VGGT_Long:  # noqa: N801 - the host's class name
         self.sim3_list: list = []
         self.loop_sim3_list: list = []
         self.loop_predict_list: list = []
+        self.align_fallback = bool(align_fallback)
+        self.align_fallbacks: list[dict] = []
 
     # ------------------------------------------------------------------ the host's steps
     def run(self) -> None:
@@ -165,7 +215,9 @@ class VGGT_Long:  # noqa: N801 - the host's class name
                 if isinstance(val, np.ndarray) and key != "sim_meta" and val.ndim >= 1 and val.shape[0] == 1 \
                         and len(chunk_image_paths) != 1:
                     predictions[key] = val[0]  # squeeze a batch axis, as the host does
-            ChunkPrediction.from_vggt_long(predictions, range(start_idx, end_idx))  # validates shapes
+            chunk = ChunkPrediction.from_vggt_long(predictions, range(start_idx, end_idx), validate=False)
+            chunk.validate_structure()  # shapes and dtypes: a malformed output is a bug of the model adapter
+            _warn_nonfinite(chunk, chunk_idx)  # NaN/inf values are saved, as the host saves them
             atomic_save_npy(save_path, predictions)
         chunk_range = self.chunk_indices[chunk_idx]
         self.all_camera_poses.append((chunk_range, np.asarray(predictions["extrinsic"], dtype=np.float64)))
@@ -184,28 +236,73 @@ class VGGT_Long:  # noqa: N801 - the host's class name
 
         del self.model  # as the host: the model is gone before alignment
 
+        self.align_fallbacks = []
         for chunk_idx in range(len(self.chunk_indices) - 1):
-            chunk_data1 = load_chunk_file(chunk_path(self.result_unaligned_dir, chunk_idx))
-            chunk_data2 = load_chunk_file(chunk_path(self.result_unaligned_dir, chunk_idx + 1))
-            point_map1 = chunk_data1["world_points"][-self.overlap:]
-            point_map2 = chunk_data2["world_points"][: self.overlap]
-            conf1 = chunk_data1["world_points_conf"][-self.overlap:]
-            conf2 = chunk_data2["world_points_conf"][: self.overlap]
-            conf_threshold = min(np.median(conf1), np.median(conf2)) * 0.1
-            # Looked up in this module's globals at call time, as the host does.
-            s, R, t = globals()["weighted_align_point_maps"](point_map1, conf1, point_map2, conf2,
-                                                             conf_threshold=conf_threshold, config=self.config)
+            try:
+                s, R, t = self._align_pair(chunk_idx)
+            except Exception as exc:  # noqa: BLE001 - re-raised unless align_fallback
+                if not self.align_fallback:
+                    named = _with_pair(exc, chunk_idx)
+                    if named is exc:
+                        raise
+                    raise named from exc
+                s, R, t = self._fallback_pair(chunk_idx, exc)
             self.sim3_list.append((s, R, t))
 
+        if self.align_fallbacks:
+            log.warning("%d of %d pairs were aligned on camera poses instead of point maps: pairs %s",
+                        len(self.align_fallbacks), len(self.chunk_indices) - 1,
+                        [f["pair"] for f in self.align_fallbacks])
         self.sim3_list = accumulate_sim3_transforms(self.sim3_list)
         if self.config["Model"].get("save_aligned", False):
             self._save_aligned_chunks()
         self.save_camera_poses()
 
+    def _align_pair(self, chunk_idx: int) -> tuple:
+        """The host's alignment of chunk ``chunk_idx + 1`` into chunk ``chunk_idx`` (point maps, IRLS)."""
+        chunk_data1 = load_chunk_file(chunk_path(self.result_unaligned_dir, chunk_idx))
+        chunk_data2 = load_chunk_file(chunk_path(self.result_unaligned_dir, chunk_idx + 1))
+        point_map1 = chunk_data1["world_points"][-self.overlap:]
+        point_map2 = chunk_data2["world_points"][: self.overlap]
+        conf1 = chunk_data1["world_points_conf"][-self.overlap:]
+        conf2 = chunk_data2["world_points_conf"][: self.overlap]
+        conf_threshold = min(np.median(conf1), np.median(conf2)) * 0.1
+        # Looked up in this module's globals at call time, as the host does.
+        s, R, t = globals()["weighted_align_point_maps"](point_map1, conf1, point_map2, conf2,
+                                                         conf_threshold=conf_threshold, config=self.config)
+        Sim3.from_tuple((s, R, t))  # raises on a non-finite or non-positive result
+        return s, R, t
+
+    def _fallback_pair(self, chunk_idx: int, exc: Exception) -> tuple:
+        """Align pair ``chunk_idx`` on the overlap frames' camera poses (kept in memory);
+        identity when even those are unusable.  Logged and recorded in ``align_fallbacks``."""
+        reason = f"{type(exc).__name__}: {exc}"
+        note = None
+        try:
+            (_, c2w_a), (_, c2w_b) = self.all_camera_poses[chunk_idx], self.all_camera_poses[chunk_idx + 1]
+            ov = self.overlap
+            T, note = align_poses(np.asarray(c2w_b)[:ov], np.asarray(c2w_a)[-ov:],
+                                  with_scale=irls_config_from_host(self.config).with_scale)
+            method = "camera poses"
+        except Exception as exc2:  # noqa: BLE001
+            T, method, note = Sim3(), "identity", f"camera poses unusable ({type(exc2).__name__}: {exc2})"
+        log.warning("pair %d (chunk %d -> chunk %d): host alignment failed (%s); aligned on %s instead "
+                    "(s=%.6g)%s", chunk_idx, chunk_idx + 1, chunk_idx, reason, method, T.s,
+                    f"; {note}" if note else "")
+        self.align_fallbacks.append({"pair": chunk_idx, "method": method, "reason": reason, "note": note,
+                                     "s": T.s})
+        return T.as_tuple()
+
     def _save_aligned_chunks(self) -> None:
         os.makedirs(self.result_aligned_dir, exist_ok=True)
         for chunk_idx in range(len(self.chunk_indices)):
-            data = load_chunk_file(chunk_path(self.result_unaligned_dir, chunk_idx))
+            try:
+                data = load_chunk_file(chunk_path(self.result_unaligned_dir, chunk_idx))
+            except Exception as exc:  # noqa: BLE001
+                if not self.align_fallback:
+                    raise
+                log.warning("aligned chunk %d not saved: %s", chunk_idx, exc)
+                continue
             if chunk_idx > 0:
                 S = Sim3.from_tuple(self.sim3_list[chunk_idx - 1])
                 data["world_points"] = S.apply(data["world_points"])

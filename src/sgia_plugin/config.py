@@ -56,8 +56,14 @@ class SGIAConfig:
             above the one chunk plane; robust to slope changes within a chunk (True).
         local_hypotheses: RANSAC hypotheses per frame for the local planes (all frames
             scored in one batch); the local planes then refit like the chunk plane.
-        local_window: frame f's plane is refit on the ground inliers of frames
-            f - local_window .. f + local_window (0: the frame's own points only).
+        local_sample_band: the triples of a frame's hypotheses are drawn from its
+            candidates within this fraction of the rough camera-to-ground distance of the
+            chunk plane (all of the frame's candidates when fewer than 3 are).
+        local_score_points: each frame's hypotheses are scored on up to this many of its
+            candidates (evenly strided).
+        local_refit_iterations: least-squares refits of the local planes.
+        local_window: a frame's plane passes through its own ground inliers with the
+            mean normal of frames f - local_window .. f + local_window (0: own normal).
         min_local_points: ground candidates a frame needs for a local plane.
         max_local_tilt_deg: largest angle between a local plane and the chunk plane.
         min_frame_ratio: fraction of frames that must see ground (>= min_points_per_frame
@@ -86,6 +92,16 @@ class SGIAConfig:
         alpha: blend s = alpha s_sgia + (1 - alpha) s_host (1.0: pure SGIA, SE(3)-like).
         adaptive_alpha: alpha = min_alpha + (max_alpha - min_alpha) * pair confidence.
         min_alpha, max_alpha: bounds of the adaptive alpha.
+        pivot: the point whose image under the host's transform is kept when the scale
+            is replaced: 'overlap_points' (the confidence-weighted centroid of the
+            overlap's points in chunk b, ``Overlap.centroid_b()``; the design's rule) or
+            'overlap_cameras' (the centroid of chunk b's overlap camera centres: the
+            trajectory is what is evaluated, and the points' centroid lies tens of metres
+            ahead of the cameras, so with a scale bias inside chunks it moves them more).
+        max_bridge_chunks: when chunk a of a pair has no ground but chunk b has, the
+            scale is anchored on the nearest earlier chunk with a ground, at most this many
+            chunks back (source 'bridge'), so that chunks without a ground do not pass the
+            host's scale error on to the rest of the sequence; 0 disables.
         max_host_deviation: SGIA's scale is rejected ('disagrees with the host') when
             |log(s_sgia / s_host)| > log(1 + max_host_deviation); None disables.
 
@@ -118,7 +134,10 @@ class SGIAConfig:
     # ground height
     local_refine: bool = True
     local_hypotheses: int = 32
-    local_window: int = 5
+    local_sample_band: float = 0.3
+    local_score_points: int = 96
+    local_refit_iterations: int = 3
+    local_window: int = 2
     min_local_points: int = 10
     max_local_tilt_deg: float = 15.0
     min_frame_ratio: float = 0.5
@@ -140,6 +159,8 @@ class SGIAConfig:
     adaptive_alpha: bool = False
     min_alpha: float = 0.5
     max_alpha: float = 1.0
+    pivot: str = "overlap_points"
+    max_bridge_chunks: int = 10
     max_host_deviation: float | None = 0.3
     # metric
     camera_height: float | None = None
@@ -158,12 +179,15 @@ class SGIAConfig:
         check(finite(self.tau) and 0.0 <= self.tau < 100.0, "tau", "in [0, 100)")
         for name in ("candidate_budget", "ransac_iterations", "sample_run_length", "ransac_verify_top",
                      "min_candidates", "min_ground_points", "min_points_per_frame",
-                     "min_width_points_per_frame", "local_hypotheses", "min_local_points"):
+                     "min_width_points_per_frame", "local_hypotheses", "min_local_points", "local_score_points",
+                     "local_refit_iterations"):
             v = getattr(self, name)
             check(isinstance(v, int) and not isinstance(v, bool) and v >= 1, name, "an integer >= 1")
         check(self.candidate_budget >= 3, "candidate_budget", ">= 3")
         check(isinstance(self.refit_iterations, int) and self.refit_iterations >= 0, "refit_iterations",
               "an integer >= 0")
+        check(isinstance(self.max_bridge_chunks, int) and not isinstance(self.max_bridge_chunks, bool)
+              and self.max_bridge_chunks >= 0, "max_bridge_chunks", "an integer >= 0")
         check(isinstance(self.local_window, int) and not isinstance(self.local_window, bool)
               and self.local_window >= 0, "local_window", "an integer >= 0")
         check(self.ransac_score_points is None
@@ -185,7 +209,8 @@ class SGIAConfig:
             check(finite(getattr(self, name)) and 0.0 <= getattr(self, name) <= 1.0, name, "in [0, 1]")
         check(finite(self.full_inlier_ratio) and 0.0 < self.full_inlier_ratio <= 1.0, "full_inlier_ratio",
               "in (0, 1]")
-        for name in ("max_height_spread", "max_width_spread", "precision_scale", "max_height_mismatch"):
+        for name in ("max_height_spread", "max_width_spread", "precision_scale", "max_height_mismatch",
+                     "local_sample_band"):
             check(finite(getattr(self, name)) and getattr(self, name) > 0, name, "> 0")
         check(finite(self.width_percentile) and 0.0 <= self.width_percentile < 50.0, "width_percentile",
               "in [0, 50)")
@@ -199,6 +224,7 @@ class SGIAConfig:
         check(finite(self.min_alpha) and 0.0 <= self.min_alpha <= 1.0, "min_alpha", "in [0, 1]")
         check(finite(self.max_alpha) and self.min_alpha <= self.max_alpha <= 1.0, "max_alpha",
               "in [min_alpha, 1]")
+        check(self.pivot in ("overlap_points", "overlap_cameras"), "pivot", "'overlap_points' or 'overlap_cameras'")
         check(self.max_host_deviation is None or (finite(self.max_host_deviation) and self.max_host_deviation > 0),
               "max_host_deviation", "None or > 0")
         check(self.camera_height is None or (finite(self.camera_height) and self.camera_height > 0),

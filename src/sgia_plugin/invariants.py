@@ -59,6 +59,8 @@ class Invariants:
         normal: (3,) plane normal (chunk frame) or None; offset: plane offset.
         threshold: RANSAC inlier band (chunk units).
         angle_deg: plane normal vs camera up axis.
+        height_model: 'local planes' or 'chunk plane': which camera heights g is the
+            median of (``SGIAConfig.local_refine``).
         ms: extraction time in milliseconds.
     """
 
@@ -79,6 +81,7 @@ class Invariants:
     offset: float | None = None
     threshold: float | None = None
     angle_deg: float | None = None
+    height_model: str | None = None
     ms: float = 0.0
 
     @property
@@ -95,7 +98,7 @@ class Invariants:
         out: dict[str, Any] = {}
         for k in ("g", "conf_g", "w", "conf_w", "reason", "width_reason", "inlier_ratio", "height_spread",
                   "frame_ratio", "width_spread", "width_frame_ratio", "n_candidates", "n_inliers", "offset",
-                  "threshold", "angle_deg", "ms"):
+                  "threshold", "angle_deg", "height_model", "ms"):
             out[k] = _clean(getattr(self, k))
         out["normal"] = None if self.normal is None else [float(v) for v in self.normal]
         return out
@@ -318,16 +321,17 @@ def _estimate(world_points: np.ndarray, conf: np.ndarray, cam_to_world: np.ndarr
     if not (math.isfinite(below_in) and abs(below_in / g_plane - 1.0) <= config.max_height_mismatch):
         return Invariants(reason="plane not ground-like", **base)
 
+    # camera heights above each frame's own local plane (default), or above the chunk plane
     if config.local_refine:
-        local = fit_local_planes(cand, plane, centers, thr, config, rng)
-        heights, ground, normals = local.heights, local.inliers, local.normals
+        local = fit_local_planes(cand, plane, centers, thr, rough, config, rng)
+        heights, ground, normals, model = local.heights, local.inliers, local.normals, "local planes"
         sees = local.valid & (local.counts >= config.min_points_per_frame)
     else:
-        heights, ground, normals = plane_heights, plane.inliers, np.tile(plane.normal, (F, 1))
+        heights, ground, normals, model = plane_heights, plane.inliers, np.tile(plane.normal, (F, 1)), "chunk plane"
         per_frame = np.bincount(cand.frames[plane.inliers], minlength=F)
         sees = above & (per_frame >= config.min_points_per_frame)
     frame_ratio = float(sees.sum() / F)
-    base.update(frame_ratio=frame_ratio)
+    base.update(frame_ratio=frame_ratio, height_model=model)
     if frame_ratio < config.min_frame_ratio:
         return Invariants(reason="ground seen in too few frames", **base)
     h = heights[sees]

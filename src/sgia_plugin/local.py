@@ -51,33 +51,54 @@ class LocalPlanes:
         return np.isfinite(self.heights)
 
 
-def _frame_moments(rel: np.ndarray, frames: np.ndarray, w: np.ndarray, F: int):
-    """Per-frame weighted count (F,), mean (F,3) and scatter (F,3,3) of ``rel`` (n,3)."""
-    k = np.bincount(frames, weights=w, minlength=F)
-    wx = rel * w[:, None]
-    s1 = np.stack([np.bincount(frames, weights=wx[:, j], minlength=F) for j in range(3)], axis=1)
-    s2 = np.empty((F, 3, 3))
-    for a in range(3):
-        for b in range(a, 3):
-            v = np.bincount(frames, weights=wx[:, a] * rel[:, b], minlength=F)
-            s2[:, a, b] = v
-            s2[:, b, a] = v
-    return k, s1, s2
+def _moment_rows(xt: np.ndarray) -> np.ndarray:
+    """(10,n) rows ``1, x, y, z, xx, xy, xz, yy, yz, zz`` of points given as (3,n) ``xt``."""
+    x, y, z = xt
+    A = np.empty((10, xt.shape[1]))
+    A[0] = 1.0
+    A[1:4] = xt
+    A[4], A[5], A[6], A[7], A[8], A[9] = x * x, x * y, x * z, y * y, y * z, z * z
+    return A
 
 
-def _group_by_frame(frames: np.ndarray, F: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(order, counts (F,), starts (F,)): ``order`` sorts the candidates by frame (stable)."""
+def _frame_moments(A: np.ndarray, w: np.ndarray, starts: np.ndarray, counts: np.ndarray):
+    """Per-frame weighted count (F,), first (F,3) and second (F,3,3) moments.
+
+    ``A`` (10,n) holds the moment rows of candidates sorted by frame; one
+    ``np.add.reduceat`` sums every frame's segment.
+    """
+    F = counts.shape[0]
+    n = A.shape[1]
+    if n == 0:
+        return np.zeros(F), np.zeros((F, 3)), np.zeros((F, 3, 3))
+    M = np.add.reduceat(A * w, np.minimum(starts, n - 1), axis=1).T    # (F,10)
+    M[counts == 0] = 0.0                                  # reduceat's value for an empty segment
+    s2 = M[:, [4, 5, 6, 5, 7, 8, 6, 8, 9]].reshape(F, 3, 3)
+    return M[:, 0], M[:, 1:4], s2
+
+
+def _residuals(xt: np.ndarray, normals: np.ndarray, d: np.ndarray, counts: np.ndarray) -> np.ndarray:
+    """(n,) signed distance of each candidate (sorted by frame, (3,n)) to its frame's plane."""
+    r = np.repeat(normals[:, 0], counts) * xt[0]
+    r += np.repeat(normals[:, 1], counts) * xt[1]
+    r += np.repeat(normals[:, 2], counts) * xt[2]
+    r += np.repeat(d, counts)
+    return r
+
+
+def _group_by_frame(frames: np.ndarray, F: int) -> tuple[np.ndarray | None, np.ndarray, np.ndarray]:
+    """(order, counts (F,), starts (F,)): ``order`` sorts the candidates by frame (stable),
+    None when they already are (select_candidates draws them in memory order)."""
+    order = None
     if frames.size > 1 and np.any(frames[1:] < frames[:-1]):
         order = np.argsort(frames, kind="stable")
-    else:
-        order = np.arange(frames.size)
     counts = np.bincount(frames, minlength=F)
     starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
     return order, counts, starts
 
 
 def fit_local_planes(cand: Candidates, plane: PlaneFit, centers: np.ndarray, threshold: float,
-                     config: SGIAConfig, rng: np.random.Generator) -> LocalPlanes:
+                     rough: float, config: SGIAConfig, rng: np.random.Generator) -> LocalPlanes:
     """Fit every frame's own ground plane, all frames in one batch.
 
     Per frame: RANSAC over ``local_hypotheses`` planes through triples of the frame's
@@ -90,8 +111,9 @@ def fit_local_planes(cand: Candidates, plane: PlaneFit, centers: np.ndarray, thr
         plane: the chunk plane (usable), its normal oriented toward the cameras.
         centers: (F,3) camera centres.
         threshold: the chunk's RANSAC band half-width (chunk units).
-        config: local_hypotheses, min_local_points, max_local_tilt_deg, refit_iterations,
-            refit_shrink.
+        rough: rough camera-to-ground distance (chunk units), scales the sampling band.
+        config: local_hypotheses, local_sample_band, local_score_points, min_local_points,
+            max_local_tilt_deg, local_refit_iterations, local_window, refit_shrink.
         rng: seeded generator.
 
     Returns:
@@ -100,19 +122,35 @@ def fit_local_planes(cand: Candidates, plane: PlaneFit, centers: np.ndarray, thr
     F = int(centers.shape[0])
     n0 = plane.normal
     order, counts, starts = _group_by_frame(cand.frames, F)
-    f = cand.frames[order]
-    rel = cand.points[order] - centers[f]                 # relative to the own camera
-    n = rel.shape[0]
+    pts = cand.points if order is None else cand.points[order]
+    f = cand.frames if order is None else cand.frames[order]
+    origin = column_mean(pts) if pts.shape[0] else np.zeros(3)
+    xc = pts - origin                                     # chunk frame, centred on the candidates
+    cc = centers - origin                                 # (F,3) camera centres, same coordinates
+    n = xc.shape[0]
     cos_tilt = math.cos(math.radians(config.max_local_tilt_deg))
-    has = counts >= max(config.min_local_points, 3)
+    min_pts = max(config.min_local_points, 3)
+    has = counts >= min_pts
 
-    # ---- batched per-frame RANSAC: (F, K) hypotheses, scored on the frames' padded points
+    # ---- batched per-frame RANSAC: (F, K) hypotheses through triples of each frame's
+    # points, scored on the frames' padded points in one batched product
+    # triples are drawn from the frame's candidates near the chunk plane (a wide band:
+    # ground-rich even where an obstacle fills most of the view, yet wide enough for a
+    # road whose slope differs from the chunk's); all of the frame's candidates score them
     K = config.local_hypotheses
-    span = np.maximum(counts, 1)
-    tri = starts[:, None, None] + np.minimum((rng.random((F, K, 3)) * span[:, None, None]).astype(np.int64),
-                                             (span - 1)[:, None, None])
-    tri = np.minimum(tri, max(n - 1, 0))
-    a, b, c = rel[tri[..., 0]], rel[tri[..., 1]], rel[tri[..., 2]]
+    chunk_res = xc[:, 0] * n0[0] + xc[:, 1] * n0[1] + xc[:, 2] * n0[2] + (plane.offset + float(n0 @ origin))
+    near = np.abs(chunk_res) <= config.local_sample_band * rough
+    pool = np.flatnonzero(near)
+    p_counts = np.bincount(f[pool], minlength=F)
+    use_pool = p_counts >= 3
+    p_starts = np.concatenate([[0], np.cumsum(p_counts)[:-1]])
+    span = np.where(use_pool, p_counts, np.maximum(counts, 1))
+    first = np.where(use_pool, p_starts, starts)
+    tri = np.minimum((rng.random((F, K, 3)) * span[:, None, None]).astype(np.int64), (span - 1)[:, None, None])
+    tri = first[:, None, None] + tri
+    tri = np.where(use_pool[:, None, None], pool[np.minimum(tri, max(pool.size - 1, 0))] if pool.size else 0,
+                   np.minimum(tri, max(n - 1, 0)))
+    a, b, c = xc[tri[..., 0]], xc[tri[..., 1]], xc[tri[..., 2]]
     nrm = np.cross(b - a, c - a)
     norm = np.linalg.norm(nrm, axis=2)
     good = (norm > 0) & has[:, None]
@@ -121,62 +159,67 @@ def fit_local_planes(cand: Candidates, plane: PlaneFit, centers: np.ndarray, thr
     nrm = np.where((cosang < 0)[..., None], -nrm, nrm)
     good &= np.abs(cosang) >= cos_tilt
     off = -np.einsum("fki,fki->fk", nrm, a)
-    n_max = int(counts.max()) if F else 0
-    j = np.arange(n_max)
-    pad = starts[:, None] + np.minimum(j[None, :], np.maximum(counts - 1, 0)[:, None])
-    pad = np.minimum(pad, max(n - 1, 0))
-    real = j[None, :] < counts[:, None]                   # (F, n_max)
-    P = rel[pad]                                          # (F, n_max, 3)
-    D = np.matmul(P, nrm.transpose(0, 2, 1))              # (F, n_max, K), batched small GEMMs
-    D += off[:, None, :]
+    # scoring points: up to local_score_points per frame, evenly strided through the
+    # frame's candidates (they are in image order, so the stride spans the rows)
+    m = int(min(int(counts.max()) if F else 0, config.local_score_points))
+    j = np.arange(m)
+    stride = np.maximum(counts // max(m, 1), 1)
+    pick = starts[:, None] + j[None, :] * stride[:, None]
+    real = j[None, :] < counts[:, None]
+    pick = np.minimum(np.where(real, pick, starts[:, None]), max(n - 1, 0))
+    PT = np.ascontiguousarray(xc[pick].astype(np.float32).transpose(0, 2, 1))   # (F, 3, m)
+    PT[np.broadcast_to(~real[:, None, :], PT.shape)] = 1e9   # padding never counts
+    D = np.matmul(nrm.astype(np.float32), PT)             # (F, K, m) signed distances
+    D += off.astype(np.float32)[:, :, None]
     np.abs(D, out=D)
-    score = np.count_nonzero((D <= threshold) & real[:, :, None], axis=1)   # (F, K)
+    score = np.count_nonzero(D <= np.float32(threshold), axis=2)            # (F, K)
     score = np.where(good, score, -1)
     best = np.argmax(score, axis=1)
     rows = np.arange(F)
-    ok = score[rows, best] >= max(config.min_local_points, 3)
+    ok = score[rows, best] >= min(min_pts, m) if m else np.zeros(F, bool)
     normals = np.where(ok[:, None], nrm[rows, best], n0)
     d = np.where(ok, off[rows, best], 0.0)
 
-    # ---- least-squares refits over a sliding window of frames, narrowing band.  The
-    # window's points cover the road around camera f; pooling them steadies the tilt
-    # (whose error is levered from the ground ahead back to the camera), while the road
-    # may still bend from one window to the next.
-    origin = column_mean(cand.points) if n else np.zeros(3)
-    xc = cand.points[order] - origin                      # chunk frame, centred on the candidates
-    cc = centers - origin                                 # (F,3) centres, centred
-    d = d - np.einsum("fi,fi->f", normals, cc)            # offsets of the RANSAC planes, centred coords
+    # ---- least-squares refits, narrowing band.  Each frame's plane passes through the
+    # centroid of its own ground inliers; its normal is the count-weighted mean of the
+    # least-squares normals of the frames f - local_window .. f + local_window.  The tilt
+    # is what the ground ahead levers back to the camera, so pooling it steadies the
+    # height, and a window average follows a road whose slope changes linearly exactly.
+    xt = np.ascontiguousarray(xc.T)                       # (3,n): row-wise arithmetic is contiguous
+    A = _moment_rows(xt)
     half = max(int(config.local_window), 0)
-    lo = np.maximum(np.arange(F) - half, 0)
-    hi = np.minimum(np.arange(F) + half, F - 1) + 1
+    lo = np.maximum(rows - half, 0)
+    hi = np.minimum(rows + half, F - 1) + 1
     band = threshold
-    min_pts = max(config.min_local_points, 3)
-    for k in range(max(config.refit_iterations, 1)):
-        res = np.einsum("ij,ij->i", xc, normals[f]) + d[f]
-        inl = (np.abs(res) <= band) & ok[f]
-        kf, s1, s2 = _frame_moments(xc, f, inl.astype(np.float64), F)
-        # window sums of the per-frame moments (prefix sums over frames)
-        ck = np.concatenate([[0.0], np.cumsum(kf)])
-        c1 = np.concatenate([np.zeros((1, 3)), np.cumsum(s1, axis=0)])
-        c2 = np.concatenate([np.zeros((1, 3, 3)), np.cumsum(s2, axis=0)])
-        kw, s1w, s2w = ck[hi] - ck[lo], c1[hi] - c1[lo], c2[hi] - c2[lo]
-        enough = kw >= min_pts
-        kk = np.where(enough, kw, 1.0)
-        mu = s1w / kk[:, None]
-        cov = s2w - s1w[:, :, None] * mu[:, None, :]
+    for k in range(max(config.local_refit_iterations, 1)):
+        res = _residuals(xt, normals, d, counts)
+        inl = (np.abs(res) <= band) & np.repeat(ok, counts)
+        kf, s1, s2 = _frame_moments(A, inl.astype(np.float64), starts, counts)
+        enough = kf >= min_pts
+        kk = np.where(enough, kf, 1.0)
+        mu = s1 / kk[:, None]
+        cov = s2 - s1[:, :, None] * mu[:, None, :]
         cov = np.where((enough & ok)[:, None, None] & np.isfinite(cov), cov, np.eye(3))
         _, vecs = np.linalg.eigh(cov)                     # batched, ascending eigenvalues
         nf = vecs[:, :, 0]
         nf = np.where((nf @ n0)[:, None] < 0, -nf, nf)
-        df = -np.einsum("fi,fi->f", nf, mu)
-        ok = ok & enough & (nf @ n0 >= cos_tilt) & (kf >= min_pts)
+        ok = ok & enough & (nf @ n0 >= cos_tilt)
+        if half > 0:                                      # window mean of the normals (prefix sums)
+            wn = nf * np.where(ok, kf, 0.0)[:, None]
+            cn = np.concatenate([np.zeros((1, 3)), np.cumsum(wn, axis=0)])
+            sm = cn[hi] - cn[lo]
+            smn = np.linalg.norm(sm, axis=1)
+            nf = np.where((smn > 0)[:, None], sm / np.where(smn > 0, smn, 1.0)[:, None], nf)
         normals = np.where(ok[:, None], nf, n0)
-        d = np.where(ok, df, 0.0)
+        d = np.where(ok, -np.einsum("fi,fi->f", normals, mu), 0.0)
         band = threshold * config.refit_shrink ** (k + 1)
-    res = np.einsum("ij,ij->i", xc, normals[f]) + d[f]
-    inl_sorted = (np.abs(res) <= band / config.refit_shrink) & ok[f]
-    inliers = np.zeros(n, bool)
-    inliers[order] = inl_sorted
+    res = _residuals(xt, normals, d, counts)
+    inl_sorted = (np.abs(res) <= band / config.refit_shrink) & np.repeat(ok, counts)
+    if order is None:
+        inliers = inl_sorted
+    else:
+        inliers = np.zeros(n, bool)
+        inliers[order] = inl_sorted
     h = np.einsum("fi,fi->f", normals, cc) + d            # camera heights above their planes
     heights = np.where(ok & (h > 0), h, np.nan)
     counts_in = np.bincount(f, weights=inl_sorted.astype(np.float64), minlength=F).astype(np.int64)

@@ -18,7 +18,7 @@ from chunk_adapters.sim3 import Sim3
 
 from .config import SGIAConfig
 from .invariants import Invariants, estimate_invariants
-from .scale import ScaleDecision, decide_scale, inject_scale, scale_poses
+from .scale import ScaleDecision, bridge_scale, decide_scale, inject_scale, scale_poses
 
 log = logging.getLogger(__name__)
 
@@ -61,6 +61,7 @@ class SGIAPlugin:
         self.chunk_invariants: dict[int, Invariants] = {}
         self._cache: dict[Hashable, Invariants] = {}
         self._pipeline: Any = None
+        self._run_scales: dict[int, float] = {}     # pair -> scale handed back, this run (pair 0 starts one)
 
     # ------------------------------------------------------------------ lifecycle
     def install(self, pipeline: Any) -> "SGIAPlugin":
@@ -91,6 +92,7 @@ class SGIAPlugin:
         self.diagnostics.clear()
         self.chunk_invariants.clear()
         self._cache.clear()
+        self._run_scales.clear()
 
     # ------------------------------------------------------------------ invariants
     def invariants_for(self, chunk: Any, index: int) -> Invariants:
@@ -122,12 +124,16 @@ class SGIAPlugin:
         try:
             host = alignment if isinstance(alignment, Sim3) else Sim3.from_tuple(alignment)
             record["s_host"] = record["s_final"] = float(host.s)
+            if pair_index == 0:
+                self._run_scales.clear()
             inv_a = self.invariants_for(chunk_a, pair_index)
             inv_b = self.invariants_for(chunk_b, pair_index + 1)
             decision = decide_scale(host, inv_a, inv_b, self.config)
+            if decision.fallback and not inv_a.ok and inv_b.ok and self.config.max_bridge_chunks > 0:
+                decision = self._bridge(host, inv_b, pair_index) or decision
             self._fill(record, decision, inv_a, inv_b)
             if not decision.fallback:
-                c2 = np.asarray(overlap.centroid_b(), dtype=np.float64)
+                c2 = self._pivot(chunk_b, overlap)
                 if not np.all(np.isfinite(c2)):
                     raise ValueError("non-finite overlap centroid")
                 result = inject_scale(host, decision.s_final, c2)
@@ -145,12 +151,33 @@ class SGIAPlugin:
             record["alpha"] = 0.0
             record["s_final"] = record["s_host"]
         record["ms"] = (time.perf_counter() - t0) * 1e3
+        self._run_scales[int(pair_index)] = float(result.s) if result is not None else float(record["s_host"] or 0.0)
         self.diagnostics.append(record)
         try:
             record["metric_scale"] = self.metric_scale()
         except Exception:  # noqa: BLE001
             record["metric_scale"] = None
         return result
+
+    def _bridge(self, host: Sim3, inv_b: Invariants, pair_index: int) -> ScaleDecision | None:
+        """Bridge decision for pair ``pair_index`` whose chunk a has no ground (see
+        :func:`sgia_plugin.scale.bridge_scale`), anchored on the nearest earlier chunk
+        of this run that has one, at most ``max_bridge_chunks`` chunks back."""
+        for k in range(pair_index - 1, max(pair_index - 1 - self.config.max_bridge_chunks, -1), -1):
+            if any(j not in self._run_scales for j in range(k, pair_index)):
+                return None
+            inv_k = self.chunk_invariants.get(k)
+            if inv_k is not None and inv_k.ok:
+                between = math.prod(self._run_scales[j] for j in range(k, pair_index))
+                return bridge_scale(host, inv_k.g, inv_b, between, k, pair_index, self.config)
+        return None
+
+    def _pivot(self, chunk_b: Any, overlap: Any) -> np.ndarray:
+        """(3,) the point of chunk b whose image the corrected transform keeps (``config.pivot``)."""
+        if self.config.pivot == "overlap_cameras":
+            n = int(getattr(overlap, "num_frames", 0) or np.asarray(overlap.points_b).shape[0])
+            return np.asarray(chunk_b.cam_to_world, dtype=np.float64)[:max(n, 1), :3, 3].mean(axis=0)
+        return np.asarray(overlap.centroid_b(), dtype=np.float64)
 
     @staticmethod
     def _fill(record: dict[str, Any], d: ScaleDecision, inv_a: Invariants, inv_b: Invariants) -> None:

@@ -20,7 +20,8 @@ from chunk_adapters.sim3 import Sim3
 from .config import SGIAConfig
 from .invariants import Invariants
 
-__all__ = ["ScaleDecision", "fuse_scale", "blend_alpha", "inject_scale", "decide_scale", "scale_poses"]
+__all__ = ["ScaleDecision", "fuse_scale", "blend_alpha", "inject_scale", "decide_scale", "bridge_scale",
+           "scale_poses"]
 
 
 @dataclass(frozen=True)
@@ -31,7 +32,7 @@ class ScaleDecision:
         s_sgia: fused invariant ratio, or None when falling back.
         alpha: blend weight of s_sgia (0 on fallback).
         s_final: the scale of the transform handed back (s_host on fallback).
-        source: 'ground', 'ground+width' or 'fallback:<reason>'.
+        source: 'ground', 'ground+width', 'bridge' or 'fallback:<reason>'.
         ratio_g, ratio_w: g_a/g_b and w_a/w_b (None when unavailable).
         weight_g, weight_w: normalised fusion weights (sum 1 when fused).
         note: extra information (e.g. why the width was not fused).
@@ -133,6 +134,34 @@ def decide_scale(alignment: Sim3, inv_a: Invariants, inv_b: Invariants, config: 
     s_final = s_sgia if alpha == 1.0 else alpha * s_sgia + (1.0 - alpha) * s_host
     return ScaleDecision(s_sgia=float(s_sgia), alpha=alpha, s_final=float(s_final), source=source, ratio_g=r_g,
                          ratio_w=r_w, weight_g=wg, weight_w=ww, note=note)
+
+
+def bridge_scale(alignment: Sim3, g_anchor: float, inv_b: Invariants, scale_between: float, anchor: int,
+                 pair_index: int, config: SGIAConfig) -> ScaleDecision | None:
+    """The scale of pair (a, b) when chunk a has no ground but an earlier chunk k does.
+
+    ``scale_between`` is the product of the scales already given to pairs k .. a-1, so
+    ``s = (g_k / g_b) / scale_between`` makes chunk b's cumulative scale that of chunk k
+    times ``g_k / g_b``: the telescoping resumes after the chunks without a ground and the
+    host's errors on them do not carry on.  None when the bridge is not plausible (no
+    ground in b, or the result disagrees with the host).
+    """
+    if not inv_b.ok or not (g_anchor > 0 and scale_between > 0):
+        return None
+    s_bridge = (g_anchor / inv_b.g) / scale_between
+    s_host = float(alignment.s)
+    if not (math.isfinite(s_bridge) and s_bridge > 0):
+        return None
+    if config.max_host_deviation is not None and abs(math.log(s_bridge / s_host)) > math.log1p(
+            config.max_host_deviation):
+        return None
+    alpha = float(config.alpha) if not config.adaptive_alpha else float(
+        config.min_alpha + (config.max_alpha - config.min_alpha) * float(np.clip(inv_b.conf_g, 0.0, 1.0)))
+    s_final = s_bridge if alpha == 1.0 else alpha * s_bridge + (1.0 - alpha) * s_host
+    chunks = f"{anchor + 1}" if anchor + 1 == pair_index else f"{anchor + 1}..{pair_index}"
+    return ScaleDecision(s_sgia=float(s_bridge), alpha=alpha, s_final=float(s_final), source="bridge",
+                         ratio_g=float(g_anchor / inv_b.g), weight_g=1.0,
+                         note=f"anchored on chunk {anchor}'s ground over chunk(s) {chunks} without one")
 
 
 def scale_poses(cam_to_world: np.ndarray, factor: float) -> np.ndarray:

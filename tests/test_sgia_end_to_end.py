@@ -1,0 +1,94 @@
+"""End to end: SGIA installed on the in-tree VGGT-Long-style loop over a real KITTI trajectory
+(simulated model) reduces the ATE of IRLS-only alignment, falls back where the ground is
+hidden, and with a known camera height puts the trajectory in metres."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+pytest.importorskip("chunk_adapters.vggt_long_loop")
+pytest.importorskip("chunk_adapters.simulate")
+
+from chunk_adapters import evaluation  # noqa: E402
+from chunk_adapters.simulate import SimConfig, SimulatedModel, load_trajectory  # noqa: E402
+from chunk_adapters.vggt_long_loop import VGGT_Long, default_config  # noqa: E402
+
+import sgia_plugin  # noqa: E402
+
+N_FRAMES, CHUNK, OVERLAP = 240, 40, 20
+SIM = SimConfig(height=28, width=92)
+OCCLUDED = replace(SIM, occluded_frames=((100, 140),))     # chunk 5 = frames 100..139 sees a truck
+
+
+def _run(root, sim, use_sgia, **options):
+    gt = load_trajectory(max_frames=N_FRAMES)                 # the shipped KITTI 07
+    model = SimulatedModel(gt, sim)
+    p = VGGT_Long(None, root, default_config(CHUNK, OVERLAP), model=model, img_list=model.image_paths()[:N_FRAMES])
+    plugin = sgia_plugin.install(p, **options) if use_sgia else None
+    try:
+        p.run()
+    finally:
+        if plugin is not None:
+            plugin.uninstall()
+    poses = p.camera_poses()
+    return evaluation.evaluate_trajectory(gt, poses, chunk_ranges=p.chunk_indices), plugin, poses
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    cache = {}
+
+    def get(name):
+        if name not in cache:
+            root = tmp_path_factory.mktemp(name)
+            cache[name] = {
+                "irls": lambda: _run(root, SIM, False),
+                "sgia": lambda: _run(root, SIM, True, camera_height=1.65),
+                "irls_occ": lambda: _run(root, OCCLUDED, False),
+                "sgia_occ": lambda: _run(root, OCCLUDED, True),
+                "sgia_noiseless": lambda: _run(root, SIM.noiseless(), True, camera_height=1.65),
+                "sgia_cams": lambda: _run(root, SIM, True, pivot="overlap_cameras"),
+            }[name]()
+        return cache[name]
+
+    return get
+
+
+def test_sgia_reduces_ate_on_the_in_tree_loop(runs):
+    base, _, _ = runs("irls")
+    ours, plugin, _ = runs("sgia")
+    assert np.isfinite(base["ate_rmse"]) and np.isfinite(ours["ate_rmse"])
+    assert ours["ate_rmse"] < 0.5 * base["ate_rmse"], (ours["ate_rmse"], base["ate_rmse"])
+    assert ours["scale_ratio_std"] < min(0.05, base["scale_ratio_std"])
+    assert len(plugin.diagnostics) == len(plugin.chunk_invariants) - 1
+    assert not any(r["source"].startswith("fallback") for r in plugin.diagnostics)
+
+
+def test_hidden_ground_falls_back_and_still_helps(runs):
+    base, _, _ = runs("irls_occ")
+    ours, plugin, _ = runs("sgia_occ")
+    fallbacks = [r for r in plugin.diagnostics if r["source"].startswith("fallback")]
+    # both pairs touching chunk 5; chunks 4 and 6 see the truck in half their frames
+    assert {4, 5} <= {r["pair"] for r in fallbacks} <= {3, 4, 5, 6}
+    assert all(r["s_final"] == r["s_host"] and r["reason"].startswith(("chunk a", "chunk b")) for r in fallbacks)
+    assert ours["ate_rmse"] < base["ate_rmse"]
+
+
+@pytest.mark.parametrize("name,tol", [("sgia_noiseless", 0.01), ("sgia", 0.05)])
+def test_known_camera_height_gives_metres(runs, name, tol):
+    """The simulator's scale bias inside each chunk (4 %) is beyond any per-chunk Sim(3),
+    hence the looser bound with it."""
+    ev, plugin, poses = runs(name)
+    m = plugin.metric_scale()
+    assert m is not None and m > 0
+    ev_m = evaluation.evaluate_trajectory(load_trajectory(max_frames=N_FRAMES), plugin.to_metric(poses))
+    assert abs(ev_m["alignment_scale"] - 1.0) < tol          # already in metres: Umeyama scale ~ 1
+    assert ev_m["ate_rmse"] == pytest.approx(ev["ate_rmse"], rel=1e-6)
+
+
+def test_camera_pivot_option(runs):
+    points, _, _ = runs("sgia")
+    cams, plugin, _ = runs("sgia_cams")
+    assert plugin.config.pivot == "overlap_cameras"
+    assert cams["ate_rmse"] < points["ate_rmse"]
