@@ -72,49 +72,6 @@ def list_chunk_files(folder: str | os.PathLike) -> list[Path]:
     return [found[i] for i in range(n)]
 
 
-class ChunkStore:
-    """Loads chunks of a VGGT-Long run on demand as :class:`ChunkPrediction` (a small LRU cache).
-
-    :param folder: the host's ``result_unaligned_dir``.
-    :param chunk_indices: the host's ``[(start, end), ...]`` frame ranges.
-    :param capacity: chunks kept in memory (2 covers one pair).
-    """
-
-    def __init__(self, folder: str | os.PathLike, chunk_indices: Sequence[tuple[int, int]], capacity: int = 2):
-        self.folder = Path(folder)
-        self.chunk_indices = [tuple(map(int, r)) for r in chunk_indices]
-        self.capacity = max(1, int(capacity))
-        self._cache: "OrderedDict[int, ChunkPrediction]" = OrderedDict()
-
-    def __len__(self) -> int:
-        return len(self.chunk_indices)
-
-    def get(self, index: int) -> ChunkPrediction:
-        if index in self._cache:
-            self._cache.move_to_end(index)
-            return self._cache[index]
-        if not 0 <= index < len(self.chunk_indices):
-            raise IndexError(f"chunk {index} outside 0..{len(self.chunk_indices) - 1}")
-        a, b = self.chunk_indices[index]
-        data = load_chunk_file(chunk_path(self.folder, index))
-        try:
-            chunk = ChunkPrediction.from_vggt_long(data, range(a, b))
-        except ChunkValidationError as exc:
-            raise ChunkFileError(f"{chunk_path(self.folder, index)}: {exc}") from None
-        self._cache[index] = chunk
-        while len(self._cache) > self.capacity:
-            self._cache.popitem(last=False)
-        return chunk
-
-    __getitem__ = get
-
-    def put(self, index: int, chunk: ChunkPrediction) -> None:
-        """Cache an already-built chunk (hosts that keep chunks in memory)."""
-        self._cache[index] = chunk
-        while len(self._cache) > self.capacity:
-            self._cache.popitem(last=False)
-
-
 class MemoryChunkStore:
     """:class:`ChunkStore` for chunks a host keeps in memory instead of on disk.
 
@@ -170,3 +127,18 @@ class MemoryChunkStore:
     def forget(self) -> None:
         """Drop converted chunks (the host may have changed them in place)."""
         self._cache.clear()
+
+
+class ChunkStore(MemoryChunkStore):
+    """Loads chunks of a VGGT-Long run from its chunk files on demand, as
+    :class:`ChunkPrediction` (a small LRU cache); errors name the file.
+
+    :param folder: the host's ``result_unaligned_dir``.
+    :param chunk_indices: the host's ``[(start, end), ...]`` frame ranges.
+    :param capacity: chunks kept in memory (2 covers one pair).
+    """
+
+    def __init__(self, folder: str | os.PathLike, chunk_indices: Sequence[tuple[int, int]], capacity: int = 2):
+        self.folder = Path(folder)
+        super().__init__(lambda i: load_chunk_file(chunk_path(self.folder, i)), chunk_indices, capacity=capacity,
+                         name=str(self.folder))

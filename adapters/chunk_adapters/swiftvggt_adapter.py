@@ -47,12 +47,12 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from .adapter_base import ABSENT as _ABSENT
+from .adapter_base import PairHookAdapter, resolve_torch_model
 from .chunk_io import MemoryChunkStore
-from .manager import Attachment, register_adapter_factory, valid_sim3, valid_sim3_list
+from .manager import Attachment, register_adapter_factory
 from .prediction import ChunkPrediction, Overlap
-from .sim3 import Sim3
 from .swiftvggt_loop import overlap_mask
-from .vggt_long_adapter import resolve_torch_model
 
 log = logging.getLogger(__name__)
 
@@ -135,15 +135,13 @@ def grad_enabled():
     return torch.enable_grad() if torch is not None else contextlib.nullcontext()
 
 
-class SwiftVGGTAdapter:
+class SwiftVGGTAdapter(PairHookAdapter):
     """Installs the hook seam on one ``SwiftVGGT`` instance; ``uninstall`` restores it."""
 
     host_name = "SwiftVGGT"
 
     def __init__(self, pipeline: Any, attachment: Attachment):
-        self.pipeline = pipeline
-        self.att = attachment
-        self.pair_records: list[dict] = []
+        super().__init__(pipeline, attachment)
         self._saved: Any = _ABSENT
         self._installed = False
         self._sim_base = 0
@@ -242,35 +240,8 @@ class SwiftVGGTAdapter:
         if chunk_idx == self.num_chunks() - 1:
             self.finish_sequential()
 
-    def on_pair_aligned(self, pair_index: int, item: Any) -> Any:
-        """The host's ``(s, R, t)`` of pair ``pair_index`` -> what to store in ``sim3_list``."""
-        record = {"pair": pair_index, "s_host": None, "s_final": None, "replaced": False}
-        self.pair_records.append(record)
-        try:
-            host = Sim3.from_tuple(item)
-            record["s_host"] = record["s_final"] = host.s
-        except Exception as exc:  # noqa: BLE001 - the host's own value is kept as is
-            log.warning("pair %d: cannot read the host's transform (%s); left unchanged", pair_index, exc)
-            return item
-        if not self.att.pm.hook.post_irls_alignment.get_hookimpls():
-            return item
-        try:
-            store = self.chunk_store()
-            chunk_a = store.get(pair_index)
-            chunk_b = store.get(pair_index + 1)
-            overlap = swiftvggt_overlap(chunk_a, chunk_b, self.pipeline.args)
-        except Exception as exc:  # noqa: BLE001 - bad chunk data must not stop the host
-            log.warning("pair %d: chunk data unavailable (%s); keeping the host's transform", pair_index, exc)
-            self.att.stats.record_fallback("post_irls_alignment", pair_index, f"chunk data: {exc}")
-            return item
-        result = self.att.guarded("post_irls_alignment", pair_index, validate=valid_sim3, pipeline=self.pipeline,
-                                  pair_index=pair_index, alignment=host, chunk_a=chunk_a, chunk_b=chunk_b,
-                                  overlap=overlap)
-        if result is None:
-            return item
-        record["s_final"] = result.s
-        record["replaced"] = True
-        return result.as_tuple()
+    def make_overlap(self, chunk_a: ChunkPrediction, chunk_b: ChunkPrediction) -> Overlap:
+        return swiftvggt_overlap(chunk_a, chunk_b, self.pipeline.args)
 
     def finish_sequential(self) -> None:
         """After the last temporal chunk: ``post_sequential_alignment`` once, before loop optimisation."""
@@ -279,35 +250,16 @@ class SwiftVGGTAdapter:
         self._finished = True
         p = self.pipeline
         n_pairs = self.num_chunks() - 1
-        if n_pairs < 1 or not self.att.pm.hook.post_sequential_alignment.get_hookimpls():
+        if n_pairs < 1:
             return
         base = self._sim_base
         if len(p.sim3_list) - base != n_pairs:
             log.warning("post_sequential_alignment skipped: %d transforms for %d pairs", len(p.sim3_list) - base,
                         n_pairs)
             return
-        try:
-            current = [Sim3.from_tuple(x) for x in p.sim3_list[base:base + n_pairs]]
-        except Exception as exc:  # noqa: BLE001
-            log.warning("post_sequential_alignment skipped: unreadable transforms (%s)", exc)
-            return
-        result = self.att.guarded("post_sequential_alignment", None, validate=valid_sim3_list(n_pairs),
-                                  pipeline=p, alignments=current, chunk_store=self.chunk_store())
-        if result is None:
-            return
-        for i, T in enumerate(result):
-            p.sim3_list[base + i] = T.as_tuple()
-            for rec in self.pair_records:
-                if rec["pair"] == i:
-                    rec["s_final"] = T.s
-                    rec["replaced"] = True
+        replacement = self.sequential_replacements(list(p.sim3_list[base:base + n_pairs]))
+        for i, srt in enumerate(replacement or []):
+            p.sim3_list[base + i] = srt
 
-
-class _Absent:
-    def __repr__(self) -> str:
-        return "<absent>"
-
-
-_ABSENT = _Absent()
 
 register_adapter_factory("SwiftVGGT", SwiftVGGTAdapter, missing_swiftvggt_attribute)

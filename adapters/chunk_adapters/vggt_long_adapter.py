@@ -29,10 +29,11 @@ from typing import Any
 
 import numpy as np
 
+from .adapter_base import ABSENT as _ABSENT
+from .adapter_base import PairHookAdapter, resolve_torch_model
 from .chunk_io import ChunkStore, MemoryChunkStore
-from .manager import Attachment, register_adapter_factory, valid_sim3, valid_sim3_list
+from .manager import Attachment, register_adapter_factory
 from .prediction import Overlap
-from .sim3 import Sim3
 
 log = logging.getLogger(__name__)
 
@@ -48,17 +49,6 @@ def missing_vggt_long_attribute(obj: Any) -> str | None:
             return f"missing attribute '{name}'"
     if not callable(getattr(obj, "process_single_chunk")):
         return "'process_single_chunk' is not callable"
-    return None
-
-
-def resolve_torch_model(obj: Any, depth: int = 3) -> Any:
-    """The torch module behind a host's model attribute (``obj`` itself, or ``obj.model``...)."""
-    for _ in range(depth + 1):
-        if obj is None:
-            return None
-        if callable(getattr(obj, "parameters", None)) and callable(getattr(obj, "named_modules", None)):
-            return obj
-        obj = getattr(obj, "model", None)
     return None
 
 
@@ -86,15 +76,13 @@ class _HookedSim3List(list):
             self._adapter.att.stats.record_fallback("post_sequential_alignment", None, f"adapter: {exc}")
 
 
-class VGGTLongAdapter:
+class VGGTLongAdapter(PairHookAdapter):
     """Installs the hook seams on one ``VGGT_Long`` instance; ``uninstall`` restores it."""
 
     host_name = "VGGT-Long"
 
     def __init__(self, pipeline: Any, attachment: Attachment):
-        self.pipeline = pipeline
-        self.att = attachment
-        self.pair_records: list[dict] = []
+        super().__init__(pipeline, attachment)
         self._saved: dict[str, Any] = {}
         self._installed = False
         self._store: ChunkStore | None = None
@@ -189,42 +177,17 @@ class VGGTLongAdapter:
                 self._store = ChunkStore(p.result_unaligned_dir, p.chunk_indices, capacity=2)
         return self._store
 
-    def on_pair_aligned(self, pair_index: int, item: Any) -> Any:
-        """Called with the host's ``(s, R, t)`` of pair ``pair_index``; returns what to store."""
-        record = {"pair": pair_index, "s_host": None, "s_final": None, "replaced": False}
-        self.pair_records.append(record)
-        try:
-            host = Sim3.from_tuple(item)
-            record["s_host"] = record["s_final"] = host.s
-        except Exception as exc:  # noqa: BLE001 - the host's own value is kept as is
-            log.warning("pair %d: cannot read the host's transform (%s); left unchanged", pair_index, exc)
-            return item
-        if not self.att.pm.hook.post_irls_alignment.get_hookimpls():
-            return item
-        try:
-            store = self.chunk_store()
-            chunk_a = store.get(pair_index)
-            chunk_b = store.get(pair_index + 1)
-            ov = int(self.pipeline.overlap)
-            conf1, conf2 = chunk_a.conf[-ov:], chunk_b.conf[:ov]
-            mask = None
-            if chunk_a.mask is not None and chunk_b.mask is not None:  # the host ANDs the chunks' masks
-                mask = np.asarray(chunk_a.mask[-ov:], dtype=bool) & np.asarray(chunk_b.mask[:ov], dtype=bool)
-            overlap = Overlap(points_a=chunk_a.world_points[-ov:], conf_a=conf1, points_b=chunk_b.world_points[:ov],
-                              conf_b=conf2, conf_threshold=float(min(np.median(conf1), np.median(conf2)) * 0.1),
-                              frame_indices=chunk_b.frame_indices[:ov], mask=mask)
-        except Exception as exc:  # noqa: BLE001 - a missing or bad file must not stop the host
-            log.warning("pair %d: chunk data unavailable (%s); keeping the host's transform", pair_index, exc)
-            self.att.stats.record_fallback("post_irls_alignment", pair_index, f"chunk data: {exc}")
-            return item
-        result = self.att.guarded("post_irls_alignment", pair_index, validate=valid_sim3, pipeline=self.pipeline,
-                                  pair_index=pair_index, alignment=host, chunk_a=chunk_a, chunk_b=chunk_b,
-                                  overlap=overlap)
-        if result is None:
-            return item
-        record["s_final"] = result.s
-        record["replaced"] = True
-        return result.as_tuple()
+    def make_overlap(self, chunk_a, chunk_b) -> Overlap:
+        """The last/first ``overlap`` frames, with the host's confidence threshold
+        ``0.1 * min(median(conf1), median(conf2))`` and the chunks' masks ANDed."""
+        ov = int(self.pipeline.overlap)
+        conf1, conf2 = chunk_a.conf[-ov:], chunk_b.conf[:ov]
+        mask = None
+        if chunk_a.mask is not None and chunk_b.mask is not None:  # the host ANDs the chunks' masks
+            mask = np.asarray(chunk_a.mask[-ov:], dtype=bool) & np.asarray(chunk_b.mask[:ov], dtype=bool)
+        return Overlap(points_a=chunk_a.world_points[-ov:], conf_a=conf1, points_b=chunk_b.world_points[:ov],
+                       conf_b=conf2, conf_threshold=float(min(np.median(conf1), np.median(conf2)) * 0.1),
+                       frame_indices=chunk_b.frame_indices[:ov], mask=mask)
 
     def maybe_finish_sequential(self, lst: list) -> None:
         """After the last sequential pair: fire ``post_sequential_alignment`` once."""
@@ -232,29 +195,9 @@ class VGGTLongAdapter:
         if self._finished or indices is None or len(lst) != len(indices) - 1:
             return
         self._finished = True
-        if not self.att.pm.hook.post_sequential_alignment.get_hookimpls():
-            return
-        try:
-            current = [Sim3.from_tuple(x) for x in lst]
-        except Exception as exc:  # noqa: BLE001
-            log.warning("post_sequential_alignment skipped: unreadable transforms (%s)", exc)
-            return
-        result = self.att.guarded("post_sequential_alignment", None, validate=valid_sim3_list(len(current)),
-                                  pipeline=self.pipeline, alignments=current, chunk_store=self.chunk_store())
-        if result is None:
-            return
-        for i, T in enumerate(result):
-            list.__setitem__(lst, i, T.as_tuple())
-            if i < len(self.pair_records):
-                self.pair_records[i]["s_final"] = T.s
-                self.pair_records[i]["replaced"] = True
+        replacement = self.sequential_replacements(list(lst))
+        for i, srt in enumerate(replacement or []):
+            list.__setitem__(lst, i, srt)
 
-
-class _Absent:
-    def __repr__(self) -> str:
-        return "<absent>"
-
-
-_ABSENT = _Absent()
 
 register_adapter_factory("VGGT-Long", VGGTLongAdapter, missing_vggt_long_attribute)
