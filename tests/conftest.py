@@ -25,3 +25,13 @@ def kitti07_gt() -> np.ndarray:
     from chunk_adapters.simulate import load_trajectory
 
     return load_trajectory()
+
+
+@pytest.fixture(scope="module")
+def torch_one_thread():
+    """Run a module's torch work on one thread (restored after): with both cores busy the
+    tiny-model fits run far slower on two threads."""
+    from tta_fixtures import single_thread
+
+    with single_thread():
+        yield

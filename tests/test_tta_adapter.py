@@ -12,18 +12,11 @@ from tta_plugin.adapter import TestTimeAdapter
 from tta_plugin.config import TTAConfig
 from tta_plugin.synthetic import brightness_contrast, write_images
 
-try:
-    from tta_fixtures import (CHUNK, RES, fitted_model, norm_and_other_params,
-                              random_model, sequence, single_thread, tensor)
-except ImportError:  # tests/ used as a package
-    from tests.tta_fixtures import (CHUNK, RES, fitted_model, norm_and_other_params,
-                                    random_model, sequence, single_thread, tensor)
+from tta_fixtures import (CHUNK, RES, fitted_model, norm_and_other_params,
+                          random_model, sequence, tensor)
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_torch_thread():
-    with single_thread():
-        yield
+pytestmark = pytest.mark.usefixtures("torch_one_thread")
 
 
 # The tiny model needs a larger step than VGGT-1B's 1e-4 for a visible effect in 3 steps.

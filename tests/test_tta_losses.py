@@ -16,16 +16,10 @@ from tta_plugin.losses import (compute_losses, geometric_loss, inverse_warp, pho
 from tta_plugin.ssim import ssim, ssim_map
 from tta_plugin.synthetic import relative_to_first
 
-try:
-    from tta_fixtures import (HW, random_model, sequence, single_thread, tensor, truth_outputs)
-except ImportError:  # tests/ used as a package
-    from tests.tta_fixtures import (HW, random_model, sequence, single_thread, tensor, truth_outputs)
+from tta_fixtures import (HW, random_model, sequence, tensor, truth_outputs)
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_torch_thread():
-    with single_thread():
-        yield
+pytestmark = pytest.mark.usefixtures("torch_one_thread")
 
 
 

@@ -13,16 +13,10 @@ from tta_plugin.frames import load_image, prepare_frames, select_frames, target_
 from tta_plugin.params import frozen_except, select_norm_parameters
 from tta_plugin.synthetic import write_images
 
-try:
-    from tta_fixtures import (random_model, sequence, single_thread, tensor)
-except ImportError:  # tests/ used as a package
-    from tests.tta_fixtures import (random_model, sequence, single_thread, tensor)
+from tta_fixtures import (random_model, sequence, tensor)
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_torch_thread():
-    with single_thread():
-        yield
+pytestmark = pytest.mark.usefixtures("torch_one_thread")
 
 
 

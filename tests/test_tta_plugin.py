@@ -13,18 +13,11 @@ from chunk_adapters.manager import make_plugin_manager
 from tta_plugin.plugin import TTAPlugin, find_model
 from tta_plugin.synthetic import write_images
 
-try:
-    from tta_fixtures import (CHUNK, RES, FakePipeline, FakeVGGTLongModel,
-                              random_model, sequence, single_thread, tensor)
-except ImportError:  # tests/ used as a package
-    from tests.tta_fixtures import (CHUNK, RES, FakePipeline, FakeVGGTLongModel,
-                                    random_model, sequence, single_thread, tensor)
+from tta_fixtures import (CHUNK, RES, FakePipeline, FakeVGGTLongModel,
+                          random_model, sequence, tensor)
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_torch_thread():
-    with single_thread():
-        yield
+pytestmark = pytest.mark.usefixtures("torch_one_thread")
 
 
 LR = 3e-3
