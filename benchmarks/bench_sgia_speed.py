@@ -45,39 +45,41 @@ def _time(fn, n: int) -> list[float]:
     return out
 
 
-def run(repeats: int = 15, ref_repeats: int = 5) -> dict:
+def run(repeats: int = 15, ref_repeats: int = 5, full_scoring: bool = False) -> dict:
     chunk = make_chunk()
     wp, conf, poses = chunk.world_points, chunk.conf, chunk.cam_to_world
     variants = {
         "ours (default: 256 hypotheses, preemptive scoring)": SGIAConfig(),
-        "ours (500 hypotheses, preemptive scoring)": SGIAConfig(ransac_iterations=500),
-        "ours (500 hypotheses, every one scored on all candidates)": SGIAConfig(ransac_iterations=500,
-                                                                                ransac_score_points=None),
+        "ours (500 hypotheses, as the reference)": SGIAConfig(ransac_iterations=500),
     }
+    if full_scoring:
+        variants["ours (500 hypotheses, each scored on all candidates)"] = SGIAConfig(ransac_iterations=500,
+                                                                                     ransac_score_points=None)
     ref_cfg = SGIAConfig()
+    ref_name = "reference (Python loop, 500 hypotheses)"
     # warm-up
     for cfg in variants.values():
         estimate_invariants(wp, conf, poses, cfg)
     reference_invariants(wp, conf, poses, ref_cfg, iterations=500)
 
     times: dict[str, list[float]] = {k: [] for k in variants}
-    times["reference (Python loop, 500 hypotheses)"] = []
+    times[ref_name] = []
     results: dict[str, dict] = {}
-    per_ref = max(1, repeats // ref_repeats)
-    for r in range(ref_repeats):                    # interleaved: ours x per_ref, reference x 1
+    per_ref = max(1, -(-repeats // ref_repeats))
+    for _ in range(ref_repeats):                    # side by side: reference x 1, then ours x per_ref each
+        t = time.perf_counter()
+        ref = reference_invariants(wp, conf, poses, ref_cfg, iterations=500)
+        times[ref_name].append((time.perf_counter() - t) * 1e3)
+        results[ref_name] = {"g": ref["g"], "w": ref["w"], "reason": ref["reason"]}
         for name, cfg in variants.items():
             for _ in range(per_ref):
                 t = time.perf_counter()
                 inv = estimate_invariants(wp, conf, poses, cfg)
                 times[name].append((time.perf_counter() - t) * 1e3)
             results[name] = {"g": inv.g, "w": inv.w, "reason": inv.reason}
-        t = time.perf_counter()
-        ref = reference_invariants(wp, conf, poses, ref_cfg, iterations=500)
-        times["reference (Python loop, 500 hypotheses)"].append((time.perf_counter() - t) * 1e3)
-        results["reference (Python loop, 500 hypotheses)"] = {"g": ref["g"], "w": ref["w"], "reason": ref["reason"]}
 
-    ref_name = "reference (Python loop, 500 hypotheses)"
     ref_ms = float(np.median(times[ref_name]))
+    ref_min = float(np.min(times[ref_name]))
     g_true = scenes.CAMERA_HEIGHT * UNIT_SCALE
     w_true = 2 * HALF_WIDTH * UNIT_SCALE
     rows = []
@@ -87,11 +89,14 @@ def run(repeats: int = 15, ref_repeats: int = 5) -> dict:
         rows.append({
             "method": name, "ms_median": ms, "ms_min": float(np.min(ts)), "repeats": len(ts),
             "speedup_vs_reference": ref_ms / ms,
+            "speedup_of_minima": ref_min / float(np.min(ts)),
             "g": res["g"], "w": res["w"], "reason": res["reason"],
             "g_rel_err_vs_truth": None if res["g"] is None else res["g"] / g_true - 1.0,
             "w_rel_err_vs_truth": None if res["w"] is None else res["w"] / w_true - 1.0,
             "g_rel_diff_vs_reference": None if res["g"] is None or results[ref_name]["g"] is None
             else res["g"] / results[ref_name]["g"] - 1.0,
+            "w_rel_diff_vs_reference": None if res["w"] is None or results[ref_name]["w"] is None
+            else res["w"] / results[ref_name]["w"] - 1.0,
         })
     return {
         "benchmark": "sgia_speed",
@@ -107,23 +112,29 @@ def run(repeats: int = 15, ref_repeats: int = 5) -> dict:
 def print_table(report: dict) -> None:
     print(f"SGIA invariant extraction, one chunk {report['chunk']['frames']}x{report['chunk']['height']}x"
           f"{report['chunk']['width']} (load average {report['machine']['load_average']})")
-    print(f"{'method':60s} {'ms/chunk':>9s} {'speedup':>8s} {'g err':>9s} {'w err':>9s} {'g vs ref':>9s}")
+    print(f"{'method':56s} {'ms/chunk':>9s} {'speedup':>8s} {'(minima)':>8s} {'g err':>9s} {'g vs ref':>9s}"
+          f" {'w vs ref':>9s}")
 
     def pct(v):
         return "   n/a" if v is None else f"{100 * v:+8.3f}%"
 
     for r in report["rows"]:
-        print(f"{r['method']:60s} {r['ms_median']:9.2f} {r['speedup_vs_reference']:7.1f}x {pct(r['g_rel_err_vs_truth'])}"
-              f" {pct(r['w_rel_err_vs_truth'])} {pct(r['g_rel_diff_vs_reference'])}")
+        print(f"{r['method']:56s} {r['ms_median']:9.2f} {r['speedup_vs_reference']:7.1f}x "
+              f"{r['speedup_of_minima']:7.1f}x {pct(r['g_rel_err_vs_truth'])} {pct(r['g_rel_diff_vs_reference'])}"
+              f" {pct(r['w_rel_diff_vs_reference'])}")
+    print("(g err: against the scene's true camera height; w is the visible width, the field of view clips"
+          " the 10 m street near the camera, so it is compared with the reference)")
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=15, help="timed runs of each of our variants")
     ap.add_argument("--ref-repeats", type=int, default=5, help="timed runs of the reference")
+    ap.add_argument("--full-scoring", action="store_true",
+                    help="also time ours with every hypothesis scored on all candidates")
     ap.add_argument("--json", default=str(ROOT / "benchmarks" / "results" / "sgia_speed.json"))
     args = ap.parse_args(argv)
-    report = run(args.repeats, args.ref_repeats)
+    report = run(args.repeats, args.ref_repeats, args.full_scoring)
     print_table(report)
     out = Path(args.json)
     out.parent.mkdir(parents=True, exist_ok=True)

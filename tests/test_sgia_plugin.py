@@ -12,7 +12,7 @@ from chunk_adapters.sim3 import Sim3
 import sgia_plugin
 import sgia_plugin.plugin as plugin_mod
 import sgia_scenes as sc
-from sgia_plugin import SGIAConfig, SGIAPlugin
+from sgia_plugin import SGIAPlugin
 
 RECORD_KEYS = {"pair", "s_host", "s_sgia", "s_final", "alpha", "source", "g_a", "g_b", "w_a", "w_b", "ms",
                "metric_scale", "reason"}

@@ -19,6 +19,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from .prediction import finite_points
 from .sim3 import Sim3, _umeyama_from_moments, _weighted_moments
 
 log = logging.getLogger(__name__)
@@ -99,7 +100,7 @@ def overlap_correspondences(point_map1: np.ndarray, conf1: np.ndarray, point_map
         raise ValueError(f"confidence shapes {c1.shape}, {c2.shape} do not match point maps {p1.shape}, {p2.shape}")
     p1, p2, c1, c2 = p1[:b], p2[:b], c1[:b].reshape(p1[:b].shape[:3]), c2[:b].reshape(p2[:b].shape[:3])
     mask = (c1 > conf_threshold) & (c2 > conf_threshold)
-    mask &= np.isfinite(p1).all(-1) & np.isfinite(p2).all(-1)
+    mask &= finite_points(p1) & finite_points(p2)
     if not mask.any():
         raise ValueError("No matching point pairs were found!")
     pts1 = p1[mask].astype(np.float64)

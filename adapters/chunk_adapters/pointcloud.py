@@ -16,7 +16,7 @@ from typing import Sequence
 import numpy as np
 
 from .atomic import atomic_write
-from .prediction import ChunkPrediction
+from .prediction import ChunkPrediction, finite_points
 from .sim3 import Sim3
 
 __all__ = ["export_point_cloud", "chunk_colour", "collect_points"]
@@ -82,7 +82,7 @@ def collect_points(
             if idx.shape[0] == F:
                 keep_frame = np.array([int(i) not in seen for i in idx])
                 seen.update(int(i) for i in idx)
-        m = np.isfinite(P).all(-1) & np.isfinite(C) & keep_frame[:, None, None]
+        m = finite_points(P) & np.isfinite(C) & keep_frame[:, None, None]
         if chunk.mask is not None:
             m &= np.asarray(chunk.mask, dtype=bool)
         if not m.any():

@@ -21,6 +21,7 @@ __all__ = [
     "ChunkPrediction",
     "Overlap",
     "finite_ratio",
+    "finite_points",
 ]
 
 
@@ -32,6 +33,13 @@ def finite_ratio(a: np.ndarray) -> float:
     """Fraction of finite entries of ``a`` (1.0 for an empty array)."""
     a = np.asarray(a)
     return float(np.isfinite(a).mean()) if a.size else 1.0
+
+
+def finite_points(points: np.ndarray) -> np.ndarray:
+    """(...,) mask of finite (..., 3) points; the sum of the coordinates is finite exactly
+    when all three are, and is much faster than ``isfinite(...).all(-1)`` on a last axis of 3."""
+    p = np.asarray(points)
+    return np.isfinite(p[..., 0] + p[..., 1] + p[..., 2])
 
 
 def _as_float_array(name: str, value: Any) -> np.ndarray:
@@ -275,7 +283,7 @@ class Overlap:
         """(O,H,W) pixels both chunks are confident about and that are finite."""
         n = self.num_frames
         m = (self.conf_a[:n] > self.conf_threshold) & (self.conf_b[:n] > self.conf_threshold)
-        m &= np.isfinite(self.points_a[:n]).all(-1) & np.isfinite(self.points_b[:n]).all(-1)
+        m &= finite_points(self.points_a[:n]) & finite_points(self.points_b[:n])
         if self.mask is not None:
             m &= np.asarray(self.mask, dtype=bool)[:n].reshape(m.shape)
         return m

@@ -17,12 +17,12 @@ from .config import KITTI_CAMERA_HEIGHT_M, SGIAConfig
 from .invariants import Invariants, estimate_invariants
 from .plane import PlaneFit, fit_ground_plane
 from .plugin import SGIAPlugin, install
-from .scale import ScaleDecision, decide_scale, fuse_scale, inject_scale, scale_poses
+from .scale import ScaleDecision, bridge_scale, decide_scale, fuse_scale, inject_scale, scale_poses
 
 __all__ = [
     "SGIAConfig", "KITTI_CAMERA_HEIGHT_M",
     "Invariants", "estimate_invariants",
     "PlaneFit", "fit_ground_plane",
-    "ScaleDecision", "decide_scale", "fuse_scale", "inject_scale", "scale_poses",
+    "ScaleDecision", "decide_scale", "bridge_scale", "fuse_scale", "inject_scale", "scale_poses",
     "SGIAPlugin", "install",
 ]

@@ -121,7 +121,7 @@ class SGIAConfig:
     # plane
     ransac_iterations: int = 256
     ransac_threshold_ratio: float = 0.05
-    ransac_score_points: int | None = 2048
+    ransac_score_points: int | None = 1024
     ransac_verify_top: int = 8
     refit_iterations: int = 3
     refit_shrink: float = 0.7

@@ -1,19 +1,23 @@
 """Scene invariants of one chunk: camera height above the ground g and road width w.
 
-Both are measured in the chunk's own units from one plane fit, so their ratios between
-two chunks are the relative scale of the chunks.
+Both are measured in the chunk's own units from one ground fit per chunk (the chunk
+plane, refined per frame into local planes), so their ratios between two chunks are the
+chunks' relative scale.
 
-* g: median over frames of the positive signed distances of the camera centres to the
-  ground plane.
+* g: median over frames of the positive distances of the camera centres to their own
+  local ground plane (``local_refine``, default) or to the chunk plane.
 * w: per frame, the lateral extent (between the ``p`` and ``100 - p`` percentiles,
-  divided by ``1 - 2p/100``) of that frame's ground inliers along the in-plane axis
+  divided by ``1 - 2p/100``) of that frame's ground inliers along the in-ground axis
   perpendicular to the motion direction, measured from the camera; then the median over
   the frames that see enough ground.
 
-Each comes with a confidence in [0, 1] built from the plane's inlier ratio, the
-consistency of the per-frame values and the fraction of frames that contribute.
+Each comes with a confidence in [0, 1] built from the plane's inlier ratio, the fraction
+of frames that contribute and the precision of the per-frame median.
 :func:`estimate_invariants` never raises and never returns NaN: a failure is an
 :class:`Invariants` with ``g = None`` and a ``reason``.
+
+Shapes: world_points (F,H,W,3), conf (F,H,W) or (F,H,W,1), cam_to_world (F,4,4)
+camera-to-chunk poses; everything in the chunk's frame and units.
 """
 
 from __future__ import annotations
@@ -21,7 +25,7 @@ from __future__ import annotations
 import logging
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -35,7 +39,7 @@ from .stats import median, robust_spread
 log = logging.getLogger(__name__)
 
 __all__ = ["Invariants", "estimate_invariants", "camera_up_axis", "camera_heights", "road_width",
-           "rough_ground_distance", "confidence", "relative_standard_error"]
+           "rough_ground_distance", "depth_below_cameras", "confidence", "relative_standard_error"]
 
 
 @dataclass(frozen=True)
@@ -50,14 +54,14 @@ class Invariants:
         reason: why g failed ('too few candidates', 'no plane', 'plane not ground-like',
             'cameras below the plane', ...), None when g is usable.
         width_reason: why w is missing, None when usable.
-        inlier_ratio: plane inliers / candidates.
-        height_spread: robust relative spread of the per-frame camera heights.
-        frame_ratio: fraction of frames above the plane that see the ground.
+        inlier_ratio: chunk plane support (candidates in its RANSAC band) / candidates.
+        height_spread: robust relative spread (1.4826 MAD / median) of the per-frame heights.
+        frame_ratio: fraction of frames with a usable ground (and a positive height).
         width_spread: robust relative spread of the per-frame widths.
         width_frame_ratio: fraction of frames with a width of their own.
         n_candidates, n_inliers: candidate and inlier counts.
         normal: (3,) plane normal (chunk frame) or None; offset: plane offset.
-        threshold: RANSAC inlier band (chunk units).
+        threshold: the chunk plane's RANSAC inlier band (chunk units).
         angle_deg: plane normal vs camera up axis.
         height_model: 'local planes' or 'chunk plane': which camera heights g is the
             median of (``SGIAConfig.local_refine``).
@@ -133,16 +137,21 @@ def camera_up_axis(cam_to_world: np.ndarray, camera_down: tuple[float, float, fl
     return up / norm
 
 
-def rough_ground_distance(cand: Candidates, centers: np.ndarray, up: np.ndarray) -> float:
+def depth_below_cameras(cand: Candidates, centers: np.ndarray, up: np.ndarray) -> np.ndarray:
+    """(n,) how far each candidate lies below its own camera along the cameras' up axis."""
+    x = cand.points
+    return (centers @ up)[cand.frames] - (x[:, 0] * up[0] + x[:, 1] * up[1] + x[:, 2] * up[2])
+
+
+def rough_ground_distance(cand: Candidates, centers: np.ndarray, up: np.ndarray,
+                          depths: np.ndarray | None = None) -> float:
     """Rough camera-to-ground distance (chunk units) before any plane is known.
 
     The median, over candidates, of how far below their own camera (along the cameras'
     up axis) they lie.  Not positive when most candidates are above the cameras (sky,
     a ceiling, a wrong ``camera_down``): there is no ground to fit.
     """
-    x = cand.points
-    height_of_camera = (centers @ up)[cand.frames]
-    below = float(median(height_of_camera - (x[:, 0] * up[0] + x[:, 1] * up[1] + x[:, 2] * up[2])))
+    below = median(depth_below_cameras(cand, centers, up) if depths is None else depths)
     return below if math.isfinite(below) else float("nan")
 
 
@@ -234,13 +243,22 @@ def road_width(cand: Candidates, ground: np.ndarray, normals: np.ndarray, cam_to
     direction = direction / np.where(ok_dir, dnorm, 1.0)[:, None]
     lateral = np.cross(normals, direction)                # in the ground, perpendicular to motion
     sel = ground & ok_dir[cand.frames]
-    pts, fr = cand.points[sel], cand.frames[sel]
-    if pts.shape[0] == 0:
+    if not sel.any():
         return None, 0.0, None, 0.0, "no ground inliers"
     # lateral coordinate from the frame's own camera: x . l_f - c_f . l_f, column by column
-    lat = lateral[fr]
-    u = pts[:, 0] * lat[:, 0] + pts[:, 1] * lat[:, 1] + pts[:, 2] * lat[:, 2]
-    u -= np.einsum("ij,ij->i", centers, lateral)[fr]
+    # (candidates come sorted by frame: per-frame values expand by np.repeat, no gathers)
+    x, frames = cand.points, cand.frames
+    if frames.size > 1 and np.any(frames[1:] < frames[:-1]):
+        def expand(v):
+            return v[frames]
+    else:
+        counts = np.bincount(frames, minlength=F)
+
+        def expand(v):
+            return np.repeat(v, counts)
+    u = x[:, 0] * expand(lateral[:, 0]) + x[:, 1] * expand(lateral[:, 1]) + x[:, 2] * expand(lateral[:, 2])
+    u -= expand(np.einsum("ij,ij->i", centers, lateral))
+    u, fr = u[sel], frames[sel]
     q = config.width_percentile / 100.0
     ext = _per_frame_extent(u, fr, F, q, config.min_width_points_per_frame) / (1.0 - 2.0 * q)
     valid = np.isfinite(ext) & (ext > 0)
@@ -291,13 +309,17 @@ def _estimate(world_points: np.ndarray, conf: np.ndarray, cam_to_world: np.ndarr
     if n_c < max(config.min_candidates, 3):
         return Invariants(reason="too few candidates", n_candidates=n_c)
 
-    rough = rough_ground_distance(cand, centers, up)
+    depths = depth_below_cameras(cand, centers, up)
+    rough = rough_ground_distance(cand, centers, up, depths)
     if not math.isfinite(rough):
         return Invariants(reason="too few candidates", n_candidates=n_c)
     if rough <= 0:
         return Invariants(reason="no ground below the cameras", n_candidates=n_c)
     thr = config.ransac_threshold_ratio * rough
-    plane = fit_ground_plane(cand.points, up, centers, thr, config, rng)
+    # with local planes the chunk plane only seeds them (orientation, sampling band, the
+    # ground checks): one refit is enough; alone it gets the full coarse-to-fine refits
+    refits = min(config.refit_iterations, 1) if config.local_refine else config.refit_iterations
+    plane = fit_ground_plane(cand.points, up, centers, thr, config, rng, refit_iterations=refits)
     base = dict(n_candidates=n_c, n_inliers=plane.n_inliers, inlier_ratio=plane.inlier_ratio,
                 threshold=float(thr), angle_deg=_finite_or_none(plane.angle_deg))
     if not plane.ok:
@@ -314,10 +336,7 @@ def _estimate(world_points: np.ndarray, conf: np.ndarray, cam_to_world: np.ndarr
     g_plane = median(plane_heights[above])
     if not (math.isfinite(g_plane) and g_plane > 1e-6 * rough):
         return Invariants(reason="degenerate camera height", **base)
-    inl_frames = cand.frames[plane.inliers]
-    x_in = cand.points[plane.inliers]
-    depth_below = (centers @ up)[inl_frames] - (x_in[:, 0] * up[0] + x_in[:, 1] * up[1] + x_in[:, 2] * up[2])
-    below_in = median(depth_below)
+    below_in = median(depths[plane.inliers])
     if not (math.isfinite(below_in) and abs(below_in / g_plane - 1.0) <= config.max_height_mismatch):
         return Invariants(reason="plane not ground-like", **base)
 
@@ -383,7 +402,6 @@ def estimate_invariants(world_points: np.ndarray, conf: np.ndarray, cam_to_world
 
 
 def _with_ms(inv: Invariants, ms: float) -> Invariants:
-    from dataclasses import replace
     inv = replace(inv, ms=float(ms))
     # final guard: no NaN/inf escapes
     if inv.g is not None and not (math.isfinite(inv.g) and inv.g > 0):

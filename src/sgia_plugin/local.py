@@ -57,7 +57,8 @@ def _moment_rows(xt: np.ndarray) -> np.ndarray:
     A = np.empty((10, xt.shape[1]))
     A[0] = 1.0
     A[1:4] = xt
-    A[4], A[5], A[6], A[7], A[8], A[9] = x * x, x * y, x * z, y * y, y * z, z * z
+    for row, (u, v) in enumerate(((x, x), (x, y), (x, z), (y, y), (y, z), (z, z)), start=4):
+        np.multiply(u, v, out=A[row])
     return A
 
 

@@ -92,22 +92,22 @@ def _hypotheses(xc: np.ndarray, k: int, rng: np.random.Generator) -> tuple[np.nd
 _GEMM_SINGLE_THREAD = 65536
 
 
-def _count_inliers(x_aug: np.ndarray, planes: np.ndarray, threshold: float) -> np.ndarray:
-    """Inlier counts of every plane at once: ``x_aug`` (n,4) float32, ``planes`` (k,4).
+def _count_inliers(x_aug_t: np.ndarray, planes: np.ndarray, threshold: float) -> np.ndarray:
+    """Inlier counts of every plane at once: ``x_aug_t`` (4,n) float32 rows x, y, z, 1;
+    ``planes`` (k,4) rows n_x, n_y, n_z, d.
 
-    The (n,k) signed distances come from one matrix product, issued in row blocks small
-    enough for a single-threaded GEMM (robust to busy CPUs, bit-identical results).
+    The (k,n) absolute distances come from one matrix product, issued in column blocks
+    small enough for a single-threaded GEMM (robust to busy CPUs, bit-identical results);
+    the counts run along contiguous rows.
     """
-    n, k = x_aug.shape[0], planes.shape[0]
-    pt = np.ascontiguousarray(planes.T, dtype=np.float32)
-    dist = np.empty((n, k), dtype=np.float32)
-    rows = max(8, _GEMM_SINGLE_THREAD // max(k, 1))
-    for s in range(0, n, rows):
-        np.matmul(x_aug[s:s + rows], pt, out=dist[s:s + rows])
+    n, k = x_aug_t.shape[1], planes.shape[0]
+    p32 = np.ascontiguousarray(planes, dtype=np.float32)
+    dist = np.empty((k, n), dtype=np.float32)
+    cols = max(8, _GEMM_SINGLE_THREAD // max(k, 1))
+    for s in range(0, n, cols):
+        np.matmul(p32, x_aug_t[:, s:s + cols], out=dist[:, s:s + cols])
     np.abs(dist, out=dist)
-    return np.count_nonzero(dist <= np.float32(threshold), axis=0)
-
-
+    return np.count_nonzero(dist <= np.float32(threshold), axis=1)
 
 
 def _moments(xa: np.ndarray, inliers: np.ndarray) -> np.ndarray:
@@ -149,7 +149,7 @@ def _matvec(x: np.ndarray, v: np.ndarray) -> np.ndarray:
 
 
 def fit_ground_plane(points: np.ndarray, up: np.ndarray, camera_centers: np.ndarray, threshold: float,
-                     config: SGIAConfig, rng: np.random.Generator) -> PlaneFit:
+                     config: SGIAConfig, rng: np.random.Generator, refit_iterations: int | None = None) -> PlaneFit:
     """Fit the ground plane to candidate points.
 
     Args:
@@ -161,6 +161,7 @@ def fit_ground_plane(points: np.ndarray, up: np.ndarray, camera_centers: np.ndar
         config: ransac_iterations, ransac_score_points, ransac_verify_top,
             refit_iterations, max_normal_angle_deg, min_ground_points, min_inlier_ratio.
         rng: seeded generator.
+        refit_iterations: overrides ``config.refit_iterations``.
 
     Returns:
         A :class:`PlaneFit`; ``reason`` is one of None, 'no plane', 'plane not
@@ -181,7 +182,7 @@ def fit_ground_plane(points: np.ndarray, up: np.ndarray, camera_centers: np.ndar
     xa = np.empty((n, 4))
     xa[:, :3] = xc
     xa[:, 3] = 1.0
-    x_aug = xa.astype(np.float32)
+    x_aug_t = np.ascontiguousarray(xa.T, dtype=np.float32)   # (4,n): scoring runs along rows
     m = n if config.ransac_score_points is None else min(n, config.ransac_score_points)
 
     def dominant_non_ground() -> bool:
@@ -189,16 +190,16 @@ def fit_ground_plane(points: np.ndarray, up: np.ndarray, camera_centers: np.ndar
         others = np.flatnonzero(valid & ~ground_like)
         if others.size == 0:
             return False
-        best_other = int(_count_inliers(x_aug[:m], planes[others], threshold).max())
+        best_other = int(_count_inliers(x_aug_t[:, :m], planes[others], threshold).max())
         return best_other * n >= min_inl * m
 
     cand_idx = np.flatnonzero(ground_like)
     if cand_idx.size == 0:
         return _failed(n, threshold, "plane not ground-like" if dominant_non_ground() else "no plane")
-    counts = _count_inliers(x_aug[:m], planes[cand_idx], threshold)   # every ground-like hypothesis, one batch
+    counts = _count_inliers(x_aug_t[:, :m], planes[cand_idx], threshold)   # every ground-like hypothesis, one batch
     if m < n:
         top = np.argsort(-counts, kind="stable")[: config.ransac_verify_top]
-        full = _count_inliers(x_aug, planes[cand_idx[top]], threshold)
+        full = _count_inliers(x_aug_t, planes[cand_idx[top]], threshold)
         best = int(cand_idx[top[int(np.argmax(full))]])
     else:
         best = int(cand_idx[int(np.argmax(counts))])
@@ -206,7 +207,7 @@ def fit_ground_plane(points: np.ndarray, up: np.ndarray, camera_centers: np.ndar
     normal, offset = nrm[best], float(off[best])
     inliers = np.abs(_matvec(xc, normal) + offset) <= threshold
     band = threshold
-    for k in range(config.refit_iterations):
+    for k in range(config.refit_iterations if refit_iterations is None else refit_iterations):
         fit = _refit(xa, inliers)
         if fit is None:
             break
