@@ -1,6 +1,9 @@
 """Atomic file writes: a temp file in the same folder, then ``os.replace``.
 
-An interrupted run leaves either the old or the new file, never a truncated one.
+An interrupted run leaves either the old or the new file, never a truncated one, and no
+temp file (it is removed on any exception, ``KeyboardInterrupt`` included).  The new file
+gets the permissions of the file it replaces, or the usual ``0o666 & ~umask`` for a new
+one (``tempfile.mkstemp`` alone would leave it readable by the owner only).
 """
 
 from __future__ import annotations
@@ -20,12 +23,14 @@ def atomic_write(path: str | os.PathLike, write: Callable[[Any], None], mode: st
     """Call ``write(fileobj)`` on a temp file beside ``path`` and rename it into place."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    mode_bits = _target_mode(path)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, mode) as f:
             write(f)
             f.flush()
             os.fsync(f.fileno())
+        os.chmod(tmp, mode_bits)
         os.replace(tmp, path)
     except BaseException:
         try:
@@ -34,6 +39,17 @@ def atomic_write(path: str | os.PathLike, write: Callable[[Any], None], mode: st
             pass
         raise
     return path
+
+
+def _target_mode(path: Path) -> int:
+    """Permission bits for ``path``: those of the file it replaces, else 0o666 minus the umask."""
+    try:
+        return path.stat().st_mode & 0o7777
+    except OSError:
+        pass
+    umask = os.umask(0o022)  # read the process umask (set it back at once)
+    os.umask(umask)
+    return 0o666 & ~umask
 
 
 def atomic_write_text(path: str | os.PathLike, text: str) -> Path:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import sys
 from pathlib import Path
 from typing import Sequence
@@ -13,29 +14,53 @@ from . import __version__
 log = logging.getLogger("vggt_align")
 
 
+def _int(text: str, rule: str) -> int:
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be {rule}, got {text!r}") from None
+
+
+def _float(text: str, rule: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be {rule}, got {text!r}") from None
+    if not math.isfinite(v):
+        raise argparse.ArgumentTypeError(f"must be {rule}, got {text!r}")
+    return v
+
+
 def _positive_int(text: str) -> int:
-    v = int(text)
+    v = _int(text, "a positive integer")
     if v <= 0:
         raise argparse.ArgumentTypeError(f"must be a positive integer, got {text}")
     return v
 
 
 def _nonneg_int(text: str) -> int:
-    v = int(text)
+    v = _int(text, "an integer >= 0")
     if v < 0:
         raise argparse.ArgumentTypeError(f"must be >= 0, got {text}")
     return v
 
 
+def _seed(text: str) -> int:
+    v = _int(text, "an integer >= 0")
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"must be an integer >= 0, got {text}")
+    return v
+
+
 def _unit_float(text: str) -> float:
-    v = float(text)
+    v = _float(text, "a number in [0, 1]")
     if not 0.0 <= v <= 1.0:
         raise argparse.ArgumentTypeError(f"must be in [0, 1], got {text}")
     return v
 
 
 def _positive_float(text: str) -> float:
-    v = float(text)
+    v = _float(text, "a positive number")
     if not v > 0:
         raise argparse.ArgumentTypeError(f"must be a positive number, got {text}")
     return v
@@ -57,7 +82,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, required=True, help="output folder for chunk_<i>.npy")
     p.add_argument("--chunk-size", type=_positive_int, default=60)
     p.add_argument("--overlap", type=_nonneg_int, default=30)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=_seed, default=0)
     p.add_argument("--height", type=_positive_int, default=None, help="point-map height in pixels (default 56)")
     p.add_argument("--width", type=_positive_int, default=None, help="point-map width in pixels (default 182)")
     p.add_argument("--max-frames", type=_positive_int, default=None, help="use only the first N frames")
@@ -80,7 +105,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--alpha", type=_unit_float, default=None, help="SGIA blend weight, 1 = invariant scale only")
     p.add_argument("--camera-height", type=_positive_float, default=None,
                    help="known camera height in metres (KITTI 1.65): output in metres")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=_seed, default=0)
 
     p = sub.add_parser("eval", help="ATE / RPE / per-chunk scale ratio of an estimate against ground truth",
                        description="Evaluate an estimated trajectory (KITTI 12-number, VGGT-Long 16-number or TUM) "
@@ -104,7 +129,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-frames", type=_positive_int, default=None)
     p.add_argument("--chunk-size", type=_positive_int, default=60)
     p.add_argument("--overlap", type=_positive_int, default=30)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=_seed, default=0)
     p.add_argument("--no-plots", action="store_true")
     return ap
 
@@ -120,6 +145,8 @@ def cmd_simulate(args) -> int:
 
     if args.overlap >= args.chunk_size:
         raise ValueError(f"--overlap ({args.overlap}) must be less than --chunk-size ({args.chunk_size})")
+    if args.overlap < 1:
+        raise ValueError(f"--overlap {args.overlap}: chunks must share at least 1 frame to be aligned")
     cfg = SimConfig(seed=args.seed)
     kw = {}
     if args.height:
@@ -143,9 +170,14 @@ def cmd_realign(args) -> int:
 
     res = realign(args.chunk_dir, args.out, overlap=args.overlap, sgia=args.sgia, se3=args.se3, alpha=args.alpha,
                   camera_height=args.camera_height, seed=args.seed)
-    n_fb = sum(1 for p in res.pairs if str(p.get("source", "")).startswith("fallback"))
+    n_fb = res.n_sgia_fallbacks
     print(f"aligned {len(res.pairs)} pairs ({res.poses.shape[0]} frames) in {res.seconds:.2f} s"
           f"{'; SGIA fell back on %d pairs' % n_fb if args.sgia else ''}; wrote {res.out_dir}")
+    hooks = ", ".join(f"{h}: {res.stats.get('fallbacks', {}).get(h, 0)} of {n} calls"
+                      for h, n in sorted(res.stats.get("calls", {}).items())) or "none called"
+    host = ", ".join(f"pair {f['pair']} ({f['method']})" for f in res.host_fallbacks)
+    print(f"fallbacks: hooks {res.n_hook_fallbacks} ({hooks}); host alignment {len(res.host_fallbacks)} of "
+          f"{len(res.pairs)} pairs{': ' + host if host else ''}; details in {res.out_dir / 'diagnostics.json'}")
     return 0
 
 
@@ -191,9 +223,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     handler = {"simulate": cmd_simulate, "realign": cmd_realign, "eval": cmd_eval, "demo": cmd_demo}[args.command]
     try:
         return handler(args)
-    except (ValueError, FileNotFoundError, RuntimeError) as exc:
+    except (ValueError, OSError, RuntimeError) as exc:
         print(f"vggt-align {args.command}: error: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print(f"vggt-align {args.command}: interrupted (outputs are written atomically: each file is either the "
+              f"old or the new one)", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":  # pragma: no cover

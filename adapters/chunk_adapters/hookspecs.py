@@ -7,6 +7,10 @@ entry-point group, see :mod:`chunk_adapters.manager`.
 
 Frames: every transform passed to or returned from a hook maps chunk b (the later
 chunk, ``pair_index + 1``) into chunk a's frame (``pair_index``): ``x_a = s R x_b + t``.
+
+Guards: the adapters call every hook through :func:`chunk_adapters.manager.call_guarded`,
+each plugin on its own, so a plugin that raises or answers nonsense never stops the host
+or another plugin; see docs/reliability.md.
 """
 
 from __future__ import annotations
@@ -53,8 +57,10 @@ def post_irls_alignment(pipeline: Any, pair_index: int, alignment: Any, chunk_a:
     :param chunk_b: :class:`~chunk_adapters.prediction.ChunkPrediction` of chunk i+1.
     :param overlap: :class:`~chunk_adapters.prediction.Overlap` the host aligned.
     :return: a replacement ``Sim3``, or None to keep the host's.  The first non-None
-        answer wins (``firstresult``).  A non-finite or failing answer is discarded by
-        the adapter, which then keeps the host's transform and logs a warning.
+        answer wins (``firstresult``).  Each plugin is called inside its own guard: an
+        answer that raises, or is not a finite ``Sim3`` with s > 0 and a rotation ``R``,
+        is discarded with a warning and counted; the next plugin is asked, and when none
+        answers the adapter keeps the host's transform.
     """
 
 

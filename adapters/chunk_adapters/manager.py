@@ -325,9 +325,17 @@ def attach(pipeline: Any, plugin: Any, name: str | None = None) -> Attachment:
             raise AlreadyInstalledError(
                 f"a {type(plugin).__name__} is already installed on this {att.host} pipeline; call .uninstall() on "
                 f"it before installing another (two would both act on every chunk/pair)")
-    att.pm.register(plugin, name=name)
+    att.pm.register(plugin, name=name or _default_name(plugin))
     att.plugins.append(plugin)
     return att
+
+
+def _default_name(plugin: Any) -> str:
+    """A readable unique plugin name for the logs: ``ClassName@<id>`` (a module: its name)."""
+    import types
+    if isinstance(plugin, types.ModuleType):
+        return f"{plugin.__name__}@{id(plugin):x}"
+    return f"{type(plugin).__name__}@{id(plugin):x}"
 
 
 def detach(pipeline: Any, plugin: Any) -> None:

@@ -39,7 +39,8 @@ def finite_points(points: np.ndarray) -> np.ndarray:
     """(...,) mask of finite (..., 3) points; the sum of the coordinates is finite exactly
     when all three are, and is much faster than ``isfinite(...).all(-1)`` on a last axis of 3."""
     p = np.asarray(points)
-    return np.isfinite(p[..., 0] + p[..., 1] + p[..., 2])
+    with np.errstate(invalid="ignore", over="ignore"):  # inf + -inf, huge + huge: not finite, no warning
+        return np.isfinite(p[..., 0] + p[..., 1] + p[..., 2])
 
 
 def _as_float_array(name: str, value: Any) -> np.ndarray:

@@ -112,16 +112,54 @@ class SimConfig:
                        rot_noise_deg=0.0, trans_noise=0.0, outlier_ratio=0.0)
 
     def validate(self) -> "SimConfig":
+        """Check every field; return ``self``.
+
+        Raises:
+            ValueError: naming the field and the value (``SimConfig.<field> must be ..., got ...``).
+        """
+        def number(name: str) -> float:
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) or not np.isfinite(v):
+                raise ValueError(f"SimConfig.{name} must be a finite number, got {v!r}")
+            return float(v)
+
+        for name in ("height", "width", "seed"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
+                raise ValueError(f"SimConfig.{name} must be an integer, got {v!r}")
         if self.height < 4 or self.width < 4:
             raise ValueError(f"SimConfig: image size {self.height}x{self.width} is too small (min 4x4)")
-        for name in ("camera_height", "facade_distance", "facade_height", "max_depth", "base_scale"):
-            v = getattr(self, name)
-            if not np.isfinite(v) or v <= 0:
-                raise ValueError(f"SimConfig.{name} must be positive, got {v}")
-        if not 0.0 <= self.outlier_ratio < 1.0:
+        if self.seed < 0:
+            raise ValueError(f"SimConfig.seed must be an integer >= 0, got {self.seed}")
+        for name in ("camera_height", "facade_distance", "facade_height", "max_depth", "base_scale",
+                     "facade_period", "sky_conf"):
+            if number(name) <= 0:
+                raise ValueError(f"SimConfig.{name} must be positive, got {getattr(self, name)}")
+        for name in ("facade_amplitude", "scale_jitter", "scale_bias_std", "yaw_bend_std_deg", "depth_noise",
+                     "rot_noise_deg", "trans_noise"):
+            if number(name) < 0:
+                raise ValueError(f"SimConfig.{name} must be >= 0, got {getattr(self, name)}")
+        number("scale_bias_mean")
+        if not abs(self.scale_bias_mean) < 2.0:
+            raise ValueError(f"SimConfig.scale_bias_mean must be in (-2, 2) (a chunk's scale stays positive), "
+                             f"got {self.scale_bias_mean}")
+        if self.facade_amplitude >= self.facade_distance:
+            raise ValueError(f"SimConfig.facade_amplitude must be less than facade_distance "
+                             f"({self.facade_distance}), got {self.facade_amplitude}")
+        if not 0.0 < number("hfov_deg") < 180.0:
+            raise ValueError(f"SimConfig.hfov_deg must be in (0, 180), got {self.hfov_deg}")
+        if not 0.0 <= number("outlier_ratio") < 1.0:
             raise ValueError(f"SimConfig.outlier_ratio must be in [0, 1), got {self.outlier_ratio}")
-        if not 0.0 <= self.occlusion_ratio <= 1.0:
+        if not 0.0 <= number("occlusion_ratio") <= 1.0:
             raise ValueError(f"SimConfig.occlusion_ratio must be in [0, 1], got {self.occlusion_ratio}")
+        try:
+            ranges = [(int(a), int(b)) for a, b in self.occluded_frames]
+        except (TypeError, ValueError):
+            raise ValueError(f"SimConfig.occluded_frames must be ((start, end), ...) frame ranges, got "
+                             f"{self.occluded_frames!r}") from None
+        for a, b in ranges:
+            if not 0 <= a < b:
+                raise ValueError(f"SimConfig.occluded_frames: range ({a}, {b}) must have 0 <= start < end")
         return self
 
 

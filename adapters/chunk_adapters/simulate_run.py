@@ -25,14 +25,27 @@ def simulate_chunks(out_dir: str | os.PathLike, gt_path: str | os.PathLike | Non
     Writes ``chunk_{i}.npy`` for each chunk, ``gt_poses_kitti.txt`` (the ground truth used,
     camera-to-world, metres) and ``sim_truth.json`` (windows, true chunk scales and biases).
 
+    A folder that already holds chunk files is only reused when it is an earlier simulation
+    (it has ``sim_truth.json``); its chunk files beyond the new chunk count are removed, so
+    no stale chunk survives.  Real chunk files (a host's cache) are never overwritten.
+
     :return: the contents of ``sim_truth.json``.
+    :raises ValueError: a bad setting, or ``out_dir`` holds chunk files of a real run.
     """
     config = (config or SimConfig()).validate()
     gt = load_trajectory(gt_path, max_frames=max_frames)
     windows = chunk_windows(len(gt), chunk_size, overlap)
     model = SimulatedModel(gt, config)
     out = Path(out_dir)
+    existing = sorted(out.glob("chunk_*.npy")) if out.is_dir() else []
+    if existing and not (out / "sim_truth.json").is_file():
+        raise ValueError(f"{out} already holds {len(existing)} chunk files that are not a simulation (no "
+                         f"sim_truth.json): refusing to overwrite them (a real run's cache?); choose another folder")
     out.mkdir(parents=True, exist_ok=True)
+    for p in existing:  # stale chunks of an earlier, longer simulation
+        m = p.stem.split("_")[-1]
+        if m.isdigit() and int(m) >= len(windows):
+            p.unlink()
     truth = []
     for i, (a, b) in enumerate(windows):
         d = model.predict_chunk(range(a, b))

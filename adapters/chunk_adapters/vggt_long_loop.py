@@ -322,7 +322,8 @@ class VGGT_Long:  # noqa: N801 - the host's class name
         poses = self.camera_poses()
         if not np.all(np.isfinite(poses)):
             missing = np.where(~np.isfinite(poses).all(axis=(1, 2)))[0]
-            raise RuntimeError(f"{len(missing)} frames have no pose (first: {missing[0]})")
+            raise RuntimeError(f"{len(missing)} frames have no finite pose (first: frame {missing[0]}); the model "
+                               f"returned NaN/inf camera poses for them, or a chunk was not processed")
         text = "\n".join(" ".join(repr(float(x)) for x in p.reshape(-1)) for p in poses) + "\n"
         path = atomic_write_text(os.path.join(self.output_dir, "camera_poses.txt"), text)
         intr_lines = []

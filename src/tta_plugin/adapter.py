@@ -9,6 +9,13 @@ back to their last good values, because the host may have spent hours on earlier
 Guards:
 - NaN/inf in the loss, the gradients or the updated parameters: the step is skipped and
   the last good parameters are restored; the remaining steps are still tried.
+- Divergence (``revert_on_divergence``, with ``measure_after``): when the forward after
+  the steps has a non-finite loss, fewer finite depth/point/pose outputs or less than half
+  the valid photometric projections of the chunk's first forward, or a median |depth| or
+  |world point| changed by more than ``MAX_SCALE_CHANGE`` (10x), the parameters go back
+  to their values before the chunk and the optimiser state is reset.  (The losses mask
+  non-finite predictions, so a too-large step can lower the loss while the model stops
+  predicting anything usable for the next chunk.)
 - Out of memory: retried with fewer frames (down to ``oom_min_frames``), then at the
   lower widths of ``oom_resolutions``; if every rung fails the chunk is skipped.
 On CUDA, the forward pass runs under ``torch.autocast`` (bfloat16 where supported, else
@@ -37,7 +44,7 @@ from .params import NormParameters, ParameterSnapshot, frozen_except, select_nor
 
 log = logging.getLogger(__name__)
 
-__all__ = ["ChunkStats", "TestTimeAdapter", "is_out_of_memory", "ModelForward"]
+__all__ = ["ChunkStats", "TestTimeAdapter", "is_out_of_memory", "ModelForward", "MAX_SCALE_CHANGE"]
 
 ModelForward = Callable[[nn.Module, torch.Tensor], Any]
 """``forward(model, images)`` with images (1,S,3,H,W) in [0,1]; returns the raw outputs."""
@@ -77,6 +84,7 @@ class ChunkStats:
         frame_indices: global frame numbers of the frames used.
         oom_retries: rungs of the out-of-memory ladder that failed.
         grad_norm: global gradient norm (before clipping) of the last step taken.
+        reverted: the steps were undone by the divergence guard (``skip_reason`` says why).
     """
 
     chunk: int
@@ -94,10 +102,12 @@ class ChunkStats:
     frame_indices: list[int] = field(default_factory=list)
     oom_retries: int = 0
     grad_norm: float | None = None
+    reverted: bool = False
 
     @property
     def adapted(self) -> bool:
-        return self.steps > 0
+        """True when steps were taken and kept (not undone by the divergence guard)."""
+        return self.steps > 0 and not self.reverted
 
     def note(self, reason: str) -> None:
         """Record a skip reason (the first one is kept, later ones are appended once)."""
@@ -149,6 +159,8 @@ class TestTimeAdapter:
         self.stats: list[ChunkStats] = []
         self.last_grad_norms: dict[str, float] = {}
         self._last_good: ParameterSnapshot | None = None
+        self._health: tuple = (1.0, True, {})       # of the latest forward, see _output_health
+        self._health_before: tuple | None = None    # the chunk's first forward, + valid fraction
         if not len(self.norm):
             log.warning("TTA: %s has no normalisation parameters; adaptation will do nothing",
                         type(model).__name__)
@@ -222,6 +234,7 @@ class TestTimeAdapter:
         with self._autocast(device):
             outputs = self.forward(model, frames.images[None])
             decoded = self.output_adapter(outputs, frames.image_hw)
+        self._health = _output_health(decoded)
         return compute_losses(frames.images[None], decoded, w_photo=cfg.w_photo, w_geo=cfg.w_geo,
                               w_smooth=cfg.w_smooth, ssim_weight=cfg.ssim_weight, ssim_window=cfg.ssim_window,
                               ssim_win_size=cfg.ssim_win_size, ssim_sigma=cfg.ssim_sigma,
@@ -304,7 +317,8 @@ class TestTimeAdapter:
         if not cfg.accumulate:
             self.reset()
         device = self._device(model)
-        self._last_good = self.norm.snapshot()
+        self._last_good = start = self.norm.snapshot()
+        self._health_before = None
         with frozen_except(model, self.norm.params), \
                 gradient_checkpointing(model, self._use_checkpointing(device)):
             for n, width in self.ladder():
@@ -322,6 +336,9 @@ class TestTimeAdapter:
                             after = self._loss(model, frames, device)
                         st.loss_after = float(after.total.detach())
                         st.terms_after = after.as_floats()
+                        why = self._divergence(after) if cfg.revert_on_divergence else None
+                        if why is not None:
+                            self._revert(start, st, why)
                     elif st.steps == 0 and st.loss_before is not None:
                         st.loss_after = st.loss_before
                     return
@@ -333,6 +350,41 @@ class TestTimeAdapter:
                     log.info("TTA chunk %s: out of memory with %d frames at width %d; trying the next rung",
                              st.chunk, n, width)
         st.note("out of memory at every rung of the ladder (skipped)")
+
+    def _divergence(self, after: LossTerms) -> str | None:
+        """Why the adaptation diverged (comparing the forward after the steps with the first
+        forward of the chunk), or None."""
+        if not after.is_finite():
+            return "loss after adaptation is not finite"
+        if self._health_before is None:
+            return None
+        fin_b, poses_b, scale_b, vf_b = self._health_before
+        fin_a, poses_a, scale_a = self._health
+        if fin_a < fin_b - 0.01:
+            return f"finite depth/point outputs fell from {fin_b:.1%} to {fin_a:.1%}"
+        if poses_b and not poses_a:
+            return "camera poses became non-finite"
+        for key, b in scale_b.items():
+            a = scale_a.get(key)
+            if a is None:
+                return f"no finite {key} left"
+            ratio = a / b
+            if not (1.0 / MAX_SCALE_CHANGE <= ratio <= MAX_SCALE_CHANGE):
+                return f"median |{key}| changed by a factor {ratio:.3g} (limit {MAX_SCALE_CHANGE:g})"
+        vf_a = float(after.valid_fraction)
+        if vf_b > 0 and vf_a < 0.5 * vf_b:
+            return f"valid photometric projections fell from {vf_b:.1%} to {vf_a:.1%}"
+        return None
+
+    def _revert(self, start: ParameterSnapshot, st: ChunkStats, why: str) -> None:
+        """Undo this chunk's steps: parameters as before the chunk, a fresh optimiser."""
+        start.restore_values()
+        self._last_good = start
+        self.optimizer = self._make_optimizer()
+        st.reverted = True
+        st.note(f"diverged ({why}); reverted to the parameters before this chunk")
+        log.warning("TTA chunk %s: adaptation diverged (%s); parameters reverted to their values before the chunk, "
+                    "optimiser state reset", st.chunk, why)
 
     def _free_after_oom(self, device: torch.device) -> None:
         if self.optimizer is not None:
@@ -357,6 +409,7 @@ class TestTimeAdapter:
             if st.loss_before is None and st.steps == 0:
                 st.loss_before = float(terms.total.detach())
                 st.terms_before = terms.as_floats()
+                self._health_before = (*self._health, float(terms.valid_fraction))
             if not terms.is_finite():
                 self._skip(st, "non-finite loss")
                 continue
@@ -397,6 +450,38 @@ class TestTimeAdapter:
         if self._last_good is not None:
             self._last_good.restore_values()
         log.warning("TTA chunk %s: %s; step skipped, last good parameters kept", st.chunk, reason)
+
+
+#: the divergence guard reverts an adaptation that changed the median |depth| or the median
+#: |world point| on the chunk's frames by more than this factor (the losses are
+#: scale-invariant, so nothing else stops a prediction's scale from running away)
+MAX_SCALE_CHANGE = 10.0
+
+
+def _output_health(decoded: Any) -> tuple[float, bool, dict[str, float]]:
+    """Of one forward: (fraction of finite depth and world-point values, all camera poses
+    finite, {'depth': median |depth|, 'world_points': median |coordinate|} over the finite
+    values, where defined and > 0)."""
+    try:
+        with torch.no_grad():
+            named = [(k, getattr(decoded, k, None)) for k in ("depth", "world_points")]
+            named = [(k, t) for k, t in named if isinstance(t, torch.Tensor)]
+            n = sum(t.numel() for _, t in named)
+            fin = 0
+            scales: dict[str, float] = {}
+            for k, t in named:
+                ok = torch.isfinite(t)
+                fin += int(ok.sum())
+                vals = t.detach()[ok].float().abs()
+                if vals.numel():
+                    m = float(vals.median())
+                    if math.isfinite(m) and m > 0:
+                        scales[k] = m
+            poses = getattr(decoded, "world_from_cam", None)
+            poses_ok = bool(torch.isfinite(poses).all()) if isinstance(poses, torch.Tensor) else True
+        return (fin / n if n else 1.0), poses_ok, scales
+    except Exception:  # noqa: BLE001 - a foreign output format: no opinion
+        return 1.0, True, {}
 
 
 def _global_indices(frame_indices: Any, positions: list[int]) -> list[int]:

@@ -7,6 +7,8 @@ chunk loop.
 
 from __future__ import annotations
 
+import math
+import numbers
 from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any
 
@@ -64,6 +66,12 @@ class TTAConfig:
         oom_min_frames: the out-of-memory ladder first drops frames down to this many ...
         oom_resolutions: ... then retries at these widths (descending), then skips the chunk.
         measure_after: run one extra no-grad forward to record the loss after adaptation.
+        revert_on_divergence: with ``measure_after``, compare that forward with the first
+            one of the chunk and put the parameters back to their values before the chunk
+            when the adaptation diverged: a non-finite loss, fewer finite depth / point /
+            pose outputs (by more than 1 %), less than half the valid photometric
+            projections, or a median |depth| or |world point| changed more than 10x.  The loss masks non-finite predictions, so a too-large step can
+            lower it while the model stops predicting; this guard catches that.
     """
 
     steps: int = 3
@@ -96,41 +104,57 @@ class TTAConfig:
     oom_min_frames: int = 2
     oom_resolutions: tuple[int, ...] = field(default=(252, 168))
     measure_after: bool = True
+    revert_on_divergence: bool = True
 
     def __post_init__(self) -> None:
-        self.betas = tuple(float(b) for b in self.betas)  # type: ignore[assignment]
-        self.oom_resolutions = tuple(int(r) for r in self.oom_resolutions)
-        _check(isinstance(self.steps, int) and self.steps >= 0, "steps", self.steps, "an int >= 0")
-        _check(self.lr > 0, "lr", self.lr, "> 0")
+        try:
+            self.betas = tuple(float(b) for b in self.betas)  # type: ignore[assignment]
+        except (TypeError, ValueError):
+            _check(False, "betas", self.betas, "two numbers in [0, 1)")
+        try:
+            self.oom_resolutions = tuple(_as_int(r) for r in self.oom_resolutions)
+        except (TypeError, ValueError):
+            _check(False, "oom_resolutions", self.oom_resolutions, "a sequence of widths (ints) >= 14")
+        _check(_is_int(self.steps) and self.steps >= 0, "steps", self.steps, "an int >= 0")
+        _check(_is_num(self.lr) and self.lr > 0, "lr", self.lr, "a finite number > 0")
         _check(self.optimizer in OPTIMIZERS, "optimizer", self.optimizer, f"one of {OPTIMIZERS}")
         _check(len(self.betas) == 2 and all(0 <= b < 1 for b in self.betas), "betas", self.betas,
                "two values in [0, 1)")
-        _check(self.weight_decay >= 0, "weight_decay", self.weight_decay, ">= 0")
-        _check(self.grad_clip is None or self.grad_clip > 0, "grad_clip", self.grad_clip, "None or > 0")
-        _check(isinstance(self.n_frames, int) and self.n_frames >= 2, "n_frames", self.n_frames,
+        _check(_is_num(self.weight_decay) and self.weight_decay >= 0, "weight_decay", self.weight_decay,
+               "a finite number >= 0")
+        _check(self.grad_clip is None or (_is_num(self.grad_clip) and self.grad_clip > 0), "grad_clip",
+               self.grad_clip, "None or a finite number > 0")
+        _check(_is_int(self.n_frames) and self.n_frames >= 2, "n_frames", self.n_frames,
                "an int >= 2 (the losses compare neighbouring frames)")
-        _check(isinstance(self.resolution, int) and self.resolution >= 14, "resolution", self.resolution,
+        _check(_is_int(self.resolution) and self.resolution >= 14, "resolution", self.resolution,
                "an int >= 14")
         _check(self.frame_selection in FRAME_SELECTIONS, "frame_selection", self.frame_selection,
                f"one of {FRAME_SELECTIONS}")
-        _check(isinstance(self.frame_stride, int) and self.frame_stride >= 1, "frame_stride",
+        _check(_is_int(self.frame_stride) and self.frame_stride >= 1, "frame_stride",
                self.frame_stride, "an int >= 1")
         for name in ("w_photo", "w_geo", "w_smooth"):
-            _check(getattr(self, name) >= 0, name, getattr(self, name), ">= 0")
-        _check(0 <= self.ssim_weight <= 1, "ssim_weight", self.ssim_weight, "in [0, 1]")
+            _check(_is_num(getattr(self, name)) and getattr(self, name) >= 0, name, getattr(self, name),
+                   "a finite number >= 0")
+        _check(self.w_photo + self.w_geo + self.w_smooth > 0, "w_photo", self.w_photo,
+               "a weight > 0 in at least one of w_photo, w_geo, w_smooth (all three are 0)")
+        _check(_is_num(self.ssim_weight) and 0 <= self.ssim_weight <= 1, "ssim_weight", self.ssim_weight,
+               "in [0, 1]")
         _check(self.ssim_window in ("uniform", "gaussian"), "ssim_window", self.ssim_window,
                "'uniform' or 'gaussian'")
-        _check(isinstance(self.ssim_win_size, int) and self.ssim_win_size >= 1 and self.ssim_win_size % 2 == 1,
+        _check(_is_int(self.ssim_win_size) and self.ssim_win_size >= 1 and self.ssim_win_size % 2 == 1,
                "ssim_win_size", self.ssim_win_size, "an odd int >= 1")
-        _check(self.ssim_sigma > 0, "ssim_sigma", self.ssim_sigma, "> 0")
+        _check(_is_num(self.ssim_sigma) and self.ssim_sigma > 0, "ssim_sigma", self.ssim_sigma,
+               "a finite number > 0")
+        for name in ("normalise_scale", "accumulate", "measure_after", "revert_on_divergence"):
+            _check(_is_bool(getattr(self, name)), name, getattr(self, name), "True or False")
         _check(self.source in SOURCES, "source", self.source, f"one of {SOURCES}")
-        _check(isinstance(self.warmup_chunks, int) and self.warmup_chunks >= 0, "warmup_chunks",
+        _check(_is_int(self.warmup_chunks) and self.warmup_chunks >= 0, "warmup_chunks",
                self.warmup_chunks, "an int >= 0")
         _check(self.mixed_precision in _AUTO_FLAGS, "mixed_precision", self.mixed_precision,
                "'auto', True or False")
         _check(self.gradient_checkpointing in _AUTO_FLAGS, "gradient_checkpointing",
                self.gradient_checkpointing, "'auto', True or False")
-        _check(isinstance(self.oom_min_frames, int) and 2 <= self.oom_min_frames <= self.n_frames,
+        _check(_is_int(self.oom_min_frames) and 2 <= self.oom_min_frames <= self.n_frames,
                "oom_min_frames", self.oom_min_frames, f"an int in [2, n_frames={self.n_frames}]")
         _check(all(r >= 14 for r in self.oom_resolutions), "oom_resolutions", self.oom_resolutions,
                "widths >= 14")
@@ -144,6 +168,24 @@ class TTAConfig:
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
+
+
+def _is_int(x: Any) -> bool:
+    return isinstance(x, numbers.Integral) and not isinstance(x, bool)
+
+
+def _as_int(x: Any) -> int:
+    if isinstance(x, bool) or not float(x) == int(x):
+        raise ValueError(x)
+    return int(x)
+
+
+def _is_num(x: Any) -> bool:
+    return isinstance(x, numbers.Real) and not isinstance(x, bool) and math.isfinite(x)
+
+
+def _is_bool(x: Any) -> bool:
+    return not isinstance(x, str) and x in (True, False)
 
 
 def _check(ok: bool, name: str, value: Any, expected: str) -> None:
