@@ -184,8 +184,9 @@ def test_adapter_preparation_errors_are_guarded_and_counted(pipeline, monkeypatc
     finally:
         detach(pipeline, rec)
     assert att.stats.fallbacks == {"pre_chunk_inference": 5, "post_irls_alignment": 4}
-    assert "pre_chunk_inference skipped for chunk 0: adapter error (IndexError: no such image)" in caplog.text
-    assert "pair 3: adapter error (RuntimeError: cannot build the pair); keeping the host's transform" in caplog.text
+    assert "pre_chunk_inference at index 0: adapter error (IndexError: no such image)" in caplog.text
+    assert ("post_irls_alignment at index 3: adapter error (RuntimeError: cannot build the pair); "
+            "the host's own result is kept") in caplog.text
     assert np.isfinite(pipeline.camera_poses()).all()
 
 

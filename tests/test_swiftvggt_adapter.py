@@ -217,3 +217,24 @@ def test_tta_adapts_before_temporal_chunks(tmp_path, kitti07_gt):
     assert "run_single_temporal_chunk" not in vars(p)
     # the simulated predictions do not depend on the torch module: same poses as without TTA
     np.testing.assert_allclose(p.camera_poses(), ref.camera_poses(), atol=1e-9)
+
+
+def test_adapter_errors_never_reach_the_host(tmp_path, kitti07_gt, monkeypatch, caplog):
+    """The adapter's own code failing around every temporal chunk leaves the host's run as it
+    would be without plugins, with each failure counted."""
+    ref = make(tmp_path, kitti07_gt, name="ref")
+    ref.run()
+    p = make(tmp_path, kitti07_gt, name="broken")
+    att = attach(p, Recorder(scale=0.5))
+
+    def boom(*a, **k):
+        raise RuntimeError("adapter bug")
+
+    monkeypatch.setattr(att.adapter, "before_temporal_chunk", boom)
+    monkeypatch.setattr(att.adapter, "after_temporal_chunk", boom)
+    with caplog.at_level(logging.WARNING):
+        p.run()
+    assert att.stats.fallbacks == {"pre_chunk_inference": 4, "post_irls_alignment": 4}
+    assert "adapter error (RuntimeError: adapter bug)" in caplog.text
+    for (s1, R1, t1), (s2, R2, t2) in zip(ref.sim3_list, p.sim3_list):
+        assert s1 == s2 and np.array_equal(R1, R2) and np.array_equal(t1, t2)

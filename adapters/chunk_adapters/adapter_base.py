@@ -57,6 +57,17 @@ class PairHookAdapter:
         raise NotImplementedError
 
     # --------------------------------------------------------------- shared
+    def shielded(self, hook: str, index: Any, fn, *args, default: Any = None) -> Any:
+        """``fn(*args)``, or ``default`` when the adapter's own code fails: a warning naming
+        ``hook`` and ``index``, and a fallback counted in the stats.  The host never sees it."""
+        try:
+            return fn(*args)
+        except Exception as exc:  # noqa: BLE001 - the adapter must never break the host
+            log.warning("%s at index %s: adapter error (%s: %s); the host's own result is kept", hook, index,
+                        type(exc).__name__, exc)
+            self.att.stats.record_fallback(hook, index, f"adapter: {exc}")
+            return default
+
     def on_pair_aligned(self, pair_index: int, item: Any) -> Any:
         """The host's ``(s, R, t)`` of pair ``pair_index`` -> what the host should store.
 

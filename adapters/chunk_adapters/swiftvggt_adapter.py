@@ -167,10 +167,12 @@ class SwiftVGGTAdapter(PairHookAdapter):
                 return orig(*args, **kwargs)  # an unexpected call: let the host handle it
             n_sim, n_chunks = len(p.sim3_list), len(p.temporal_chunk_list)
             if chunk_idx == 0:
-                self.start_run(n_sim, n_chunks)
-            self.before_temporal_chunk(chunk_idx, a.get("start_idx"), a.get("end_idx"), a.get("images_chunk"))
+                self.shielded("pre_chunk_inference", chunk_idx, self.start_run, n_sim, n_chunks)
+            self.shielded("pre_chunk_inference", chunk_idx, self.before_temporal_chunk, chunk_idx,
+                          a.get("start_idx"), a.get("end_idx"), a.get("images_chunk"))
             result = orig(*args, **kwargs)
-            self.after_temporal_chunk(chunk_idx, n_sim, n_chunks)
+            self.shielded("post_irls_alignment", chunk_idx - 1, self.after_temporal_chunk, chunk_idx, n_sim,
+                          n_chunks)
             return result
 
         run_single_temporal_chunk.__wrapped__ = orig  # type: ignore[attr-defined]

@@ -61,19 +61,10 @@ class _HookedSim3List(list):
 
     def append(self, item):  # noqa: D401 - list API
         pair_index = len(self)
-        try:
-            value = self._adapter.on_pair_aligned(pair_index, item)
-        except Exception as exc:  # noqa: BLE001 - the host's transform must reach its list
-            log.warning("pair %d: adapter error (%s: %s); keeping the host's transform", pair_index,
-                        type(exc).__name__, exc)
-            self._adapter.att.stats.record_fallback("post_irls_alignment", pair_index, f"adapter: {exc}")
-            value = item
-        super().append(value)
-        try:
-            self._adapter.maybe_finish_sequential(self)
-        except Exception as exc:  # noqa: BLE001
-            log.warning("post_sequential_alignment skipped: adapter error (%s: %s)", type(exc).__name__, exc)
-            self._adapter.att.stats.record_fallback("post_sequential_alignment", None, f"adapter: {exc}")
+        ad = self._adapter
+        super().append(ad.shielded("post_irls_alignment", pair_index, ad.on_pair_aligned, pair_index, item,
+                                   default=item))
+        ad.shielded("post_sequential_alignment", None, ad.maybe_finish_sequential, self)
 
 
 class VGGTLongAdapter(PairHookAdapter):
@@ -108,12 +99,8 @@ class VGGTLongAdapter(PairHookAdapter):
             except TypeError:
                 a = None  # let the host raise its own error for a bad call
             if a is not None:
-                try:
-                    self.before_chunk(a.get("range_1"), a.get("chunk_idx"), a.get("range_2"), a.get("is_loop", False))
-                except Exception as exc:  # noqa: BLE001 - the adapter must never break the host
-                    log.warning("pre_chunk_inference skipped for chunk %s: adapter error (%s: %s)",
-                                a.get("chunk_idx"), type(exc).__name__, exc)
-                    self.att.stats.record_fallback("pre_chunk_inference", a.get("chunk_idx"), f"adapter: {exc}")
+                self.shielded("pre_chunk_inference", a.get("chunk_idx"), self.before_chunk, a.get("range_1"),
+                              a.get("chunk_idx"), a.get("range_2"), a.get("is_loop", False))
             return orig_chunk(*args, **kwargs)
 
         def process_long_sequence(*args, **kwargs):
