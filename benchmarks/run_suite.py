@@ -80,6 +80,7 @@ class Unit:
     loops: tuple = LOOPS
     methods: tuple = tuple(METHODS)
     swift_methods: tuple | None = None      # the SwiftVGGT loop's methods (None: ``methods``)
+    plot: bool = False                      # write the trajectory and scale-ratio plots of this unit
 
     def methods_for(self, loop: str) -> tuple:
         return self.methods if loop != "swiftvggt" or self.swift_methods is None else self.swift_methods
@@ -92,10 +93,20 @@ class Plan:
     units: list = field(default_factory=list)
     chunk_size: int = 60
     overlap: int = 30
+    plot_dir: str | None = None             # where the plotted unit's PNGs go (None: no plots)
 
 
 def _units(seq: str, seeds, cases=("baseline",), max_frames=None, **kw) -> list[Unit]:
     return [Unit(seq, c, s, max_frames, **kw) for c in cases for s in seeds]
+
+
+def _mark_plot(p: Plan) -> Plan:
+    """Plot the first baseline unit of 07 (seed 0)."""
+    for i, u in enumerate(p.units):
+        if u.sequence == "07" and u.case == "baseline" and u.seed == 0:
+            p.units[i] = replace(u, plot=True)
+            break
+    return p
 
 
 def make_plan(mode: str) -> Plan:
@@ -111,18 +122,18 @@ def make_plan(mode: str) -> Plan:
         p.units += _units("05", [0])
         p.units += _units("07", [0, 1, 2])
         p.units += _units("07", [0, 1, 2], robust, max_frames=600)
-        return p
+        return _mark_plot(p)
     if mode == "quick":
         p = Plan(height=42, width=136)
         p.units += _units("04", [0])
         p.units += _units("07", [0])
         p.units += _units("07", [0], robust, max_frames=400)
-        return p
+        return _mark_plot(p)
     if mode == "tiny":
         p = Plan(height=28, width=91)
         p.units += _units("07", [0], max_frames=200, swift_methods=("host", "ground"))
         p.units += _units("07", [0], robust, max_frames=200, loops=("vggt_long",), methods=("host", "ground"))
-        return p
+        return _mark_plot(p)
     raise ValueError(f"unknown mode {mode!r}")
 
 
@@ -164,9 +175,39 @@ def run_unit(unit: Unit, plan: Plan, gt_path: Path, work: Path, swift_ok: bool) 
                 if "error" not in rec:
                     log.info("  %s %s %-13s %-12s ATE %7.3f m  sigma %.4f  %.1f s", unit.sequence, unit.case,
                              loop, method, rec["ate_rmse"], rec["scale_ratio_std"] or float("nan"), rec["seconds"])
+        if unit.plot and plan.plot_dir is not None:
+            write_plots(records, gt, windows, Path(plan.plot_dir), unit)
+        for rec in records:
+            rec.pop("_poses", None)
         return records
     finally:
         shutil.rmtree(d, ignore_errors=True)
+
+
+PLOT_FILES = {"trajectory": "suite_{seq}_trajectory.png", "scale_ratio": "suite_{seq}_scale_ratios.png"}
+
+
+def write_plots(records: list[dict], gt: np.ndarray, windows: list, out: Path, unit: Unit) -> dict:
+    """Bird's-eye trajectories and per-chunk scale ratios of the VGGT-Long-style loop's runs
+    of one unit (IRLS only and each SGIA variant), as PNGs in ``out``."""
+    from chunk_adapters import evaluation
+    from chunk_adapters import plots as plotting
+    from suite_runners import METHOD_LABELS
+
+    runs = [r for r in records if r["loop"] == "vggt_long" and "_poses" in r]
+    if not runs:
+        return {}
+    label = {"host": "IRLS only"}
+    estimates = {label.get(r["method"], METHOD_LABELS[r["method"]]): r["_poses"] for r in runs}
+    ratios = {k: evaluation.chunk_scale_ratios(gt, v, windows) for k, v in estimates.items()}
+    out.mkdir(parents=True, exist_ok=True)
+    title = f"KITTI {unit.sequence}, simulated chunks (seed {unit.seed}), VGGT-Long-style loop"
+    return {
+        "trajectory": str(plotting.plot_trajectories(gt, estimates, out / PLOT_FILES["trajectory"].format(
+            seq=unit.sequence), title=title)),
+        "scale_ratio": str(plotting.plot_scale_ratios(ratios, out / PLOT_FILES["scale_ratio"].format(
+            seq=unit.sequence), title=f"Per-chunk scale ratio, KITTI {unit.sequence} (seed {unit.seed})")),
+    }
 
 
 def gt_file(sequence: str, gt_dir: Path) -> Path | None:
@@ -190,10 +231,36 @@ def _unit_frames(u: Unit, gt_dir: Path) -> int:
     return min(n, u.max_frames or n) * sum(len(u.methods_for(loop)) for loop in u.loops)
 
 
+def _import_everything() -> None:
+    """Import every module the runs use now, so that one process uses one version of the
+    code from the start (sgia_plugin is otherwise imported at the first SGIA run)."""
+    import sgia_plugin  # noqa: F401
+    from chunk_adapters import evaluation, realign, vggt_long_loop  # noqa: F401
+
+    swiftvggt_status()
+
+
 def _worker_init(level: int) -> None:
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     logging.getLogger("chunk_adapters").setLevel(level)
     logging.getLogger("sgia_plugin").setLevel(level)
+    _import_everything()
+
+
+def source_state() -> dict:
+    """The git commit and the modified files of the checkout the suite ran from (provenance)."""
+    import subprocess
+
+    def git(*args: str) -> str:
+        return subprocess.run(["git", *args], cwd=ROOT, capture_output=True, text=True, timeout=10,
+                              check=True).stdout.rstrip("\n")
+
+    try:
+        head = git("rev-parse", "HEAD")
+        dirty = [line[3:] for line in git("status", "--porcelain", "--untracked-files=no").splitlines()]
+    except Exception as exc:  # noqa: BLE001 - not a git checkout, no git: say so
+        return {"git_head": None, "note": f"{type(exc).__name__}: {exc}"}
+    return {"git_head": head, "modified_files": dirty}
 
 
 def _run_unit_job(args):
@@ -211,6 +278,8 @@ def run_suite(mode: str = "full", out_dir: Path | None = DEFAULT_OUT, gt_dir: Pa
     """
     t0 = time.perf_counter()
     plan = make_plan(mode)
+    plan.plot_dir = None if out_dir is None else str(out_dir)
+    _import_everything()
     swift_ok, swift_reason = swiftvggt_status()
     if not swift_ok:
         log.warning("SwiftVGGT-style loop not available (%s): its rows are marked TODO", swift_reason)
@@ -268,6 +337,7 @@ def run_suite(mode: str = "full", out_dir: Path | None = DEFAULT_OUT, gt_dir: Pa
         "mode": mode,
         "command": command or f"python benchmarks/run_suite.py{'' if mode == 'full' else ' --' + mode}",
         "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        "source": source_state(),
         "machine": {"platform": platform.platform(), "python": platform.python_version(),
                     "numpy": np.__version__, "cpus": os.cpu_count(),
                     "loadavg_start": [round(x, 2) for x in load_start] if load_start else None,
@@ -277,6 +347,8 @@ def run_suite(mode: str = "full", out_dir: Path | None = DEFAULT_OUT, gt_dir: Pa
                      "overlap": plan.overlap, "gt_dir": str(gt_dir), "methods": {k: v for k, v in METHODS.items()},
                      "cases": list(CASES), "camera_height_m": 1.65},
         "swiftvggt": {"available": swift_ok, "reason": swift_reason},
+        "plots": {k: v.format(seq=u.sequence) for u in present if u.plot and plan.plot_dir is not None
+                  for k, v in PLOT_FILES.items() if (Path(plan.plot_dir) / v.format(seq=u.sequence)).is_file()},
         "skipped": skipped,
         "runs": runs,
         "summary": {"accuracy": aggregate(runs), "speed": speed_summary(runs)},
@@ -306,6 +378,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--jobs", type=int, default=None,
                     help="worker processes, each single-threaded (default: 2 for the full and quick suites "
                     "on a machine with 2 or more cores, 1 for --tiny)")
+    ap.add_argument("--update-readme", action="store_true",
+                    help="copy the generated table into README.md between its results markers")
     ap.add_argument("-v", "--verbose", action="store_true")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
@@ -333,6 +407,9 @@ def _main(args) -> int:
     jobs = args.jobs if args.jobs is not None else (1 if mode == "tiny" else min(2, os.cpu_count() or 1))
     res = run_suite(mode, args.out, args.gt_dir, args.sequences, command=cmd, loops=args.loops, jobs=jobs)
     print(res["markdown"])
+    if args.update_readme:
+        from readme_table import main as update_readme
+        update_readme(["--table", str(args.out / "suite.md")])
     print(f"[suite] {len(res['runs'])} runs in {res['seconds']:.0f} s; wrote {args.out / 'suite.json'} and "
           f"{args.out / 'suite.md'}", file=sys.stderr)
     return 0

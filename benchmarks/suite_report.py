@@ -13,7 +13,8 @@ from suite_runners import HOST_ALIGNER, LOOP_LABELS, METHOD_LABELS, METHOD_SHORT
 
 __all__ = ["aggregate", "speed_summary", "format_markdown", "stat"]
 
-_METRICS = ("ate_rmse", "scale_ratio_std", "scale_ratio_std_displacement", "rpe_trans_pct", "metric_scale_error", "sgia_pairs_used")
+_METRICS = ("ate_rmse", "scale_ratio_std", "scale_ratio_std_displacement", "rpe_trans_pct", "metric_scale_error",
+            "sgia_pairs_used")
 
 
 def stat(values: Iterable[Any]) -> dict | None:
@@ -167,6 +168,9 @@ def format_markdown(result: dict) -> str:
                          f"{_num(r['fps'], 0)} |")
         if unavailable:
             lines.append(f"| SwiftVGGT | TODO: not available ({unavailable['swiftvggt']}) | | | |")
+    if result.get("plots"):
+        lines += ["", "Plots (07, seed 0, VGGT-Long-style loop): " + ", ".join(
+            f"`{name}`" for name in result["plots"].values()) + "."]
     if result.get("skipped"):
         lines += ["", "Notes: " + "; ".join(result["skipped"])]
     return "\n".join(lines) + "\n"

@@ -36,7 +36,8 @@ from chunk_adapters.realign import realign
 
 log = logging.getLogger("benchmarks.suite")
 
-__all__ = ["METHODS", "METHOD_LABELS", "METHOD_SHORT", "HOST_ALIGNER", "LOOPS", "LOOP_LABELS", "run_vggt_long", "run_swiftvggt",
+__all__ = ["METHODS", "METHOD_LABELS", "METHOD_SHORT", "HOST_ALIGNER", "LOOPS", "LOOP_LABELS", "run_vggt_long",
+           "run_swiftvggt",
            "swiftvggt_status", "CachedSwiftModel", "timed_global"]
 
 #: method key -> SGIA options (None: the host's alignment alone).
@@ -111,14 +112,15 @@ def _metrics(gt: np.ndarray, poses: np.ndarray, windows: list) -> dict:
 # --------------------------------------------------------------------------- VGGT-Long
 def run_vggt_long(chunk_dir: Path, out_dir: Path, gt: np.ndarray, windows: list, overlap: int, method: str,
                   seed: int) -> dict:
-    """One realign run of the VGGT-Long-style loop; metrics, SGIA usage and timings."""
+    """One realign run of the VGGT-Long-style loop; metrics, SGIA usage and timings (and the
+    estimated poses under ``_poses``, which the suite drops before writing JSON)."""
     opts = METHODS[method]
     kwargs: dict[str, Any] = {}
     if opts is not None:
         kwargs = {"sgia": True, "camera_height": CAMERA_HEIGHT_M, "sgia_options": dict(opts)}
     with timed_global("chunk_adapters.vggt_long_loop", "weighted_align_point_maps") as host_ms:
         res = realign(chunk_dir, out_dir, overlap=overlap, seed=seed, progress_every=10 ** 9, **kwargs)
-    rec = {"loop": "vggt_long", "method": method, **_metrics(gt, res.poses, windows),
+    rec = {"loop": "vggt_long", "method": method, "_poses": res.poses, **_metrics(gt, res.poses, windows),
            "n_frames": int(len(gt)), "n_pairs": len(res.pairs), "seconds": res.seconds,
            "fps": len(gt) / res.seconds if res.seconds > 0 else None,
            "host_ms_per_pair": float(np.mean(host_ms)) if host_ms else None,
@@ -227,7 +229,8 @@ def run_swiftvggt(chunk_dir: Path, out_dir: Path, truth: dict, gt: np.ndarray, w
     finally:
         if plugin is not None:
             plugin.uninstall()
-    rec = {"loop": "swiftvggt", "method": method, **_metrics(gt, poses, windows), "n_frames": int(len(gt)),
+    rec = {"loop": "swiftvggt", "method": method, "_poses": poses, **_metrics(gt, poses, windows),
+           "n_frames": int(len(gt)),
            "n_pairs": len(windows) - 1, "seconds": seconds, "fps": len(gt) / seconds if seconds > 0 else None,
            "host_ms_per_pair": float(np.mean(host_ms)) if host_ms else None}
     if opts is not None:

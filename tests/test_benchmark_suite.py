@@ -39,6 +39,11 @@ def test_tiny_suite_writes_json_and_markdown(tiny):
     assert "| sequence | frames | loop | seeds | ATE host |" in md
     assert "| 07 | 200 | VGGT-Long | 1 |" in md
     assert "**Robustness**" in md and "**Speed**" in md
+    assert sorted(res["plots"]) == ["scale_ratio", "trajectory"]
+    for name in res["plots"].values():
+        png = out / name
+        assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
+    assert "_poses" not in json.dumps(res)
     runs = res["runs"]
     assert runs and not [r for r in runs if "error" in r]
     cases = {r["case"] for r in runs}
