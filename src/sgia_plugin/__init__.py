@@ -10,10 +10,15 @@ Two-line use on a VGGT-Long-style pipeline::
     import sgia_plugin
     sgia = sgia_plugin.install(pipeline)          # ... pipeline.run(); sgia.diagnostics
 
-See docs/sgia.md for the method, every config field and the diagnostics.
+``mode="global"`` fuses every chunk's invariant with the host's relative scales in one
+robust least-squares solve (``post_sequential_alignment``); ``mode="online"`` does the same
+over a fixed-lag window as each pair arrives.  See docs/sgia.md for the method, every
+config field and the diagnostics.
 """
 
 from .config import KITTI_CAMERA_HEIGHT_M, SGIAConfig
+from .global_solve import (FixedLagSolver, GlobalSettings, GlobalSolution, OnlineSolution, solve_fixed_lag,
+                           solve_global_scales)
 from .invariants import Invariants, estimate_invariants
 from .plane import PlaneFit, fit_ground_plane
 from .plugin import SGIAPlugin, install
@@ -25,4 +30,5 @@ __all__ = [
     "PlaneFit", "fit_ground_plane",
     "ScaleDecision", "decide_scale", "bridge_scale", "fuse_scale", "inject_scale", "scale_poses",
     "SGIAPlugin", "install",
+    "GlobalSettings", "GlobalSolution", "OnlineSolution", "FixedLagSolver", "solve_global_scales", "solve_fixed_lag",
 ]

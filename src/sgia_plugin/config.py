@@ -105,6 +105,30 @@ class SGIAConfig:
         max_host_deviation: SGIA's scale is rejected ('disagrees with the host') when
             |log(s_sgia / s_host)| > log(1 + max_host_deviation); None disables.
 
+    Mode (how the pair scales are decided)
+        mode: 'sequential' (the paper's pairwise rule, decided per pair in
+            ``post_irls_alignment``), 'global' (every chunk's scale from one robust
+            least-squares over all invariants and all host scales, in
+            ``post_sequential_alignment``; the per-pair answers stay as the fallback) or
+            'online' (the same model over a fixed-lag window of the last ``online_window``
+            chunks, decided as each pair arrives, for hosts that use every pair at once).
+            See :mod:`sgia_plugin.global_solve`.
+        global_loss: robust loss of the global solve: 'cauchy' (a Huber start, then Cauchy:
+            a wrong invariant gets a weight near 0), 'huber' or 'l2'.
+        global_robust_k: the loss's tuning constant in standard deviations (None: 1.345 for
+            Huber, 2.385 for Cauchy).
+        global_estimate_bias: estimate the host's per-step log-scale bias.
+        global_bias_prior: standard deviation of the zero-mean prior on that bias (log units).
+        global_iterations: most reweighting iterations.
+        global_min_sigma: floor of the estimated noise levels (log units).
+        global_host_sigma0, global_invariant_sigma0: starting noise levels of the host's
+            log pair scales and of the log invariants, re-estimated from the residuals (a
+            weak prior at these values keeps short chains sane).
+        global_sigma_prior_obs: weight of that prior, in redundant observations.
+        global_use_width: add the road width as a second invariant (its own offset and noise
+            level) to the global and online solves.
+        online_window: chunks per window solve in ``mode = 'online'``.
+
     Metric option
         camera_height: the camera's real height above the ground in metres (KITTI: 1.65);
             with it the plugin exposes ``metric_scale()``.  None: no metric output.
@@ -162,6 +186,19 @@ class SGIAConfig:
     pivot: str = "overlap_points"
     max_bridge_chunks: int = 10
     max_host_deviation: float | None = 0.3
+    # mode: pairwise rule or global solve
+    mode: str = "sequential"
+    global_loss: str = "cauchy"
+    global_robust_k: float | None = None
+    global_estimate_bias: bool = True
+    global_bias_prior: float = 0.1
+    global_iterations: int = 60
+    global_min_sigma: float = 1e-5
+    global_host_sigma0: float = 0.01
+    global_invariant_sigma0: float = 0.01
+    global_sigma_prior_obs: float = 4.0
+    global_use_width: bool = False
+    online_window: int = 20
     # metric
     camera_height: float | None = None
     # determinism
@@ -227,6 +264,20 @@ class SGIAConfig:
         check(self.pivot in ("overlap_points", "overlap_cameras"), "pivot", "'overlap_points' or 'overlap_cameras'")
         check(self.max_host_deviation is None or (finite(self.max_host_deviation) and self.max_host_deviation > 0),
               "max_host_deviation", "None or > 0")
+        check(self.mode in ("sequential", "global", "online"), "mode", "'sequential', 'global' or 'online'")
+        check(self.global_loss in ("cauchy", "huber", "l2"), "global_loss", "'cauchy', 'huber' or 'l2'")
+        check(self.global_robust_k is None or (finite(self.global_robust_k) and self.global_robust_k > 0),
+              "global_robust_k", "None or > 0")
+        check(isinstance(self.global_estimate_bias, bool), "global_estimate_bias", "True or False")
+        check(isinstance(self.global_use_width, bool), "global_use_width", "True or False")
+        for name in ("global_bias_prior", "global_min_sigma", "global_host_sigma0", "global_invariant_sigma0"):
+            check(finite(getattr(self, name)) and getattr(self, name) > 0, name, "> 0")
+        check(isinstance(self.global_iterations, int) and not isinstance(self.global_iterations, bool)
+              and self.global_iterations >= 1, "global_iterations", "an integer >= 1")
+        check(finite(self.global_sigma_prior_obs) and self.global_sigma_prior_obs >= 0, "global_sigma_prior_obs",
+              ">= 0")
+        check(isinstance(self.online_window, int) and not isinstance(self.online_window, bool)
+              and self.online_window >= 2, "online_window", "an integer >= 2")
         check(self.camera_height is None or (finite(self.camera_height) and self.camera_height > 0),
               "camera_height", "None or a positive height in metres")
         check(isinstance(self.seed, int) and not isinstance(self.seed, bool) and self.seed >= 0, "seed",

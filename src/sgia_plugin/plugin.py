@@ -1,7 +1,23 @@
-"""The SGIA pluggy plugin: ``post_irls_alignment``, per-chunk caching, diagnostics, install().
+"""The SGIA pluggy plugin: ``post_irls_alignment``, ``post_sequential_alignment``,
+per-chunk caching, diagnostics, install().
 
-The plugin never raises into the host: any failure returns None (the host's transform
-is kept) and is logged and recorded in :attr:`SGIAPlugin.diagnostics`.
+Modes (``SGIAConfig.mode``):
+
+* ``sequential``: the paper's pairwise rule, decided in ``post_irls_alignment``.
+* ``global``: ``post_irls_alignment`` still answers with the pairwise rule (so a host that
+  never fires the second hook, or a failing global solve, leaves exactly the sequential
+  result) and remembers the host's *own* transform and the pair's pivot; then
+  ``post_sequential_alignment`` solves every chunk's scale at once from the host's
+  original scales and the chunks' invariants (:mod:`sgia_plugin.global_solve`) and returns
+  every pair with the solved scale, the host's rotation and the pivot-preserving
+  translation.
+* ``online``: ``post_irls_alignment`` answers each pair from a fixed-lag window solve
+  over the last ``online_window`` chunks (for hosts that use a pair as soon as it is
+  aligned); ``post_sequential_alignment`` changes nothing.
+
+The plugin never raises into the host: any failure returns None (the host's transform,
+or the per-pair result, is kept) and is logged and recorded in
+:attr:`SGIAPlugin.diagnostics` / :attr:`SGIAPlugin.global_diagnostics`.
 """
 
 from __future__ import annotations
@@ -17,6 +33,7 @@ from chunk_adapters.hookspecs import hookimpl
 from chunk_adapters.sim3 import Sim3
 
 from .config import SGIAConfig
+from .global_solve import FixedLagSolver, GlobalSolution, settings_from_config, solve_chain
 from .invariants import Invariants, estimate_invariants
 from .scale import ScaleDecision, bridge_scale, decide_scale, inject_scale, scale_poses
 
@@ -52,6 +69,12 @@ class SGIAPlugin:
             conf_w_a, conf_w_b, ratio_g, ratio_w, weight_g, weight_w, note, ms,
             metric_scale (all JSON-friendly; None where undefined).
         chunk_invariants: chunk index -> :class:`Invariants`.
+        global_solution: the last :class:`~sgia_plugin.global_solve.GlobalSolution`
+            (``mode = 'global'``), None before the solve or when it fell back.
+        global_diagnostics: JSON-ready ``{"mode", "status", "summary", "chunks"}`` of the
+            last global (or online) solve: per chunk the solved scale, its standard error,
+            the residuals of both sources, the final weight of its invariant; the estimated
+            bias and noise levels in ``summary``.  None before a solve.
     """
 
     def __init__(self, config: SGIAConfig | None = None, **overrides: Any) -> None:
@@ -62,6 +85,24 @@ class SGIAPlugin:
         self._cache: dict[Hashable, Invariants] = {}
         self._pipeline: Any = None
         self._run_scales: dict[int, float] = {}     # pair -> scale handed back, this run (pair 0 starts one)
+        # global / online modes: the host's own transforms and the pairs' pivots, this run
+        self._host: dict[int, Sim3] = {}
+        self._pivots: dict[int, np.ndarray] = {}
+        self._returned: dict[int, Sim3 | None] = {}
+        self._online: FixedLagSolver | None = None
+        self._online_failed = False
+        self.global_solution: GlobalSolution | None = None
+        self.global_diagnostics: dict[str, Any] | None = None
+        if self.config.mode == "global":
+            # the second hook is implemented by this instance only in global mode: pluggy
+            # finds hook implementations by attribute, so a marked function on the instance
+            # registers it (the class method stays callable, unmarked, in every mode)
+            method = SGIAPlugin.post_sequential_alignment
+
+            def post_sequential_alignment(pipeline, alignments, chunk_store):
+                return method(self, pipeline, alignments, chunk_store)
+
+            self.post_sequential_alignment = hookimpl(post_sequential_alignment)
 
     # ------------------------------------------------------------------ lifecycle
     def install(self, pipeline: Any) -> "SGIAPlugin":
@@ -92,7 +133,17 @@ class SGIAPlugin:
         self.diagnostics.clear()
         self.chunk_invariants.clear()
         self._cache.clear()
+        self._new_run()
+
+    def _new_run(self) -> None:
         self._run_scales.clear()
+        self._host.clear()
+        self._pivots.clear()
+        self._returned.clear()
+        self._online = None
+        self._online_failed = False
+        self.global_solution = None
+        self.global_diagnostics = None
 
     # ------------------------------------------------------------------ invariants
     def invariants_for(self, chunk: Any, index: int) -> Invariants:
@@ -125,7 +176,16 @@ class SGIAPlugin:
             host = alignment if isinstance(alignment, Sim3) else Sim3.from_tuple(alignment)
             record["s_host"] = record["s_final"] = float(host.s)
             if pair_index == 0:
-                self._run_scales.clear()
+                self._new_run()
+            c2 = None
+            if self.config.mode != "sequential":         # what the global / online solve needs
+                self._host[int(pair_index)] = host
+                try:
+                    c2 = self._pivot(chunk_b, overlap)
+                    if np.all(np.isfinite(c2)):
+                        self._pivots[int(pair_index)] = c2
+                except Exception as exc:  # noqa: BLE001 - the global solve will fall back
+                    log.warning("SGIA pair %d: no pivot for the global solve (%s)", pair_index, exc)
             inv_a = self.invariants_for(chunk_a, pair_index)
             inv_b = self.invariants_for(chunk_b, pair_index + 1)
             decision = decide_scale(host, inv_a, inv_b, self.config)
@@ -133,7 +193,7 @@ class SGIAPlugin:
                 decision = self._bridge(host, inv_b, pair_index) or decision
             self._fill(record, decision, inv_a, inv_b)
             if not decision.fallback:
-                c2 = self._pivot(chunk_b, overlap)
+                c2 = self._pivot(chunk_b, overlap) if c2 is None else c2
                 if not np.all(np.isfinite(c2)):
                     raise ValueError("non-finite overlap centroid")
                 result = inject_scale(host, decision.s_final, c2)
@@ -141,6 +201,8 @@ class SGIAPlugin:
                     raise ValueError("non-finite corrected transform")
             else:
                 log.info("SGIA pair %d: keeping the host transform (%s)", pair_index, decision.reason)
+            if self.config.mode == "online":
+                result = self._online_pair(host, int(pair_index), inv_a, inv_b, record, result)
         except Exception as exc:  # noqa: BLE001 - never raise into the host
             log.warning("SGIA pair %s failed (%s: %s); keeping the host's transform", pair_index,
                         type(exc).__name__, exc)
@@ -152,12 +214,169 @@ class SGIAPlugin:
             record["s_final"] = record["s_host"]
         record["ms"] = (time.perf_counter() - t0) * 1e3
         self._run_scales[int(pair_index)] = float(result.s) if result is not None else float(record["s_host"] or 0.0)
+        self._returned[int(pair_index)] = result
         self.diagnostics.append(record)
         try:
             record["metric_scale"] = self.metric_scale()
         except Exception:  # noqa: BLE001
             record["metric_scale"] = None
         return result
+
+    # ------------------------------------------------------------------ global / online
+    def _invariant_row(self, inv: Invariants | None) -> tuple[np.ndarray, np.ndarray]:
+        """(G,) log invariants (ground height; road width with ``global_use_width``) and
+        their confidences of one chunk; NaN / 0 where unusable."""
+        G = 2 if self.config.global_use_width else 1
+        logs, confs = np.full(G, np.nan), np.zeros(G)
+        if inv is not None and inv.ok and inv.g is not None and inv.g > 0 and math.isfinite(inv.g):
+            logs[0], confs[0] = math.log(inv.g), float(np.clip(inv.conf_g, 0.0, 1.0))
+            if G == 2 and inv.width_ok and inv.w is not None and inv.w > 0 and math.isfinite(inv.w):
+                logs[1], confs[1] = math.log(inv.w), float(np.clip(inv.conf_w, 0.0, 1.0))
+        return logs, np.where(confs > 0, confs, 0.0)
+
+    def _kinds(self) -> tuple[str, ...]:
+        return ("ground", "width") if self.config.global_use_width else ("ground",)
+
+    def _online_pair(self, host: Sim3, pair_index: int, inv_a: Invariants, inv_b: Invariants,
+                     record: dict[str, Any], sequential: Sim3 | None) -> Sim3 | None:
+        """``mode = 'online'``: the pair's scale from the fixed-lag window solve (lag 0)."""
+        if self._online_failed:
+            return sequential
+        try:
+            if pair_index == 0:
+                row0, conf0 = self._invariant_row(inv_a)
+                self._online = FixedLagSolver(row0, conf0, window=self.config.online_window, lag=0,
+                                              settings=settings_from_config(self.config))
+            solver = self._online
+            if solver is None or len(solver.lh) != pair_index:
+                raise RuntimeError(f"pairs out of order (solver has {0 if solver is None else len(solver.lh)} "
+                                   f"pairs, pair {pair_index} arrived)")
+            if not (math.isfinite(host.s) and host.s > 0):
+                raise ValueError(f"host scale {host.s!r}")
+            row, conf = self._invariant_row(inv_b)
+            t0 = time.perf_counter()
+            solver.push(math.log(host.s), row, conf)
+            ms = (time.perf_counter() - t0) * 1e3
+            sol = solver.last
+            if solver.exact[-1]:
+                s_new, result = float(host.s), None
+            else:
+                s_new = math.exp(solver.y[-2] - solver.y[-1])
+                c2 = self._pivots.get(pair_index)
+                if c2 is None:
+                    raise ValueError("no pivot for this pair")
+                result = inject_scale(host, s_new, c2)
+                if not (result.is_finite() and math.isfinite(s_new) and s_new > 0):
+                    raise ValueError("non-finite online transform")
+            record.update(source="online", s_final=float(s_new), reason=None, online_ms=ms,
+                          online_status=None if sol is None else sol.status)
+            if sol is not None and sol.status == "global":
+                record.update(online_bias=_num(sol.bias), online_sigma_host=_num(sol.sigma_host),
+                              online_sigma_invariant=_num(sol.sigma_invariant[0]),
+                              online_weight_b=_num(sol.invariant_weights[-1, 0])
+                              if math.isfinite(sol.invariant_residuals[-1, 0]) else None)
+            self.global_diagnostics = {"mode": "online", "status": "ok", "window": self.config.online_window,
+                                       "summary": None if sol is None else sol.summary(self._kinds()),
+                                       "committed_log_scales": [float(v) for v in solver.y]}
+            return result
+        except Exception as exc:  # noqa: BLE001 - never raise into the host
+            self._online_failed = True
+            self._online = None
+            log.warning("SGIA online solve failed at pair %d (%s: %s); per-pair results from here on", pair_index,
+                        type(exc).__name__, exc)
+            self.global_diagnostics = {"mode": "online", "status": f"fallback: {type(exc).__name__}: {exc}",
+                                       "summary": None, "chunks": None}
+            record["online_status"] = f"fallback: {type(exc).__name__}: {exc}"
+            return sequential
+
+    def post_sequential_alignment(self, pipeline: Any, alignments: Any, chunk_store: Any) -> list[Sim3] | None:
+        """``mode = 'global'``: every pair's scale from one robust solve over all chunks.
+
+        Uses the host's *original* transforms (remembered by ``post_irls_alignment``), not
+        ``alignments`` (which already hold the per-pair answers), and keeps the per-pair
+        results (returns None, with a warning) when anything is missing or fails.
+
+        Registered as a hook implementation only when the plugin is built with
+        ``mode = 'global'`` (see ``__init__``): in the other modes SGIA leaves the hook to
+        other plugins and the host's hook statistics are those of the paper's rule.  A
+        direct call in another mode returns None.
+        """
+        if self.config.mode != "global":
+            return None
+        t0 = time.perf_counter()
+        try:
+            n_pairs = len(alignments)
+            result = self._global(alignments)
+            ms = (time.perf_counter() - t0) * 1e3
+            if self.global_diagnostics is not None:
+                self.global_diagnostics["hook_ms"] = ms
+            log.info("SGIA global solve: %d pairs, bias %.4g, %.1f ms", n_pairs,
+                     self.global_solution.bias if self.global_solution is not None else float("nan"), ms)
+            return result
+        except Exception as exc:  # noqa: BLE001 - never raise into the host
+            log.warning("SGIA global solve failed (%s: %s); keeping the per-pair results", type(exc).__name__, exc)
+            self.global_solution = None
+            self.global_diagnostics = {"mode": "global", "status": f"fallback: {type(exc).__name__}: {exc}",
+                                       "summary": None, "chunks": None,
+                                       "hook_ms": (time.perf_counter() - t0) * 1e3}
+            return None
+
+    def _global(self, alignments: Any) -> list[Sim3] | None:
+        n_pairs = len(alignments)
+        if n_pairs == 0:
+            return None
+        missing = [i for i in range(n_pairs) if i not in self._host or i not in self._pivots]
+        if missing:
+            raise ValueError(f"pairs {missing[:5]}{'...' if len(missing) > 5 else ''} were not seen by "
+                             f"post_irls_alignment in this run (or have no pivot)")
+        if len(self._host) != n_pairs:
+            raise ValueError(f"this run saw {len(self._host)} pairs, the host has {n_pairs}")
+        for i in range(n_pairs):                          # the host's list must be the one this plugin answered
+            got = alignments[i] if isinstance(alignments[i], Sim3) else Sim3.from_tuple(alignments[i])
+            expected = self._returned.get(i) or self._host[i]
+            if not got.allclose(expected, atol=1e-9 * max(1.0, float(np.abs(expected.t).max()))):
+                raise ValueError(f"pair {i}: the host's transform is not the one post_irls_alignment handed back")
+        host = [self._host[i] for i in range(n_pairs)]
+        rows = [self._invariant_row(self.chunk_invariants.get(k)) for k in range(n_pairs + 1)]
+        log_inv = np.array([r[0] for r in rows])
+        conf = np.array([r[1] for r in rows])
+        s_host = np.array([T.s for T in host], dtype=np.float64)
+        if not (np.all(np.isfinite(s_host)) and np.all(s_host > 0)):
+            raise ValueError("non-finite or non-positive host scale")
+        sol = solve_chain(np.log(s_host), log_inv, conf, settings_from_config(self.config))
+        exact = sol.status.startswith("host chain")
+        out: list[Sim3] = []
+        for i, T in enumerate(host):
+            if exact:
+                out.append(T)
+                continue
+            R = inject_scale(T, float(sol.pair_scales[i]), self._pivots[i])
+            if not R.is_finite():
+                raise ValueError(f"pair {i}: non-finite transform")
+            out.append(R)
+        self.global_solution = sol
+        kinds = self._kinds()
+        chunks = sol.chunk_records(kinds)
+        for k, rec in enumerate(chunks):
+            inv = self.chunk_invariants.get(k)
+            rec["g"] = _num(inv.g) if inv is not None else None
+            rec["conf_g"] = _num(inv.conf_g) if inv is not None else None
+            rec["invariant_reason"] = None if inv is None else inv.reason
+        self.global_diagnostics = {"mode": "global", "status": sol.status, "summary": sol.summary(kinds),
+                                   "chunks": chunks}
+        by_pair = {rec["pair"]: rec for rec in self.diagnostics if isinstance(rec, dict) and "pair" in rec}
+        for i in range(n_pairs):
+            rec = by_pair.get(i)
+            if rec is None:
+                continue
+            s_new = float(out[i].s)
+            rec.update(s_sequential=rec.get("s_final"), s_final=s_new, s_global=s_new, mode="global",
+                       global_host_residual=_num(sol.host_residuals[i]), global_host_weight=_num(sol.host_weights[i]),
+                       global_log_scale_b=_num(sol.log_scales[i + 1]),
+                       global_ground_residual_b=chunks[i + 1].get("ground_residual"),
+                       global_ground_weight_b=chunks[i + 1].get("ground_weight"),
+                       global_bias=_num(sol.bias), global_status=sol.status)
+        return out
 
     def _bridge(self, host: Sim3, inv_b: Invariants, pair_index: int) -> ScaleDecision | None:
         """Bridge decision for pair ``pair_index`` whose chunk a has no ground (see
@@ -193,6 +412,8 @@ class SGIAPlugin:
     def metric_scale(self) -> float | None:
         """Factor that puts chunk 0's frame (the accumulated trajectory) in metres.
 
+        In ``mode = 'global'`` after the solve: ``camera_height / exp(c)``, c the solved
+        offset of the ground heights (an average over every chunk's invariant).  Otherwise
         ``camera_height / g_0`` with g_0 chunk 0's camera height.  When chunk 0 has no
         reliable g, the first chunk k that has one is used with the cumulative scale of
         the recorded pairs 0..k-1: ``camera_height / (g_k * prod s_final)``.  None when
@@ -201,6 +422,12 @@ class SGIAPlugin:
         h = self.config.camera_height
         if h is None:
             return None
+        sol = self.global_solution
+        if sol is not None and sol.status == "global":
+            # the solved offset c = log(sigma_0 * height) averages every chunk's invariant
+            value = sol.metric_scale(h)
+            if value is not None:
+                return value
         finals = {}
         for rec in self.diagnostics:
             if rec.get("s_final") is not None:
@@ -237,9 +464,12 @@ class SGIAPlugin:
             key = "fallback" if str(rec["source"]).startswith("fallback") else rec["source"]
             sources[key] = sources.get(key, 0) + 1
         ms = [inv.ms for inv in self.chunk_invariants.values()]
+        gd = self.global_diagnostics
         return {"pairs": len(self.diagnostics), "sources": sources,
                 "fallback_reasons": [rec["reason"] for rec in self.diagnostics if rec.get("reason")],
-                "extract_ms_mean": float(np.mean(ms)) if ms else None, "metric_scale": self.metric_scale()}
+                "extract_ms_mean": float(np.mean(ms)) if ms else None, "metric_scale": self.metric_scale(),
+                "mode": self.config.mode,
+                "global": None if gd is None else {"status": gd.get("status"), **(gd.get("summary") or {})}}
 
     def __repr__(self) -> str:
         return f"SGIAPlugin(pairs={len(self.diagnostics)}, chunks={len(self.chunk_invariants)})"

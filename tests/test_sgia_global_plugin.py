@@ -1,0 +1,302 @@
+"""SGIA's global and online modes through the hooks: the in-tree VGGT-Long and SwiftVGGT
+loops, realign, diagnostics, a corrupted invariant, and every fallback path."""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from chunk_adapters import evaluation
+from chunk_adapters.manager import attach, detach
+from chunk_adapters.realign import realign
+from chunk_adapters.sim3 import Sim3
+from chunk_adapters.simulate import SimConfig, SimulatedModel, load_trajectory
+from chunk_adapters.simulate_run import simulate_chunks
+from chunk_adapters.swiftvggt_loop import SimulatedSwiftModel, SwiftVGGT
+from chunk_adapters.vggt_long_loop import VGGT_Long, default_config
+
+import sgia_plugin
+from sgia_plugin import SGIAConfig, SGIAPlugin
+from sgia_plugin.global_solve import GlobalSettings, solve_chain
+
+N_FRAMES, CHUNK, OVERLAP = 330, 40, 20                        # 15 chunks
+SIM = SimConfig(height=28, width=92)
+
+
+class Corrupt(SGIAPlugin):
+    """SGIA with one chunk's ground height multiplied by ``factor`` (a wrong ground plane)."""
+
+    def __init__(self, chunk: int, factor: float, **kw):
+        super().__init__(**kw)
+        self._bad, self._factor = chunk, factor
+
+    def invariants_for(self, chunk, index):
+        inv = super().invariants_for(chunk, index)
+        if index == self._bad and inv.ok:
+            inv = replace(inv, g=inv.g * self._factor)
+            self.chunk_invariants[int(index)] = inv
+        return inv
+
+
+def _run(root, plugin, sim=SIM):
+    gt = load_trajectory(max_frames=N_FRAMES)
+    model = SimulatedModel(gt, sim)
+    p = VGGT_Long(None, root, default_config(CHUNK, OVERLAP), model=model, img_list=model.image_paths()[:N_FRAMES])
+    if plugin is not None:
+        plugin.install(p)
+    try:
+        p.run()
+    finally:
+        if plugin is not None:
+            plugin.uninstall()
+    poses = p.camera_poses()
+    return evaluation.evaluate_trajectory(gt, poses, chunk_ranges=p.chunk_indices), poses, p
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    cache = {}
+
+    def get(name):
+        if name not in cache:
+            root = tmp_path_factory.mktemp(name)
+            plugin = {
+                "irls": None,
+                "sequential": SGIAPlugin(mode="sequential"),
+                "global": SGIAPlugin(mode="global", camera_height=1.65),
+                "online": SGIAPlugin(mode="online", online_window=8),
+                "bad_sequential": Corrupt(7, 2.0, mode="sequential", max_host_deviation=None),
+                "bad_global": Corrupt(7, 2.0, mode="global", max_host_deviation=None),
+            }[name]
+            cache[name] = _run(root, plugin) + (plugin,)
+        return cache[name]
+
+    return get
+
+
+def test_global_mode_beats_the_pairwise_rule_on_the_in_tree_loop(runs):
+    irls = runs("irls")[0]
+    seq = runs("sequential")[0]
+    glob, poses, p, plugin = runs("global")
+    assert np.all(np.isfinite(poses))
+    assert glob["ate_rmse"] < seq["ate_rmse"] < irls["ate_rmse"]
+    sol = plugin.global_solution
+    assert sol is not None and sol.status == "global" and sol.n_chunks == len(p.chunk_indices)
+    # computed from the HOST's scales (not the per-pair answers), pair k = chunk k+1 -> chunk k
+    s_host = np.array([r["s_host"] for r in plugin.diagnostics])
+    again = solve_chain(np.log(s_host), np.array([[math.log(plugin.chunk_invariants[k].g)]
+                                                  if plugin.chunk_invariants[k].ok else [np.nan]
+                                                  for k in range(sol.n_chunks)]),
+                        np.array([[plugin.chunk_invariants[k].conf_g] if plugin.chunk_invariants[k].ok else [0.0]
+                                  for k in range(sol.n_chunks)]),
+                        GlobalSettings())
+    np.testing.assert_allclose(again.pair_scales, sol.pair_scales, rtol=1e-12)
+    used = np.array([s for s, _, _ in p.sim3_list])          # the host accumulates them in place
+    np.testing.assert_allclose(used, np.cumprod(sol.pair_scales), rtol=1e-10)
+    # the host's per-step bias: the simulator's scale bias across each chunk (~4 %) -> ~2 % per pair
+    assert 0.005 < sol.bias < 0.05 and sol.bias_se < 0.01
+
+
+def test_global_diagnostics_per_chunk_and_per_pair(runs):
+    _, _, p, plugin = runs("global")
+    gd = plugin.global_diagnostics
+    json.dumps(gd)                                          # JSON-ready
+    assert gd["mode"] == "global" and gd["status"] == "global"
+    assert set(gd["summary"]) >= {"bias", "bias_se", "sigma_host", "sigma_invariant", "offsets", "iterations", "ms"}
+    chunks = gd["chunks"]
+    assert [c["chunk"] for c in chunks] == list(range(len(p.chunk_indices)))
+    for c in chunks:
+        assert c["scale"] > 0 and c["log_scale_se"] is not None
+        assert (c["ground_residual"] is None) == (c["g"] is None or c["invariant_reason"] is not None)
+        if c["ground_residual"] is not None:
+            assert 0.0 <= c["ground_weight"] <= 1.0
+    assert chunks[0]["host_residual_in"] is None and chunks[1]["host_residual_in"] is not None
+    for rec in plugin.diagnostics:
+        assert rec["mode"] == "global" and rec["s_final"] == rec["s_global"]
+        assert rec["s_sequential"] is not None and rec["global_bias"] == gd["summary"]["bias"]
+    summary = plugin.summary()
+    assert summary["mode"] == "global" and summary["global"]["status"] == "global"
+
+
+def test_global_metric_scale_comes_from_the_solved_offset(runs):
+    gt = load_trajectory(max_frames=N_FRAMES)
+    _, poses, _, plugin = runs("global")
+    m = plugin.metric_scale()
+    assert m == pytest.approx(1.65 / math.exp(plugin.global_solution.offsets[0]))
+    ev = evaluation.evaluate_trajectory(gt, plugin.to_metric(poses))
+    assert ev["alignment_scale"] == pytest.approx(1.0, abs=0.06)
+
+
+def test_online_mode_answers_each_pair_as_it_arrives(runs):
+    irls = runs("irls")[0]
+    seq = runs("sequential")[0]
+    ev, poses, p, plugin = runs("online")
+    assert np.all(np.isfinite(poses))
+    assert all(r["source"] == "online" and r["online_ms"] >= 0 for r in plugin.diagnostics)
+    assert plugin.global_diagnostics["mode"] == "online"
+    assert ev["ate_rmse"] < irls["ate_rmse"] and ev["ate_rmse"] < 1.5 * seq["ate_rmse"]
+    used = np.array([s for s, _, _ in p.sim3_list])          # accumulated by the host
+    np.testing.assert_allclose(used, np.cumprod([r["s_final"] for r in plugin.diagnostics]), rtol=1e-10)
+
+
+def test_corrupted_invariant_is_overruled_in_global_mode(runs):
+    bad_seq = runs("bad_sequential")[0]
+    bad_glob, _, _, plugin = runs("bad_global")
+    clean = runs("global")[0]
+    r_seq = np.array([r for r in bad_seq["scale_ratios"] if r is not None])
+    r_glob = np.array([r for r in bad_glob["scale_ratios"] if r is not None])
+    assert np.max(np.abs(r_seq - 1.0)) > 0.10                 # the pairwise rule obeys the wrong plane
+    assert np.max(np.abs(r_glob - 1.0)) < 0.10
+    assert bad_glob["ate_rmse"] < 1.5 * clean["ate_rmse"] + 0.05
+    chunk7 = plugin.global_diagnostics["chunks"][7]
+    assert chunk7["ground_weight"] < 0.05 and abs(chunk7["ground_residual"]) > 0.5
+
+
+def test_swiftvggt_loop_gets_the_global_solution(tmp_path, kitti07_gt):
+    sim = SimulatedModel(kitti07_gt[:200], SimConfig(height=20, width=64))
+    args = {"output_path": str(tmp_path / "swift"), "chunk_size": 40, "overlap_size": 20}
+    p = SwiftVGGT(args, model=SimulatedSwiftModel(sim), image_paths=sim.image_paths())
+    plugin = sgia_plugin.install(p, mode="global")
+    try:
+        p.run()
+    finally:
+        plugin.uninstall()
+    sol = plugin.global_solution
+    assert sol is not None and sol.n_chunks == len(p.chunk_list)
+    np.testing.assert_allclose([s for s, _, _ in p.sim3_list], sol.pair_scales, rtol=1e-12)
+    assert np.all(np.isfinite(p.camera_poses()))
+
+
+def test_realign_carries_the_global_fields(tmp_path, kitti07_gt):
+    chunk_dir = tmp_path / "chunks"
+    simulate_chunks(chunk_dir, chunk_size=CHUNK, overlap=OVERLAP, config=SimConfig(height=20, width=64),
+                    max_frames=200)
+    seq = realign(chunk_dir, tmp_path / "seq", overlap=OVERLAP, sgia=True, sgia_options={"mode": "sequential"})
+    glob = realign(chunk_dir, tmp_path / "glob", overlap=OVERLAP, sgia=True, camera_height=1.65,
+                   sgia_options={"mode": "global"})
+    assert np.all(np.isfinite(glob.poses)) and not np.allclose(glob.poses, seq.poses)
+    diag = json.loads((tmp_path / "glob" / "diagnostics.json").read_text())
+    assert all("s_global" in r and r["s_final"] == pytest.approx(r["s_global"]) for r in diag["pairs"])
+    assert glob.metric_scale is not None
+
+
+# --------------------------------------------------------------------------- fallbacks
+class FakeOverlap:
+    def __init__(self, c):
+        self._c = np.asarray(c, dtype=np.float64)
+        self.num_frames = 1
+
+    def centroid_b(self):
+        return self._c
+
+
+def _fed_plugin(n_pairs=6, mode="global", **kw):
+    """A plugin whose post_irls_alignment saw n_pairs host transforms (invariants injected)."""
+    plugin = SGIAPlugin(mode=mode, **kw)
+    rng = np.random.default_rng(0)
+    y = np.concatenate([[0.0], np.cumsum(rng.normal(0, 0.1, n_pairs))])
+    host = [Sim3(float(np.exp(y[i] - y[i + 1] + 0.02)), np.eye(3), rng.normal(0, 1, 3)) for i in range(n_pairs)]
+    from sgia_plugin.invariants import Invariants
+    invs = [Invariants(g=float(0.08 * np.exp(y[k])), conf_g=0.9) for k in range(n_pairs + 1)]
+    plugin.invariants_for = lambda chunk, index: plugin.chunk_invariants.__setitem__(index, invs[index]) or invs[index]
+    out = []
+    for i, T in enumerate(host):
+        r = plugin.post_irls_alignment(pipeline=None, pair_index=i, alignment=T, chunk_a=None, chunk_b=None,
+                                       overlap=FakeOverlap([0.0, 0.0, 5.0]))
+        out.append(T if r is None else r)
+    return plugin, host, out
+
+
+def test_hook_level_global_solve_uses_the_host_transforms():
+    plugin, host, seq = _fed_plugin()
+    res = plugin.post_sequential_alignment(pipeline=None, alignments=seq, chunk_store=None)
+    assert isinstance(res, list) and len(res) == len(host)
+    for T, R, s in zip(host, res, plugin.global_solution.pair_scales):
+        assert R.s == pytest.approx(s)
+        np.testing.assert_array_equal(R.R, T.R)
+        # the pivot lands where the host put it
+        c2 = np.array([0.0, 0.0, 5.0])
+        np.testing.assert_allclose(R.apply(c2[None])[0], T.apply(c2[None])[0], atol=1e-12)
+    # deterministic: the same call again gives bit-identical transforms
+    res2 = plugin.post_sequential_alignment(pipeline=None, alignments=seq, chunk_store=None)
+    assert all(a.s == b.s and np.array_equal(a.t, b.t) for a, b in zip(res, res2))
+
+
+def test_no_invariant_at_all_returns_the_host_transforms_exactly():
+    plugin, host, seq = _fed_plugin()
+    from sgia_plugin.invariants import Invariants
+    plugin.chunk_invariants = {k: Invariants(reason="no plane") for k in range(len(host) + 1)}
+    res = plugin.post_sequential_alignment(pipeline=None, alignments=seq, chunk_store=None)
+    assert plugin.global_solution.status == "host chain (no invariant)"
+    assert all(a is b for a, b in zip(res, host))
+
+
+@pytest.mark.parametrize("break_it", ["length", "changed", "missing_pair", "nan_host", "solver"])
+def test_global_solve_falls_back_to_the_per_pair_results(break_it, caplog, monkeypatch):
+    plugin, host, seq = _fed_plugin()
+    alignments = list(seq)
+    if break_it == "length":
+        alignments = alignments + [seq[0]]
+    elif break_it == "changed":
+        alignments[2] = Sim3(alignments[2].s * 1.1, alignments[2].R, alignments[2].t)
+    elif break_it == "missing_pair":
+        del plugin._host[3]
+    elif break_it == "nan_host":
+        plugin._pivots[1] = np.array([np.nan, 0.0, 0.0])       # a pivot that cannot be injected
+    elif break_it == "solver":
+        import sgia_plugin.plugin as plugin_mod
+
+        def boom(*a, **k):
+            raise np.linalg.LinAlgError("not positive definite")
+        monkeypatch.setattr(plugin_mod, "solve_chain", boom)
+    with caplog.at_level(logging.WARNING, logger="sgia_plugin"):
+        res = plugin.post_sequential_alignment(pipeline=None, alignments=alignments, chunk_store=None)
+    assert res is None
+    assert plugin.global_solution is None and plugin.global_diagnostics["status"].startswith("fallback")
+    assert any("keeping the per-pair results" in r.message for r in caplog.records)
+
+
+def test_sequential_mode_does_not_answer_the_second_hook():
+    plugin, _, seq = _fed_plugin(mode="sequential")
+    assert plugin.post_sequential_alignment(pipeline=None, alignments=seq, chunk_store=None) is None
+    assert plugin.global_diagnostics is None
+
+
+def test_online_mode_hook_level_and_its_fallback(caplog):
+    plugin, host, out = _fed_plugin(mode="online", online_window=4)
+    assert all(r["source"] == "online" for r in plugin.diagnostics)
+    assert all(np.isfinite(T.s) and T.s > 0 for T in out)
+    assert plugin.post_sequential_alignment(pipeline=None, alignments=out, chunk_store=None) is None
+    # a pair out of order: the online solve stops, the per-pair rule answers, nothing raises
+    with caplog.at_level(logging.WARNING, logger="sgia_plugin"):
+        r = plugin.post_irls_alignment(pipeline=None, pair_index=3, alignment=host[3], chunk_a=None, chunk_b=None,
+                                       overlap=FakeOverlap([0.0, 0.0, 5.0]))
+    assert r is None or r.is_finite()
+    assert plugin.global_diagnostics["status"].startswith("fallback")
+
+
+def test_config_validates_the_new_fields():
+    assert SGIAConfig().mode in ("sequential", "global")
+    for bad in ({"mode": "batch"}, {"global_loss": "tukey"}, {"online_window": 1}, {"global_bias_prior": 0.0},
+                {"global_iterations": 0}, {"global_robust_k": -1.0}, {"global_sigma_prior_obs": -1.0}):
+        with pytest.raises(ValueError):
+            SGIAConfig(**bad)
+
+
+def test_only_global_mode_registers_the_second_hook(tmp_path):
+    gt = load_trajectory(max_frames=60)
+    model = SimulatedModel(gt, SimConfig(height=16, width=52))
+    for mode, expected in (("sequential", False), ("online", False), ("global", True)):
+        p = VGGT_Long(None, tmp_path / mode, default_config(CHUNK, OVERLAP), model=model, img_list=model.image_paths())
+        plugin = sgia_plugin.install(p, mode=mode)
+        try:
+            from chunk_adapters.manager import get_attachment
+            impls = get_attachment(p).pm.hook.post_sequential_alignment.get_hookimpls()
+            assert any(h.plugin is plugin for h in impls) == expected, mode
+        finally:
+            plugin.uninstall()
