@@ -238,8 +238,9 @@ def test_raising_plugin_does_not_change_sgia_or_the_trajectory(clean_run, tmp_pa
     answers every pair first, so the raiser's post_irls_alignment is never asked, as
     firstresult says), and the CLI prints the counts at the end."""
     chunk_dir = clean_run[0]
-    ref = realign(chunk_dir, tmp_path / "ref", overlap=OVERLAP, sgia=True)
-    res = realign(chunk_dir, tmp_path / "raise", overlap=OVERLAP, sgia=True, plugins=[Raiser()])
+    seq = {"mode": "sequential"}  # SGIA answers every pair itself only in the pairwise mode
+    ref = realign(chunk_dir, tmp_path / "ref", overlap=OVERLAP, sgia=True, sgia_options=seq)
+    res = realign(chunk_dir, tmp_path / "raise", overlap=OVERLAP, sgia=True, plugins=[Raiser()], sgia_options=seq)
     assert_one_finite_pose_per_frame(res.poses)
     assert np.array_equal(res.poses, ref.poses)
     assert [p["s_final"] for p in res.pairs] == [p["s_final"] for p in ref.pairs]

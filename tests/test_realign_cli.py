@@ -92,3 +92,18 @@ def test_help_on_every_command(cmd, capsys):
         build_parser().parse_args([*cmd, "--help"])
     assert e.value.code == 0
     assert "usage: vggt-align" in capsys.readouterr().out
+
+
+def test_realign_sgia_modes(chunk_dir, tmp_path):
+    """Global (default) and the paper's pairwise rule both run from the CLI and are recorded."""
+    diags = {}
+    for mode in ("global", "sequential"):
+        out = tmp_path / mode
+        assert main(["-q", "realign", str(chunk_dir), "--overlap", "10", "--out", str(out), "--sgia",
+                     "--sgia-mode", mode]) == 0
+        diags[mode] = json.loads((out / "diagnostics.json").read_text())
+    assert diags["global"]["sgia_global"]["mode"] == "global"
+    assert {p.get("mode") for p in diags["global"]["pairs"]} == {"global"}
+    assert diags["sequential"]["sgia_global"] is None
+    assert main(["realign", str(chunk_dir), "--overlap", "10", "--out", str(tmp_path / "x"), "--sgia-mode",
+                 "global"]) == 2

@@ -220,7 +220,8 @@ def test_realign_logs_every_kind_of_fallback_at_the_end(cache, tmp_path, monkeyp
 
     monkeypatch.setattr(plugin_mod, "estimate_invariants", lambda *a, **k: 1 / 0)
     with caplog.at_level(logging.WARNING, logger="chunk_adapters.realign"):
-        res = realign(cache, tmp_path / "o", overlap=OVERLAP, sgia=True, plugins=[Broken()])
+        res = realign(cache, tmp_path / "o", overlap=OVERLAP, sgia=True, plugins=[Broken()],
+                      sgia_options={"mode": "sequential"})
     assert res.n_sgia_fallbacks == 4 and res.n_hook_fallbacks == 9   # SGIA answered None: Broken asked, raised
     text = [r.getMessage() for r in caplog.records if r.name == "chunk_adapters.realign"][-1]
     assert text.startswith("realign: 9 hook fallbacks (post_irls_alignment: 4 calls, 4 fallbacks; "

@@ -44,9 +44,9 @@ def snapshot(folder: Path) -> dict:
 
 
 def without_timing(obj):
-    """The diagnostics without wall-clock fields (``seconds``, ``ms``)."""
+    """The diagnostics without wall-clock fields (``seconds``, ``ms``, ``hook_ms``)."""
     if isinstance(obj, dict):
-        return {k: without_timing(v) for k, v in obj.items() if k not in ("seconds", "ms")}
+        return {k: without_timing(v) for k, v in obj.items() if k not in ("seconds", "ms", "hook_ms")}
     if isinstance(obj, list):
         return [without_timing(v) for v in obj]
     return obj

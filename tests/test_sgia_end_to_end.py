@@ -46,7 +46,7 @@ def runs(tmp_path_factory):
                 "irls": lambda: _run(root, SIM, False),
                 "sgia": lambda: _run(root, SIM, True, camera_height=1.65),
                 "irls_occ": lambda: _run(root, OCCLUDED, False),
-                "sgia_occ": lambda: _run(root, OCCLUDED, True),
+                "sgia_occ": lambda: _run(root, OCCLUDED, True, mode="sequential"),  # the pairwise rule's fallbacks
                 "sgia_noiseless": lambda: _run(root, SIM.noiseless(), True, camera_height=1.65),
                 "sgia_cams": lambda: _run(root, SIM, True, pivot="overlap_cameras"),
             }[name]()

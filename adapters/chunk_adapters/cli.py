@@ -105,6 +105,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--alpha", type=_unit_float, default=None, help="SGIA blend weight, 1 = invariant scale only")
     p.add_argument("--camera-height", type=_positive_float, default=None,
                    help="known camera height in metres (KITTI 1.65): output in metres")
+    p.add_argument("--sgia-mode", choices=("global", "sequential", "online"), default=None,
+                   help="SGIA scale rule: one robust solve over all chunks (default), the paper's pairwise "
+                   "ratio, or the fixed-lag streaming solve")
     p.add_argument("--seed", type=_seed, default=0)
 
     p = sub.add_parser("eval", help="ATE / RPE / per-chunk scale ratio of an estimate against ground truth",
@@ -168,8 +171,11 @@ def cmd_simulate(args) -> int:
 def cmd_realign(args) -> int:
     from .realign import realign
 
+    if args.sgia_mode and not args.sgia:
+        raise ValueError("--sgia-mode needs --sgia")
     res = realign(args.chunk_dir, args.out, overlap=args.overlap, sgia=args.sgia, se3=args.se3, alpha=args.alpha,
-                  camera_height=args.camera_height, seed=args.seed)
+                  camera_height=args.camera_height, seed=args.seed,
+                  sgia_options={"mode": args.sgia_mode} if args.sgia_mode else None)
     n_fb = res.n_sgia_fallbacks
     print(f"aligned {len(res.pairs)} pairs ({res.poses.shape[0]} frames) in {res.seconds:.2f} s"
           f"{'; SGIA fell back on %d pairs' % n_fb if args.sgia else ''}; wrote {res.out_dir}")

@@ -123,7 +123,10 @@ class RealignResult:
 
     @property
     def n_sgia_fallbacks(self) -> int:
-        return sum(1 for p in self.pairs if str(p.get("source", "")).startswith("fallback"))
+        """Pairs where SGIA fell back and the host's scale was kept (in global mode a pair
+        without its own invariant is usually bridged by the solve, which changes its scale)."""
+        return sum(1 for p in self.pairs
+                   if str(p.get("source", "")).startswith("fallback") and p.get("s_final") == p.get("s_host"))
 
 
 def _check_out_dir(chunk_dir: Path, out_dir: Path) -> None:
@@ -218,6 +221,7 @@ def _run(chunk_dir, out_dir, work_dir, overlap, sgia, se3, alpha, camera_height,
         host_fallbacks = [dict(f) for f in pipeline.align_fallbacks]
         pairs = _pair_records(att.adapter.pair_records, plugin, host_fallbacks, att.stats.events, sgia)
         stats = att.stats.to_dict()
+        sgia_global = getattr(plugin, "global_diagnostics", None) if plugin is not None else None
     finally:
         if plugin is not None:
             plugin.uninstall()
@@ -252,7 +256,7 @@ def _run(chunk_dir, out_dir, work_dir, overlap, sgia, se3, alpha, camera_height,
         "chunk_dir": str(chunk_dir), "chunk_size": chunk_size, "overlap": overlap, "n_chunks": n_chunks,
         "n_frames": n_frames, "sgia": sgia, "se3": se3, "alpha": alpha, "camera_height": camera_height,
         "metric_scale": metric, "seconds": seconds, "hook_stats": stats, "host_fallbacks": host_fallbacks,
-        "pairs": pairs,
+        "sgia_global": sgia_global, "pairs": pairs,
     })
     return result
 

@@ -186,8 +186,8 @@ class SGIAConfig:
     pivot: str = "overlap_points"
     max_bridge_chunks: int = 10
     max_host_deviation: float | None = 0.3
-    # mode: pairwise rule or global solve
-    mode: str = "sequential"
+    # mode: the global solve (default, from benchmarks/bench_sgia_global.py) or the paper's pairwise rule
+    mode: str = "global"
     global_loss: str = "cauchy"
     global_robust_k: float | None = None
     global_estimate_bias: bool = True
