@@ -344,24 +344,17 @@ def test_sgia_config_errors_name_the_field_and_value(kw, text):
         sgia.SGIAConfig(**kw)
 
 
-@pytest.mark.xfail(strict=True, reason="SGIAConfig does not validate its bool fields: use_width='no', "
-                   "adaptive_alpha='false', local_refine=None are accepted as given (a truthy string turns "
-                   "adaptive alpha on)")
 @pytest.mark.parametrize("field", ["use_width", "adaptive_alpha", "local_refine"])
 def test_sgia_config_rejects_non_bool_flags(field):
     with pytest.raises(ValueError, match=f"SGIAConfig.{field}"):
         sgia.SGIAConfig(**{field: "false"})
 
 
-@pytest.mark.xfail(strict=True, reason="SGIAConfig.camera_down with a non-numeric entry raises float()'s bare "
-                   "\"could not convert string to float: 'x'\", which does not name the field")
 def test_sgia_config_camera_down_message_names_the_field():
     with pytest.raises(ValueError, match=r"SGIAConfig\.camera_down"):
         sgia.SGIAConfig(camera_down=(0.0, "x", 1.0))
 
 
-@pytest.mark.xfail(strict=True, reason="SGIAConfig rejects numpy scalars (np.int64(10) -> 'must be an integer "
-                   ">= 1', np.float32(0.3) -> 'must be in (0, 1]'): its checks use isinstance(v, int/float)")
 def test_sgia_config_accepts_numpy_scalars():
     c = sgia.SGIAConfig(ransac_iterations=np.int64(64), rho=np.float32(0.3))
     assert c.ransac_iterations == 64

@@ -11,6 +11,8 @@ import math
 from dataclasses import asdict, dataclass, fields, replace
 from typing import Any, Mapping
 
+import numpy as np
+
 __all__ = ["SGIAConfig", "KITTI_CAMERA_HEIGHT_M"]
 
 #: Height of the KITTI odometry camera above the road, metres.
@@ -205,6 +207,11 @@ class SGIAConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
+        for f in fields(self):  # numpy scalars (np.int64(10), np.float32(0.3), np.bool_) -> Python values
+            v = getattr(self, f.name)
+            if isinstance(v, np.generic):
+                object.__setattr__(self, f.name, v.item())
+
         def check(ok: bool, name: str, rule: str) -> None:
             if not ok:
                 raise ValueError(f"SGIAConfig.{name}={getattr(self, name)!r}: must be {rule}")
@@ -238,9 +245,14 @@ class SGIAConfig:
               "in (0, 90]")
         check(finite(self.max_local_tilt_deg) and 0 < self.max_local_tilt_deg <= 90, "max_local_tilt_deg",
               "in (0, 90]")
-        down = tuple(self.camera_down)
-        check(len(down) == 3 and all(finite(float(x)) for x in down) and math.hypot(*down) > 0, "camera_down",
-              "a non-zero 3-vector")
+        for name in ("use_width", "adaptive_alpha", "local_refine"):
+            check(isinstance(getattr(self, name), bool), name, "True or False")
+        try:
+            down = tuple(float(x) for x in self.camera_down)
+        except (TypeError, ValueError):
+            down = ()
+        check(len(down) == 3 and all(finite(x) for x in down) and math.hypot(*down) > 0, "camera_down",
+              "a non-zero 3-vector of numbers")
         object.__setattr__(self, "camera_down", tuple(float(x) for x in down))
         for name in ("min_inlier_ratio", "min_frame_ratio", "min_confidence"):
             check(finite(getattr(self, name)) and 0.0 <= getattr(self, name) <= 1.0, name, "in [0, 1]")
