@@ -135,7 +135,9 @@ def format_markdown(result: dict) -> str:
         "of the per-chunk scale ratio (the paper's drift measure); mean ± sd over seeds where there are several. "
         "Columns: *host* = the loop's own alignment alone (VGGT-Long: IRLS; SwiftVGGT: plain Umeyama Sim(3), it "
         "has no IRLS), *ground* = + SGIA from the ground height only, *g+w* = + SGIA ground + road width, "
-        "*adaptive* = g+w with confidence-adaptive blending. \"failed\": the run raised an exception (the message "
+        "*adaptive* = g+w with confidence-adaptive blending (these three: the paper's pairwise rule), "
+        "*global* = SGIA's default, one robust solve of all chunk scales from the ground heights and the "
+        "host's relative scales. \"failed\": the run raised an exception (the message "
         "is in suite.json).",
         "",
     ]

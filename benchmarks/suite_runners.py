@@ -41,20 +41,24 @@ __all__ = ["METHODS", "METHOD_LABELS", "METHOD_SHORT", "HOST_ALIGNER", "LOOPS", 
            "swiftvggt_status", "CachedSwiftModel", "timed_global"]
 
 #: method key -> SGIA options (None: the host's alignment alone).
+#: The paper's pairwise variants are pinned to ``mode="sequential"``; ``global`` is SGIA's default.
 METHODS: dict[str, dict | None] = {
     "host": None,
-    "ground": {"use_width": False, "adaptive_alpha": False},
-    "ground_width": {"use_width": True, "adaptive_alpha": False},
-    "adaptive": {"use_width": True, "adaptive_alpha": True},
+    "ground": {"mode": "sequential", "use_width": False, "adaptive_alpha": False},
+    "ground_width": {"mode": "sequential", "use_width": True, "adaptive_alpha": False},
+    "adaptive": {"mode": "sequential", "use_width": True, "adaptive_alpha": True},
+    "global": {"mode": "global"},
 }
 METHOD_LABELS = {
     "host": "host only",
     "ground": "SGIA ground",
     "ground_width": "SGIA ground+width",
     "adaptive": "SGIA adaptive",
+    "global": "SGIA global",
 }
 #: short column names of the markdown tables
-METHOD_SHORT = {"host": "host", "ground": "ground", "ground_width": "g+w", "adaptive": "adaptive"}
+METHOD_SHORT = {"host": "host", "ground": "ground", "ground_width": "g+w", "adaptive": "adaptive",
+                "global": "global"}
 #: the host's own aligner, per loop
 HOST_ALIGNER = {"vggt_long": "IRLS", "swiftvggt": "Umeyama"}
 LOOPS = ("vggt_long", "swiftvggt")
