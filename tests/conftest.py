@@ -35,3 +35,26 @@ def torch_one_thread():
 
     with single_thread():
         yield
+
+
+def run_in_tree_vggt_long(root, sim, n_frames, chunk, overlap, install=None):
+    """The in-tree VGGT-Long-style loop on the first ``n_frames`` of the shipped KITTI 07 with
+    the simulated model; ``install(pipeline) -> plugin`` (uninstalled afterwards) or None.
+
+    :return: (evaluation dict, (N,4,4) poses, the pipeline, the plugin or None)
+    """
+    from chunk_adapters import evaluation
+    from chunk_adapters.simulate import SimulatedModel, load_trajectory
+    from chunk_adapters.vggt_long_loop import VGGT_Long, default_config
+
+    gt = load_trajectory(max_frames=n_frames)
+    model = SimulatedModel(gt, sim)
+    p = VGGT_Long(None, root, default_config(chunk, overlap), model=model, img_list=model.image_paths()[:n_frames])
+    plugin = install(p) if install is not None else None
+    try:
+        p.run()
+    finally:
+        if plugin is not None:
+            plugin.uninstall()
+    poses = p.camera_poses()
+    return evaluation.evaluate_trajectory(gt, poses, chunk_ranges=p.chunk_indices), poses, p, plugin

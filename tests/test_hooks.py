@@ -7,7 +7,7 @@ import sys
 import numpy as np
 import pytest
 
-from chunk_adapters import hookimpl, manager
+from chunk_adapters import hookimpl
 from chunk_adapters.manager import attach, detach, get_attachment, load_entry_point_plugins, make_plugin_manager
 from chunk_adapters.prediction import ChunkPrediction, Overlap
 from chunk_adapters.sim3 import Sim3

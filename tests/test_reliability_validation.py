@@ -17,7 +17,7 @@ from chunk_adapters.prediction import ChunkPrediction, ChunkValidationError
 from chunk_adapters.realign import infer_chunking
 from chunk_adapters.simulate import SimConfig, SimulatedModel
 from chunk_adapters.simulate_run import simulate_chunks
-from chunk_adapters.vggt_long_loop import VGGT_Long, default_config
+from chunk_adapters.vggt_long_loop import VGGT_Long
 
 
 def chunk(F=3, H=4, W=5) -> ChunkPrediction:

@@ -11,10 +11,10 @@ pytest.importorskip("chunk_adapters.vggt_long_loop")
 pytest.importorskip("chunk_adapters.simulate")
 
 from chunk_adapters import evaluation  # noqa: E402
-from chunk_adapters.simulate import SimConfig, SimulatedModel, load_trajectory  # noqa: E402
-from chunk_adapters.vggt_long_loop import VGGT_Long, default_config  # noqa: E402
+from chunk_adapters.simulate import SimConfig, load_trajectory  # noqa: E402
 
 import sgia_plugin  # noqa: E402
+from conftest import run_in_tree_vggt_long  # noqa: E402
 
 N_FRAMES, CHUNK, OVERLAP = 240, 40, 20
 SIM = SimConfig(height=28, width=92)
@@ -22,17 +22,9 @@ OCCLUDED = replace(SIM, occluded_frames=((100, 140),))     # chunk 5 = frames 10
 
 
 def _run(root, sim, use_sgia, **options):
-    gt = load_trajectory(max_frames=N_FRAMES)                 # the shipped KITTI 07
-    model = SimulatedModel(gt, sim)
-    p = VGGT_Long(None, root, default_config(CHUNK, OVERLAP), model=model, img_list=model.image_paths()[:N_FRAMES])
-    plugin = sgia_plugin.install(p, **options) if use_sgia else None
-    try:
-        p.run()
-    finally:
-        if plugin is not None:
-            plugin.uninstall()
-    poses = p.camera_poses()
-    return evaluation.evaluate_trajectory(gt, poses, chunk_ranges=p.chunk_indices), plugin, poses
+    install = (lambda p: sgia_plugin.install(p, **options)) if use_sgia else None
+    ev, poses, _, plugin = run_in_tree_vggt_long(root, sim, N_FRAMES, CHUNK, OVERLAP, install)
+    return ev, plugin, poses
 
 
 @pytest.fixture(scope="module")

@@ -12,7 +12,6 @@ import numpy as np
 import pytest
 
 from chunk_adapters import evaluation
-from chunk_adapters.manager import attach, detach
 from chunk_adapters.realign import realign
 from chunk_adapters.sim3 import Sim3
 from chunk_adapters.simulate import SimConfig, SimulatedModel, load_trajectory
@@ -23,6 +22,7 @@ from chunk_adapters.vggt_long_loop import VGGT_Long, default_config
 import sgia_plugin
 from sgia_plugin import SGIAConfig, SGIAPlugin
 from sgia_plugin.global_solve import GlobalSettings, solve_chain
+from conftest import run_in_tree_vggt_long
 
 N_FRAMES, CHUNK, OVERLAP = 330, 40, 20                        # 15 chunks
 SIM = SimConfig(height=28, width=92)
@@ -44,18 +44,9 @@ class Corrupt(SGIAPlugin):
 
 
 def _run(root, plugin, sim=SIM):
-    gt = load_trajectory(max_frames=N_FRAMES)
-    model = SimulatedModel(gt, sim)
-    p = VGGT_Long(None, root, default_config(CHUNK, OVERLAP), model=model, img_list=model.image_paths()[:N_FRAMES])
-    if plugin is not None:
-        plugin.install(p)
-    try:
-        p.run()
-    finally:
-        if plugin is not None:
-            plugin.uninstall()
-    poses = p.camera_poses()
-    return evaluation.evaluate_trajectory(gt, poses, chunk_ranges=p.chunk_indices), poses, p
+    install = plugin.install if plugin is not None else None  # returns the plugin
+    ev, poses, p, _ = run_in_tree_vggt_long(root, sim, N_FRAMES, CHUNK, OVERLAP, install)
+    return ev, poses, p
 
 
 @pytest.fixture(scope="module")

@@ -6,8 +6,6 @@ import logging
 import os
 from pathlib import Path
 
-import numpy as np
-
 from .atomic import atomic_save_npy, atomic_write_json
 from .chunk_io import chunk_path
 from .pose_io import write_poses
