@@ -124,10 +124,6 @@ class MemoryChunkStore:
         while len(self._cache) > self.capacity:
             self._cache.popitem(last=False)
 
-    def forget(self) -> None:
-        """Drop converted chunks (the host may have changed them in place)."""
-        self._cache.clear()
-
 
 class ChunkStore(MemoryChunkStore):
     """Loads chunks of a VGGT-Long run from its chunk files on demand, as

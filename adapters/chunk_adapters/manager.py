@@ -351,7 +351,3 @@ def detach(pipeline: Any, plugin: Any) -> None:
             att.adapter.uninstall()
         finally:
             _ATTACHMENTS.pop(id(pipeline), None)
-
-
-def finite_array(x: Any) -> bool:
-    return bool(np.all(np.isfinite(np.asarray(x, dtype=np.float64))))
