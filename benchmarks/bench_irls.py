@@ -18,10 +18,10 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from chunk_adapters.atomic import atomic_write_json
-from chunk_adapters.irls import weighted_align_point_maps
-from chunk_adapters.sim3 import Sim3
-from chunk_adapters.vggt_long_loop import default_config
+from chunk_adapters.io.atomic import atomic_write_json
+from chunk_adapters.align.irls import weighted_align_point_maps
+from chunk_adapters.core.sim3 import Sim3
+from chunk_adapters.loops.vggt_long import default_config
 
 
 # --------------------------------------------------------------- straightforward reference

@@ -12,7 +12,7 @@ the host's IRLS transform of every pair.  From that one run:
 Some chunks are occluded (a truck across the road, ``--occlusion``, 10 % by default), so
 the benchmark contains chunks where SGIA cannot help and must fall back.  Metrics: ATE
 RMSE after Sim(3) Umeyama alignment (metres) and the standard deviation of the per-chunk
-scale ratio (the paper's drift measure), from :mod:`chunk_adapters.evaluation`.
+scale ratio (the paper's drift measure), from :mod:`vggt_align.evaluation`.
 
     python benchmarks/bench_sgia_accuracy.py [--sequences 00 05] [--max-frames N] \
         [--json benchmarks/results/sgia_accuracy.json]
@@ -30,14 +30,14 @@ import time
 from pathlib import Path
 
 import numpy as np
-from chunk_adapters import evaluation
-from chunk_adapters.chunk_io import ChunkStore
-from chunk_adapters.hookspecs import hookimpl
-from chunk_adapters.manager import attach, detach
-from chunk_adapters.prediction import Overlap
-from chunk_adapters.simulate import SimConfig, SimulatedModel, load_trajectory, occlusion_windows
-from chunk_adapters.sim3 import Sim3, accumulate
-from chunk_adapters.vggt_long_loop import VGGT_Long, default_config
+from vggt_align import evaluation
+from chunk_adapters.io.chunk_io import ChunkStore
+from chunk_adapters.core.hookspecs import hookimpl
+from chunk_adapters.hosts.registry import attach, detach
+from chunk_adapters.core.prediction import Overlap
+from chunk_adapters.sim.model import SimConfig, SimulatedModel, load_trajectory, occlusion_windows
+from chunk_adapters.core.sim3 import Sim3, accumulate
+from chunk_adapters.loops.vggt_long import VGGT_Long, default_config
 
 import sgia_plugin
 from sgia_plugin import SGIAConfig, SGIAPlugin
@@ -183,7 +183,7 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory(prefix="sgia_acc_") as tmp:
         seqs = [run_sequence(s, args.max_frames, args.chunk_size, args.overlap, args.occlusion, args.seed, Path(tmp))
                 for s in args.sequences]
-    report = {"benchmark": "sgia_accuracy", "simulator": "chunk_adapters.simulate.SimulatedModel (defaults)",
+    report = {"benchmark": "sgia_accuracy", "simulator": "chunk_adapters.sim.model.SimulatedModel (defaults)",
               "sgia_config": SGIAConfig(camera_height=1.65).to_dict(), "variants": VARIANTS,
               "machine": {"cpus": os.cpu_count(),
                           "load_average": list(os.getloadavg()) if hasattr(os, "getloadavg") else None},

@@ -42,14 +42,14 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
-import chunk_adapters.vggt_long_loop as vggt_long_loop
-from chunk_adapters import evaluation
-from chunk_adapters.hookspecs import hookimpl
-from chunk_adapters.manager import get_attachment
-from chunk_adapters.realign import realign
-from chunk_adapters.sim3 import Sim3
-from chunk_adapters.simulate import SimConfig, load_trajectory, occlusion_windows
-from chunk_adapters.simulate_run import simulate_chunks
+import chunk_adapters.loops.vggt_long as vggt_long_loop
+from vggt_align import evaluation
+from chunk_adapters.core.hookspecs import hookimpl
+from chunk_adapters.hosts.registry import get_attachment
+from vggt_align.realign import realign
+from chunk_adapters.core.sim3 import Sim3
+from chunk_adapters.sim.model import SimConfig, load_trajectory, occlusion_windows
+from chunk_adapters.sim.run import simulate_chunks
 
 from sgia_plugin import SGIAConfig, SGIAPlugin
 from sgia_plugin.global_solve import GlobalSettings, settings_from_config, solve_chain, solve_fixed_lag
@@ -311,7 +311,7 @@ def run_one(seq: str, seed: int, args, tmp: Path) -> dict:
 
 def plot(seq, seed, M, corrupted, args) -> None:
     try:
-        from chunk_adapters.plots import plot_scale_ratios
+        from vggt_align.plots import plot_scale_ratios
     except ImportError:  # pragma: no cover
         return
     try:

@@ -7,12 +7,12 @@ One command, JSON + a markdown table (also printed)::
     python benchmarks/run_suite.py --tiny     # seconds: what the test runs
 
 Per KITTI odometry sequence in ``../shared/data/kitti_odometry_gt`` (a missing one is
-skipped with a message), the simulated VGGT (``chunk_adapters.simulate``) predicts the
+skipped with a message), the simulated VGGT (``chunk_adapters.sim.model``) predicts the
 chunks of the sequence once per seed; both loops then align exactly those chunks, with the
 host's alignment alone and with SGIA (ground only, ground + width, adaptive blending):
 
-* the VGGT-Long-style loop through ``chunk_adapters.realign.realign`` (IRLS),
-* the SwiftVGGT-style loop (``chunk_adapters.swiftvggt_loop``, Umeyama) with
+* the VGGT-Long-style loop through ``vggt_align.realign.realign`` (IRLS),
+* the SwiftVGGT-style loop (``chunk_adapters.loops.swiftvggt``, Umeyama) with
   ``sgia_plugin.install``.
 
 Robustness cases on one sequence (see ``suite_cases.py``): the ground occluded in 30 % of
@@ -53,10 +53,10 @@ if str(HERE) not in sys.path:
 
 import numpy as np  # noqa: E402
 
-from chunk_adapters.atomic import atomic_write_json, atomic_write_text  # noqa: E402
-from chunk_adapters.pose_io import read_poses, write_poses  # noqa: E402
-from chunk_adapters.simulate import SimConfig, default_trajectory_path, load_trajectory  # noqa: E402
-from chunk_adapters.simulate_run import simulate_chunks  # noqa: E402
+from chunk_adapters.io.atomic import atomic_write_json, atomic_write_text  # noqa: E402
+from chunk_adapters.io.pose_io import read_poses, write_poses  # noqa: E402
+from chunk_adapters.sim.model import SimConfig, default_trajectory_path, load_trajectory  # noqa: E402
+from chunk_adapters.sim.run import simulate_chunks  # noqa: E402
 
 from suite_cases import CASES, build_case  # noqa: E402
 from suite_report import aggregate, format_markdown, speed_summary  # noqa: E402
@@ -190,8 +190,8 @@ PLOT_FILES = {"trajectory": "suite_{seq}_trajectory.png", "scale_ratio": "suite_
 def write_plots(records: list[dict], gt: np.ndarray, windows: list, out: Path, unit: Unit) -> dict:
     """Bird's-eye trajectories and per-chunk scale ratios of the VGGT-Long-style loop's runs
     of one unit (IRLS only and each SGIA variant), as PNGs in ``out``."""
-    from chunk_adapters import evaluation
-    from chunk_adapters import plots as plotting
+    from vggt_align import evaluation
+    from vggt_align import plots as plotting
     from suite_runners import METHOD_LABELS
 
     runs = [r for r in records if r["loop"] == "vggt_long" and "_poses" in r]
@@ -235,7 +235,9 @@ def _import_everything() -> None:
     """Import every module the runs use now, so that one process uses one version of the
     code from the start (sgia_plugin is otherwise imported at the first SGIA run)."""
     import sgia_plugin  # noqa: F401
-    from chunk_adapters import evaluation, realign, vggt_long_loop  # noqa: F401
+    from vggt_align import evaluation# noqa: F401
+    from vggt_align import realign
+    from chunk_adapters.loops import vggt_long as vggt_long_loop
 
     swiftvggt_status()
 

@@ -3,7 +3,7 @@ configuration are turned into the baseline and the robustness cases.
 
 * ``baseline``: the KITTI trajectory as recorded, the simulator's default error model.
 * ``occluded``: a near full-width obstacle hides the ground in 30 % of the chunks
-  (:func:`chunk_adapters.simulate.occlusion_windows`, chosen per seed; chunk 0 stays clear).
+  (:func:`chunk_adapters.sim.model.occlusion_windows`, chosen per seed; chunk 0 stays clear).
 * ``slope``: the road climbs and descends.  The simulator has no slope option; its road is
   the plane through each frame's direction of motion, so a pitched *trajectory* gives a
   pitched road.  :func:`add_slope` lifts every camera by a smooth elevation profile of the
@@ -17,7 +17,7 @@ configuration are turned into the baseline and the robustness cases.
   75 % of the sequence 60 extra times (three stops of about 6 s at KITTI's 10 Hz); the
   simulator's per-frame noise still differs frame to frame, as a real standing camera's
   predictions would.  Chunks that barely move get no scale ratio (see
-  :func:`chunk_adapters.evaluation.chunk_scale_ratios`).
+  :func:`vggt_align.evaluation.chunk_scale_ratios`).
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from chunk_adapters.simulate import SimConfig, occlusion_windows
+from chunk_adapters.sim.model import SimConfig, occlusion_windows
 
 __all__ = ["CASES", "CASE_LABELS", "add_slope", "add_stops", "horizontal_arc", "build_case"]
 

@@ -1,13 +1,13 @@
 """The two loops of the benchmark suite, each run with and without SGIA on the same chunks.
 
-* **VGGT-Long-style**: :func:`chunk_adapters.realign.realign` on the simulated chunk files
+* **VGGT-Long-style**: :func:`vggt_align.realign.realign` on the simulated chunk files
   (the in-tree ``VGGT_Long`` loop, its IRLS ``weighted_align_point_maps``, SGIA through
   ``sgia_options``).
 * **SwiftVGGT-style**: the in-tree ``SwiftVGGT`` loop (plain Umeyama Sim(3) on the host's
   overlap mask, no IRLS), SGIA installed with :func:`sgia_plugin.install`.  Its model is
   :class:`CachedSwiftModel`: the simulated model's SwiftVGGT interface, serving the chunk
   files already written for the VGGT-Long loop (the simulated model is deterministic, so
-  these are the predictions :class:`~chunk_adapters.swiftvggt_loop.SimulatedSwiftModel`
+  these are the predictions :class:`~chunk_adapters.sim.swift_model.SimulatedSwiftModel`
   would compute again; tests check one chunk bit for bit).  Both loops therefore align
   exactly the same predictions.
 
@@ -30,9 +30,9 @@ from typing import Any
 
 import numpy as np
 
-from chunk_adapters import evaluation
-from chunk_adapters.chunk_io import chunk_path, load_chunk_file
-from chunk_adapters.realign import realign
+from vggt_align import evaluation
+from chunk_adapters.io.chunk_io import chunk_path, load_chunk_file
+from vggt_align.realign import realign
 
 log = logging.getLogger("benchmarks.suite")
 
@@ -122,7 +122,7 @@ def run_vggt_long(chunk_dir: Path, out_dir: Path, gt: np.ndarray, windows: list,
     kwargs: dict[str, Any] = {}
     if opts is not None:
         kwargs = {"sgia": True, "camera_height": CAMERA_HEIGHT_M, "sgia_options": dict(opts)}
-    with timed_global("chunk_adapters.vggt_long_loop", "weighted_align_point_maps") as host_ms:
+    with timed_global("chunk_adapters.loops.vggt_long", "weighted_align_point_maps") as host_ms:
         res = realign(chunk_dir, out_dir, overlap=overlap, seed=seed, progress_every=10 ** 9, **kwargs)
     rec = {"loop": "vggt_long", "method": method, "_poses": res.poses, **_metrics(gt, res.poses, windows),
            "n_frames": int(len(gt)), "n_pairs": len(res.pairs), "seconds": res.seconds,
@@ -140,11 +140,11 @@ def run_vggt_long(chunk_dir: Path, out_dir: Path, gt: np.ndarray, windows: list,
 def swiftvggt_status() -> tuple[bool, str]:
     """(available, reason): whether the in-tree SwiftVGGT loop and its adapter import."""
     try:
-        from chunk_adapters import swiftvggt_adapter  # noqa: F401  (registers the adapter)
-        from chunk_adapters import swiftvggt_loop
-        for name in ("SwiftVGGT", "SimulatedSwiftModel", "umeyama_sim3"):
+        from chunk_adapters.hosts import swiftvggt as swiftvggt_adapter  # noqa: F401
+        from chunk_adapters.loops import swiftvggt as swiftvggt_loop
+        for name in ("SwiftVGGT", "umeyama_sim3"):
             if not hasattr(swiftvggt_loop, name):
-                return False, f"chunk_adapters.swiftvggt_loop has no {name}"
+                return False, f"chunk_adapters.loops.swiftvggt has no {name}"
     except Exception as exc:  # noqa: BLE001 - reported in the output
         return False, f"{type(exc).__name__}: {exc}"
     try:  # the loop converts images to a torch tensor when torch is there: import it before timing
@@ -155,9 +155,9 @@ def swiftvggt_status() -> tuple[bool, str]:
 
 
 class _ChunkFileSim:
-    """The parts of :class:`~chunk_adapters.simulate.SimulatedModel` that
-    :class:`~chunk_adapters.swiftvggt_loop.SimulatedSwiftModel` uses, served from the chunk
-    files a :func:`~chunk_adapters.simulate_run.simulate_chunks` run wrote."""
+    """The parts of :class:`~chunk_adapters.sim.model.SimulatedModel` that
+    :class:`~chunk_adapters.sim.swift_model.SimulatedSwiftModel` uses, served from the chunk
+    files a :func:`~chunk_adapters.sim.run.simulate_chunks` run wrote."""
 
     def __init__(self, chunk_dir: Path, truth: dict):
         self.chunk_dir = Path(chunk_dir)
@@ -184,7 +184,7 @@ class _ChunkFileSim:
 
 
 def _cached_swift_model_class():
-    from chunk_adapters.swiftvggt_loop import SimulatedSwiftModel
+    from chunk_adapters.sim.swift_model import SimulatedSwiftModel
 
     class CachedSwiftModel(SimulatedSwiftModel):
         """SimulatedSwiftModel over cached chunk files; images are zeros (nothing in the
@@ -207,7 +207,7 @@ def CachedSwiftModel(chunk_dir: Path, truth: dict):  # noqa: N802 - a factory th
 def run_swiftvggt(chunk_dir: Path, out_dir: Path, truth: dict, gt: np.ndarray, windows: list, overlap: int,
                   method: str, seed: int) -> dict:
     """One run of the SwiftVGGT-style loop on the cached chunks; metrics, SGIA usage, timings."""
-    from chunk_adapters.swiftvggt_loop import SwiftVGGT
+    from chunk_adapters.loops.swiftvggt import SwiftVGGT
 
     opts = METHODS[method]
     chunk_size = int(truth["chunk_size"])
@@ -224,7 +224,7 @@ def run_swiftvggt(chunk_dir: Path, out_dir: Path, truth: dict, gt: np.ndarray, w
 
         plugin = sgia_plugin.install(pipeline, camera_height=CAMERA_HEIGHT_M, seed=seed, **opts)
     try:
-        with timed_global("chunk_adapters.swiftvggt_loop", "umeyama_sim3") as host_ms:
+        with timed_global("chunk_adapters.loops.swiftvggt", "umeyama_sim3") as host_ms:
             pipeline.run()
         seconds = time.perf_counter() - t0
         poses = pipeline.camera_poses()

@@ -4,7 +4,7 @@ VGGT-Long writes every chunk's prediction to ``<save_dir>/_tmp_results_unaligned
 (keep them with ``delete_temp_files: False``).  Those files are enough to redo the alignment
 without the model, which is the fastest way to try SGIA on your own data::
 
-    from chunk_adapters.realign import realign
+    from vggt_align.realign import realign
     res = realign("exps/.../_tmp_results_unaligned", "realigned_sgia", overlap=30, sgia=True,
                   camera_height=1.65)        # res.poses: (N,4,4) camera-to-world, metres
     # plus realigned_sgia/camera_poses.txt, poses_kitti.txt, diagnostics.json
@@ -50,11 +50,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> dict:
     args = build_parser().parse_args(argv)
-    from chunk_adapters.evaluation import evaluate_trajectory
-    from chunk_adapters.pose_io import read_poses
-    from chunk_adapters.realign import realign
-    from chunk_adapters.simulate import SimConfig
-    from chunk_adapters.simulate_run import simulate_chunks
+    from vggt_align.evaluation import evaluate_trajectory
+    from chunk_adapters.io.pose_io import read_poses
+    from vggt_align.realign import realign
+    from chunk_adapters.sim.model import SimConfig
+    from chunk_adapters.sim.run import simulate_chunks
 
     tmp = tempfile.TemporaryDirectory(prefix="realign_cached_run_") if args.out is None else None
     out = Path(tmp.name if tmp else args.out)

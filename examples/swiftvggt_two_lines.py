@@ -67,9 +67,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def run_once(out_dir: Path, gt, args, use_sgia: bool) -> dict:
-    from chunk_adapters.evaluation import evaluate_trajectory
-    from chunk_adapters.simulate import SimConfig, SimulatedModel
-    from chunk_adapters.swiftvggt_loop import SimulatedSwiftModel, SwiftVGGT
+    from vggt_align.evaluation import evaluate_trajectory
+    from chunk_adapters.sim.model import SimConfig, SimulatedModel
+    from chunk_adapters.sim.swift_model import SimulatedSwiftModel
+    from chunk_adapters.loops.swiftvggt import SwiftVGGT
 
     cfg = dict(height=args.height, width=args.width, seed=args.seed)
     if args.scale_jitter is not None:
@@ -101,7 +102,7 @@ def run_once(out_dir: Path, gt, args, use_sgia: bool) -> dict:
 
 def main(argv: Sequence[str] | None = None) -> dict:
     args = build_parser().parse_args(argv)
-    from chunk_adapters.simulate import load_trajectory
+    from chunk_adapters.sim.model import load_trajectory
 
     if args.all_shared:
         paths = sorted(p for p in SHARED_GT.glob("*.txt") if not p.name.endswith(".times.txt"))

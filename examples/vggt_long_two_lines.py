@@ -54,9 +54,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def run_once(out_dir: Path, gt, args, use_sgia: bool) -> dict:
-    from chunk_adapters.evaluation import evaluate_trajectory
-    from chunk_adapters.simulate import SimConfig, SimulatedModel
-    from chunk_adapters.vggt_long_loop import VGGT_Long, default_config
+    from vggt_align.evaluation import evaluate_trajectory
+    from chunk_adapters.sim.model import SimConfig, SimulatedModel
+    from chunk_adapters.loops.vggt_long import VGGT_Long, default_config
 
     model = SimulatedModel(gt, SimConfig(height=args.height, width=args.width, seed=args.seed))
     config = default_config(args.chunk_size, args.overlap)
@@ -89,7 +89,7 @@ def run_once(out_dir: Path, gt, args, use_sgia: bool) -> dict:
 
 def main(argv: Sequence[str] | None = None) -> dict:
     args = build_parser().parse_args(argv)
-    from chunk_adapters.simulate import load_trajectory
+    from chunk_adapters.sim.model import load_trajectory
 
     gt = load_trajectory(args.gt, max_frames=args.frames)
     tmp = None

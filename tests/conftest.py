@@ -22,7 +22,7 @@ def kitti_path(seq: str) -> Path:
 @pytest.fixture(scope="session")
 def kitti07_gt() -> np.ndarray:
     """The shipped KITTI 07 trajectory (camera-to-world, metres)."""
-    from chunk_adapters.simulate import load_trajectory
+    from chunk_adapters.sim.model import load_trajectory
 
     return load_trajectory()
 
@@ -43,9 +43,9 @@ def run_in_tree_vggt_long(root, sim, n_frames, chunk, overlap, install=None):
 
     :return: (evaluation dict, (N,4,4) poses, the pipeline, the plugin or None)
     """
-    from chunk_adapters import evaluation
-    from chunk_adapters.simulate import SimulatedModel, load_trajectory
-    from chunk_adapters.vggt_long_loop import VGGT_Long, default_config
+    from vggt_align import evaluation
+    from chunk_adapters.sim.model import SimulatedModel, load_trajectory
+    from chunk_adapters.loops.vggt_long import VGGT_Long, default_config
 
     gt = load_trajectory(max_frames=n_frames)
     model = SimulatedModel(gt, sim)

@@ -17,7 +17,7 @@ paths / rendered frames; SwiftVGGT's rendered frames carry their frame number in
 and returns the sequential transforms unchanged), plots, point clouds and printing.
 
 Both model stand-ins predict with the simulated VGGT
-(:class:`chunk_adapters.simulate.SimulatedModel`) and hold a small torch module with a
+(:class:`chunk_adapters.sim.model.SimulatedModel`) and hold a small torch module with a
 LayerNorm, which is what a TTA plugin must find: ``pipeline.model.model`` (VGGT-Long,
 created only by ``load()`` inside ``run()``) or ``pipeline.model`` (SwiftVGGT).
 """
@@ -34,10 +34,11 @@ import numpy as np
 import torch
 from torch import nn
 
-from chunk_adapters.irls import irls_config_from_host, overlap_correspondences, robust_sim3
-from chunk_adapters.sim3 import Sim3
-from chunk_adapters.swiftvggt_loop import (accumulate_sim3_transforms, align_intrinsics_and_depth,  # noqa: F401
-                                           apply_sim3_direct, umeyama_sim3, unproject_depth_map_to_point_map)
+from chunk_adapters.align.irls import irls_config_from_host, overlap_correspondences, robust_sim3
+from chunk_adapters.core.sim3 import Sim3
+from chunk_adapters.align.swift import (align_intrinsics_and_depth, apply_sim3_direct,  # noqa: F401
+                                        umeyama_sim3, unproject_depth_map_to_point_map)
+from chunk_adapters.loops.swiftvggt import accumulate_sim3_transforms
 
 # Every call of the module-level alignment functions, for the tests: (function, n_points or shape).
 CALLS: list = []

@@ -13,8 +13,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from chunk_adapters.prediction import ChunkPrediction, Overlap
-from chunk_adapters.sim3 import Sim3
+from chunk_adapters.core.prediction import ChunkPrediction, Overlap
+from chunk_adapters.core.sim3 import Sim3
 
 CAMERA_HEIGHT = 1.65
 SKY, GROUND, WALL, OBSTACLE, OUTLIER = 0, 1, 2, 3, 4

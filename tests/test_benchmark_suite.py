@@ -114,9 +114,9 @@ def test_add_slope_climbs_and_pitches_along_the_road():
 
 
 def test_cached_swift_model_serves_the_simulated_predictions(tmp_path):
-    from chunk_adapters.simulate import SimConfig, SimulatedModel, load_trajectory
-    from chunk_adapters.simulate_run import simulate_chunks
-    from chunk_adapters.swiftvggt_loop import SimulatedSwiftModel
+    from chunk_adapters.sim.model import SimConfig, SimulatedModel, load_trajectory
+    from chunk_adapters.sim.run import simulate_chunks
+    from chunk_adapters.sim.swift_model import SimulatedSwiftModel
 
     cfg = SimConfig(height=16, width=48, seed=3)
     truth = simulate_chunks(tmp_path / "c", None, 20, 10, cfg, max_frames=40)
@@ -131,10 +131,10 @@ def test_cached_swift_model_serves_the_simulated_predictions(tmp_path):
 
 
 def test_timed_global_restores_the_original():
-    import chunk_adapters.vggt_long_loop as loop
+    import chunk_adapters.loops.vggt_long as loop
 
     orig = loop.weighted_align_point_maps
-    with suite_runners.timed_global("chunk_adapters.vggt_long_loop", "weighted_align_point_maps") as ms:
+    with suite_runners.timed_global("chunk_adapters.loops.vggt_long", "weighted_align_point_maps") as ms:
         assert loop.weighted_align_point_maps is not orig
     assert loop.weighted_align_point_maps is orig and ms == []
 

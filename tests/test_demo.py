@@ -4,8 +4,8 @@ import json
 
 import numpy as np
 
-from chunk_adapters.cli import main
-from chunk_adapters.demo import run_demo
+from vggt_align.cli import main
+from vggt_align.demo import run_demo
 
 
 def test_demo_runs_end_to_end_and_writes_plots(tmp_path, capsys):

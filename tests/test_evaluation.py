@@ -11,8 +11,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
-from chunk_adapters.atomic import atomic_write_json
-from chunk_adapters.evaluation import (
+from chunk_adapters.io.atomic import atomic_write_json
+from vggt_align.evaluation import (
     KITTI_SEGMENT_LENGTHS,
     EvaluationError,
     align_trajectory,
@@ -27,8 +27,8 @@ from chunk_adapters.evaluation import (
     rpe,
     scale_ratio_std,
 )
-from chunk_adapters.pose_io import read_poses, write_poses
-from chunk_adapters.sim3 import Sim3
+from chunk_adapters.io.pose_io import read_poses, write_poses
+from chunk_adapters.core.sim3 import Sim3
 
 ROOT = Path(__file__).resolve().parents[1]
 KITTI_00 = ROOT / ".." / "shared" / "data" / "kitti_odometry_gt" / "00.txt"
@@ -326,7 +326,7 @@ def test_modules_import_without_evo_or_matplotlib():
     import subprocess
     import sys
 
-    code = ("import sys, chunk_adapters.evaluation, chunk_adapters.plots, chunk_adapters.pointcloud; "
+    code = ("import sys, vggt_align.evaluation, vggt_align.plots, vggt_align.pointcloud; "
             "bad = [m for m in ('evo', 'matplotlib') if m in sys.modules]; "
             "assert not bad, bad")
     subprocess.run([sys.executable, "-c", code], check=True, timeout=60)

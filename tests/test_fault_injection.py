@@ -21,13 +21,13 @@ import numpy as np
 import pytest
 
 from chunk_adapters import hookimpl
-from chunk_adapters.chunk_io import ChunkFileError, chunk_path
-from chunk_adapters.cli import main
-from chunk_adapters.evaluation import evaluate_trajectory
-from chunk_adapters.manager import attach, detach
-from chunk_adapters.realign import realign
-from chunk_adapters.simulate import SimConfig, SimulatedModel, frame_number
-from chunk_adapters.vggt_long_loop import VGGT_Long, default_config
+from chunk_adapters.io.chunk_io import ChunkFileError, chunk_path
+from vggt_align.cli import main
+from vggt_align.evaluation import evaluate_trajectory
+from chunk_adapters.hosts.registry import attach, detach
+from vggt_align.realign import realign
+from chunk_adapters.sim.model import SimConfig, SimulatedModel, frame_number
+from chunk_adapters.loops.vggt_long import VGGT_Long, default_config
 
 N_FRAMES, CHUNK, OVERLAP = 70, 20, 5          # chunks (0,20) (15,35) (30,50) (45,65) (60,70)
 N_CHUNKS, N_PAIRS = 5, 4
@@ -116,7 +116,7 @@ def test_all_nan_chunk_realign_completes_on_camera_poses(nan_run, clean_run, tmp
     assert_one_finite_pose_per_frame(poses)
     # the fallback is a sensible alignment, not just a finite one
     gt = np.loadtxt(out / "poses_kitti.txt")  # noqa: F841 - the file parses
-    from chunk_adapters.simulate import load_trajectory
+    from chunk_adapters.sim.model import load_trajectory
     truth = load_trajectory(max_frames=N_FRAMES)
     ate_fb = evaluate_trajectory(truth, poses)["ate_rmse"]
     ate_clean = evaluate_trajectory(truth, clean_run[1])["ate_rmse"]
@@ -257,7 +257,7 @@ def test_raising_plugin_does_not_change_sgia_or_the_trajectory(clean_run, tmp_pa
     assert [p["hook_fallbacks"] for p in res.pairs] == [[f"ZeroDivisionError: boom at pair {i}"]
                                                         for i in range(N_PAIRS)]
 
-    import chunk_adapters.realign as realign_mod
+    import vggt_align.realign as realign_mod
     monkeypatch.setattr(realign_mod, "realign", lambda *a, **k: realign(*a, **k, plugins=[Raiser()]))
     out = tmp_path / "cli"
     assert main(["-q", "realign", str(chunk_dir), "--overlap", str(OVERLAP), "--out", str(out)]) == 0

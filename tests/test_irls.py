@@ -2,9 +2,9 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from chunk_adapters.irls import irls_config_from_host, weighted_align_point_maps
-from chunk_adapters.sim3 import Sim3
-from chunk_adapters.vggt_long_loop import default_config
+from chunk_adapters.align.irls import irls_config_from_host, weighted_align_point_maps
+from chunk_adapters.core.sim3 import Sim3
+from chunk_adapters.loops.vggt_long import default_config
 
 TRUE = Sim3(1.37, Rotation.from_rotvec([0.05, -0.3, 0.02]).as_matrix(), [0.4, -0.1, 2.0])
 
@@ -33,7 +33,7 @@ def test_robust_to_20_percent_outliers():
     noisy[out] += rng.normal(0, 5.0, size=(int(out.sum()), 3)).astype(np.float32)
     s, R, t = weighted_align_point_maps(noisy, c, pb, c, conf_threshold=0.5, config=default_config())
     # plain weighted Umeyama (no IRLS) for comparison
-    from chunk_adapters.sim3 import umeyama
+    from chunk_adapters.core.sim3 import umeyama
     plain = umeyama(pb.reshape(-1, 3), noisy.reshape(-1, 3), weights=c.reshape(-1))
     assert abs(s - TRUE.s) < 0.01 * TRUE.s
     assert abs(s - TRUE.s) < abs(plain.s - TRUE.s)

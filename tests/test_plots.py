@@ -9,9 +9,9 @@ import pytest
 
 pytest.importorskip("matplotlib", reason="matplotlib not installed (pip install matplotlib)")
 
-from chunk_adapters.evaluation import EvaluationError, chunk_ranges, chunk_scale_ratios  # noqa: E402
-from chunk_adapters.plots import plot_scale_ratios, plot_trajectories, write_evaluation_plots  # noqa: E402
-from chunk_adapters.sim3 import Sim3  # noqa: E402
+from vggt_align.evaluation import EvaluationError, chunk_ranges, chunk_scale_ratios  # noqa: E402
+from vggt_align.plots import plot_scale_ratios, plot_trajectories, write_evaluation_plots  # noqa: E402
+from chunk_adapters.core.sim3 import Sim3  # noqa: E402
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 

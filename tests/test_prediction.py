@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from chunk_adapters.prediction import ChunkPrediction, ChunkValidationError, Overlap
+from chunk_adapters.core.prediction import ChunkPrediction, ChunkValidationError, Overlap
 
 
 def make(F=3, H=4, W=5):

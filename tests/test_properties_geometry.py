@@ -15,8 +15,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
-from chunk_adapters.irls import IRLSConfig, robust_sim3, weighted_align_point_maps
-from chunk_adapters.sim3 import Sim3, accumulate, align_poses, is_rotation, umeyama
+from chunk_adapters.align.irls import IRLSConfig, robust_sim3, weighted_align_point_maps
+from chunk_adapters.core.sim3 import Sim3, accumulate, align_poses, is_rotation, umeyama
 
 PROFILE = settings(derandomize=True, deadline=None, database=None, print_blob=True,
                    suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])

@@ -20,9 +20,9 @@ from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
-from chunk_adapters.manager import sim3_problem
-from chunk_adapters.prediction import ChunkPrediction, Overlap
-from chunk_adapters.sim3 import Sim3
+from chunk_adapters.core.guards import sim3_problem
+from chunk_adapters.core.prediction import ChunkPrediction, Overlap
+from chunk_adapters.core.sim3 import Sim3
 
 sgia = pytest.importorskip("sgia_plugin")
 
@@ -40,7 +40,7 @@ STARTS = (0, 60, 120)
 
 @functools.lru_cache(maxsize=None)
 def _model():
-    from chunk_adapters.simulate import SimConfig, SimulatedModel, load_trajectory
+    from chunk_adapters.sim.model import SimConfig, SimulatedModel, load_trajectory
     return SimulatedModel(load_trajectory(max_frames=150), SimConfig(height=H, width=W, seed=5))
 
 

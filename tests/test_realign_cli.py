@@ -5,9 +5,9 @@ import json
 import numpy as np
 import pytest
 
-from chunk_adapters.cli import build_parser, main
-from chunk_adapters.pose_io import read_poses
-from chunk_adapters.realign import infer_chunking
+from vggt_align.cli import build_parser, main
+from chunk_adapters.io.pose_io import read_poses
+from vggt_align.realign import infer_chunking
 
 SIM = ["--max-frames", "130", "--chunk-size", "30", "--overlap", "10", "--height", "16", "--width", "52"]
 

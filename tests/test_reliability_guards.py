@@ -15,14 +15,14 @@ import numpy as np
 import pytest
 
 from chunk_adapters import hookimpl
-from chunk_adapters.cli import main
-from chunk_adapters.manager import (HookStats, attach, call_guarded, detach, make_plugin_manager, sim3_problem,
-                                    valid_sim3, valid_sim3_list)
-from chunk_adapters.realign import realign
-from chunk_adapters.sim3 import Sim3
-from chunk_adapters.simulate import SimConfig, SimulatedModel
-from chunk_adapters.simulate_run import simulate_chunks
-from chunk_adapters.vggt_long_loop import VGGT_Long, default_config
+from vggt_align.cli import main
+from chunk_adapters.core.guards import HookStats, call_guarded, make_plugin_manager, sim3_problem, valid_sim3, valid_sim3_list
+from chunk_adapters.hosts.registry import attach, detach
+from vggt_align.realign import realign
+from chunk_adapters.core.sim3 import Sim3
+from chunk_adapters.sim.model import SimConfig, SimulatedModel
+from chunk_adapters.sim.run import simulate_chunks
+from chunk_adapters.loops.vggt_long import VGGT_Long, default_config
 
 N_FRAMES, CHUNK, OVERLAP = 70, 20, 5
 SIM = SimConfig(height=12, width=40)
@@ -219,11 +219,11 @@ def test_realign_logs_every_kind_of_fallback_at_the_end(cache, tmp_path, monkeyp
     import sgia_plugin.plugin as plugin_mod
 
     monkeypatch.setattr(plugin_mod, "estimate_invariants", lambda *a, **k: 1 / 0)
-    with caplog.at_level(logging.WARNING, logger="chunk_adapters.realign"):
+    with caplog.at_level(logging.WARNING, logger="vggt_align.realign"):
         res = realign(cache, tmp_path / "o", overlap=OVERLAP, sgia=True, plugins=[Broken()],
                       sgia_options={"mode": "sequential"})
     assert res.n_sgia_fallbacks == 4 and res.n_hook_fallbacks == 9   # SGIA answered None: Broken asked, raised
-    text = [r.getMessage() for r in caplog.records if r.name == "chunk_adapters.realign"][-1]
+    text = [r.getMessage() for r in caplog.records if r.name == "vggt_align.realign"][-1]
     assert text.startswith("realign: 9 hook fallbacks (post_irls_alignment: 4 calls, 4 fallbacks; "
                            "pre_chunk_inference: 5 calls, 5 fallbacks); host alignment fell back on 0 of 4 pairs; "
                            "SGIA kept the host's scale on 4 pairs")

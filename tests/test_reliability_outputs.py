@@ -16,12 +16,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from chunk_adapters import atomic
-from chunk_adapters.atomic import atomic_save_npy, atomic_write_json, atomic_write_text
-from chunk_adapters.cli import main
-from chunk_adapters.realign import realign
-from chunk_adapters.simulate import SimConfig
-from chunk_adapters.simulate_run import simulate_chunks
+from chunk_adapters.io import atomic
+from chunk_adapters.io.atomic import atomic_save_npy, atomic_write_json, atomic_write_text
+from vggt_align.cli import main
+from vggt_align.realign import realign
+from chunk_adapters.sim.model import SimConfig
+from chunk_adapters.sim.run import simulate_chunks
 
 OVERLAP = 5
 

@@ -7,11 +7,11 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-pytest.importorskip("chunk_adapters.vggt_long_loop")
-pytest.importorskip("chunk_adapters.simulate")
+pytest.importorskip("chunk_adapters.loops.vggt_long")
+pytest.importorskip("chunk_adapters.sim.model")
 
-from chunk_adapters import evaluation  # noqa: E402
-from chunk_adapters.simulate import SimConfig, load_trajectory  # noqa: E402
+from vggt_align import evaluation# noqa: E402
+from chunk_adapters.sim.model import SimConfig, load_trajectory  # noqa: E402
 
 import sgia_plugin  # noqa: E402
 from conftest import run_in_tree_vggt_long  # noqa: E402

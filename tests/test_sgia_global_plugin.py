@@ -11,13 +11,14 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from chunk_adapters import evaluation
-from chunk_adapters.realign import realign
-from chunk_adapters.sim3 import Sim3
-from chunk_adapters.simulate import SimConfig, SimulatedModel, load_trajectory
-from chunk_adapters.simulate_run import simulate_chunks
-from chunk_adapters.swiftvggt_loop import SimulatedSwiftModel, SwiftVGGT
-from chunk_adapters.vggt_long_loop import VGGT_Long, default_config
+from vggt_align import evaluation
+from vggt_align.realign import realign
+from chunk_adapters.core.sim3 import Sim3
+from chunk_adapters.sim.model import SimConfig, SimulatedModel, load_trajectory
+from chunk_adapters.sim.run import simulate_chunks
+from chunk_adapters.sim.swift_model import SimulatedSwiftModel
+from chunk_adapters.loops.swiftvggt import SwiftVGGT
+from chunk_adapters.loops.vggt_long import VGGT_Long, default_config
 
 import sgia_plugin
 from sgia_plugin import SGIAConfig, SGIAPlugin
@@ -286,7 +287,7 @@ def test_only_global_mode_registers_the_second_hook(tmp_path):
         p = VGGT_Long(None, tmp_path / mode, default_config(CHUNK, OVERLAP), model=model, img_list=model.image_paths())
         plugin = sgia_plugin.install(p, mode=mode)
         try:
-            from chunk_adapters.manager import get_attachment
+            from chunk_adapters.hosts.registry import get_attachment
             impls = get_attachment(p).pm.hook.post_sequential_alignment.get_hookimpls()
             assert any(h.plugin is plugin for h in impls) == expected, mode
         finally:

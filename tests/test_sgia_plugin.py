@@ -6,8 +6,9 @@ import math
 
 import numpy as np
 import pytest
-from chunk_adapters.manager import get_attachment, make_plugin_manager
-from chunk_adapters.sim3 import Sim3
+from chunk_adapters.hosts.registry import get_attachment
+from chunk_adapters.core.guards import make_plugin_manager
+from chunk_adapters.core.sim3 import Sim3
 
 import sgia_plugin
 import sgia_plugin.plugin as plugin_mod
@@ -196,8 +197,8 @@ def test_hook_through_pluggy_and_the_entry_point_object(chain):
 
 
 def _small_vggt_long(tmp_path, n_frames=60, chunk_size=20, overlap=10):
-    from chunk_adapters.simulate import SimConfig, SimulatedModel, load_trajectory
-    from chunk_adapters.vggt_long_loop import VGGT_Long, default_config
+    from chunk_adapters.sim.model import SimConfig, SimulatedModel, load_trajectory
+    from chunk_adapters.loops.vggt_long import VGGT_Long, default_config
 
     model = SimulatedModel(load_trajectory(max_frames=n_frames), SimConfig(height=24, width=80))
     return VGGT_Long(None, tmp_path, default_config(chunk_size, overlap), model=model,
@@ -205,7 +206,7 @@ def _small_vggt_long(tmp_path, n_frames=60, chunk_size=20, overlap=10):
 
 
 def test_install_and_uninstall_restore_the_pipeline(tmp_path):
-    pytest.importorskip("chunk_adapters.vggt_long_loop")
+    pytest.importorskip("chunk_adapters.loops.vggt_long")
     p = _small_vggt_long(tmp_path)
     before = dict(vars(p))
     plugin = sgia_plugin.install(p, alpha=0.8, seed=3)
@@ -223,7 +224,7 @@ def test_install_and_uninstall_restore_the_pipeline(tmp_path):
 
 
 def test_install_on_the_in_tree_loop_replaces_every_sequential_scale(tmp_path):
-    pytest.importorskip("chunk_adapters.vggt_long_loop")
+    pytest.importorskip("chunk_adapters.loops.vggt_long")
     p = _small_vggt_long(tmp_path)
     plugin = sgia_plugin.install(p)
     try:

@@ -4,7 +4,7 @@ import math
 
 import numpy as np
 import pytest
-from chunk_adapters.sim3 import Sim3
+from chunk_adapters.core.sim3 import Sim3
 from scipy.spatial.transform import Rotation
 
 import sgia_scenes as sc

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from chunk_adapters.sim3 import Sim3, accumulate, is_rotation, umeyama
+from chunk_adapters.core.sim3 import Sim3, accumulate, is_rotation, umeyama
 
 
 def random_sim3(rng) -> Sim3:

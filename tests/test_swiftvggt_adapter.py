@@ -10,12 +10,13 @@ import numpy as np
 import pytest
 
 from chunk_adapters import hookimpl
-from chunk_adapters.evaluation import evaluate_trajectory
-from chunk_adapters.manager import attach, detach, get_attachment
-from chunk_adapters.prediction import ChunkPrediction
-from chunk_adapters.sim3 import Sim3
-from chunk_adapters.simulate import SimConfig, SimulatedModel, load_trajectory
-from chunk_adapters.swiftvggt_loop import SimulatedSwiftModel, SwiftVGGT
+from vggt_align.evaluation import evaluate_trajectory
+from chunk_adapters.hosts.registry import attach, detach, get_attachment
+from chunk_adapters.core.prediction import ChunkPrediction
+from chunk_adapters.core.sim3 import Sim3
+from chunk_adapters.sim.model import SimConfig, SimulatedModel, load_trajectory
+from chunk_adapters.sim.swift_model import SimulatedSwiftModel
+from chunk_adapters.loops.swiftvggt import SwiftVGGT
 
 from conftest import kitti_path
 
@@ -135,7 +136,7 @@ def test_seam_is_indifferent_to_append_order_and_reruns(tmp_path, kitti07_gt):
 
 
 def test_install_uninstall_leaves_loop_and_module_untouched(tmp_path, kitti07_gt):
-    from chunk_adapters import swiftvggt_loop
+    from chunk_adapters.loops import swiftvggt as swiftvggt_loop
 
     p = make(tmp_path, kitti07_gt)
     before, module_before = dict(vars(p)), dict(vars(swiftvggt_loop))

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 import tta_plugin
-from chunk_adapters.manager import make_plugin_manager
+from chunk_adapters.core.guards import make_plugin_manager
 from tta_plugin.plugin import TTAPlugin, find_model
 from tta_plugin.synthetic import write_images
 
@@ -159,8 +159,8 @@ def test_install_rejects_an_unsupported_pipeline_and_bad_config():
 
 
 def test_install_end_to_end_on_the_in_tree_vggt_long_loop(tmp_path):
-    pytest.importorskip("chunk_adapters.vggt_long_adapter")
-    loop = pytest.importorskip("chunk_adapters.vggt_long_loop")
+    pytest.importorskip("chunk_adapters.hosts.vggt_long")
+    loop = pytest.importorskip("chunk_adapters.loops.vggt_long")
     from tta_plugin.chunk_model import TorchChunkModel
 
     n, chunk, overlap = 14, 6, 2

@@ -1,11 +1,26 @@
-"""Host side of the plug-in layer: hook specs, plugin managers, host adapters, the
-in-tree VGGT-Long-style and SwiftVGGT-style loops, the simulated model, evaluation and
-the ``vggt-align`` command line."""
+"""Host side of the plug-in layer.
 
-from .hookspecs import ENTRY_POINT_GROUP, PROJECT_NAME, hookimpl, hookspec
-from .manager import attach, detach, get_attachment, load_entry_point_plugins, make_plugin_manager
-from .prediction import ChunkPrediction, ChunkValidationError, Overlap
-from .sim3 import Sim3, accumulate, umeyama
+Rooms (lower layers never import higher ones; ``tests/test_architecture.py`` checks it):
+
+- :mod:`chunk_adapters.core`: the contract both sides import: hook specs, ``Sim3``,
+  ``ChunkPrediction``/``Overlap``, the chunking rule, the guards and shared defaults;
+- :mod:`chunk_adapters.io`: atomic writes, pose files, chunk files;
+- :mod:`chunk_adapters.align`: the hosts' own alignment numerics (VGGT-Long's IRLS,
+  SwiftVGGT's overlap mask and Umeyama);
+- :mod:`chunk_adapters.hosts`: the adapters that patch real hosts at their seams, and the
+  registry that picks one for a pipeline;
+- :mod:`chunk_adapters.loops`: minimal in-tree VGGT-Long-style and SwiftVGGT-style loops;
+- :mod:`chunk_adapters.sim`: the simulated VGGT models and their data.
+
+The user tools (realign, evaluation, plots, the ``vggt-align`` command) live in
+:mod:`vggt_align`.  This module re-exports the public names.
+"""
+
+from chunk_adapters.core.guards import load_entry_point_plugins, make_plugin_manager
+from chunk_adapters.core.hookspecs import ENTRY_POINT_GROUP, PROJECT_NAME, hookimpl, hookspec
+from chunk_adapters.core.prediction import ChunkPrediction, ChunkValidationError, Overlap
+from chunk_adapters.core.sim3 import Sim3, accumulate, umeyama
+from chunk_adapters.hosts.registry import attach, detach, get_attachment
 
 __all__ = [
     "ENTRY_POINT_GROUP", "PROJECT_NAME", "hookimpl", "hookspec",

@@ -29,8 +29,8 @@ import zlib
 from typing import Any, Hashable
 
 import numpy as np
-from chunk_adapters.hookspecs import hookimpl
-from chunk_adapters.sim3 import Sim3
+from chunk_adapters.core.hookspecs import hookimpl
+from chunk_adapters.core.sim3 import Sim3
 
 from .config import SGIAConfig
 from .global_solve import FixedLagSolver, GlobalSolution, settings_from_config, solve_chain
@@ -107,7 +107,7 @@ class SGIAPlugin:
     # ------------------------------------------------------------------ lifecycle
     def install(self, pipeline: Any) -> "SGIAPlugin":
         """Attach to ``pipeline`` (installs the host adapter on first use)."""
-        from chunk_adapters.manager import attach
+        from chunk_adapters.hosts.registry import attach
 
         attach(pipeline, self, name=f"sgia-{id(self):x}")
         self._pipeline = pipeline
@@ -117,7 +117,7 @@ class SGIAPlugin:
         """Detach; the last plugin to detach restores the pipeline exactly."""
         if self._pipeline is None:
             return
-        from chunk_adapters.manager import detach
+        from chunk_adapters.hosts.registry import detach
 
         try:
             detach(self._pipeline, self)

@@ -15,7 +15,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from chunk_adapters.sim3 import Sim3
+from chunk_adapters.core.sim3 import Sim3
 
 from .config import SGIAConfig
 from .invariants import Invariants

@@ -22,7 +22,7 @@ from typing import Any, Sequence
 import torch
 from torch import nn
 
-from chunk_adapters.hookspecs import hookimpl
+from chunk_adapters.core.hookspecs import hookimpl
 
 from .adapter import ChunkStats, ModelForward, TestTimeAdapter
 from .config import TTAConfig
@@ -174,7 +174,7 @@ class TTAPlugin:
     def uninstall(self) -> None:
         """Detach from the host (if installed) and restore the model(s) bit-exactly."""
         if self.pipeline is not None:
-            from chunk_adapters.manager import detach
+            from chunk_adapters.hosts.registry import detach
             try:
                 detach(self.pipeline, self)
             finally:
@@ -207,7 +207,7 @@ def install(pipeline: Any, model: nn.Module | None = None, *, config: TTAConfig 
         TypeError: when ``pipeline`` is not a supported host, or a field name is unknown.
         ValueError: for an invalid config value.
     """
-    from chunk_adapters.manager import attach
+    from chunk_adapters.hosts.registry import attach
 
     plugin = TTAPlugin(config, model=model, output_adapter=output_adapter, forward=forward, **config_fields)
     attach(pipeline, plugin)

@@ -19,8 +19,8 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from .prediction import finite_points
-from .sim3 import Sim3, _umeyama_from_moments, _weighted_moments
+from chunk_adapters.core.prediction import finite_points
+from chunk_adapters.core.sim3 import Sim3, _umeyama_from_moments, _weighted_moments
 
 log = logging.getLogger(__name__)
 

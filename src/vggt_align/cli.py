@@ -9,7 +9,7 @@ import sys
 from pathlib import Path
 from typing import Sequence
 
-from . import __version__
+from vggt_align import __version__
 
 log = logging.getLogger("vggt_align")
 
@@ -143,8 +143,8 @@ def _setup_logging(verbose: int, quiet: bool) -> None:
 
 
 def cmd_simulate(args) -> int:
-    from .simulate import SimConfig, load_trajectory, occlusion_windows
-    from .simulate_run import simulate_chunks
+    from chunk_adapters.sim.model import SimConfig, load_trajectory, occlusion_windows
+    from chunk_adapters.sim.run import simulate_chunks
 
     if args.overlap >= args.chunk_size:
         raise ValueError(f"--overlap ({args.overlap}) must be less than --chunk-size ({args.chunk_size})")
@@ -169,7 +169,7 @@ def cmd_simulate(args) -> int:
 
 
 def cmd_realign(args) -> int:
-    from .realign import realign
+    from vggt_align.realign import realign
 
     if args.sgia_mode and not args.sgia:
         raise ValueError("--sgia-mode needs --sgia")
@@ -188,17 +188,17 @@ def cmd_realign(args) -> int:
 
 
 def cmd_eval(args) -> int:
-    from . import evaluation
+    from vggt_align import evaluation
 
     res = evaluation.evaluate_files(args.gt, args.est, chunk_size=args.chunk_size, overlap=args.overlap,
                                     with_scale=not args.se3, scale_ratio_method=args.scale_method)
     print(evaluation.format_metrics(res))
     if args.json:
-        from .atomic import atomic_write_json
+        from chunk_adapters.io.atomic import atomic_write_json
         atomic_write_json(args.json, res)
     if args.plot:
-        from . import plots
-        from .pose_io import read_poses
+        from vggt_align import plots
+        from chunk_adapters.io.pose_io import read_poses
         gt, est = read_poses(args.gt), read_poses(args.est)
         for path in plots.write_evaluation_plots(gt, {"estimate": est}, args.plot,
                                                  chunk_ranges=evaluation.chunk_ranges(len(gt), args.chunk_size,
@@ -209,7 +209,7 @@ def cmd_eval(args) -> int:
 
 
 def cmd_demo(args) -> int:
-    from .demo import format_table, run_demo
+    from vggt_align.demo import format_table, run_demo
 
     res = run_demo(args.out, gt_path=args.gt, max_frames=args.max_frames, chunk_size=args.chunk_size,
                    overlap=args.overlap, seed=args.seed, plots=not args.no_plots)

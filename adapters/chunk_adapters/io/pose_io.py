@@ -16,7 +16,7 @@ from typing import Sequence
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from .atomic import atomic_write_text
+from chunk_adapters.io.atomic import atomic_write_text
 
 __all__ = ["read_poses", "write_poses", "detect_format", "PoseFileError"]
 

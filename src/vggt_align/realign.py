@@ -12,7 +12,7 @@ outputs go to ``out_dir``, each written atomically:
 Faults degrade, they do not abort: a pair whose point maps cannot be aligned (no usable
 pixel, a chunk file that vanished during the run) is aligned on the overlap frames'
 camera poses (``host_method`` 'camera poses', see
-:func:`~chunk_adapters.sim3.align_poses`); a failing plugin falls back to the host's
+:func:`~chunk_adapters.core.sim3.align_poses`); a failing plugin falls back to the host's
 transform.  Each is logged, counted in ``diagnostics.json`` and printed by the CLI.  A
 chunk file that is missing, truncated, malformed (shapes, dtypes, negative confidences)
 or has non-finite / non-rigid camera poses is refused up front with a message naming the
@@ -33,15 +33,15 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from . import manager
-from .atomic import atomic_write, atomic_write_json
-from .chunk_io import ChunkFileError, list_chunk_files, load_chunk_file
-from .hookspecs import hookimpl
-from .pose_io import write_poses
-from .prediction import ChunkPrediction, ChunkValidationError
-from .sim3 import Sim3
-from .simulate import chunk_windows
-from .vggt_long_loop import VGGT_Long, default_config
+from chunk_adapters.hosts import registry as manager
+from chunk_adapters.io.atomic import atomic_write, atomic_write_json
+from chunk_adapters.io.chunk_io import ChunkFileError, list_chunk_files, load_chunk_file
+from chunk_adapters.core.hookspecs import hookimpl
+from chunk_adapters.io.pose_io import write_poses
+from chunk_adapters.core.prediction import ChunkPrediction, ChunkValidationError
+from chunk_adapters.core.sim3 import Sim3
+from chunk_adapters.core.chunking import chunk_windows
+from chunk_adapters.loops.vggt_long import VGGT_Long, default_config
 
 log = logging.getLogger(__name__)
 

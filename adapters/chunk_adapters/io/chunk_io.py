@@ -11,7 +11,7 @@ from typing import Callable, Mapping, Sequence
 
 import numpy as np
 
-from .prediction import ChunkPrediction, ChunkValidationError
+from chunk_adapters.core.prediction import ChunkPrediction, ChunkValidationError
 
 __all__ = ["chunk_path", "load_chunk_file", "list_chunk_files", "ChunkStore", "MemoryChunkStore", "ChunkFileError"]
 

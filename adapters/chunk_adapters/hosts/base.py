@@ -5,9 +5,9 @@ from __future__ import annotations
 import logging
 from typing import Any, Sequence
 
-from .manager import Attachment, valid_sim3, valid_sim3_list
-from .prediction import ChunkPrediction, Overlap
-from .sim3 import Sim3
+from chunk_adapters.core.guards import Attachment, valid_sim3, valid_sim3_list
+from chunk_adapters.core.prediction import ChunkPrediction, Overlap
+from chunk_adapters.core.sim3 import Sim3
 
 log = logging.getLogger(__name__)
 

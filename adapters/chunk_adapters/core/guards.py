@@ -1,9 +1,10 @@
-"""Plugin managers attached to host pipelines, entry-point loading, guarded hook calls.
+"""The guards of the hook contract: plugin managers, entry-point loading, guarded hook
+calls and the validators of hook answers.
 
-A pipeline (a host object) gets one :class:`pluggy.PluginManager` and one host adapter
-the first time a plugin is attached to it; both go away when the last plugin detaches,
-leaving the host object exactly as it was.  Nothing is stored on the host object
-itself: the registry is keyed by the object's identity.
+Every adapter calls hooks through :func:`call_guarded`, each plugin inside its own guard,
+so a plugin that raises or answers nonsense never stops the host.  An :class:`Attachment`
+is what a pipeline carries while plugins are attached (see
+:mod:`chunk_adapters.hosts.registry`).
 """
 
 from __future__ import annotations
@@ -16,22 +17,17 @@ from typing import Any, Callable
 import numpy as np
 import pluggy
 
-from . import hookspecs
-from .hookspecs import ENTRY_POINT_GROUP, PROJECT_NAME
-from .sim3 import is_rotation
+from chunk_adapters.core import hookspecs
+from chunk_adapters.core.hookspecs import ENTRY_POINT_GROUP, PROJECT_NAME
+from chunk_adapters.core.sim3 import is_rotation
 
 log = logging.getLogger(__name__)
 
 __all__ = [
     "make_plugin_manager",
     "load_entry_point_plugins",
-    "attach",
-    "detach",
-    "get_attachment",
     "Attachment",
     "HookStats",
-    "register_adapter_factory",
-    "AlreadyInstalledError",
     "call_guarded",
     "valid_sim3",
     "valid_sim3_list",
@@ -176,7 +172,7 @@ def call_guarded(pm: pluggy.PluginManager, stats: HookStats, hook: str, index: i
 
 def sim3_problem(value: Any) -> str | None:
     """Why ``value`` is not a usable ``post_irls_alignment`` answer, or None when it is:
-    a :class:`~chunk_adapters.sim3.Sim3` (anything with ``s``, ``R``, ``t``, ``is_finite``)
+    a :class:`~chunk_adapters.core.sim3.Sim3` (anything with ``s``, ``R``, ``t``, ``is_finite``)
     with a finite positive scale, a rotation ``R`` (orthonormal, det +1) and a finite ``t``."""
     if not all(hasattr(value, a) for a in ("s", "R", "t")) or not callable(getattr(value, "is_finite", None)):
         return f"expected a Sim3, got {type(value).__name__}"
@@ -225,34 +221,6 @@ def valid_sim3_list(expected_len: int) -> Callable[[Any], bool]:
     return _check
 
 
-# --------------------------------------------------------------------------- adapters
-# An adapter factory takes a pipeline and returns an adapter object (with install(),
-# uninstall()) or raises TypeError naming what is missing.  Factories are tried in
-# registration order; the first that accepts the pipeline wins.
-_ADAPTER_FACTORIES: list[tuple[str, Callable[[Any], Any], Callable[[Any], str | None]]] = []
-
-
-def register_adapter_factory(name: str, factory: Callable[..., Any], missing: Callable[[Any], str | None]) -> None:
-    """Register a host adapter.
-
-    :param name: the host's name, for messages.
-    :param factory: ``factory(pipeline, attachment) -> adapter``.
-    :param missing: ``missing(pipeline) -> None`` when the pipeline looks like this host,
-        else a text naming the first missing attribute.
-    """
-    if all(n != name for n, _, _ in _ADAPTER_FACTORIES):
-        _ADAPTER_FACTORIES.append((name, factory, missing))
-
-
-def _ensure_adapters_registered() -> None:
-    # Importing the adapter modules registers their factories.
-    from . import vggt_long_adapter  # noqa: F401
-    try:
-        from . import swiftvggt_adapter  # noqa: F401
-    except ImportError:  # pragma: no cover - optional module
-        pass
-
-
 @dataclass
 class Attachment:
     """What a pipeline carries while plugins are attached: manager, adapter, stats."""
@@ -267,87 +235,3 @@ class Attachment:
     def guarded(self, hook: str, index: int | None, validate: Callable[[Any], bool] | None = None,
                 **kwargs: Any) -> Any:
         return call_guarded(self.pm, self.stats, hook, index, validate=validate, **kwargs)
-
-
-_ATTACHMENTS: dict[int, Attachment] = {}
-
-
-def get_attachment(pipeline: Any) -> Attachment | None:
-    """The attachment of ``pipeline``, or None when no plugin is attached."""
-    att = _ATTACHMENTS.get(id(pipeline))
-    return att if att is not None and att.pipeline is pipeline else None
-
-
-def select_adapter(pipeline: Any) -> tuple[str, Callable[..., Any]]:
-    """Pick the adapter factory for ``pipeline`` by duck typing.
-
-    Raises:
-        TypeError: naming, for each supported host, the attribute the object lacks.
-    """
-    _ensure_adapters_registered()
-    reasons = []
-    for name, factory, missing in _ADAPTER_FACTORIES:
-        why = missing(pipeline)
-        if why is None:
-            return name, factory
-        reasons.append(f"not a {name} pipeline ({why})")
-    raise TypeError(f"unsupported pipeline object of type {type(pipeline).__name__}: " + "; ".join(reasons))
-
-
-class AlreadyInstalledError(RuntimeError):
-    """A second plugin of the same class was attached to one pipeline."""
-
-
-def attach(pipeline: Any, plugin: Any, name: str | None = None) -> Attachment:
-    """Register ``plugin`` for ``pipeline``, installing the host adapter on first use.
-
-    Attaching the same plugin object twice is a no-op (never double-applied).  A second,
-    different object of the same class is refused (two SGIA or two TTA plugins on one
-    pipeline would both act), unless the class sets ``allow_multiple = True``.
-
-    Raises:
-        TypeError: when ``pipeline`` is not a supported host (the message names the
-            missing attribute).
-        AlreadyInstalledError: another plugin of the same class is attached already.
-    """
-    att = get_attachment(pipeline)
-    if att is None:
-        host, factory = select_adapter(pipeline)
-        att = Attachment(pipeline=pipeline, pm=make_plugin_manager(), stats=HookStats(), host=host)
-        att.adapter = factory(pipeline, att)
-        att.adapter.install()
-        _ATTACHMENTS[id(pipeline)] = att
-    if any(p is plugin for p in att.plugins):
-        return att
-    if not getattr(plugin, "allow_multiple", False):
-        same = [p for p in att.plugins if type(p) is type(plugin) and not isinstance(p, type)]
-        if same:
-            raise AlreadyInstalledError(
-                f"a {type(plugin).__name__} is already installed on this {att.host} pipeline; call .uninstall() on "
-                f"it before installing another (two would both act on every chunk/pair)")
-    att.pm.register(plugin, name=name or _default_name(plugin))
-    att.plugins.append(plugin)
-    return att
-
-
-def _default_name(plugin: Any) -> str:
-    """A readable unique plugin name for the logs: ``ClassName@<id>`` (a module: its name)."""
-    import types
-    if isinstance(plugin, types.ModuleType):
-        return f"{plugin.__name__}@{id(plugin):x}"
-    return f"{type(plugin).__name__}@{id(plugin):x}"
-
-
-def detach(pipeline: Any, plugin: Any) -> None:
-    """Unregister ``plugin``; the last detach uninstalls the adapter and restores the host."""
-    att = get_attachment(pipeline)
-    if att is None or not any(p is plugin for p in att.plugins):
-        return
-    att.plugins = [p for p in att.plugins if p is not plugin]
-    if att.pm.is_registered(plugin):
-        att.pm.unregister(plugin)
-    if not att.plugins:
-        try:
-            att.adapter.uninstall()
-        finally:
-            _ATTACHMENTS.pop(id(pipeline), None)

@@ -9,11 +9,11 @@ import time
 from pathlib import Path
 from typing import Sequence
 
-from .atomic import atomic_write_json
-from .pose_io import read_poses
-from .realign import realign
-from .simulate import SimConfig
-from .simulate_run import simulate_chunks
+from chunk_adapters.io.atomic import atomic_write_json
+from chunk_adapters.io.pose_io import read_poses
+from vggt_align.realign import realign
+from chunk_adapters.sim.model import SimConfig
+from chunk_adapters.sim.run import simulate_chunks
 
 log = logging.getLogger(__name__)
 
@@ -38,7 +38,7 @@ def run_demo(out_dir: str | os.PathLike = "demo_out", gt_path: str | os.PathLike
     :param gt_path: KITTI pose file (default: the shipped sequence 07, 1,101 frames).
     :return: the results dict also written to ``out_dir/demo_results.json``.
     """
-    from . import evaluation  # local: evaluation needs only numpy/scipy, plots need matplotlib
+    from vggt_align import evaluation# local: evaluation needs only numpy/scipy, plots need matplotlib
 
     out = Path(out_dir)
     t0 = time.perf_counter()
@@ -64,7 +64,7 @@ def run_demo(out_dir: str | os.PathLike = "demo_out", gt_path: str | os.PathLike
               "seed": seed, "simulate_seconds": sim_seconds, "rows": rows,
               "ate_reduction": 1.0 - rows[1]["ate_rmse"] / rows[0]["ate_rmse"] if rows[0]["ate_rmse"] > 0 else 0.0}
     if plots:
-        from . import plots as plotting
+        from vggt_align import plots as plotting
         result["plots"] = {
             "trajectory": str(plotting.plot_trajectories(gt, estimates, out / "trajectory.png",
                                                          title=f"Simulated drive on {truth['gt_path']}")),

@@ -37,8 +37,8 @@ from typing import Iterable, Sequence
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from .chunking import chunk_windows
-from .pose_io import read_poses
+from chunk_adapters.core.chunking import chunk_windows
+from chunk_adapters.io.pose_io import read_poses
 
 log = logging.getLogger(__name__)
 
@@ -47,7 +47,6 @@ __all__ = [
     "SimulatedModel",
     "default_trajectory_path",
     "load_trajectory",
-    "chunk_windows",
     "occlusion_windows",
     "frame_number",
     "road_model",
@@ -58,7 +57,7 @@ _FRAME_RE = re.compile(r"(\d+)(?!.*\d)")
 
 def default_trajectory_path() -> Path:
     """The KITTI odometry sequence 07 ground truth shipped with the package (1,101 frames)."""
-    return Path(str(resources.files("chunk_adapters") / "data" / "kitti_07.txt"))
+    return Path(str(resources.files("chunk_adapters.sim") / "data" / "kitti_07.txt"))
 
 
 def load_trajectory(path: str | os.PathLike | None = None, max_frames: int | None = None,

@@ -29,11 +29,11 @@ from typing import Any
 
 import numpy as np
 
-from .adapter_base import ABSENT as _ABSENT
-from .adapter_base import PairHookAdapter, resolve_torch_model
-from .chunk_io import ChunkStore, MemoryChunkStore
-from .manager import Attachment, register_adapter_factory
-from .prediction import Overlap
+from chunk_adapters.hosts.base import ABSENT as _ABSENT
+from chunk_adapters.hosts.base import PairHookAdapter, resolve_torch_model
+from chunk_adapters.io.chunk_io import ChunkStore, MemoryChunkStore
+from chunk_adapters.core.guards import Attachment
+from chunk_adapters.core.prediction import Overlap
 
 log = logging.getLogger(__name__)
 
@@ -187,4 +187,7 @@ class VGGTLongAdapter(PairHookAdapter):
             list.__setitem__(lst, i, srt)
 
 
-register_adapter_factory("VGGT-Long", VGGTLongAdapter, missing_vggt_long_attribute)
+#: What :mod:`chunk_adapters.hosts.registry` lists for this host.
+HOST_NAME = "VGGT-Long"
+ADAPTER = VGGTLongAdapter
+missing_attribute = missing_vggt_long_attribute

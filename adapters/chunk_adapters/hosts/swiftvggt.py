@@ -33,8 +33,8 @@ Loop-centric chunks (``run_single_loop_centric_chunks``) and loop transforms
 Chunk data for the hooks comes from ``temporal_chunk_list`` (SwiftVGGT keeps every chunk in
 memory): world-to-camera ``extrinsic`` (F,3,4) is inverted to camera-to-world,
 ``points_3d`` becomes ``world_points``, ``depth_conf`` the confidence.  The
-:class:`~chunk_adapters.prediction.Overlap` carries the host's own pixel selection
-(:func:`~chunk_adapters.swiftvggt_loop.overlap_mask` with the host's ``args``) as ``mask``.
+:class:`~chunk_adapters.core.prediction.Overlap` carries the host's own pixel selection
+(:func:`~chunk_adapters.loops.swiftvggt.overlap_mask` with the host's ``args``) as ``mask``.
 """
 
 from __future__ import annotations
@@ -47,12 +47,12 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from .adapter_base import ABSENT as _ABSENT
-from .adapter_base import PairHookAdapter, resolve_torch_model
-from .chunk_io import MemoryChunkStore
-from .manager import Attachment, register_adapter_factory
-from .prediction import ChunkPrediction, Overlap
-from .swiftvggt_loop import overlap_mask
+from chunk_adapters.hosts.base import ABSENT as _ABSENT
+from chunk_adapters.hosts.base import PairHookAdapter, resolve_torch_model
+from chunk_adapters.io.chunk_io import MemoryChunkStore
+from chunk_adapters.core.guards import Attachment
+from chunk_adapters.core.prediction import ChunkPrediction, Overlap
+from chunk_adapters.align.swift import overlap_mask
 
 log = logging.getLogger(__name__)
 
@@ -82,7 +82,7 @@ def chunk_from_swiftvggt(data: Mapping[str, Any], frame_indices: Any = None, val
     """
     for key in ("points_3d", "depth_conf", "extrinsic"):
         if key not in data:
-            from .prediction import ChunkValidationError
+            from chunk_adapters.core.prediction import ChunkValidationError
 
             raise ChunkValidationError(f"SwiftVGGT chunk dict: missing key '{key}' (have {sorted(data)})")
     pts = np.asarray(data["points_3d"])
@@ -264,4 +264,7 @@ class SwiftVGGTAdapter(PairHookAdapter):
             p.sim3_list[base + i] = srt
 
 
-register_adapter_factory("SwiftVGGT", SwiftVGGTAdapter, missing_swiftvggt_attribute)
+#: What :mod:`chunk_adapters.hosts.registry` lists for this host.
+HOST_NAME = "SwiftVGGT"
+ADAPTER = SwiftVGGTAdapter
+missing_attribute = missing_swiftvggt_attribute

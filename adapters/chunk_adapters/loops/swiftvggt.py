@@ -27,7 +27,7 @@ that the adapter that patches the real host is exercised here against the same s
 
 Differences, on purpose: no loop detection (``loop_results`` is empty; there is no DINO
 descriptor to compute with a simulated model) and no point-cloud export; the model is
-pluggable (see :class:`SimulatedSwiftModel` for the protocol: ``load_images``,
+pluggable (see :class:`~chunk_adapters.sim.swift_model.SimulatedSwiftModel` for the protocol: ``load_images``,
 ``patch_tokens``, ``infer_temporal_chunk``), given as an object or a zero-argument factory;
 ``run()`` runs under ``torch.no_grad()`` when torch is installed, as the host's does;
 ``camera_poses.txt`` is written rigid (SwiftVGGT writes ``(S @ c2w)[:3]`` with the chunk
@@ -46,13 +46,15 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from .atomic import atomic_write_text
-from .sim3 import Sim3, umeyama
+from chunk_adapters.align.swift import (align_intrinsics_and_depth, apply_sim3_direct, overlap_mask, to_numpy,
+                                        umeyama_sim3, unproject_depth_map_to_point_map)
+from chunk_adapters.io.atomic import atomic_write_text
+from chunk_adapters.core.sim3 import Sim3
 
 log = logging.getLogger(__name__)
 
 __all__ = [
-    "SwiftVGGT", "SimulatedSwiftModel", "Sim3LoopOptimizer", "make_args", "DEFAULT_ARGS",
+    "SwiftVGGT", "Sim3LoopOptimizer", "make_args", "DEFAULT_ARGS",
     "align_intrinsics_and_depth", "unproject_depth_map_to_point_map", "overlap_mask", "umeyama_sim3",
     "accumulate_sim3_transforms", "apply_sim3_direct", "save_camera_poses",
 ]
@@ -87,80 +89,6 @@ def make_args(args: Any = None, **overrides: Any) -> argparse.Namespace:
     return argparse.Namespace(**values)
 
 
-# --------------------------------------------------------------------------- geometry
-def align_intrinsics_and_depth(Ks: np.ndarray, K_ref: np.ndarray, depths: np.ndarray):
-    """Give every frame the reference focal lengths and principal point; rescale its depth
-    by the mean focal ratio ``(fx_ref/fx + fy_ref/fy) / 2`` (SwiftVGGT's rule).
-
-    :param Ks: (N,3,3) intrinsics.  :param K_ref: (3,3).  :param depths: (N,H,W).
-    :return: (Ks_aligned (N,3,3), depths_aligned (N,H,W)), same dtypes as the inputs.
-    """
-    Ks = np.asarray(Ks)
-    depths = np.asarray(depths)
-    K_ref = np.asarray(K_ref)
-    ratio = 0.5 * (K_ref[0, 0] / Ks[:, 0, 0] + K_ref[1, 1] / Ks[:, 1, 1])
-    Ks_new = Ks.copy()
-    Ks_new[:, 0, 0] = K_ref[0, 0]
-    Ks_new[:, 1, 1] = K_ref[1, 1]
-    Ks_new[:, 0, 2] = K_ref[0, 2]
-    Ks_new[:, 1, 2] = K_ref[1, 2]
-    return Ks_new, (depths * ratio[:, None, None]).astype(depths.dtype, copy=False)
-
-
-def unproject_depth_map_to_point_map(depth_map: np.ndarray, extrinsics_cam: np.ndarray,
-                                     intrinsics_cam: np.ndarray) -> np.ndarray:
-    """World points (S,H,W,3) from depth (S,H,W[,1]), world-to-camera (S,3,4) and (S,3,3).
-
-    Pixel (i, j) is at image coordinates (u, v) = (j, i), VGGT's convention (pixel centres
-    on integers).  Points are in the frame the extrinsics map from (the chunk frame).
-    """
-    d = np.asarray(depth_map, dtype=np.float64)
-    if d.ndim == 4:
-        d = d[..., 0]
-    E = np.asarray(extrinsics_cam, dtype=np.float64)[:, :3, :4]
-    K = np.asarray(intrinsics_cam, dtype=np.float64)
-    S, H, W = d.shape
-    u, v = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
-    fx, fy = K[:, 0, 0][:, None, None], K[:, 1, 1][:, None, None]
-    cx, cy = K[:, 0, 2][:, None, None], K[:, 1, 2][:, None, None]
-    cam = np.stack([(u[None] - cx) / fx * d, (v[None] - cy) / fy * d, d], axis=-1)     # (S,H,W,3)
-    R, t = E[:, :, :3], E[:, :, 3]
-    # x_cam = R x_world + t  ->  x_world = R^T (x_cam - t)
-    world = np.einsum("sji,shwj->shwi", R, cam - t[:, None, None, :])
-    return world.astype(np.float32)
-
-
-def overlap_mask(depth_prev: np.ndarray, conf_prev: np.ndarray, depth_cur: np.ndarray, conf_cur: np.ndarray,
-                 depth_diff_threshold: float = 0.2, conf_threshold: float = 0.5,
-                 min_pixels: int = 20000) -> np.ndarray:
-    """SwiftVGGT's overlap selection, (O,H,W) bool.
-
-    A pixel is kept when the two chunks' depths agree within ``depth_diff_threshold`` and
-    each confidence exceeds ``conf_threshold`` times the mean confidence of its frame; when
-    fewer than ``min_pixels`` pass, the depth tolerance is widened by 0.05 once.
-    """
-    conf_ok = (conf_prev > conf_prev.mean(axis=(1, 2), keepdims=True) * conf_threshold) \
-        & (conf_cur > conf_cur.mean(axis=(1, 2), keepdims=True) * conf_threshold)
-    diff = np.abs(depth_prev - depth_cur)
-    mask = (diff < depth_diff_threshold) & conf_ok
-    if int(mask.sum()) < min_pixels:
-        mask = (diff < depth_diff_threshold + 0.05) & conf_ok
-    return mask
-
-
-def umeyama_sim3(X: np.ndarray, Y: np.ndarray, with_scale: bool = True, weights: np.ndarray | None = None):
-    """Least-squares similarity with ``Y ~ s R X + t`` (SwiftVGGT's argument order).
-
-    SwiftVGGT calls it as ``umeyama_sim3(cur_overlap, prev_overlap)``: the result maps the
-    current chunk (b) into the previous one (a).  Returns the host's tuple ``(s, R, t)``.
-
-    :raises ValueError: fewer than 3 points, mismatched shapes or degenerate points.
-    """
-    T = umeyama(np.asarray(X, dtype=np.float64).reshape(-1, 3), np.asarray(Y, dtype=np.float64).reshape(-1, 3),
-                weights=weights, with_scale=with_scale)
-    return T.s, T.R, T.t
-
-
 def accumulate_sim3_transforms(transforms: Sequence[tuple]) -> list[tuple]:
     """Chain relative ``(s, R, t)`` (entry i maps chunk i+1 into chunk i) into chunk i+1 -> chunk 0."""
     out, acc = [], Sim3()
@@ -168,11 +96,6 @@ def accumulate_sim3_transforms(transforms: Sequence[tuple]) -> list[tuple]:
         acc = acc.compose(Sim3.from_tuple(srt))
         out.append(acc.as_tuple())
     return out
-
-
-def apply_sim3_direct(point_maps: np.ndarray, s: float, R: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """``s R x + t`` over a (..., 3) array."""
-    return Sim3(s, R, t).apply(point_maps)
 
 
 def _w2c_to_c2w(extrinsic: np.ndarray) -> np.ndarray:
@@ -214,12 +137,6 @@ def save_camera_poses(all_camera_extrinsics: Sequence, all_camera_intrinsics: Se
     return path
 
 
-def _to_numpy(x: Any) -> np.ndarray:
-    if hasattr(x, "detach"):  # a torch tensor
-        return x.detach().cpu().float().numpy()
-    return np.asarray(x)
-
-
 def _no_grad():
     try:
         import torch
@@ -250,77 +167,6 @@ class Sim3LoopOptimizer:
         return [tuple(x) for x in sim3_list]
 
 
-# --------------------------------------------------------------------------- simulated model
-class SimulatedSwiftModel:
-    """The simulated VGGT behind SwiftVGGT's interface (SwiftVGGT-like outputs).
-
-    Protocol of a model for the in-tree :class:`SwiftVGGT`:
-
-    * ``load_images(image_paths) -> (N,3,H,W)`` float32 RGB in [0,1] (here rendered from the
-      frame number in each path's name);
-    * ``patch_tokens(images, frame_indices) -> (F, ...)`` tokens of each frame, computed
-      once for the whole sequence (stand-in for DINOv2 patch tokens; here (F,1,1) holding
-      the frame number);
-    * ``infer_temporal_chunk(patch_tokens_chunk, images_chunk) -> dict`` with a batch axis:
-      ``extrinsic`` (1,F,3,4) world-to-camera (world = the chunk's first camera),
-      ``intrinsic`` (1,F,3,3), ``depth`` (1,F,H,W,1), ``depth_conf`` (1,F,H,W), as
-      ``pose_encoding_to_extri_intri`` and VGGT's depth head give them.
-
-    Intrinsics use VGGT's pixel convention (pixel centres at integer coordinates), so that
-    unprojecting the returned depth reproduces the simulator's points exactly.
-
-    :param sim: a :class:`~chunk_adapters.simulate.SimulatedModel`.
-    :param torch_module: optional torch module exposed as ``.model`` (what a TTA plugin
-        adapts); it does not change the predictions.
-    """
-
-    def __init__(self, sim: Any, torch_module: Any = None):
-        self.sim = sim
-        self.model = torch_module
-
-    @property
-    def num_frames(self) -> int:
-        return self.sim.num_frames
-
-    def image_paths(self, root: str = "sim") -> list[str]:
-        return self.sim.image_paths(root)
-
-    def intrinsics(self) -> np.ndarray:
-        K = np.array(self.sim.K, dtype=np.float64)
-        K[0, 2] -= 0.5
-        K[1, 2] -= 0.5
-        return K
-
-    def load_images(self, image_paths: Sequence[str | os.PathLike]) -> np.ndarray:
-        from .simulate import frame_number
-
-        frames = [frame_number(p) for p in image_paths]
-        c = self.sim.config
-        out = np.empty((len(frames), 3, c.height, c.width), dtype=np.float32)
-        colour = getattr(self.sim, "_colour", None)
-        for i, fr in enumerate(frames):
-            depth, label = self.sim.render_frame(fr)
-            out[i] = colour(fr, depth, label) if colour is not None else 0.5
-        return out
-
-    def patch_tokens(self, images: Any, frame_indices: Sequence[int]) -> np.ndarray:
-        return np.asarray(list(frame_indices), dtype=np.float32).reshape(-1, 1, 1)
-
-    def infer_temporal_chunk(self, patch_tokens_chunk: Any, images_chunk: Any) -> dict:
-        frames = [int(round(float(x))) for x in _to_numpy(patch_tokens_chunk).reshape(len(patch_tokens_chunk), -1)[:, 0]]
-        d = self.sim.predict_chunk(frames)
-        w2c = np.linalg.inv(np.asarray(d["extrinsic"], dtype=np.float64))[:, :3, :4]
-        F = len(frames)
-        K = np.repeat(self.intrinsics()[None], F, axis=0)
-        return {
-            "extrinsic": w2c[None].astype(np.float32),
-            "intrinsic": K[None].astype(np.float32),
-            "depth": np.asarray(d["depth"], dtype=np.float32)[None, ..., None],
-            "depth_conf": np.asarray(d["depth_conf"], dtype=np.float32)[None],
-            "sim_meta": d.get("sim_meta"),
-        }
-
-
 # --------------------------------------------------------------------------- the loop
 class SwiftVGGT:
     """In-tree SwiftVGGT-style pipeline.
@@ -329,7 +175,7 @@ class SwiftVGGT:
         ``output_path`` is required; ``image_dir`` unless ``image_paths`` is given.
     :param device: kept for the host's signature (``'cpu'``).
     :param dtype: kept for the host's signature.
-    :param model: a model object following :class:`SimulatedSwiftModel`'s protocol, or a
+    :param model: a model object following :class:`~chunk_adapters.sim.swift_model.SimulatedSwiftModel`'s protocol, or a
         zero-argument factory returning one.
     :param image_paths: image paths to use instead of listing ``args.image_dir``.
     """
@@ -412,10 +258,10 @@ class SwiftVGGT:
 
     def run_single_temporal_chunk(self, patch_tokens_chunk, images_chunk, chunk_idx, start_idx, end_idx):
         prediction_chunk = self.model.infer_temporal_chunk(patch_tokens_chunk, images_chunk)
-        extrinsic = _to_numpy(prediction_chunk["extrinsic"]).squeeze(0).astype(np.float32)
-        intrinsic = _to_numpy(prediction_chunk["intrinsic"]).squeeze(0).astype(np.float32)
-        depth_map = _to_numpy(prediction_chunk["depth"]).squeeze(0).astype(np.float32)
-        depth_conf = _to_numpy(prediction_chunk["depth_conf"]).squeeze(0).astype(np.float32)
+        extrinsic = to_numpy(prediction_chunk["extrinsic"]).squeeze(0).astype(np.float32)
+        intrinsic = to_numpy(prediction_chunk["intrinsic"]).squeeze(0).astype(np.float32)
+        depth_map = to_numpy(prediction_chunk["depth"]).squeeze(0).astype(np.float32)
+        depth_conf = to_numpy(prediction_chunk["depth_conf"]).squeeze(0).astype(np.float32)
         del prediction_chunk
         if depth_map.ndim == 4:
             depth_map = depth_map[..., 0]

@@ -18,8 +18,8 @@ from typing import Iterable, Mapping, Sequence
 
 import numpy as np
 
-from .atomic import atomic_write
-from .evaluation import (
+from chunk_adapters.io.atomic import atomic_write
+from vggt_align.evaluation import (
     EvaluationError,
     align_poses,
     ate_errors,
@@ -104,7 +104,7 @@ def plot_scale_ratios(
     """Per-chunk scale ratio of each estimate, with the ``1 +- band`` band shaded.
 
     Args:
-        ratios: ``{label: (K,) ratios}`` as from :func:`~chunk_adapters.evaluation.chunk_scale_ratios`;
+        ratios: ``{label: (K,) ratios}`` as from :func:`~vggt_align.evaluation.chunk_scale_ratios`;
             NaN/None (chunks that barely move) leave gaps.  The legend gives each sigma.
         path: the PNG to write.
         band: half-width of the shaded band (0.05: +-5 %).
@@ -142,7 +142,7 @@ def write_evaluation_plots(
 ) -> list[Path]:
     """Both figures for ``{label: est}`` into ``out_dir``: ``trajectory.png`` and, when
     ``chunk_ranges`` is given, ``scale_ratios.png`` (ratios by ``scale_ratio_method``, see
-    :func:`~chunk_adapters.evaluation.chunk_scale_ratios`).  Returns the paths written."""
+    :func:`~vggt_align.evaluation.chunk_scale_ratios`).  Returns the paths written."""
     out = Path(out_dir)
     paths = [plot_trajectories(gt, estimates, out / "trajectory.png",
                                title=title or "Trajectory (bird's-eye view)")]

@@ -28,7 +28,7 @@ whatever the model returns, so the remaining chunks are still inferred and cache
 pair whose alignment fails (no usable pixel: 'No matching point pairs were found!', a
 chunk file lost since it was written) raises, naming the pair.  With
 ``align_fallback=True`` (``vggt-align realign`` sets it) such a pair is aligned on the
-overlap frames' camera poses instead (:func:`~chunk_adapters.sim3.align_poses`, from the
+overlap frames' camera poses instead (:func:`~chunk_adapters.core.sim3.align_poses`, from the
 poses the loop keeps in memory), a warning is logged and the pair is recorded in
 ``align_fallbacks``; the run completes with one finite pose per frame whenever every
 chunk's own poses are finite.
@@ -44,19 +44,19 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from .atomic import atomic_save_npy, atomic_write_text
-from .chunk_io import chunk_path, load_chunk_file
-from .irls import irls_config_from_host
-from .prediction import ChunkPrediction, finite_ratio
-from .sim3 import Sim3, align_poses
-from .simulate import chunk_windows
+from chunk_adapters.io.atomic import atomic_save_npy, atomic_write_text
+from chunk_adapters.io.chunk_io import chunk_path, load_chunk_file
+from chunk_adapters.align.irls import irls_config_from_host
+from chunk_adapters.core.prediction import ChunkPrediction, finite_ratio
+from chunk_adapters.core.sim3 import Sim3, align_poses
+from chunk_adapters.core.chunking import chunk_windows
 
 log = logging.getLogger(__name__)
 
 __all__ = ["VGGT_Long", "default_config", "weighted_align_point_maps", "accumulate_sim3_transforms"]
 
 # The module-global the host calls; a user (or a wrapper) may rebind it, as in VGGT-Long.
-from .irls import weighted_align_point_maps  # noqa: E402
+from chunk_adapters.align.irls import weighted_align_point_maps  # noqa: E402
 
 
 def accumulate_sim3_transforms(transforms: Sequence[tuple]) -> list[tuple]:

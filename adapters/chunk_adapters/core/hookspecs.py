@@ -3,12 +3,12 @@
 The host side (the adapters in this package) defines and calls these hooks; plugins
 (``sgia_plugin``, ``tta_plugin``, or a third party's) only implement them with
 ``@hookimpl``.  Plugins are also discovered through the ``vggt_align.plugins``
-entry-point group, see :mod:`chunk_adapters.manager`.
+entry-point group, see :mod:`chunk_adapters.hosts.registry`.
 
 Frames: every transform passed to or returned from a hook maps chunk b (the later
 chunk, ``pair_index + 1``) into chunk a's frame (``pair_index``): ``x_a = s R x_b + t``.
 
-Guards: the adapters call every hook through :func:`chunk_adapters.manager.call_guarded`,
+Guards: the adapters call every hook through :func:`chunk_adapters.hosts.registry.call_guarded`,
 each plugin on its own, so a plugin that raises or answers nonsense never stops the host
 or another plugin; see docs/reliability.md.
 """
@@ -51,11 +51,11 @@ def post_irls_alignment(pipeline: Any, pair_index: int, alignment: Any, chunk_a:
 
     :param pipeline: the host object.
     :param pair_index: i for the pair (chunk i, chunk i+1).
-    :param alignment: the host's :class:`~chunk_adapters.sim3.Sim3`, mapping chunk b into
+    :param alignment: the host's :class:`~chunk_adapters.core.sim3.Sim3`, mapping chunk b into
         chunk a's frame.
-    :param chunk_a: :class:`~chunk_adapters.prediction.ChunkPrediction` of chunk i.
-    :param chunk_b: :class:`~chunk_adapters.prediction.ChunkPrediction` of chunk i+1.
-    :param overlap: :class:`~chunk_adapters.prediction.Overlap` the host aligned.
+    :param chunk_a: :class:`~chunk_adapters.core.prediction.ChunkPrediction` of chunk i.
+    :param chunk_b: :class:`~chunk_adapters.core.prediction.ChunkPrediction` of chunk i+1.
+    :param overlap: :class:`~chunk_adapters.core.prediction.Overlap` the host aligned.
     :return: a replacement ``Sim3``, or None to keep the host's.  The first non-None
         answer wins (``firstresult``).  Each plugin is called inside its own guard: an
         answer that raises, or is not a finite ``Sim3`` with s > 0 and a rotation ``R``,
@@ -74,8 +74,8 @@ def post_sequential_alignment(pipeline: Any, alignments: Sequence[Any], chunk_st
     :param pipeline: the host object.
     :param alignments: list of ``Sim3``, entry i maps chunk i+1 into chunk i; these are
         the values after ``post_irls_alignment``.
-    :param chunk_store: a :class:`~chunk_adapters.chunk_store.ChunkStore` that loads any
-        chunk's :class:`~chunk_adapters.prediction.ChunkPrediction` on demand.
+    :param chunk_store: a :class:`~chunk_adapters.io.chunk_io.ChunkStore` that loads any
+        chunk's :class:`~chunk_adapters.core.prediction.ChunkPrediction` on demand.
     :return: a list of the same length with replacement ``Sim3`` values (a global solve),
         or None to keep ``alignments``.  First non-None answer wins.
     """

@@ -34,8 +34,8 @@ from typing import Any, Iterable, Sequence
 
 import numpy as np
 
-from .chunking import chunk_windows
-from .sim3 import Sim3, umeyama
+from chunk_adapters.core.chunking import chunk_windows
+from chunk_adapters.core.sim3 import Sim3, umeyama
 
 __all__ = [
     "EvaluationError",
@@ -106,7 +106,7 @@ def _check_lengths(n_gt: int, n_est: int, min_frames: int = 3) -> None:
 
 # -------------------------------------------------------------------------- chunking
 def chunk_ranges(n_frames: int, chunk_size: int, overlap: int) -> list[tuple[int, int]]:
-    """VGGT-Long's chunking (see :func:`chunk_adapters.chunking.chunk_windows`); raises
+    """VGGT-Long's chunking (see :func:`chunk_adapters.core.chunking.chunk_windows`); raises
     :class:`EvaluationError` on bad arguments."""
     try:
         return chunk_windows(n_frames, chunk_size, overlap)
@@ -430,7 +430,7 @@ def evaluate_files(
     ``overlap``, default 0) gives the chunking for the scale ratios, as the reconstruction
     used it; without it the scale ratios are None.  The dict also holds both paths and formats.
     """
-    from .pose_io import detect_format, read_poses
+    from chunk_adapters.io.pose_io import detect_format, read_poses
 
     gfmt = gt_format or detect_format(gt_path)
     efmt = est_format or detect_format(est_path)

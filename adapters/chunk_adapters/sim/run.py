@@ -6,10 +6,11 @@ import logging
 import os
 from pathlib import Path
 
-from .atomic import atomic_save_npy, atomic_write_json
-from .chunk_io import chunk_path
-from .pose_io import write_poses
-from .simulate import SimConfig, SimulatedModel, chunk_windows, load_trajectory
+from chunk_adapters.io.atomic import atomic_save_npy, atomic_write_json
+from chunk_adapters.io.chunk_io import chunk_path
+from chunk_adapters.io.pose_io import write_poses
+from chunk_adapters.core.chunking import chunk_windows
+from chunk_adapters.sim.model import SimConfig, SimulatedModel, load_trajectory
 
 log = logging.getLogger(__name__)
 

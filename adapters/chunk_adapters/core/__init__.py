@@ -1,0 +1,1 @@
+"""The contract both sides import: hook specs, Sim3, ChunkPrediction/Overlap, chunking, guards, defaults."""

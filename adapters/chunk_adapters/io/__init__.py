@@ -1,0 +1,1 @@
+"""File input and output: atomic writes, pose files (KITTI 12 / VGGT-Long 16 numbers, TUM), chunk files."""

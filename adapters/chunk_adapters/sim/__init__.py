@@ -1,0 +1,1 @@
+"""Simulated VGGT chunk predictions along real trajectories (tests, demo, benchmarks)."""
