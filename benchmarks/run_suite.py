@@ -59,8 +59,9 @@ from chunk_adapters.sim.model import SimConfig, default_trajectory_path, load_tr
 from chunk_adapters.sim.run import simulate_chunks  # noqa: E402
 
 from suite_cases import CASES, build_case  # noqa: E402
-from suite_report import aggregate, format_markdown, speed_summary  # noqa: E402
+from suite_report import aggregate, format_markdown  # noqa: E402
 from suite_runners import LOOPS, METHODS, run_swiftvggt, run_vggt_long, swiftvggt_status  # noqa: E402
+from suite_speed import SpeedPlan, run_speed, speed_table  # noqa: E402
 
 log = logging.getLogger("benchmarks.suite")
 
@@ -94,6 +95,7 @@ class Plan:
     chunk_size: int = 60
     overlap: int = 30
     plot_dir: str | None = None             # where the plotted unit's PNGs go (None: no plots)
+    speed: SpeedPlan | None = None          # the timing runs (shuffled repeats); None: no speed table
 
 
 def _units(seq: str, seeds, cases=("baseline",), max_frames=None, **kw) -> list[Unit]:
@@ -113,7 +115,7 @@ def make_plan(mode: str) -> Plan:
     """The fixed plans.  Seeds 0, 1, 2 where a run is short enough to repeat; the long
     sequences 00 and 05 run one seed (their 90-150 chunks already average the per-chunk
     noise); the robustness cases run on the first 600 frames of 07 (19 chunks)."""
-    robust = ("occluded", "slope", "stops")
+    robust = ("occluded", "slope", "stops", "zero_mean_bias", "varying_bias")
     if mode == "full":
         p = Plan(height=42, width=136)
         p.units += _units("00", [0])
@@ -122,17 +124,20 @@ def make_plan(mode: str) -> Plan:
         p.units += _units("05", [0])
         p.units += _units("07", [0, 1, 2])
         p.units += _units("07", [0, 1, 2], robust, max_frames=600)
+        p.speed = SpeedPlan("07", frames=600, repeats=5)
         return _mark_plot(p)
     if mode == "quick":
         p = Plan(height=42, width=136)
         p.units += _units("04", [0])
         p.units += _units("07", [0])
         p.units += _units("07", [0], robust, max_frames=400)
+        p.speed = SpeedPlan("07", frames=300, repeats=3)
         return _mark_plot(p)
     if mode == "tiny":
         p = Plan(height=28, width=91)
         p.units += _units("07", [0], max_frames=200, swift_methods=("host", "ground"))
-        p.units += _units("07", [0], robust, max_frames=200, loops=("vggt_long",), methods=("host", "ground"))
+        p.units += _units("07", [0], robust[:3], max_frames=200, loops=("vggt_long",), methods=("host", "ground"))
+        p.speed = SpeedPlan("07", frames=120, repeats=2, loops=("vggt_long",), methods=("host", "ground"))
         return _mark_plot(p)
     raise ValueError(f"unknown mode {mode!r}")
 
@@ -333,6 +338,16 @@ def run_suite(mode: str = "full", out_dir: Path | None = DEFAULT_OUT, gt_dir: Pa
                     u = present[i]
                     log.info("[%d/%d done] sequence %s, case %s, seed %d (%.0f s so far)", n + 1, len(order),
                              u.sequence, u.case, u.seed, time.perf_counter() - t0)
+        speed = None
+        if plan.speed is not None and (sequences is None or plan.speed.sequence in sequences):
+            sp = plan.speed if loops is None else replace(plan.speed, loops=tuple(x for x in plan.speed.loops
+                                                                                  if x in loops))
+            speed_gt = gt_file(sp.sequence, gt_dir)
+            if speed_gt is not None:
+                log.info("speed: %d timing runs, shuffled (%.0f s so far)",
+                         len(sp.loops) * len(sp.methods) * sp.repeats, time.perf_counter() - t0)
+                speed = run_speed(sp, speed_gt, plan.height, plan.width, plan.chunk_size, plan.overlap, Path(tmp),
+                                  swift_ok)
     runs = [r for i in range(len(present)) for r in results[i]]
     result = {
         "suite_version": SUITE_VERSION,
@@ -353,7 +368,8 @@ def run_suite(mode: str = "full", out_dir: Path | None = DEFAULT_OUT, gt_dir: Pa
                   for k, v in PLOT_FILES.items() if (Path(plan.plot_dir) / v.format(seq=u.sequence)).is_file()},
         "skipped": skipped,
         "runs": runs,
-        "summary": {"accuracy": aggregate(runs), "speed": speed_summary(runs)},
+        "speed_runs": speed,
+        "summary": {"accuracy": aggregate(runs), "speed": speed_table(speed) if speed else []},
     }
     result["seconds"] = time.perf_counter() - t0
     result["markdown"] = format_markdown(result)

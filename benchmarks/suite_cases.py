@@ -18,6 +18,13 @@ configuration are turned into the baseline and the robustness cases.
   simulator's per-frame noise still differs frame to frame, as a real standing camera's
   predictions would.  Chunks that barely move get no scale ratio (see
   :func:`vggt_align.evaluation.chunk_scale_ratios`).
+* ``zero_mean_bias`` and ``varying_bias``: the host's error model changed.  The baseline's
+  host has a constant bias: each chunk's scale grows by ``b_k ~ N(+4 %, 1 %)`` across it,
+  so every overlap scale is about 2 % too large, always in the same direction (this is
+  exactly the per-step bias that SGIA's global solve estimates).  ``zero_mean_bias`` draws
+  ``b_k ~ N(0, 4 %)`` (as large, but no preferred direction); ``varying_bias`` has
+  ``b_k = N(0, 1 %) + 4 % sin(2 pi t / 600 frames)`` (a bias that changes sign every
+  30 s of driving).  Both are ``SimConfig`` fields (``scale_bias_*``).
 """
 
 from __future__ import annotations
@@ -30,13 +37,22 @@ from chunk_adapters.sim.model import SimConfig, occlusion_windows
 
 __all__ = ["CASES", "CASE_LABELS", "add_slope", "add_stops", "horizontal_arc", "build_case"]
 
-CASES = ("baseline", "occluded", "slope", "stops")
+CASES = ("baseline", "occluded", "slope", "stops", "zero_mean_bias", "varying_bias")
 
 CASE_LABELS = {
     "baseline": "baseline",
     "occluded": "ground occluded in 30 % of chunks",
     "slope": "slopes (grade +-4 %, 400 m period)",
     "stops": "3 stops of 60 frames",
+    "zero_mean_bias": "zero-mean host error (b ~ N(0, 4 %))",
+    "varying_bias": "slowly varying host bias (4 % sine, 600 frames)",
+}
+
+#: ``SimConfig`` changes of the error-model cases.
+ERROR_MODELS = {
+    "zero_mean_bias": {"scale_bias_mean": 0.0, "scale_bias_std": 0.04},
+    "varying_bias": {"scale_bias_mean": 0.0, "scale_bias_std": 0.01, "scale_bias_wave_amplitude": 0.04,
+                     "scale_bias_wave_period": 600.0},
 }
 
 OCCLUSION_RATIO = 0.3
@@ -136,4 +152,6 @@ def build_case(case: str, gt: np.ndarray, config: SimConfig, chunk_size: int, ov
     if case == "stops":
         st, stops = add_stops(gt)
         return st, config, {"stops": [list(x) for x in stops], "stop_frames": STOP_FRAMES}
+    if case in ERROR_MODELS:
+        return gt, replace(config, **ERROR_MODELS[case]), {"sim_config": dict(ERROR_MODELS[case])}
     raise ValueError(f"unknown case {case!r}; known: {CASES}")

@@ -11,7 +11,18 @@ import numpy as np
 from suite_cases import CASE_LABELS
 from suite_runners import HOST_ALIGNER, LOOP_LABELS, METHOD_LABELS, METHOD_SHORT, METHODS
 
-__all__ = ["aggregate", "speed_summary", "format_markdown", "stat"]
+__all__ = ["aggregate", "format_markdown", "stat", "ERROR_MODEL"]
+
+#: What every simulated figure of the suite assumes about the host's error (README, suite.md).
+ERROR_MODEL = (
+    "Error model (the simulator's, `chunk_adapters.sim.model.SimConfig`): each chunk has an unknown scale "
+    "(log-normal, sd 0.1) and a scale that grows across the chunk by b_k ~ N(+4 %, 1 %), so every overlap "
+    "scale the host measures is about b_k / 2 = 2 % too large, always in the same direction; plus per-pixel depth "
+    "noise 1 %, pose noise (0.05°, 1 cm per frame), a 0.2° yaw bend per chunk, 2 % outliers and "
+    "low-confidence sky. A constant per-step bias is exactly what the global solve's model estimates, so "
+    "the *global* column is at its best here; the rows *zero-mean host error* and *slowly varying host "
+    "bias* show it where that model does not hold."
+)
 
 _METRICS = ("ate_rmse", "scale_ratio_std", "scale_ratio_std_displacement", "rpe_trans_pct", "metric_scale_error",
             "sgia_pairs_used")
@@ -42,36 +53,6 @@ def aggregate(runs: Sequence[dict]) -> list[dict]:
     return out
 
 
-def speed_summary(runs: Sequence[dict]) -> list[dict]:
-    """Per loop and method, over all baseline runs: host aligner ms per pair, SGIA ms per
-    chunk and per pair (totals / counts), alignment frames per second (total frames /
-    total seconds)."""
-    out = []
-    for loop in LOOP_LABELS:
-        for method in METHODS:
-            rs = [r for r in runs if r["loop"] == loop and r["method"] == method and r["case"] == "baseline"
-                  and "error" not in r]
-            if not rs:
-                continue
-            pairs = sum(r["n_pairs"] for r in rs)
-            chunks = sum(r["n_pairs"] + 1 for r in rs)
-            host = [r for r in rs if r.get("host_ms_per_pair") is not None]
-            sg = [r for r in rs if r.get("sgia_ms_per_chunk") is not None]
-            out.append({
-                "loop": loop, "method": method, "runs": len(rs), "frames": sum(r["n_frames"] for r in rs),
-                "pairs": pairs,
-                "host_ms_per_pair": (sum(r["host_ms_per_pair"] * r["n_pairs"] for r in host)
-                                     / max(1, sum(r["n_pairs"] for r in host))) if host else None,
-                "sgia_ms_per_chunk": (sum(r["sgia_ms_per_chunk"] * (r["n_pairs"] + 1) for r in sg)
-                                      / max(1, sum(r["n_pairs"] + 1 for r in sg))) if sg else None,
-                "sgia_ms_per_pair": (sum(r["sgia_ms_per_pair"] * r["n_pairs"] for r in sg)
-                                     / max(1, pairs)) if sg else None,
-                "fps": sum(r["n_frames"] for r in rs) / sum(r["seconds"] for r in rs),
-                "chunks": chunks,
-            })
-    return out
-
-
 # --------------------------------------------------------------------------- markdown
 def _pm(s: dict | None, digits: int) -> str:
     if s is None:
@@ -91,8 +72,11 @@ def _cell(e: dict | None, key: str, digits: int) -> str:
     return text + (f" ({failed}/{len(e['seeds'])} failed)" if failed else "")
 
 
-def _num(x: float | None, digits: int) -> str:
-    return "n/a" if x is None else f"{x:.{digits}f}"
+def _med(s: dict | None, digits: int) -> str:
+    """``median [q1-q3]`` of a spread dict, or n/a."""
+    if s is None:
+        return "n/a"
+    return f"{s['median']:.{digits}f} [{s['q1']:.{digits}f}-{s['q3']:.{digits}f}]"
 
 
 def _accuracy_table(entries: Sequence[dict], key_cols: Sequence[str], row_keys: Sequence[tuple],
@@ -140,6 +124,8 @@ def format_markdown(result: dict) -> str:
         "host's relative scales. \"failed\": the run raised an exception (the message "
         "is in suite.json).",
         "",
+        ERROR_MODEL,
+        "",
     ]
     seqs = []
     for e in entries:
@@ -159,15 +145,17 @@ def format_markdown(result: dict) -> str:
         lines += _accuracy_table(entries, ["case", "frames"], rob, unavailable)
     speed = result["summary"]["speed"]
     if speed:
-        lines += ["", "**Speed** (all baseline runs; wall time on this machine, shared with other work: "
-                  f"load average {result['machine']['loadavg_start']} at the start)", "",
+        sp = result["speed_runs"]["plan"]
+        lines += ["", f"**Speed** ({sp['repeats']} runs of each row on the first {sp['frames']} frames of "
+                  f"{sp['sequence']}, all rows' runs in one seeded random order; median [interquartile range]; "
+                  "wall time on this machine, shared with other work: load average "
+                  f"{result['machine']['loadavg_start']} at the start)", "",
                   "| loop | method | host aligner [ms/pair] | SGIA [ms/chunk] | alignment [frames/s] |",
                   "|---|---|---|---|---|"]
         for r in speed:
             label = (f"{HOST_ALIGNER[r['loop']]} only" if r["method"] == "host" else METHOD_LABELS[r["method"]])
-            lines.append(f"| {LOOP_LABELS[r['loop']]} | {label} | "
-                         f"{_num(r['host_ms_per_pair'], 1)} | {_num(r['sgia_ms_per_chunk'], 1)} | "
-                         f"{_num(r['fps'], 0)} |")
+            lines.append(f"| {LOOP_LABELS[r['loop']]} | {label} | {_med(r['host_ms_per_pair'], 1)} | "
+                         f"{_med(r['sgia_ms_per_chunk'], 1)} | {_med(r['fps'], 0)} |")
         if unavailable:
             lines.append(f"| SwiftVGGT | TODO: not available ({unavailable['swiftvggt']}) | | | |")
     if result.get("plots"):

@@ -56,8 +56,15 @@ def test_tiny_suite_writes_json_and_markdown(tiny):
         assert _finite(r["host_ms_per_pair"]) and r["host_ms_per_pair"] > 0
     for e in res["summary"]["accuracy"]:
         assert _finite(e["ate_rmse"]["mean"]) and _finite(e["scale_ratio_std"]["mean"])
-    for s in res["summary"]["speed"]:
-        assert _finite(s["fps"]) and s["fps"] > 0
+    speed = res["summary"]["speed"]
+    assert [(s["loop"], s["method"], s["runs"]) for s in speed] == [("vggt_long", "host", 2), ("vggt_long", "ground", 2)]
+    for s in speed:
+        f = s["fps"]
+        assert _finite(f["median"]) and 0 < f["min"] <= f["q1"] <= f["median"] <= f["q3"] <= f["max"]
+    order = res["speed_runs"]["order"]
+    assert sorted(map(tuple, order)) == sorted((loop, m, r) for loop, m in [("vggt_long", "host"), ("vggt_long", "ground")]
+                                               for r in range(2))
+    assert "median [interquartile range]" in md
 
 
 def test_tiny_suite_sgia_beats_irls_only(tiny):

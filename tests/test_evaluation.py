@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -27,19 +26,15 @@ from vggt_align.evaluation import (
     rpe,
     scale_ratio_std,
 )
-from chunk_adapters.io.pose_io import read_poses, write_poses
+from chunk_adapters.io.pose_io import write_poses
 from chunk_adapters.core.sim3 import Sim3
-
-ROOT = Path(__file__).resolve().parents[1]
-KITTI_00 = ROOT / ".." / "shared" / "data" / "kitti_odometry_gt" / "00.txt"
-
+from chunk_adapters.sim.model import load_trajectory
 
 @pytest.fixture(scope="module")
 def kitti() -> np.ndarray:
-    """First 300 poses of KITTI odometry sequence 00 (camera-to-world, metres)."""
-    if not KITTI_00.is_file():
-        pytest.skip(f"KITTI ground truth not found at {KITTI_00.resolve()} (../shared/data/kitti_odometry_gt/00.txt)")
-    return read_poses(KITTI_00)[:300]
+    """First 300 poses of KITTI odometry sequence 07 (camera-to-world, metres), the
+    trajectory shipped in the package."""
+    return load_trajectory(max_frames=300)
 
 
 def _random_sim3(seed: int, scale: float = 3.7) -> Sim3:

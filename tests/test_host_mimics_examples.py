@@ -28,7 +28,6 @@ def test_every_example_has_a_documented_main():
 
 
 def test_vggt_long_two_lines(tmp_path, capsys):
-    pytest.importorskip("sgia_plugin")
     res = load("vggt_long_two_lines").main(SMALL + ["--chunk-size", "40", "--overlap", "15", "--out", str(tmp_path)])
     host, sgia = res["rows"]
     assert not host["sgia"] and sgia["sgia"]
@@ -39,7 +38,6 @@ def test_vggt_long_two_lines(tmp_path, capsys):
 
 
 def test_swiftvggt_two_lines(tmp_path, capsys):
-    pytest.importorskip("sgia_plugin")
     res = load("swiftvggt_two_lines").main(SMALL + ["--chunk-size", "40", "--overlap", "15", "--out", str(tmp_path),
                                                     "--max-host-deviation", "none"])
     (seq,) = res["sequences"]
@@ -59,7 +57,6 @@ def test_swiftvggt_two_lines_parses_the_guard_option():
 
 
 def test_realign_cached_run(tmp_path, capsys):
-    pytest.importorskip("sgia_plugin")
     res = load("realign_cached_run").main(SMALL + ["--chunk-size", "40", "--overlap", "15", "--out", str(tmp_path),
                                                    "--json"])
     irls, sgia = res["rows"]

@@ -16,7 +16,7 @@ from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
 from chunk_adapters.align.irls import IRLSConfig, robust_sim3, weighted_align_point_maps
-from chunk_adapters.core.sim3 import Sim3, accumulate, align_poses, is_rotation, umeyama
+from chunk_adapters.core.sim3 import Sim3, accumulate, is_rotation, sim3_from_poses, umeyama
 
 PROFILE = settings(derandomize=True, deadline=None, database=None, print_blob=True,
                    suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
@@ -137,25 +137,25 @@ def test_accumulate_chains_relative_transforms(rel):
 # ----------------------------------------------------------------------------- pose alignment
 @cases(150)
 @given(sim3s, seeds, st.integers(2, 30))
-def test_align_poses_recovers_random_transforms(T, seed, n):
+def test_sim3_from_poses_recovers_random_transforms(T, seed, n):
     """150 cases: n in [2, 30] random camera poses and their images under a random Sim3:
-    align_poses recovers it (the fallback of a pair without usable point maps)."""
+    sim3_from_poses recovers it (the fallback of a pair without usable point maps)."""
     P = random_poses(seed, n)
-    T_est, note = align_poses(P, T.apply_to_poses(P))
+    T_est, note = sim3_from_poses(P, T.apply_to_poses(P))
     assert note is None
     assert close(T_est, T, rtol=1e-6)
-    T_se3, _ = align_poses(P, Sim3(1.0, T.R, T.t).apply_to_poses(P), with_scale=False)
+    T_se3, _ = sim3_from_poses(P, Sim3(1.0, T.R, T.t).apply_to_poses(P), with_scale=False)
     assert T_se3.s == 1.0 and close(T_se3, Sim3(1.0, T.R, T.t), rtol=1e-6)
 
 
 @cases(50)
 @given(sim3s, seeds, st.integers(1, 10))
-def test_align_poses_of_standing_cameras_keeps_unit_scale_and_says_why(T, seed, n):
+def test_sim3_from_poses_of_standing_cameras_keeps_unit_scale_and_says_why(T, seed, n):
     """50 cases: cameras that do not move (one position) have no measurable scale: s = 1,
     the rotation is still recovered, and the note says so."""
     P = random_poses(seed, n)
     P[:, :3, 3] = P[0, :3, 3]
-    T_est, note = align_poses(P, T.apply_to_poses(P))
+    T_est, note = sim3_from_poses(P, T.apply_to_poses(P))
     assert T_est.s == 1.0 and "scale not measurable" in note
     assert angle_deg(T_est.R, T.R) < 1e-6
 
@@ -237,7 +237,7 @@ def test_weighted_align_point_maps_recovers_transforms_from_point_maps(T, seed, 
 
 
 # ----------------------------------------------------------------------------- SGIA plane fit
-sgia = pytest.importorskip("sgia_plugin")
+import sgia_plugin as sgia  # noqa: E402
 
 
 @cases(80)

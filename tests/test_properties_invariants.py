@@ -24,7 +24,7 @@ from chunk_adapters.core.guards import sim3_problem
 from chunk_adapters.core.prediction import ChunkPrediction, Overlap
 from chunk_adapters.core.sim3 import Sim3
 
-sgia = pytest.importorskip("sgia_plugin")
+import sgia_plugin as sgia  # noqa: E402
 
 PROFILE = settings(derandomize=True, deadline=None, database=None, print_blob=True,
                    suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])

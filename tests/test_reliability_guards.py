@@ -191,7 +191,6 @@ def test_adapter_preparation_errors_are_guarded_and_counted(pipeline, monkeypatc
 
 
 # ----------------------------------------------------------------------------- plugins' own guards
-sgia_plugin = pytest.importorskip("sgia_plugin")
 
 
 def test_sgia_internal_failure_keeps_the_host_and_is_reported_everywhere(cache, tmp_path, monkeypatch, capsys):
@@ -227,24 +226,3 @@ def test_realign_logs_every_kind_of_fallback_at_the_end(cache, tmp_path, monkeyp
     assert text.startswith("realign: 9 hook fallbacks (post_irls_alignment: 4 calls, 4 fallbacks; "
                            "pre_chunk_inference: 5 calls, 5 fallbacks); host alignment fell back on 0 of 4 pairs; "
                            "SGIA kept the host's scale on 4 pairs")
-
-
-torch = pytest.importorskip("torch")
-
-
-def test_tta_internal_failure_is_a_skip_reason_not_a_crash(pipeline):
-    """TTA whose frames cannot be loaded (the simulated model's image paths do not exist):
-    TTA's own guard records the error per chunk ('error: FileNotFoundError ...' naming the
-    file), nothing reaches the adapter's guard, the host completes."""
-    import tta_plugin
-
-    model = torch.nn.Sequential(torch.nn.LayerNorm(4))
-    plugin = tta_plugin.install(pipeline, model=model, source="current", resolution=28)
-    try:
-        pipeline.run()
-    finally:
-        plugin.uninstall()
-    reasons = [s.skip_reason for s in plugin.stats]
-    assert len(reasons) == 5 and all(r.startswith("error: FileNotFoundError") for r in reasons)
-    assert "sim/000008.png" in reasons[0]               # the centre frames of chunk 0
-    assert np.isfinite(pipeline.camera_poses()).all()

@@ -7,14 +7,10 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-pytest.importorskip("chunk_adapters.loops.vggt_long")
-pytest.importorskip("chunk_adapters.sim.model")
-
-from vggt_align import evaluation# noqa: E402
-from chunk_adapters.sim.model import SimConfig, load_trajectory  # noqa: E402
-
-import sgia_plugin  # noqa: E402
-from conftest import run_in_tree_vggt_long  # noqa: E402
+import sgia_plugin
+from chunk_adapters.sim.model import SimConfig, load_trajectory
+from conftest import run_in_tree_vggt_long
+from vggt_align import evaluation
 
 N_FRAMES, CHUNK, OVERLAP = 240, 40, 20
 SIM = SimConfig(height=28, width=92)
@@ -76,7 +72,15 @@ def test_known_camera_height_gives_metres(runs, name, tol):
     assert m is not None and m > 0
     ev_m = evaluation.evaluate_trajectory(load_trajectory(max_frames=N_FRAMES), plugin.to_metric(poses))
     assert abs(ev_m["alignment_scale"] - 1.0) < tol          # already in metres: Umeyama scale ~ 1
-    assert ev_m["ate_rmse"] == pytest.approx(ev["ate_rmse"], rel=1e-6)
+    # In metres, a rigid alignment (no scale) must do almost as well as the Sim(3) one; with
+    # the trajectory left in chunk units its ATE would be of the order of the path itself.
+    rigid = evaluation.evaluate_trajectory(load_trajectory(max_frames=N_FRAMES), plugin.to_metric(poses),
+                                           with_scale=False)
+    gt = load_trajectory(max_frames=N_FRAMES)
+    path = evaluation.path_length(gt[:, :3, 3])
+    unscaled = evaluation.evaluate_trajectory(gt, poses, with_scale=False)
+    assert rigid["ate_rmse"] < tol * path / 4
+    assert unscaled["ate_rmse"] > 10 * rigid["ate_rmse"]
 
 
 def test_camera_pivot_option(runs):

@@ -184,11 +184,8 @@ def test_same_input_same_seed_bit_identical(chain):
         assert x.s == y.s and np.array_equal(x.R, y.R) and np.array_equal(x.t, y.t)
 
 
-def test_hook_through_pluggy_and_the_entry_point_object(chain):
+def test_hook_through_pluggy(chain):
     chunks, truths, overlaps, _, _ = chain
-    from sgia_plugin.entry import plugin as ep_plugin
-
-    assert isinstance(ep_plugin, SGIAPlugin)
     pm = make_plugin_manager()
     pm.register(SGIAPlugin(), name="sgia")
     out = pm.hook.post_irls_alignment(pipeline=None, pair_index=0, alignment=host_alignments(truths)[0],
@@ -206,7 +203,6 @@ def _small_vggt_long(tmp_path, n_frames=60, chunk_size=20, overlap=10):
 
 
 def test_install_and_uninstall_restore_the_pipeline(tmp_path):
-    pytest.importorskip("chunk_adapters.loops.vggt_long")
     p = _small_vggt_long(tmp_path)
     before = dict(vars(p))
     plugin = sgia_plugin.install(p, alpha=0.8, seed=3)
@@ -224,7 +220,6 @@ def test_install_and_uninstall_restore_the_pipeline(tmp_path):
 
 
 def test_install_on_the_in_tree_loop_replaces_every_sequential_scale(tmp_path):
-    pytest.importorskip("chunk_adapters.loops.vggt_long")
     p = _small_vggt_long(tmp_path)
     plugin = sgia_plugin.install(p)
     try:

@@ -12,6 +12,7 @@ from typing import Sequence
 from chunk_adapters.io.atomic import atomic_write_json
 from chunk_adapters.io.pose_io import read_poses
 from vggt_align.realign import realign
+from chunk_adapters.core.chunking import DEFAULT_CHUNK_SIZE, DEFAULT_OVERLAP
 from chunk_adapters.sim.model import SimConfig
 from chunk_adapters.sim.run import simulate_chunks
 
@@ -31,7 +32,7 @@ def format_table(rows: Sequence[dict]) -> str:
 
 
 def run_demo(out_dir: str | os.PathLike = "demo_out", gt_path: str | os.PathLike | None = None,
-             max_frames: int | None = None, chunk_size: int = 60, overlap: int = 30, seed: int = 0,
+             max_frames: int | None = None, chunk_size: int = DEFAULT_CHUNK_SIZE, overlap: int = DEFAULT_OVERLAP, seed: int = 0,
              height: int | None = None, width: int | None = None, plots: bool = True) -> dict:
     """Simulate, align twice (IRLS only; IRLS + SGIA), evaluate, plot.
 

@@ -2,7 +2,12 @@
 
 from __future__ import annotations
 
-__all__ = ["chunk_windows"]
+__all__ = ["chunk_windows", "DEFAULT_CHUNK_SIZE", "DEFAULT_OVERLAP"]
+
+#: VGGT-Long's default chunk length and overlap, in frames (``Model.chunk_size`` /
+#: ``Model.overlap`` of its base config); every default in this distribution reads these.
+DEFAULT_CHUNK_SIZE = 60
+DEFAULT_OVERLAP = 30
 
 
 def chunk_windows(n_frames: int, chunk_size: int, overlap: int) -> list[tuple[int, int]]:

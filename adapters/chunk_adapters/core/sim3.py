@@ -17,7 +17,7 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
-__all__ = ["Sim3", "umeyama", "accumulate", "is_rotation", "align_poses"]
+__all__ = ["Sim3", "umeyama", "accumulate", "is_rotation", "sim3_from_poses"]
 
 
 def is_rotation(R: np.ndarray, atol: float = 1e-5) -> bool:
@@ -156,6 +156,15 @@ def accumulate(relative: Iterable[Sim3]) -> list[Sim3]:
     return out
 
 
+
+def accumulate_sim3_transforms(transforms: Iterable[Sequence]) -> list[tuple[float, np.ndarray, np.ndarray]]:
+    """Both hosts' ``accumulate_sim3_transforms`` on ``(s, R, t)`` tuples: :func:`accumulate`.
+
+    Entry i of ``transforms`` maps chunk i+1 into chunk i; entry i of the result maps chunk
+    i+1 into chunk 0 (``s = s_0...s_i``, ``R = R_0...R_i``, ``t = s_prev R_prev t_i + t_prev``).
+    """
+    return [T.as_tuple() for T in accumulate(Sim3.from_tuple(srt) for srt in transforms)]
+
 def umeyama(
     src: np.ndarray,
     dst: np.ndarray,
@@ -218,7 +227,7 @@ def _umeyama_from_moments(mu_s, mu_d, cov, var_s, with_scale: bool = True) -> Si
     return Sim3(s, R, t)
 
 
-def align_poses(src_cam_to_world: np.ndarray, dst_cam_to_world: np.ndarray, with_scale: bool = True,
+def sim3_from_poses(src_cam_to_world: np.ndarray, dst_cam_to_world: np.ndarray, with_scale: bool = True,
                 min_motion: float = 1e-9) -> tuple[Sim3, str | None]:
     """The similarity that maps the poses ``src`` onto ``dst`` (the same cameras in two frames).
 
@@ -238,11 +247,11 @@ def align_poses(src_cam_to_world: np.ndarray, dst_cam_to_world: np.ndarray, with
     A = np.asarray(src_cam_to_world, dtype=np.float64)
     B = np.asarray(dst_cam_to_world, dtype=np.float64)
     if A.ndim != 3 or A.shape[1:] != (4, 4) or A.shape != B.shape:
-        raise ValueError(f"align_poses expects two (N,4,4) pose arrays of equal shape, got {A.shape} and {B.shape}")
+        raise ValueError(f"sim3_from_poses expects two (N,4,4) pose arrays of equal shape, got {A.shape} and {B.shape}")
     if A.shape[0] == 0:
-        raise ValueError("align_poses: no poses")
+        raise ValueError("sim3_from_poses: no poses")
     if not (np.all(np.isfinite(A)) and np.all(np.isfinite(B))):
-        raise ValueError("align_poses: poses contain NaN/inf")
+        raise ValueError("sim3_from_poses: poses contain NaN/inf")
     Ra, Rb = A[:, :3, :3], B[:, :3, :3]
     M = np.einsum("nij,nkj->ik", Rb, Ra)                  # sum_i R_dst_i R_src_i^T
     U, _, Vt = np.linalg.svd(M)

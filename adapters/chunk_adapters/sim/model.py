@@ -17,7 +17,9 @@ A chunk's prediction is what VGGT would return for it: points and camera-to-worl
 in the chunk's own frame (first camera at the origin) and in *chunk units*: the true
 geometry times an unknown per-chunk scale ``s_k``, times a scale bias that grows across
 the chunk (frame j of F is scaled by ``1 + b_k (j/(F-1) - 1/2)``; this is what makes the
-overlap scales drift by about ``b_k / 2`` per step), bent by a small yaw drift across the
+overlap scales drift by about ``b_k / 2`` per step; ``b_k ~ N(scale_bias_mean, scale_bias_std)``,
+independent per chunk, plus an optional slow wave ``A sin(2 pi first_frame / period)``: the
+default is a constant +4 % bias, zero-mean and slowly varying host errors are options), bent by a small yaw drift across the
 chunk, with multiplicative depth noise, pose noise and a fraction of gross outliers.
 
 Everything is seeded: the prediction of a chunk depends only on the configuration, the
@@ -95,6 +97,10 @@ class SimConfig:
     # scale bias across each chunk, b_k ~ N(mean, std): the per-step overlap bias is ~b_k / 2
     scale_bias_mean: float = 0.04
     scale_bias_std: float = 0.01
+    # a slowly varying part of that bias, added to b_k: amplitude * sin(2 pi first_frame / period);
+    # with scale_bias_mean = 0 the host's error is zero-mean over a long sequence
+    scale_bias_wave_amplitude: float = 0.0
+    scale_bias_wave_period: float = 600.0  # frames (60 s at KITTI's 10 Hz)
     yaw_bend_std_deg: float = 0.2
     depth_noise: float = 0.01              # multiplicative, per pixel
     rot_noise_deg: float = 0.05            # per frame
@@ -107,7 +113,8 @@ class SimConfig:
 
     def noiseless(self) -> "SimConfig":
         """The same scene with every error source off (only the per-chunk scale remains)."""
-        return replace(self, scale_bias_mean=0.0, scale_bias_std=0.0, yaw_bend_std_deg=0.0, depth_noise=0.0,
+        return replace(self, scale_bias_mean=0.0, scale_bias_std=0.0, scale_bias_wave_amplitude=0.0,
+                       yaw_bend_std_deg=0.0, depth_noise=0.0,
                        rot_noise_deg=0.0, trans_noise=0.0, outlier_ratio=0.0)
 
     def validate(self) -> "SimConfig":
@@ -131,10 +138,11 @@ class SimConfig:
         if self.seed < 0:
             raise ValueError(f"SimConfig.seed must be an integer >= 0, got {self.seed}")
         for name in ("camera_height", "facade_distance", "facade_height", "max_depth", "base_scale",
-                     "facade_period", "sky_conf"):
+                     "facade_period", "sky_conf", "scale_bias_wave_period"):
             if number(name) <= 0:
                 raise ValueError(f"SimConfig.{name} must be positive, got {getattr(self, name)}")
-        for name in ("facade_amplitude", "scale_jitter", "scale_bias_std", "yaw_bend_std_deg", "depth_noise",
+        for name in ("facade_amplitude", "scale_jitter", "scale_bias_std", "scale_bias_wave_amplitude",
+                     "yaw_bend_std_deg", "depth_noise",
                      "rot_noise_deg", "trans_noise"):
             if number(name) < 0:
                 raise ValueError(f"SimConfig.{name} must be >= 0, got {getattr(self, name)}")
@@ -142,6 +150,9 @@ class SimConfig:
         if not abs(self.scale_bias_mean) < 2.0:
             raise ValueError(f"SimConfig.scale_bias_mean must be in (-2, 2) (a chunk's scale stays positive), "
                              f"got {self.scale_bias_mean}")
+        if not abs(self.scale_bias_mean) + self.scale_bias_wave_amplitude < 2.0:
+            raise ValueError(f"SimConfig.scale_bias_wave_amplitude must keep |mean| + amplitude below 2, got "
+                             f"{self.scale_bias_wave_amplitude}")
         if self.facade_amplitude >= self.facade_distance:
             raise ValueError(f"SimConfig.facade_amplitude must be less than facade_distance "
                              f"({self.facade_distance}), got {self.facade_amplitude}")
@@ -308,6 +319,8 @@ class SimulatedModel:
         rng = self.chunk_rng(frames)
         s_k = c.base_scale * float(np.exp(rng.normal(0.0, c.scale_jitter)))
         b_k = float(rng.normal(c.scale_bias_mean, c.scale_bias_std)) if c.scale_bias_std > 0 else c.scale_bias_mean
+        if c.scale_bias_wave_amplitude > 0:
+            b_k += c.scale_bias_wave_amplitude * float(np.sin(2.0 * np.pi * int(frames[0]) / c.scale_bias_wave_period))
         bend = float(rng.normal(0.0, c.yaw_bend_std_deg)) if c.yaw_bend_std_deg > 0 else 0.0
         return {"scale": s_k, "bias": b_k, "bend_deg": bend, "first_frame": int(frames[0]),
                 "num_frames": int(len(frames)), "rng": rng}

@@ -9,7 +9,7 @@ from pathlib import Path
 from chunk_adapters.io.atomic import atomic_save_npy, atomic_write_json
 from chunk_adapters.io.chunk_io import chunk_path
 from chunk_adapters.io.pose_io import write_poses
-from chunk_adapters.core.chunking import chunk_windows
+from chunk_adapters.core.chunking import DEFAULT_CHUNK_SIZE, DEFAULT_OVERLAP, chunk_windows
 from chunk_adapters.sim.model import SimConfig, SimulatedModel, load_trajectory
 
 log = logging.getLogger(__name__)
@@ -17,8 +17,8 @@ log = logging.getLogger(__name__)
 __all__ = ["simulate_chunks"]
 
 
-def simulate_chunks(out_dir: str | os.PathLike, gt_path: str | os.PathLike | None = None, chunk_size: int = 60,
-                    overlap: int = 30, config: SimConfig | None = None, max_frames: int | None = None) -> dict:
+def simulate_chunks(out_dir: str | os.PathLike, gt_path: str | os.PathLike | None = None, chunk_size: int = DEFAULT_CHUNK_SIZE,
+                    overlap: int = DEFAULT_OVERLAP, config: SimConfig | None = None, max_frames: int | None = None) -> dict:
     """Predict every chunk of a sequence with the simulated model and save VGGT-Long chunk files.
 
     Writes ``chunk_{i}.npy`` for each chunk, ``gt_poses_kitti.txt`` (the ground truth used,
