@@ -5,16 +5,19 @@ VGGT-Long writes every chunk's prediction to ``<save_dir>/_tmp_results_unaligned
 without the model, which is the fastest way to try SGIA on your own data::
 
     from vggt_align.realign import realign
-    res = realign("exps/.../_tmp_results_unaligned", "realigned_sgia", overlap=30, sgia=True,
+    res = realign("exps/.../_tmp_results_unaligned", "realigned_sgia", sgia=True,
                   camera_height=1.65)        # res.poses: (N,4,4) camera-to-world, metres
-    # plus realigned_sgia/camera_poses.txt, poses_kitti.txt, diagnostics.json
+    # plus realigned_sgia/camera_poses.txt, poses_kitti.txt, intrinsic.txt, diagnostics.json
+    # the overlap is read from the cached images (res.overlap); host="swiftvggt" runs
+    # SwiftVGGT's rule on the same files
 
 This script makes such a cache with the simulated VGGT first (no weights needed), then runs
 the three steps -- simulate, realign (IRLS only; IRLS + SGIA), evaluate -- and prints the
 table::
 
     python examples/realign_cached_run.py --frames 400
-    python examples/realign_cached_run.py --chunks /path/to/_tmp_results_unaligned --gt poses.txt --overlap 30
+    python examples/realign_cached_run.py --chunks /path/to/_tmp_results_unaligned --gt poses.txt
+    python examples/realign_cached_run.py --host swiftvggt
 
 The command-line equivalent is ``vggt-align simulate`` / ``vggt-align realign`` /
 ``vggt-align eval``.
@@ -38,7 +41,10 @@ def build_parser() -> argparse.ArgumentParser:
                     "default: the shipped KITTI 07 for the simulation")
     ap.add_argument("--frames", type=int, default=400, help="frames to simulate (default 400)")
     ap.add_argument("--chunk-size", type=int, default=60)
-    ap.add_argument("--overlap", type=int, default=30)
+    ap.add_argument("--overlap", type=int, default=None,
+                    help="simulation: default 30; an existing folder: default read from its cached images")
+    ap.add_argument("--host", choices=("vggt-long", "swiftvggt"), default="vggt-long",
+                    help="whose alignment rule realign runs (default vggt-long)")
     ap.add_argument("--height", type=int, default=28, help="simulated image height (default 28)")
     ap.add_argument("--width", type=int, default=91, help="simulated image width (default 91)")
     ap.add_argument("--camera-height", type=float, default=1.65, help="metres; metric output with SGIA")
@@ -61,7 +67,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
     try:
         # 1. the cache: a real VGGT-Long chunk folder, or a simulated one
         if args.chunks is None:
-            simulate_chunks(out / "chunks", args.gt, args.chunk_size, args.overlap,
+            simulate_chunks(out / "chunks", args.gt, args.chunk_size, 30 if args.overlap is None else args.overlap,
                             SimConfig(height=args.height, width=args.width, seed=args.seed), max_frames=args.frames)
             chunk_dir, gt_path = out / "chunks", out / "chunks" / "gt_poses_kitti.txt"
         else:
@@ -69,10 +75,13 @@ def main(argv: Sequence[str] | None = None) -> dict:
         gt = read_poses(gt_path) if gt_path is not None else None
         # 2. realign twice, 3. evaluate
         rows = []
-        for label, options in (("IRLS only", {}), ("IRLS + SGIA", {"sgia": True, "camera_height": args.camera_height})):
+        rule = "IRLS" if args.host == "vggt-long" else "Umeyama"
+        for label, options in ((f"{rule} only", {}),
+                               (f"{rule} + SGIA", {"sgia": True, "camera_height": args.camera_height})):
             res = realign(chunk_dir, out / ("irls" if not options else "sgia"), overlap=args.overlap, seed=args.seed,
-                          **options)
-            row = {"method": label, "seconds": res.seconds, "metric_scale": res.metric_scale,
+                          host=args.host, **options)
+            row = {"method": label, "host": res.host, "overlap": res.overlap, "seconds": res.seconds,
+                   "metric_scale": res.metric_scale,
                    "fallback_pairs": sum(1 for p in res.pairs if str(p.get("source", "")).startswith("fallback")),
                    "camera_poses": str(res.out_dir / "camera_poses.txt")}
             if gt is not None:
@@ -89,7 +98,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
     else:
         for r in rows:
             ate = f"ATE {r['ate_rmse_m']:8.3f} m   scale sigma {r['scale_ratio_std']:.4f}" if "ate_rmse_m" in r else "no GT"
-            print(f"{r['method']:<12} {ate}   {r['seconds']:.2f} s   SGIA fallbacks {r['fallback_pairs']}")
+            print(f"{r['method']:<14} {ate}   {r['seconds']:.2f} s   SGIA fallbacks {r['fallback_pairs']}")
     return result
 
 

@@ -198,12 +198,19 @@ def test_chunk_file_deleted_mid_run_loop_with_fallback_uses_the_poses_in_memory(
 
 
 def test_chunk_file_deleted_during_realign_completes_and_reports(clean_run, tmp_path):
-    """realign (with SGIA) while chunk_2.npy disappears after it was read: pairs 1 and 2 fall
+    """realign (with SGIA) while chunk_2.npy disappears after it was read.  Chunks kept in
+    memory (the default for a folder under the memory budget): nothing changes.  Chunks
+    re-read per pair (``max_cache_bytes=0``, a folder over the budget): pairs 1 and 2 fall
     back to the camera poses, SGIA's two hook calls fall back, all reported."""
     chunk_dir = tmp_path / "cache"
     shutil.copytree(clean_run[0], chunk_dir)
+    ref = realign(chunk_dir, tmp_path / "ref", overlap=OVERLAP, sgia=True)
     deleter = DeleteChunkFile(chunk_dir, victim=2, when=4)
-    res = realign(chunk_dir, tmp_path / "out", overlap=OVERLAP, sgia=True, plugins=[deleter])
+    kept = realign(chunk_dir, tmp_path / "kept", overlap=OVERLAP, sgia=True, plugins=[deleter])
+    assert deleter.deleted and kept.host_fallbacks == [] and np.array_equal(kept.poses, ref.poses)
+    shutil.copytree(clean_run[0], chunk_dir, dirs_exist_ok=True)
+    deleter = DeleteChunkFile(chunk_dir, victim=2, when=4)
+    res = realign(chunk_dir, tmp_path / "out", overlap=OVERLAP, sgia=True, plugins=[deleter], max_cache_bytes=0)
     assert deleter.deleted
     assert_one_finite_pose_per_frame(res.poses)
     assert [(f["pair"], f["method"]) for f in res.host_fallbacks] == [(1, "camera poses"), (2, "camera poses")]

@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Sequence
 
 from vggt_align import __version__
+from vggt_align.realign_hosts import HOSTS
 
 log = logging.getLogger("vggt_align")
 
@@ -59,6 +60,13 @@ def _unit_float(text: str) -> float:
     return v
 
 
+def _nonneg_float(text: str) -> float:
+    v = _float(text, "a number >= 0")
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"must be a number >= 0, got {text}")
+    return v
+
+
 def _positive_float(text: str) -> float:
     v = _float(text, "a positive number")
     if not v > 0:
@@ -90,18 +98,42 @@ def build_parser() -> argparse.ArgumentParser:
                    help="fraction of chunks whose ground is hidden by a near obstacle")
     p.add_argument("--noiseless", action="store_true", help="turn every error source off except the chunk scale")
 
-    p = sub.add_parser("realign", help="re-run alignment on cached VGGT-Long chunk files, no model needed",
-                       description="Re-run the VGGT-Long-style alignment on cached chunk files (chunk_0.npy, ...; "
-                       "chunk size from chunk_0), with or without SGIA. Writes camera_poses.txt, poses_kitti.txt "
-                       "and diagnostics.json to --out; never writes into CHUNK_DIR.")
+    p = sub.add_parser("realign", help="re-run a host's alignment on cached VGGT-Long chunk files, no model needed",
+                       description="Re-run VGGT-Long's (default) or SwiftVGGT's alignment on cached chunk files "
+                       "(chunk_0.npy, ...; chunk size from chunk_0, overlap from the cached images), with or without "
+                       "SGIA. Writes camera_poses.txt (the host's layout), poses_kitti.txt, intrinsic.txt and "
+                       "diagnostics.json to --out; never writes into CHUNK_DIR.")
     p.add_argument("chunk_dir", type=Path)
-    p.add_argument("--overlap", type=_positive_int, default=30)
+    p.add_argument("--overlap", type=_positive_int, default=None,
+                   help="frames shared by neighbouring chunks; default: read from the cached images (a given value "
+                   "must match them; it is used as given only where the images cannot tell)")
     p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--host", choices=HOSTS, default="vggt-long",
+                   help="whose alignment rule to run: VGGT-Long's IRLS on point maps (default) or SwiftVGGT's "
+                   "masked Umeyama on depth (its model outputs formed from the chunk files)")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--sgia", dest="sgia", action="store_true", help="anchor scale with SGIA")
     g.add_argument("--no-sgia", dest="sgia", action="store_false", help="host alignment only (default)")
     p.set_defaults(sgia=False)
-    p.add_argument("--se3", action="store_true", help="host alignment in SE(3) (using_sim3 False)")
+    g = p.add_argument_group("VGGT-Long options (config['Model'])")
+    s3 = g.add_mutually_exclusive_group()
+    s3.add_argument("--using-sim3", dest="using_sim3", action="store_true", help="Sim(3) alignment (default)")
+    s3.add_argument("--se3", dest="using_sim3", action="store_false", help="SE(3) alignment (using_sim3 False)")
+    p.set_defaults(using_sim3=True)
+    g.add_argument("--align-method", choices=("numba", "numpy"), default=None,
+                   help="VGGT-Long's align_method (the same mathematics; default numba)")
+    g.add_argument("--irls-delta", type=_positive_float, default=None, help="Huber threshold, chunk units (0.1)")
+    g.add_argument("--irls-iters", type=_positive_int, default=None, help="IRLS iterations (max_iters, 5)")
+    g.add_argument("--loops", type=Path, default=None, metavar="FILE",
+                   help="loop closure: frame pairs in VGGT-Long's loop_closures.txt format; the cached loop chunks "
+                        "(loop_{a0}_{a1}_{b0}_{b1}.npy) come from --loop-dir")
+    g.add_argument("--loop-dir", type=Path, default=None,
+                   help="cached loop chunks (default: _tmp_results_loop beside the chunk folder, else inside it)")
+    g = p.add_argument_group("SwiftVGGT options (its args)")
+    g.add_argument("--depth-diff-threshold", type=_positive_float, default=None,
+                   help="largest depth disagreement of an overlap pixel, chunk units (0.2)")
+    g.add_argument("--conf-threshold", type=_nonneg_float, default=None,
+                   help="depth confidence above this times the frame's mean (0.5)")
     p.add_argument("--alpha", type=_unit_float, default=None, help="SGIA blend weight, 1 = invariant scale only")
     p.add_argument("--camera-height", type=_positive_float, default=None,
                    help="known camera height in metres (KITTI 1.65): output in metres")
@@ -170,15 +202,23 @@ def cmd_simulate(args) -> int:
 
 def cmd_realign(args) -> int:
     from vggt_align.realign import realign
+    from vggt_align.realign_hosts import HostOptions
 
     if args.sgia_mode and not args.sgia:
         raise ValueError("--sgia-mode needs --sgia")
-    res = realign(args.chunk_dir, args.out, overlap=args.overlap, sgia=args.sgia, se3=args.se3, alpha=args.alpha,
-                  camera_height=args.camera_height, seed=args.seed,
+    options = HostOptions(using_sim3=args.using_sim3, align_method=args.align_method, irls_delta=args.irls_delta,
+                          irls_max_iters=args.irls_iters, depth_diff_threshold=args.depth_diff_threshold,
+                          conf_threshold=args.conf_threshold,
+                          loops=None if args.loops is None else str(args.loops),
+                          loop_dir=None if args.loop_dir is None else str(args.loop_dir))
+    res = realign(args.chunk_dir, args.out, overlap=args.overlap, sgia=args.sgia, alpha=args.alpha,
+                  camera_height=args.camera_height, seed=args.seed, host=args.host, host_options=options,
                   sgia_options={"mode": args.sgia_mode} if args.sgia_mode else None)
     n_fb = res.n_sgia_fallbacks
-    print(f"aligned {len(res.pairs)} pairs ({res.poses.shape[0]} frames) in {res.seconds:.2f} s"
-          f"{'; SGIA fell back on %d pairs' % n_fb if args.sgia else ''}; wrote {res.out_dir}")
+    how = {"images": "read from the cached images", "given": "as given (the cached images cannot tell)",
+           "single chunk": "single chunk"}.get(res.overlap_source, res.overlap_source)
+    print(f"{res.host}: aligned {len(res.pairs)} pairs ({res.poses.shape[0]} frames, overlap {res.overlap}, {how}) "
+          f"in {res.seconds:.2f} s{'; SGIA fell back on %d pairs' % n_fb if args.sgia else ''}; wrote {res.out_dir}")
     hooks = ", ".join(f"{h}: {res.stats.get('fallbacks', {}).get(h, 0)} of {n} calls"
                       for h, n in sorted(res.stats.get("calls", {}).items())) or "none called"
     host = ", ".join(f"pair {f['pair']} ({f['method']})" for f in res.host_fallbacks)

@@ -429,13 +429,21 @@ def evaluate_files(
     Formats are detected from the column count unless given.  ``chunk_size`` (with
     ``overlap``, default 0) gives the chunking for the scale ratios, as the reconstruction
     used it; without it the scale ratios are None.  The dict also holds both paths and formats.
-    """
-    from chunk_adapters.io.pose_io import detect_format, read_poses
 
-    gfmt = gt_format or detect_format(gt_path)
-    efmt = est_format or detect_format(est_path)
-    G = read_poses(gt_path, gfmt)
-    E = read_poses(est_path, efmt)
+    :raises PoseFileError: a missing, binary or malformed file: 'ground truth: ' or
+        'estimate: ', then the file, the line and the expected layout.
+    """
+    from chunk_adapters.io.pose_io import PoseFileError, detect_format, read_poses
+
+    def read(role: str, path, fmt):
+        try:
+            fmt = fmt or detect_format(path)
+            return read_poses(path, fmt), fmt
+        except PoseFileError as exc:  # the file, the line and the layout are in the message; add the role
+            raise PoseFileError(f"{role}: {exc}") from None
+
+    G, gfmt = read("ground truth", gt_path, gt_format)
+    E, efmt = read("estimate", est_path, est_format)
     if G.shape[0] != E.shape[0]:
         raise EvaluationError(
             f"trajectory lengths differ: {gt_path} has {G.shape[0]} poses, {est_path} has {E.shape[0]}"

@@ -1,0 +1,358 @@
+"""One cached run of chunk files, read once: what it holds, checked, with its overlap inferred.
+
+:func:`scan_chunk_run` reads every ``chunk_<i>.npy`` of a folder exactly once and returns a
+:class:`ChunkRun`:
+
+* each file is validated (shapes, dtypes, confidences >= 0, finite rigid camera poses; NaN
+  points or zero confidences are accepted: the pair falls back later);
+* the run must be *one* run: every chunk's point-map size (H x W), its intrinsics (principal
+  point, focal lengths) and its confidence scale must agree with ``chunk_0.npy``, or the
+  error names the first file that differs and how;
+* the overlap is inferred from the cached preprocessed input images (``images``,
+  (F,3,H,W)): the last ``overlap`` frames of chunk i and the first ``overlap`` frames of
+  chunk i+1 are the same inputs, so their images are equal.  A given ``overlap`` is
+  checked against it; where the images are absent or never repeat (another model's cache)
+  the given one is used, and the log says so;
+* the frame counts must match VGGT-Long's chunking for that chunk size and overlap.
+
+The chunk dicts stay in memory when the folder's files total at most ``max_cache_bytes``,
+so an alignment that asks for them again (:attr:`ChunkRun.storage`, VGGT-Long's
+``temp_storage`` layout) reads nothing more; above that budget only the camera poses and
+intrinsics are kept and each chunk is read again, once, when a pair asks for it (a 2-chunk
+cache).  :attr:`ChunkRun.reads` counts the reads of every file.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from collections import OrderedDict
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterator
+
+import numpy as np
+
+from chunk_adapters.core.chunking import chunk_windows
+from chunk_adapters.core.prediction import ChunkPrediction, ChunkValidationError
+from chunk_adapters.io.chunk_io import ChunkFileError, list_chunk_files, load_chunk_file
+
+log = logging.getLogger(__name__)
+
+__all__ = ["ChunkRun", "scan_chunk_run", "infer_overlap", "DEFAULT_CACHE_BYTES", "OverlapMismatchError"]
+
+#: Chunk files totalling at most this many bytes are kept in memory after the scan.
+DEFAULT_CACHE_BYTES = 2 * 1024 ** 3
+#: Images of two frames count as the same input when they differ by at most this (RGB in [0, 1]).
+IMAGE_ATOL = 1e-6
+#: Largest factor between two chunks' median focal lengths / median confidences of one run.
+FOCAL_FACTOR = 1.5
+CONF_FACTOR = 10.0
+_SMALL_KEYS = ("extrinsic", "intrinsic")
+
+
+class OverlapMismatchError(ValueError):
+    """The overlap given does not match the one the cached images show."""
+
+
+@dataclass
+class ChunkRun:
+    """A scanned chunk folder.
+
+    Attributes:
+        folder: the chunk folder (only ever read).
+        files: ``chunk_0.npy .. chunk_{n-1}.npy``.
+        frame_counts: frames per chunk.
+        image_shape: (H, W) of every chunk's point maps, pixels.
+        chunk_size: chunk_0's frame count.
+        overlap: frames shared by neighbouring chunks.
+        overlap_source: 'images' (inferred from the cached images, a given value agreed),
+            'given' (the images could not tell; the given value is used) or 'single chunk'.
+        overlap_note: why the images could not tell, or None.
+        n_frames: frames of the sequence.
+        windows: VGGT-Long's ``[(start, end), ...]`` per chunk.
+        storage: ``{'chunk_<i>': chunk dict}``, VGGT-Long's ``temp_storage`` layout; values
+            are read-only mappings served from memory (or re-read once, above the budget).
+        reads: how often each file was read (index = chunk).
+        cached: whether every chunk dict stayed in memory after the scan.
+    """
+
+    folder: Path
+    files: list[Path]
+    frame_counts: list[int]
+    image_shape: tuple[int, int]
+    chunk_size: int
+    overlap: int
+    overlap_source: str
+    overlap_note: str | None
+    n_frames: int
+    windows: list[tuple[int, int]]
+    storage: dict = field(repr=False, default_factory=dict)
+    reads: list[int] = field(default_factory=list)
+    cached: bool = True
+
+    @property
+    def n_chunks(self) -> int:
+        return len(self.files)
+
+    def keys_set(self, index: int) -> tuple[str, ...]:
+        """The keys of chunk ``index``'s dict whose value is not None (known from the scan)."""
+        return self.storage[f"chunk_{index}"].keys_set()
+
+    def summary(self) -> dict:
+        """The run's facts for a diagnostics file (JSON-ready)."""
+        return {"chunk_dir": str(self.folder), "chunk_size": self.chunk_size, "overlap": self.overlap,
+                "overlap_source": self.overlap_source, "overlap_note": self.overlap_note,
+                "n_chunks": self.n_chunks, "n_frames": self.n_frames, "image_hw": list(self.image_shape),
+                "chunk_reads": list(self.reads), "chunks_in_memory": self.cached}
+
+
+class _Reader:
+    """Reads chunk files, counting reads; keeps the small arrays of every chunk and, when
+    ``keep``, the whole dicts; otherwise a 2-chunk cache of re-read dicts."""
+
+    def __init__(self, files: list[Path], keep: bool):
+        self.files = files
+        self.keep = keep
+        self.reads = [0] * len(files)
+        self.small: dict[int, dict] = {}
+        self.full: dict[int, dict] = {}
+        self.lru: "OrderedDict[int, dict]" = OrderedDict()
+
+    def read(self, i: int) -> dict:
+        self.reads[i] += 1
+        return load_chunk_file(self.files[i])
+
+    def full_dict(self, i: int) -> dict:
+        if i in self.full:
+            return self.full[i]
+        if i in self.lru:
+            self.lru.move_to_end(i)
+            return self.lru[i]
+        d = self.read(i)
+        self.lru[i] = d
+        while len(self.lru) > 2:
+            self.lru.popitem(last=False)
+        return d
+
+
+class _CachedChunk(Mapping):
+    """Chunk i's dict, read-only: camera poses and intrinsics from the scan, the rest from
+    memory or (above the cache budget) from its file, read once per use window."""
+
+    def __init__(self, reader: _Reader, index: int):
+        self._reader = reader
+        self._index = index
+
+    def __getitem__(self, key: str) -> Any:
+        small = self._reader.small[self._index]
+        if key in small:
+            return small[key]
+        return self._reader.full_dict(self._index)[key]
+
+    def keys_set(self) -> tuple[str, ...]:
+        """Keys whose value is not None, known without reading the file again."""
+        return tuple(self._reader.small[self._index]["_set"])
+
+    def _keys(self) -> list[str]:
+        return list(self._reader.small[self._index]["_keys"])
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._keys())
+
+    def __len__(self) -> int:
+        return len(self._keys())
+
+    def __contains__(self, key: object) -> bool:
+        return key in self._keys()
+
+
+# --------------------------------------------------------------------------- overlap
+def _image_overlaps(prev: np.ndarray, cur: np.ndarray) -> set[int]:
+    """Every k in [1, len(prev)), k <= len(cur), with ``prev[-k:] == cur[:k]`` (the same inputs).
+
+    :param prev, cur: (F,3,H,W) cached images of chunk i and chunk i+1.
+    """
+    a = np.asarray(prev, dtype=np.float32).reshape(len(prev), -1)
+    b = np.asarray(cur, dtype=np.float32).reshape(len(cur), -1)
+    if a.shape[1] != b.shape[1]:
+        return set()
+    first = b[0]
+    out = set()
+    for j in np.flatnonzero(np.abs(a - first).max(axis=1) <= IMAGE_ATOL):
+        k = len(a) - int(j)
+        if 1 <= k < len(a) and k <= len(b) and np.abs(a[-k:] - b[:k]).max() <= IMAGE_ATOL:
+            out.add(k)
+    return out
+
+
+def infer_overlap(per_pair: list[set[int] | None], files: list[Path]) -> tuple[int | None, str | None]:
+    """The one overlap every pair's images agree on, or (None, why not).
+
+    :param per_pair: for pair i (files i, i+1), the overlaps its images allow, or None when
+        either chunk has no ``images``.
+    :raises ChunkFileError: when some pairs' images show an overlap and another pair's
+        show none or a different one (the folder mixes runs).
+    """
+    known = [(i, s) for i, s in enumerate(per_pair) if s is not None]
+    if not known:
+        return None, "the chunk files hold no 'images'"
+    matched = [(i, s) for i, s in known if s]
+    if not matched:
+        return None, ("no chunk's first frame repeats a frame of the chunk before it in the cached 'images' "
+                      "(another model's cache?)")
+    for i, s in known:
+        if not s:
+            j, sj = matched[0]
+            raise ChunkFileError(
+                f"chunk file {files[i + 1]}: its first frames repeat no frame of {files[i].name} (cached 'images'), "
+                f"while {files[j + 1].name} repeats the last {min(sj)} frames of {files[j].name}: the chunk folder "
+                f"mixes runs (one folder must hold the chunk files of one run)")
+    common = set.intersection(*[s for _, s in matched])
+    if not common:
+        i0, s0 = matched[0]
+        for i, s in matched[1:]:
+            if not (s & s0):
+                raise ChunkFileError(
+                    f"chunk file {files[i + 1]}: it shares {sorted(s)} frames with {files[i].name}, but "
+                    f"{files[i0 + 1].name} shares {sorted(s0)} with {files[i0].name} (cached 'images'): the chunk "
+                    f"folder mixes runs with different overlaps")
+    if len(common) > 1:
+        return None, f"the cached images allow several overlaps {sorted(common)} (repeated frames)"
+    return next(iter(common)), None
+
+
+# --------------------------------------------------------------------------- consistency
+def _conf_scale(conf: np.ndarray) -> tuple[float, bool] | None:
+    """(median of the positive finite confidences, whether they are VGGT-style >= 1), or None."""
+    c = np.asarray(conf, dtype=np.float32).ravel()
+    with np.errstate(invalid="ignore"):
+        c = c[np.isfinite(c) & (c > 0)]
+    if c.size == 0:
+        return None
+    return float(np.median(c)), bool(np.percentile(c, 1) >= 1.0 - 1e-3)
+
+
+def _intrinsics_summary(K: np.ndarray | None) -> tuple[float, float, float, float] | None:
+    """(median fx, median fy, median cx, median cy) in pixels, or None."""
+    if K is None:
+        return None
+    K = np.asarray(K, dtype=np.float64)
+    if K.ndim != 3 or K.shape[1:] != (3, 3) or not np.all(np.isfinite(K)):
+        return None
+    return (float(np.median(K[:, 0, 0])), float(np.median(K[:, 1, 1])), float(np.median(K[:, 0, 2])),
+            float(np.median(K[:, 1, 2])))
+
+
+def _check_same_run(path: Path, ref_path: Path, chunk: ChunkPrediction, ref: dict) -> None:
+    """Raise :class:`ChunkFileError` when ``chunk`` cannot come from the run of ``ref``."""
+    mixed = "the chunk folder mixes runs (one folder must hold the chunk files of one run)"
+    hw = chunk.image_shape
+    if hw != ref["hw"]:
+        raise ChunkFileError(f"chunk file {path}: point maps are {hw[0]}x{hw[1]} pixels, but {ref_path.name} has "
+                             f"{ref['hw'][0]}x{ref['hw'][1]}: {mixed}")
+    K = _intrinsics_summary(chunk.intrinsics)
+    K0 = ref["K"]
+    if (K is None) != (K0 is None):
+        has, lacks = (path.name, ref_path.name) if K is not None else (ref_path.name, path.name)
+        raise ChunkFileError(f"chunk file {path}: {has} has intrinsics and {lacks} has none: {mixed}")
+    if K is not None:
+        H, W = hw
+        tol = max(1.0, 0.02 * max(H, W))
+        if abs(K[2] - K0[2]) > tol or abs(K[3] - K0[3]) > tol:
+            raise ChunkFileError(f"chunk file {path}: principal point ({K[2]:.2f}, {K[3]:.2f}) px, but "
+                                 f"{ref_path.name} has ({K0[2]:.2f}, {K0[3]:.2f}) px: {mixed}")
+        for name, v, v0 in (("fx", K[0], K0[0]), ("fy", K[1], K0[1])):
+            if not (v0 / FOCAL_FACTOR <= v <= v0 * FOCAL_FACTOR):
+                raise ChunkFileError(f"chunk file {path}: focal length {name} {v:.2f} px, but {ref_path.name} has "
+                                     f"{v0:.2f} px (more than {FOCAL_FACTOR}x apart): {mixed}")
+    cs, cs0 = _conf_scale(chunk.conf), ref["conf"]
+    if cs is not None and cs0 is not None:
+        (m, vggt), (m0, vggt0) = cs, cs0
+        if vggt != vggt0 or not (m0 / CONF_FACTOR <= m <= m0 * CONF_FACTOR):
+            def kind(v: bool) -> str:
+                return ">= 1 (VGGT-style)" if v else "partly < 1"
+            raise ChunkFileError(f"chunk file {path}: confidences have median {m:.4g} and are {kind(vggt)}, but "
+                                 f"{ref_path.name}'s have median {m0:.4g} and are {kind(vggt0)}: {mixed}")
+
+
+# --------------------------------------------------------------------------- the scan
+def scan_chunk_run(folder: str | os.PathLike, overlap: int | None = None,
+                   max_cache_bytes: int = DEFAULT_CACHE_BYTES) -> ChunkRun:
+    """Read, check and describe a chunk folder; see the module docstring.
+
+    :param overlap: the overlap the user expects, in frames, or None to infer it.
+    :param max_cache_bytes: keep the chunk dicts in memory when the files total at most
+        this (0: keep only poses and intrinsics; pairs re-read their files).
+    :raises ChunkFileError: a missing, truncated, malformed or foreign chunk file (named).
+    :raises OverlapMismatchError: ``overlap`` disagrees with the cached images (both numbers).
+    :raises ValueError: ``overlap`` outside [1, chunk size), or no overlap can be known.
+    """
+    folder = Path(folder)
+    files = list_chunk_files(folder)
+    total = sum(p.stat().st_size for p in files)
+    reader = _Reader(files, keep=total <= int(max_cache_bytes))
+    counts: list[int] = []
+    per_pair: list[set[int] | None] = []
+    ref: dict | None = None
+    prev_images = None
+    for i, p in enumerate(files):
+        d = reader.read(i)
+        try:
+            chunk = ChunkPrediction.from_vggt_long(d, validate=False)
+            chunk.validate(require_usable=False)
+        except ChunkValidationError as exc:
+            raise ChunkFileError(f"chunk file {p}: {exc}") from None
+        if ref is None:
+            ref = {"hw": chunk.image_shape, "K": _intrinsics_summary(chunk.intrinsics), "conf": _conf_scale(chunk.conf)}
+        else:
+            _check_same_run(p, files[0], chunk, ref)
+        counts.append(chunk.num_frames)
+        images = chunk.images
+        if i > 0:
+            per_pair.append(None if images is None or prev_images is None else _image_overlaps(prev_images, images))
+        prev_images = images
+        reader.small[i] = {"extrinsic": d["extrinsic"], "intrinsic": d.get("intrinsic"), "_keys": tuple(d),
+                           "_set": tuple(k for k, v in d.items() if v is not None)}
+        if reader.keep:
+            reader.full[i] = d
+        del d, chunk
+    chunk_size = counts[0]
+    if chunk_size < 2:
+        raise ChunkFileError(f"chunk file {files[0]} has {chunk_size} frame: a chunk needs at least 2 frames "
+                             f"(pairs are aligned on an overlap of >= 1 frame, fewer than the chunk size)")
+    if overlap is not None and not (1 <= int(overlap) < chunk_size):
+        raise ValueError(f"--overlap {overlap} must be in [1, chunk size {chunk_size}) (chunk size from chunk_0.npy)")
+    note = None
+    if len(files) == 1:
+        ov, source = (int(overlap) if overlap is not None else chunk_size - 1), "single chunk"
+    else:
+        inferred, note = infer_overlap(per_pair, files)
+        if inferred is not None:
+            if overlap is not None and int(overlap) != inferred:
+                raise OverlapMismatchError(
+                    f"--overlap {overlap} does not match the cache in {folder}: the last {inferred} frames of each "
+                    f"chunk are the first {inferred} of the next (identical cached images), so the run used "
+                    f"overlap {inferred}; drop --overlap or pass {inferred}")
+            ov, source = inferred, "images"
+        elif overlap is not None:
+            ov, source = int(overlap), "given"
+            log.warning("overlap not inferred from %s (%s): using the given overlap %d", folder, note, ov)
+        else:
+            raise ValueError(f"cannot infer the overlap of the chunks in {folder} ({note}); give it with --overlap")
+    n = len(files)
+    step = chunk_size - ov
+    n_frames = (n - 1) * step + counts[-1] if n > 1 else counts[0]
+    windows = chunk_windows(n_frames, chunk_size, ov)
+    if len(windows) != n or any(b - a != c for (a, b), c in zip(windows, counts)):
+        raise ChunkFileError(
+            f"chunk files in {folder} have frame counts {counts[:6]}{'...' if n > 6 else ''}, which do not match "
+            f"VGGT-Long chunking with chunk size {chunk_size} and overlap {ov}")
+    storage = {f"chunk_{i}": _CachedChunk(reader, i) for i in range(n)}
+    log.info("chunk folder %s: %d chunks of %d frames, overlap %d (%s), %d frames, %dx%d point maps%s", folder, n,
+             chunk_size, ov, source, n_frames, *ref["hw"], "" if reader.keep else
+             f"; {total / 2 ** 20:.0f} MiB of files: re-read per pair")
+    return ChunkRun(folder=folder, files=files, frame_counts=counts, image_shape=ref["hw"], chunk_size=chunk_size,
+                    overlap=ov, overlap_source=source, overlap_note=note, n_frames=n_frames, windows=windows,
+                    storage=storage, reads=reader.reads, cached=reader.keep)

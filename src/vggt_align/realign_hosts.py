@@ -1,0 +1,285 @@
+"""realign's per-host runners: each runs one in-tree host loop on a scanned chunk folder.
+
+A runner takes the :class:`~chunk_adapters.io.chunk_run.ChunkRun` (every chunk file already
+read once and checked), a private work folder, the host's :class:`HostOptions` and a
+:class:`PluginSession` (which attaches the progress logger, the caller's plugins and SGIA
+to the pipeline for the run), and returns a :class:`HostRun`.  Adding a host, or a step to
+one host (loop closure, say), means adding or extending one runner in :data:`RUNNERS`.
+
+* ``vggt-long``: the in-tree ``VGGT_Long`` loop with VGGT-Long's config (``using_sim3``,
+  ``align_method``, ``IRLS``), no model, chunks served from the scan through VGGT-Long's
+  ``temp_files_location: cpu_memory`` layout (``temp_storage['chunk_<i>']``); pairs whose
+  point maps cannot be aligned fall back to the overlap frames' camera poses.
+* ``swiftvggt``: the in-tree ``SwiftVGGT`` loop with SwiftVGGT's ``depth_diff_threshold``
+  and ``conf_threshold``, its model outputs formed from the chunk files
+  (:class:`~chunk_adapters.loops.swift_cache.CachedSwiftModel`, reading the scan's storage).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterator, Sequence
+
+import numpy as np
+
+from chunk_adapters.core.hookspecs import hookimpl
+from chunk_adapters.hosts import registry as manager
+from chunk_adapters.io.chunk_run import ChunkRun
+
+log = logging.getLogger(__name__)
+
+__all__ = ["HOSTS", "HostOptions", "HostRun", "PluginSession", "ProgressPlugin", "RUNNERS", "run_host"]
+
+HOSTS = ("vggt-long", "swiftvggt")
+_VGGT_LONG_KEYS = ("align_method", "irls_delta", "irls_max_iters", "loops", "loop_dir")
+_SWIFT_KEYS = ("depth_diff_threshold", "conf_threshold")
+
+
+@dataclass(frozen=True)
+class HostOptions:
+    """The host settings that change the trajectory; None keeps the host's default.
+
+    VGGT-Long (``config['Model']``): ``using_sim3`` (False: SE(3), unit scale),
+    ``align_method`` ('numba' | 'numpy', the same mathematics), ``irls_delta`` (Huber
+    threshold, chunk units) and ``irls_max_iters``.  SwiftVGGT (its ``args``):
+    ``depth_diff_threshold`` (chunk units) and ``conf_threshold`` (a factor of each frame's
+    mean depth confidence).  VGGT-Long's loop closure: ``loops`` (a ``loop_closures.txt``
+    of frame pairs) with the cached loop chunks in ``loop_dir`` (default: the
+    ``_tmp_results_loop`` folder beside the chunk folder, else inside it).
+    """
+
+    using_sim3: bool = True
+    align_method: str | None = None
+    irls_delta: float | None = None
+    irls_max_iters: int | None = None
+    depth_diff_threshold: float | None = None
+    conf_threshold: float | None = None
+    loops: str | None = None
+    loop_dir: str | None = None
+
+    def check(self, host: str) -> "HostOptions":
+        """``self``; raises ValueError naming an option the host does not have or a bad value."""
+        if host not in HOSTS:
+            raise ValueError(f"--host {host!r}: supported are {', '.join(HOSTS)}")
+        if host == "swiftvggt" and (self.loops is not None or self.loop_dir is not None):
+            raise ValueError("--loops: realign closes loops with --host vggt-long only (SwiftVGGT keeps its loop "
+                             "chunks in memory, so a cached run has none to read)")
+        if self.loop_dir is not None and self.loops is None:
+            raise ValueError("--loop-dir needs --loops (the frame pairs)")
+        other, owner = (_SWIFT_KEYS, "SwiftVGGT") if host == "vggt-long" else (_VGGT_LONG_KEYS, "VGGT-Long")
+        for key in other:
+            if getattr(self, key) is not None:
+                raise ValueError(f"--{key.replace('_', '-')} is a {owner} option; --host {host} has no such setting")
+        if host == "swiftvggt" and not self.using_sim3:
+            raise ValueError("--se3: SwiftVGGT always fits a Sim(3) (Umeyama with scale); --se3 is a VGGT-Long option")
+        if self.align_method is not None and self.align_method not in ("numba", "numpy"):
+            raise ValueError(f"--align-method {self.align_method!r}: supported are 'numba' and 'numpy'")
+        for key, ok, rule in (("irls_delta", lambda v: v > 0, "> 0"), ("irls_max_iters", lambda v: v >= 1, ">= 1"),
+                              ("depth_diff_threshold", lambda v: v > 0, "> 0"),
+                              ("conf_threshold", lambda v: v >= 0, ">= 0")):
+            v = getattr(self, key)
+            if v is not None and not (np.isfinite(v) and ok(v)):
+                raise ValueError(f"--{key.replace('_', '-')} must be {rule}, got {v}")
+        return self
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass
+class HostRun:
+    """What a runner hands back.
+
+    Attributes:
+        poses: (N,4,4) rigid camera-to-world poses, chunk 0's frame, chunk units.
+        pair_records: the adapter's per-pair records (``pair``, ``s_host``, ``s_final``, ``replaced``).
+        host_method: how the host aligned a pair ('irls', 'umeyama').
+        host_fallbacks: pairs the host aligned otherwise (``pair``, ``method``, ``reason``, ...).
+        intrinsics_text: the host's ``intrinsic.txt`` (``fx fy cx cy`` a frame) or None.
+        pose_layout: the layout of the host's own ``camera_poses.txt`` ('vggt_long' 16 numbers,
+            'kitti' 12).
+        loop_records: the adapter's per-loop-edge records (``loop``, ``a``, ``b``,
+            ``s_host``, ``s_final``, ``replaced``, ``rejected``), empty without loop closure.
+    """
+
+    poses: np.ndarray
+    pair_records: list[dict]
+    host_method: str
+    host_fallbacks: list[dict] = field(default_factory=list)
+    intrinsics_text: str | None = None
+    pose_layout: str = "vggt_long"
+    loop_records: list[dict] = field(default_factory=list)
+
+
+class ProgressPlugin:
+    """Logs alignment progress every ``every`` pairs; a hook wrapper, so it sees every pair
+    whatever the other plugins answer, and never changes a result."""
+
+    def __init__(self, total_pairs: int, every: int = 1):
+        self.total = total_pairs
+        self.every = max(1, every)
+        self.t0 = time.perf_counter()
+
+    @hookimpl(wrapper=True)
+    def post_irls_alignment(self, pipeline, pair_index, alignment, chunk_a, chunk_b, overlap):
+        result = yield
+        done = pair_index + 1
+        if done % self.every == 0 or done == self.total:
+            log.info("aligned pair %d/%d (s_host=%.4f, %.1f s)", done, self.total, alignment.s,
+                     time.perf_counter() - self.t0)
+        return result
+
+
+@dataclass
+class PluginSession:
+    """The plugins of one realign: a progress logger, the caller's ``plugins`` (registered
+    first; pluggy asks the last registered first, so SGIA answers first) and SGIA.
+
+    After :meth:`attached` the results are in :attr:`attachment` (hook stats, the adapter's
+    records) and :attr:`sgia` (the installed SGIA plugin, its diagnostics).
+    """
+
+    n_pairs: int
+    plugins: Sequence[Any] = ()
+    sgia_options: dict | None = None     # None: no SGIA
+    progress_every: int = 10
+    attachment: Any = None
+    sgia: Any = None
+    sgia_global: Any = None
+    sgia_diagnostics: list = field(default_factory=list)
+    metric_scale: float | None = None
+
+    @contextlib.contextmanager
+    def attached(self, pipeline: Any) -> Iterator["PluginSession"]:
+        progress = ProgressPlugin(max(self.n_pairs, 1), every=self.progress_every)
+        extra = list(self.plugins or ())
+        self.attachment = manager.attach(pipeline, progress, name="progress")
+        try:
+            for p in extra:
+                manager.attach(pipeline, p)
+            if self.sgia_options is not None:
+                import sgia_plugin
+
+                self.sgia = sgia_plugin.install(pipeline, **self.sgia_options)
+            yield self
+            if self.sgia is not None:
+                self.sgia_global = getattr(self.sgia, "global_diagnostics", None)
+                self.sgia_diagnostics = list(getattr(self.sgia, "diagnostics", None) or [])
+                if "camera_height" in self.sgia_options:
+                    self.metric_scale = self.sgia.metric_scale()
+        finally:
+            if self.sgia is not None:
+                self.sgia.uninstall()
+            for p in extra:
+                manager.detach(pipeline, p)
+            manager.detach(pipeline, progress)
+
+
+# --------------------------------------------------------------------------- runners
+def run_vggt_long(run: ChunkRun, work_dir: Path, options: HostOptions, session: PluginSession) -> HostRun:
+    """The in-tree VGGT-Long loop on the scanned chunks (no model; chunks from the scan)."""
+    from chunk_adapters.loops.vggt_long import VGGT_Long, default_config
+
+    model_keys: dict[str, Any] = {"temp_files_location": "cpu_memory"}
+    if options.align_method is not None:
+        model_keys["align_method"] = options.align_method
+    cfg = default_config(run.chunk_size, run.overlap, using_sim3=options.using_sim3, **model_keys)
+    if options.irls_delta is not None:
+        cfg["Model"]["IRLS"]["delta"] = float(options.irls_delta)
+    if options.irls_max_iters is not None:
+        cfg["Model"]["IRLS"]["max_iters"] = int(options.irls_max_iters)
+    loop_dir = None
+    if options.loops is not None:
+        loop_dir = _loop_folder(run.folder, options.loop_dir)
+        cfg["Model"].update(loop_enable=True, loop_chunk_size=_loop_chunk_size(loop_dir))
+        cfg["Loop"] = {"loop_file": str(options.loops)}
+    pipeline = VGGT_Long(None, work_dir, cfg, model=None, img_list=[f"{i:06d}.png" for i in range(run.n_frames)],
+                         unaligned_dir=run.folder, align_fallback=True)
+    pipeline.temp_storage = run.storage
+    if loop_dir is not None:
+        pipeline.result_loop_dir = str(loop_dir)
+    with session.attached(pipeline):
+        pipeline.run()
+        records = [dict(r) for r in session.attachment.adapter.pair_records]
+        loop_records = [dict(r) for r in session.attachment.adapter.loop_records]
+    intr = work_dir / "intrinsic.txt"
+    return HostRun(poses=pipeline.camera_poses(), pair_records=records, host_method="irls",
+                   host_fallbacks=[dict(f) for f in pipeline.align_fallbacks],
+                   intrinsics_text=intr.read_text() if intr.is_file() else None, pose_layout="vggt_long",
+                   loop_records=loop_records)
+
+
+def _loop_folder(chunk_dir: Path, given: str | None) -> Path:
+    """The cached loop chunks: ``given``, else ``_tmp_results_loop`` beside the chunk folder
+    (VGGT-Long's layout), else inside it.  Raises FileNotFoundError naming where it looked."""
+    tries = [Path(given)] if given else [Path(chunk_dir).parent / "_tmp_results_loop", Path(chunk_dir) / "_tmp_results_loop"]
+    for d in tries:
+        if d.is_dir():
+            return d
+    raise FileNotFoundError(f"--loops: no folder of cached loop chunks (looked for {', '.join(map(str, tries))}); "
+                            f"give --loop-dir")
+
+
+def _loop_chunk_size(loop_dir: Path) -> int:
+    """VGGT-Long's ``loop_chunk_size`` of the cached run: the commonest frame count of a place
+    in the loop chunk names ``loop_{a0}_{a1}_{b0}_{b1}.npy``."""
+    import re
+    from collections import Counter
+
+    counts: Counter = Counter()
+    for f in Path(loop_dir).glob("loop_*_*_*_*.npy"):
+        m = re.fullmatch(r"loop_(\d+)_(\d+)_(\d+)_(\d+)\.npy", f.name)
+        if m:
+            a0, a1, b0, b1 = (int(x) for x in m.groups())
+            counts.update([a1 - a0, b1 - b0])
+    if not counts:
+        raise FileNotFoundError(f"--loops: {loop_dir} holds no loop chunk file (loop_<a0>_<a1>_<b0>_<b1>.npy)")
+    return int(counts.most_common(1)[0][0])
+
+
+def run_swiftvggt(run: ChunkRun, work_dir: Path, options: HostOptions, session: PluginSession) -> HostRun:
+    """The in-tree SwiftVGGT loop, its model outputs formed from the scanned chunks."""
+    from chunk_adapters.loops.swiftvggt import SwiftVGGT
+    from chunk_adapters.loops.swift_cache import CachedSwiftModel
+
+    for i, path in enumerate(run.files):  # before anything runs: what SwiftVGGT's heads need
+        present = run.keys_set(i)
+        missing = [k for k in ("depth", "depth_conf", "intrinsic") if k not in present]
+        if missing:
+            raise ValueError(f"chunk file {path} has no {', '.join(missing)}: --host swiftvggt forms SwiftVGGT's "
+                             f"model outputs from depth, depth_conf and intrinsic (VGGT-Long's chunk keys)")
+    model = CachedSwiftModel(run.storage, run.chunk_size, run.overlap, run.n_frames)
+    args: dict[str, Any] = {"output_path": str(work_dir), "chunk_size": run.chunk_size, "overlap_size": run.overlap}
+    for key in _SWIFT_KEYS:
+        if getattr(options, key) is not None:
+            args[key] = float(getattr(options, key))
+    pipeline = SwiftVGGT(args, model=model, image_paths=[f"{i:06d}.png" for i in range(run.n_frames)])
+    if [tuple(w) for w in pipeline.chunk_windows()] != [tuple(w) for w in run.windows]:
+        raise RuntimeError(f"SwiftVGGT's chunking {pipeline.chunk_windows()[:3]}... differs from the cached chunks' "
+                           f"{run.windows[:3]}...")
+    with session.attached(pipeline):
+        pipeline.run()
+        records = [dict(r) for r in session.attachment.adapter.pair_records]
+    intr = work_dir / "intrinsic.txt"
+    return HostRun(poses=pipeline.camera_poses(), pair_records=records, host_method="umeyama",
+                   intrinsics_text=intr.read_text() if intr.is_file() else None, pose_layout="kitti")
+
+
+#: host name -> runner(run, work_dir, options, session) -> HostRun
+RUNNERS: dict[str, Callable[[ChunkRun, Path, HostOptions, PluginSession], HostRun]] = {
+    "vggt-long": run_vggt_long,
+    "swiftvggt": run_swiftvggt,
+}
+
+
+def run_host(host: str, run: ChunkRun, work_dir: Path, options: HostOptions, session: PluginSession) -> HostRun:
+    """Run ``host``'s runner; ValueError for an unknown host."""
+    try:
+        runner = RUNNERS[host]
+    except KeyError:
+        raise ValueError(f"--host {host!r}: supported are {', '.join(RUNNERS)}") from None
+    return runner(run, work_dir, options, session)
