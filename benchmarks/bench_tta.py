@@ -49,8 +49,8 @@ import torch.nn.functional as F
 from tta_plugin.adapter import TestTimeAdapter
 from tta_plugin.config import TTAConfig
 from tta_plugin.frames import target_size
-from tta_plugin.synthetic import render_sequence
-from tta_plugin.tiny_model import TinyVGGT
+from tta_plugin.testing.synthetic import render_sequence
+from tta_plugin.testing.tiny_model import TinyVGGT
 
 log = logging.getLogger("bench_tta")
 

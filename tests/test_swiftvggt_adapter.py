@@ -179,8 +179,6 @@ def _ate_with_and_without_sgia(tmp_path, gt, label, sim_options=None, sgia_optio
     ("07", 600, {}, {"max_host_deviation": None}),
 ])
 def test_sgia_reduces_swiftvggt_drift_on_simulated_kitti(tmp_path, seq, frames, sim_options, sgia_options):
-    if not hasattr(pytest.importorskip("sgia_plugin"), "install"):
-        pytest.skip("sgia_plugin.install not available")
     gt = load_trajectory(kitti_path(seq), max_frames=frames)
     r = _ate_with_and_without_sgia(tmp_path, gt, seq, sim_options, sgia_options)
     host, sgia = r[False], r[True]
@@ -195,10 +193,8 @@ def test_sgia_reduces_swiftvggt_drift_on_simulated_kitti(tmp_path, seq, frames, 
 # ------------------------------------------------------------------ TTA on SwiftVGGT
 def test_tta_adapts_before_temporal_chunks(tmp_path, kitti07_gt):
     torch = pytest.importorskip("torch")
-    tta_plugin = pytest.importorskip("tta_plugin")
-    if not hasattr(tta_plugin, "install"):
-        pytest.skip("tta_plugin.install not available")
-    from tta_plugin.tiny_model import TinyVGGT
+    import tta_plugin
+    from tta_plugin.testing.tiny_model import TinyVGGT
 
     torch.manual_seed(0)
     net = TinyVGGT(embed_dim=16, depth=2, num_heads=2).eval()

@@ -10,7 +10,7 @@ import torch
 
 from tta_plugin.adapter import TestTimeAdapter
 from tta_plugin.config import TTAConfig
-from tta_plugin.synthetic import brightness_contrast, write_images
+from tta_plugin.testing.synthetic import brightness_contrast, write_images
 
 from tta_fixtures import (CHUNK, RES, fitted_model, norm_and_other_params,
                           random_model, sequence, tensor)
@@ -165,13 +165,17 @@ def test_nan_in_model_output_skips_the_step_and_keeps_parameters():
     assert ad.optimizer_steps() == 0
 
 
-def test_nan_on_one_step_only_skips_that_step():
+def test_nan_depth_on_one_step_still_steps_with_the_gradient_repaired():
+    """A NaN depth map on the 2nd forward: the losses mask it, so the total stays finite and
+    the step is taken (the contract: T steps whenever the loss is finite).  The NaN enters
+    the gradient through the forward's own ``depth * nan`` (outside the losses), so its
+    entries are zeroed and counted, and the parameters stay finite."""
     model = random_model(9)
-    ad = TestTimeAdapter(model, cfg(measure_after=False), forward=NaNOutputs({2}, key="depth"))
+    ad = TestTimeAdapter(model, cfg(revert_on_divergence=False), forward=NaNOutputs({2}, key="depth"))
     st = ad.adapt(chunk_frames(0), chunk_index=1)
-    assert st.steps == 2 and st.skipped_steps == 1
-    assert "non-finite" in st.skip_reason
-    assert ad.norm.all_finite() and ad.optimizer_steps() == 2
+    assert st.steps == 3 and st.skipped_steps == 0 and st.grad_repairs == 1
+    assert st.skip_reason is None
+    assert ad.norm.all_finite() and ad.optimizer_steps() == 3
 
 
 def test_model_exception_is_recorded_not_raised():

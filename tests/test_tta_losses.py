@@ -14,7 +14,7 @@ from tta_plugin.decoding import (decode_vggt_outputs, extri_intri_to_pose_encodi
 from tta_plugin.losses import (compute_losses, geometric_loss, inverse_warp, photometric_loss,
                                smoothness_loss)
 from tta_plugin.ssim import ssim, ssim_map
-from tta_plugin.synthetic import relative_to_first
+from tta_plugin.testing.synthetic import relative_to_first
 
 from tta_fixtures import (HW, random_model, sequence, tensor, truth_outputs)
 

@@ -11,7 +11,7 @@ from tta_plugin.checkpointing import checkpointable_blocks, gradient_checkpointi
 from tta_plugin.config import TTAConfig
 from tta_plugin.frames import load_image, prepare_frames, select_frames, target_size
 from tta_plugin.params import frozen_except, select_norm_parameters
-from tta_plugin.synthetic import write_images
+from tta_plugin.testing.synthetic import write_images
 
 from tta_fixtures import (random_model, sequence, tensor)
 

@@ -11,7 +11,7 @@ import torch
 import tta_plugin
 from chunk_adapters.core.guards import make_plugin_manager
 from tta_plugin.plugin import TTAPlugin, find_model
-from tta_plugin.synthetic import write_images
+from tta_plugin.testing.synthetic import write_images
 
 from tta_fixtures import (CHUNK, RES, FakePipeline, FakeVGGTLongModel,
                           random_model, sequence, tensor)
@@ -130,9 +130,11 @@ def test_nan_model_output_through_the_hook_keeps_parameters_finite():
     plugin_manager(plugin).hook.pre_chunk_inference(pipeline=None, chunk_index=0, frame_indices=range(CHUNK),
                                                     images=tensor_chunk(0), model=model)
     st = plugin.stats[0]
-    assert st.steps == 0 and st.skipped_steps == 3 and "non-finite" in st.skip_reason
+    # the losses mask the NaN depth (the total stays finite: geo and smooth still step); the
+    # NaN reaches the gradient through the forward's own ``depth * nan`` and is zeroed there
+    assert st.steps == 3 and st.skipped_steps == 0 and st.grad_repairs == 3
     assert all(torch.isfinite(p).all() for p in model.parameters())
-    assert plugin.adapter.original.equals_current()
+    assert not plugin.adapter.original.equals_current()
 
 
 def test_uninstall_restores_values_and_requires_grad_flags_exactly():
@@ -161,7 +163,7 @@ def test_install_rejects_an_unsupported_pipeline_and_bad_config():
 def test_install_end_to_end_on_the_in_tree_vggt_long_loop(tmp_path):
     pytest.importorskip("chunk_adapters.hosts.vggt_long")
     loop = pytest.importorskip("chunk_adapters.loops.vggt_long")
-    from tta_plugin.chunk_model import TorchChunkModel
+    from tta_plugin.testing.chunk_model import TorchChunkModel
 
     n, chunk, overlap = 14, 6, 2
     paths = write_images(sequence().images[:n], str(tmp_path / "images"))

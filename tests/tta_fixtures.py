@@ -14,8 +14,8 @@ import numpy as np
 import torch
 
 from tta_plugin.decoding import extri_intri_to_pose_encoding, invert_rigid
-from tta_plugin.synthetic import RenderedSequence, relative_to_first, render_sequence
-from tta_plugin.tiny_model import TinyVGGT, fit_to_scene
+from tta_plugin.testing.synthetic import RenderedSequence, relative_to_first, render_sequence
+from tta_plugin.testing.tiny_model import TinyVGGT, fit_to_scene
 
 HW = (28, 56)           # test image size: 2 x 4 patches of 14 px
 RES = HW[1]             # TTAConfig.resolution that keeps HW
@@ -106,3 +106,35 @@ class FakePipeline:
 
     def __init__(self, model: Any = None) -> None:
         self.model = model
+
+
+# ------------------------------------------------------------------ the VGGT-architecture model
+DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}
+
+
+def vggt_arch(seed: int = 0, dtype: torch.dtype = torch.float32, **cfg: Any) -> torch.nn.Module:
+    """The VGGT-architecture test model at its small default size, seeded, in ``dtype``."""
+    from tta_plugin.testing.vggt_arch import VGGTArch
+
+    torch.manual_seed(seed)
+    return VGGTArch(**cfg).to(dtype).eval()
+
+
+def trained_vggt_arch(dtype: torch.dtype = torch.float32) -> torch.nn.Module:
+    """The shipped trained weights of the VGGT-architecture model, in ``dtype``."""
+    from tta_plugin.testing.vggt_arch import load_trained_small
+
+    return load_trained_small(dtype)
+
+
+def norm_module_params(model: torch.nn.Module) -> set[str]:
+    """Names of the parameters held directly by a normalisation module (by module type)."""
+    from tta_plugin.params import NORM_TYPES
+
+    return {f"{mn}.{pn}" if mn else pn for mn, m in model.named_modules() if isinstance(m, NORM_TYPES)
+            for pn, _ in m.named_parameters(recurse=False)}
+
+
+def changed_parameters(model: torch.nn.Module, before: dict[str, torch.Tensor]) -> list[str]:
+    """Names of the parameters whose values differ (bitwise) from ``before``."""
+    return [n for n, p in model.named_parameters() if not torch.equal(p.detach(), before[n])]

@@ -10,8 +10,11 @@ Two lines in an existing VGGT-Long script::
 Modules: ``config`` (TTAConfig), ``params`` (which parameters adapt), ``decoding`` (VGGT
 outputs -> depth, poses, intrinsics), ``ssim`` and ``losses`` (self-supervised losses),
 ``frames`` (frame selection and resizing), ``checkpointing``, ``adapter``
-(TestTimeAdapter), ``plugin`` (the hook, install), ``tiny_model`` and ``synthetic`` (a
-tiny VGGT-format model and a rendered driving scene for tests, benchmarks and demos).
+(TestTimeAdapter), ``plugin`` (the hook, install).  Test models and scenes (a
+VGGT-architecture model, a tiny VGGT-format model, a rendered driving scene, host model
+wrappers) live in the subpackage ``tta_plugin.testing``, which the library never imports.
+
+Precision: models held in float32, bfloat16 or float16, with or without autocast.
 """
 
 from .adapter import ChunkStats, TestTimeAdapter
@@ -19,7 +22,7 @@ from .config import TTAConfig
 from .decoding import DecodedOutputs, decode_vggt_outputs, matrix_output_adapter
 from .losses import LossTerms, compute_losses
 from .params import NormParameters, select_norm_parameters
-from .plugin import TTAPlugin, find_model, install
+from .plugin import TTAPlugin, find_model, host_resolution, install
 
 __all__ = [
     "TTAConfig",
@@ -28,6 +31,7 @@ __all__ = [
     "ChunkStats",
     "install",
     "find_model",
+    "host_resolution",
     "DecodedOutputs",
     "decode_vggt_outputs",
     "matrix_output_adapter",

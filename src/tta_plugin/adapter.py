@@ -85,6 +85,12 @@ class ChunkStats:
         oom_retries: rungs of the out-of-memory ladder that failed.
         grad_norm: global gradient norm (before clipping) of the last step taken.
         reverted: the steps were undone by the divergence guard (``skip_reason`` says why).
+        grad_repairs: steps whose gradient still held non-finite entries after the loss
+            was finite (the losses are built so that this does not happen; if it does, the
+            entries are zeroed, logged, and the step is taken).
+        scaler_retries: float16 gradient-scaler overflows retried at a lower scale.
+        model_dtype: the adapted parameters' dtype ('float32', 'bfloat16', 'float16').
+        autocast: the autocast dtype of the forward, or None without autocast.
     """
 
     chunk: int
@@ -103,6 +109,10 @@ class ChunkStats:
     oom_retries: int = 0
     grad_norm: float | None = None
     reverted: bool = False
+    grad_repairs: int = 0
+    scaler_retries: int = 0
+    model_dtype: str | None = None
+    autocast: str | None = None
 
     @property
     def adapted(self) -> bool:
@@ -141,20 +151,36 @@ class TestTimeAdapter:
     :param forward: ``forward(model, images (1,S,3,H,W)) -> outputs``; default ``model(images)``.
     :param weak: hold the model through a weak reference, so that a host that deletes its
         model (VGGT-Long does, after the last chunk) really frees it.
+    :param host_resolution: the width the host infers at, if known; adaptation never runs
+        above it (nor above the frames' own width).
+
+    Precision: inputs are cast to the model's dtype (its first floating-point parameter);
+    float32, bfloat16 and float16 models are supported, with or without autocast (ours,
+    ``mixed_precision``, or a host's active autocast region).  Half-precision norm
+    parameters are stepped through float32 master copies and written back in their dtype.
     """
 
     __test__ = False  # not a pytest test class
 
     def __init__(self, model: nn.Module, config: TTAConfig | None = None,
                  output_adapter: OutputAdapter | None = None, forward: ModelForward | None = None,
-                 weak: bool = False) -> None:
+                 weak: bool = False, host_resolution: int | None = None) -> None:
         self.config = config or TTAConfig()
+        self.host_resolution = host_resolution
         self.output_adapter: OutputAdapter = output_adapter or decode_vggt_outputs
         self.forward: ModelForward = forward or _default_forward
         self._model_strong = None if weak else model
         self._model_ref = weakref.ref(model)
         self.norm: NormParameters = select_norm_parameters(model)
         self.original: ParameterSnapshot = self.norm.snapshot()
+        # float32 master copies of half-precision norm parameters: the optimiser steps
+        # these, and each step is written back in the model's dtype (a bf16 LayerNorm
+        # weight near 1.0 has a spacing of 2^-7, so Adam's 1e-4 steps applied to it
+        # directly would round to no change at all)
+        self._masters: list[torch.Tensor | None] = [
+            None if p.dtype == torch.float32 else p.detach().float().clone() for p in self.norm.params]
+        self._opt_params: list[torch.Tensor] = [p if m is None else m
+                                                for p, m in zip(self.norm.params, self._masters)]
         self.optimizer = self._make_optimizer()
         self.stats: list[ChunkStats] = []
         self.last_grad_norms: dict[str, float] = {}
@@ -172,7 +198,7 @@ class TestTimeAdapter:
 
     def _make_optimizer(self) -> torch.optim.Optimizer | None:
         cfg = self.config
-        params = self.norm.params
+        params = self._opt_params
         if not params:
             return None
         if cfg.optimizer == "adam":
@@ -183,19 +209,53 @@ class TestTimeAdapter:
 
     def reset(self) -> None:
         """Original parameter values and a fresh optimiser (flags untouched)."""
-        self.original.restore_values()
+        self._restore_values(self.original)
         self.optimizer = self._make_optimizer()
 
     def restore(self) -> None:
-        """Original values and requires_grad flags, fresh optimiser (uninstall)."""
+        """Original values and requires_grad flags, fresh optimiser (uninstall); bit-exact in
+        every dtype (the saved copies are in the parameters' own dtype)."""
         self.original.restore()
+        self._sync_masters()
         self.optimizer = self._make_optimizer()
+
+    def _restore_values(self, snap: ParameterSnapshot) -> None:
+        snap.restore_values()
+        self._sync_masters()
+
+    def _sync_masters(self) -> None:
+        """Master copies := the parameters' current values."""
+        with torch.no_grad():
+            for p, m in zip(self.norm.params, self._masters):
+                if m is not None:
+                    m.copy_(p.detach().float())
+
+    def _write_back(self) -> None:
+        """Parameters := their master copies, rounded to the parameters' dtype."""
+        with torch.no_grad():
+            for p, m in zip(self.norm.params, self._masters):
+                if m is not None:
+                    p.copy_(m.to(p.dtype))
+
+    def _grads_to_masters(self) -> list[torch.Tensor]:
+        """Move half-precision gradients onto the float32 masters; return the gradient of
+        every optimised tensor (a zero placeholder where there is none: a parameter the loss
+        does not reach keeps ``grad = None`` and is not stepped)."""
+        grads = []
+        for p, m in zip(self.norm.params, self._masters):
+            g = p.grad
+            if m is not None:
+                m.grad = None if g is None else g.detach().float()
+                p.grad = None
+                g = m.grad
+            grads.append(g if g is not None else torch.zeros((), device=p.device))
+        return grads
 
     def optimizer_steps(self) -> int:
         """Steps the optimiser has taken since it was (re)created (Adam's step counter)."""
-        if self.optimizer is None or not self.norm.params:
+        if self.optimizer is None or not self._opt_params:
             return 0
-        state = self.optimizer.state.get(self.norm.params[0], {})
+        state = self.optimizer.state.get(self._opt_params[0], {})
         step = state.get("step", 0)
         return int(step.item() if isinstance(step, torch.Tensor) else step)
 
@@ -215,24 +275,46 @@ class TestTimeAdapter:
         gc = self.config.gradient_checkpointing
         return device.type == "cuda" if gc == "auto" else bool(gc)
 
-    def _autocast_dtype(self, device: torch.device) -> torch.dtype:
+    def model_dtype(self, model: nn.Module | None = None) -> torch.dtype:
+        """The dtype inputs are cast to: that of the model's first floating-point parameter."""
+        model = model if model is not None else self.model
+        for p in (model.parameters() if model is not None else ()):
+            if p.is_floating_point():
+                return p.dtype
+        return torch.float32
+
+    def _autocast_dtype(self, device: torch.device, model_dtype: torch.dtype = torch.float32) -> torch.dtype:
+        if model_dtype in (torch.bfloat16, torch.float16):
+            return model_dtype              # a half-precision model: autocast in its own dtype
         if device.type == "cuda":
             return torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
         return torch.bfloat16
 
-    @contextlib.contextmanager
-    def _autocast(self, device: torch.device) -> Iterator[None]:
+    def _autocast_used(self, device: torch.device, model_dtype: torch.dtype) -> torch.dtype | None:
+        """The autocast dtype the forward runs under: ours, else the host's active one, else None."""
         if self._use_autocast(device):
-            with torch.autocast(device_type=device.type, dtype=self._autocast_dtype(device)):
+            return self._autocast_dtype(device, model_dtype)
+        try:
+            if torch.is_autocast_enabled(device.type):
+                return torch.get_autocast_dtype(device.type)
+        except (TypeError, AttributeError, RuntimeError):  # older torch: no per-device query
+            pass
+        return None
+
+    @contextlib.contextmanager
+    def _autocast(self, device: torch.device, model_dtype: torch.dtype = torch.float32) -> Iterator[None]:
+        if self._use_autocast(device):
+            with torch.autocast(device_type=device.type, dtype=self._autocast_dtype(device, model_dtype)):
                 yield
         else:
-            yield
+            yield           # no autocast of ours; a host's active autocast region still applies
 
     # --------------------------------------------------------------- losses
     def _loss(self, model: nn.Module, frames: PreparedFrames, device: torch.device) -> LossTerms:
         cfg = self.config
-        with self._autocast(device):
-            outputs = self.forward(model, frames.images[None])
+        dtype = self.model_dtype(model)
+        with self._autocast(device, dtype):
+            outputs = self.forward(model, frames.images[None].to(dtype))
             decoded = self.output_adapter(outputs, frames.image_hw)
         self._health = _output_health(decoded)
         return compute_losses(frames.images[None], decoded, w_photo=cfg.w_photo, w_geo=cfg.w_geo,
@@ -250,8 +332,8 @@ class TestTimeAdapter:
             raise RuntimeError("the model has been deleted")
         cfg = self.config
         device = self._device(model)
-        frames = prepare_frames(images, n_frames or cfg.n_frames, resolution or cfg.resolution,
-                                cfg.frame_selection, cfg.frame_stride, device)
+        frames = prepare_frames(images, n_frames or cfg.n_frames, resolution or self.resolution(),
+                                cfg.frame_selection, cfg.frame_stride, device, no_upscale=True)
         modes = [(m, m.training) for m in model.modules()]
         try:
             model.eval()
@@ -262,11 +344,18 @@ class TestTimeAdapter:
                 m.training = mode
 
     # ------------------------------------------------------------------ adapt
+    def resolution(self) -> int:
+        """The adaptation width: ``min(config.resolution, host_resolution)``.  Frames are
+        never resized above their own width either (see :func:`prepare_frames`)."""
+        res = self.config.resolution
+        return min(res, int(self.host_resolution)) if self.host_resolution else res
+
     def ladder(self) -> list[tuple[int, int]]:
         """(n_frames, width) rungs tried in order: fewer frames, then lower resolution."""
         cfg = self.config
-        rungs = [(n, cfg.resolution) for n in range(cfg.n_frames, cfg.oom_min_frames - 1, -1)]
-        rungs += [(cfg.oom_min_frames, r) for r in cfg.oom_resolutions if r < cfg.resolution]
+        top = self.resolution()
+        rungs = [(n, top) for n in range(cfg.n_frames, cfg.oom_min_frames - 1, -1)]
+        rungs += [(cfg.oom_min_frames, r) for r in cfg.oom_resolutions if r < top]
         return rungs
 
     def adapt(self, images: Any, chunk_index: int = 0, frame_indices: Any = None,
@@ -289,7 +378,9 @@ class TestTimeAdapter:
                         "parameters", chunk_index, type(exc).__name__, exc)
             with contextlib.suppress(Exception):
                 if self._last_good is not None:
-                    self._last_good.restore_values()
+                    self._restore_values(self._last_good)
+                for p in self.norm.params:
+                    p.grad = None
                 if self.optimizer is not None:
                     self.optimizer.zero_grad(set_to_none=True)
         finally:
@@ -317,13 +408,19 @@ class TestTimeAdapter:
         if not cfg.accumulate:
             self.reset()
         device = self._device(model)
+        dtype = self.model_dtype(model)
+        st.model_dtype = str(dtype).replace("torch.", "")
+        ac = self._autocast_used(device, dtype)
+        st.autocast = None if ac is None else str(ac).replace("torch.", "")
+        self._sync_masters()            # the host (or the user) may have changed the parameters
         self._last_good = start = self.norm.snapshot()
         self._health_before = None
         with frozen_except(model, self.norm.params), \
                 gradient_checkpointing(model, self._use_checkpointing(device)):
             for n, width in self.ladder():
                 try:
-                    frames = prepare_frames(images, n, width, cfg.frame_selection, cfg.frame_stride, device)
+                    frames = prepare_frames(images, n, width, cfg.frame_selection, cfg.frame_stride, device,
+                                            no_upscale=True)
                     if frames.images.shape[0] < 2:
                         st.note(f"fewer than 2 frames ({frames.images.shape[0]})")
                         return
@@ -331,7 +428,7 @@ class TestTimeAdapter:
                     st.image_hw = frames.image_hw
                     st.frame_indices = _global_indices(frame_indices, frames.positions)
                     self._run_steps(model, frames, device, st)
-                    if cfg.measure_after and st.steps > 0:
+                    if (cfg.measure_after or cfg.revert_on_divergence) and st.steps > 0:
                         with torch.no_grad():
                             after = self._loss(model, frames, device)
                         st.loss_after = float(after.total.detach())
@@ -378,7 +475,7 @@ class TestTimeAdapter:
 
     def _revert(self, start: ParameterSnapshot, st: ChunkStats, why: str) -> None:
         """Undo this chunk's steps: parameters as before the chunk, a fresh optimiser."""
-        start.restore_values()
+        self._restore_values(start)
         self._last_good = start
         self.optimizer = self._make_optimizer()
         st.reverted = True
@@ -390,21 +487,30 @@ class TestTimeAdapter:
         if self.optimizer is not None:
             self.optimizer.zero_grad(set_to_none=True)
         if self._last_good is not None:
-            self._last_good.restore_values()
+            self._restore_values(self._last_good)
         if device.type == "cuda":
             torch.cuda.empty_cache()
 
     def _run_steps(self, model: nn.Module, frames: PreparedFrames, device: torch.device, st: ChunkStats) -> None:
-        """Take the remaining steps of ``config.steps``; ``self._last_good`` follows each good step."""
+        """Take the remaining steps of ``config.steps``; ``self._last_good`` follows each good step.
+
+        A step is skipped only when the total loss (or the updated parameters) is not
+        finite.  A finite loss always gives a step: float16 scaler overflows are retried at
+        a lower scale (up to :data:`MAX_SCALER_RETRIES` times per step); any non-finite
+        gradient entry left after that is zeroed (``grad_repairs``) and logged.
+        """
         cfg = self.config
         opt = self.optimizer
         assert opt is not None
-        params = self.norm.params
-        use_scaler = (self._use_autocast(device) and device.type == "cuda"
-                      and self._autocast_dtype(device) == torch.float16)
+        dtype = self.model_dtype(model)
+        use_scaler = device.type == "cuda" and (dtype == torch.float16 or (
+            self._use_autocast(device) and self._autocast_dtype(device, dtype) == torch.float16))
         scaler = torch.amp.GradScaler("cuda") if use_scaler else None
+        retries = 0
         while st.steps + st.skipped_steps < cfg.steps:
             opt.zero_grad(set_to_none=True)
+            for p in self.norm.params:
+                p.grad = None
             terms = self._loss(model, frames, device)
             if st.loss_before is None and st.steps == 0:
                 st.loss_before = float(terms.total.detach())
@@ -415,25 +521,38 @@ class TestTimeAdapter:
                 continue
             if scaler is not None:
                 scaler.scale(terms.total).backward()
-                scaler.unscale_(opt)
             else:
                 terms.total.backward()
-            grads = [p.grad if p.grad is not None else torch.zeros_like(p) for p in params]
+            grads = self._grads_to_masters()
+            if scaler is not None:
+                scaler.unscale_(opt)
             norms = torch.stack([g.detach().float().norm() for g in grads])
             total_norm = float(norms.norm())
             if not math.isfinite(total_norm):
-                self._skip(st, "non-finite gradient")
-                if scaler is not None:
-                    scaler.update()
-                continue
+                if scaler is not None and retries < MAX_SCALER_RETRIES:
+                    retries += 1
+                    st.scaler_retries += 1
+                    scaler.update()                   # lower the scale and redo this step
+                    continue
+                bad = [n for n, g in zip(self.norm.names, grads) if not bool(torch.isfinite(g).all())]
+                for g in grads:
+                    torch.nan_to_num_(g, nan=0.0, posinf=0.0, neginf=0.0)
+                st.grad_repairs += 1
+                log.warning("TTA chunk %s: the loss is finite but %d gradient(s) held non-finite entries (%s); "
+                            "those entries were zeroed and the step taken", st.chunk, len(bad),
+                            ", ".join(bad[:3]) + (" ..." if len(bad) > 3 else ""))
+                norms = torch.stack([g.detach().float().norm() for g in grads])
+                total_norm = float(norms.norm())
+            retries = 0
             self.last_grad_norms = dict(zip(self.norm.names, norms.tolist()))
             if cfg.grad_clip is not None:
-                torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
+                torch.nn.utils.clip_grad_norm_(self._opt_params, cfg.grad_clip)
             if scaler is not None:
                 scaler.step(opt)
                 scaler.update()
             else:
                 opt.step()
+            self._write_back()
             if not self.norm.all_finite():
                 self._skip(st, "non-finite parameters after the step")
                 continue
@@ -441,6 +560,8 @@ class TestTimeAdapter:
             st.grad_norm = total_norm
             self._last_good = self.norm.snapshot()
         opt.zero_grad(set_to_none=True)
+        for p in self.norm.params:
+            p.grad = None
 
     def _skip(self, st: ChunkStats, reason: str) -> None:
         st.skipped_steps += 1
@@ -448,7 +569,7 @@ class TestTimeAdapter:
         if self.optimizer is not None:
             self.optimizer.zero_grad(set_to_none=True)
         if self._last_good is not None:
-            self._last_good.restore_values()
+            self._restore_values(self._last_good)
         log.warning("TTA chunk %s: %s; step skipped, last good parameters kept", st.chunk, reason)
 
 
@@ -456,6 +577,10 @@ class TestTimeAdapter:
 #: |world point| on the chunk's frames by more than this factor (the losses are
 #: scale-invariant, so nothing else stops a prediction's scale from running away)
 MAX_SCALE_CHANGE = 10.0
+
+#: float16 gradient-scaler overflows retried (each at half the scale) before a step's
+#: remaining non-finite gradient entries are zeroed
+MAX_SCALER_RETRIES = 8
 
 
 def _output_health(decoded: Any) -> tuple[float, bool, dict[str, float]]:

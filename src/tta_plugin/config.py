@@ -37,7 +37,9 @@ class TTAConfig:
         resolution: width in pixels the frames are resized to, rounded down to a multiple of
             14 (VGGT's patch size); the height keeps the aspect ratio, rounded to a multiple
             of 14, and is centre-cropped to ``resolution`` if it would exceed it (VGGT's
-            'crop' preprocessing).
+            'crop' preprocessing).  Never above the host's own width: adaptation runs at
+            ``min(resolution, host inference width, the frames' own width)`` (336 px for a
+            518 px host, the paper's setting; 182 px for a host inferring at 182 px).
         frame_selection: which n frames of a chunk: 'center' (a contiguous run in the
             middle), 'start', 'end' or 'uniform' (spread over the chunk).
         frame_stride: step between selected frames of a contiguous run.
@@ -65,10 +67,11 @@ class TTAConfig:
         gradient_checkpointing: 'auto' (only on CUDA), True, False.
         oom_min_frames: the out-of-memory ladder first drops frames down to this many ...
         oom_resolutions: ... then retries at these widths (descending), then skips the chunk.
-        measure_after: run one extra no-grad forward to record the loss after adaptation.
-        revert_on_divergence: with ``measure_after``, compare that forward with the first
-            one of the chunk and put the parameters back to their values before the chunk
-            when the adaptation diverged: a non-finite loss, fewer finite depth / point /
+        measure_after: run one extra no-grad forward to record the loss after adaptation
+            (off by default: it costs a forward; the divergence guard runs one anyway).
+        revert_on_divergence: run one no-grad forward after the steps (recorded as
+            ``loss_after``), compare it with the first one of the chunk and put the
+            parameters back to their values before the chunk when the adaptation diverged: a non-finite loss, fewer finite depth / point /
             pose outputs (by more than 1 %), less than half the valid photometric
             projections, or a median |depth| or |world point| changed more than 10x.  The loss masks non-finite predictions, so a too-large step can
             lower it while the model stops predicting; this guard catches that.
@@ -103,7 +106,7 @@ class TTAConfig:
     gradient_checkpointing: Any = "auto"
     oom_min_frames: int = 2
     oom_resolutions: tuple[int, ...] = field(default=(252, 168))
-    measure_after: bool = True
+    measure_after: bool = False
     revert_on_divergence: bool = True
 
     def __post_init__(self) -> None:

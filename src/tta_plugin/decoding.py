@@ -27,6 +27,8 @@ from typing import Any, Callable, Mapping
 import torch
 
 __all__ = [
+    "FOV_MIN",
+    "FOV_MAX",
     "DecodedOutputs",
     "OutputAdapter",
     "quat_to_mat",
@@ -39,6 +41,12 @@ __all__ = [
     "matrix_output_adapter",
     "unproject_depth",
 ]
+
+
+#: FoV range (radians) the decoder clamps to: 0.57 deg to 179.4 deg.  Outside it the
+#: focal length is infinite or negative; inside it every value is finite.
+FOV_MIN = 1e-2
+FOV_MAX = math.pi - 1e-2
 
 
 @dataclass
@@ -164,13 +172,18 @@ def pose_encoding_to_extri_intri(pose_enc: torch.Tensor, image_hw: tuple[int, in
     :param pose_enc: (..., 9) = T (3), quaternion xyzw (4), fov_h, fov_w (radians).
     :param image_hw: (H, W) of the maps the intrinsics refer to.
     :return: world-to-camera extrinsics (..., 3, 4) and intrinsics (..., 3, 3) with
-        fy = (H/2) / tan(fov_h/2), fx = (W/2) / tan(fov_w/2), principal point (W/2, H/2).
+        fy = (H/2) / tan(fov_h/2), fx = (W/2) / tan(fov_w/2), principal point (W/2, H/2);
+        each FoV is first clamped to [:data:`FOV_MIN`, :data:`FOV_MAX`] (a NaN stays NaN).
     """
     H, W = image_hw
     T = pose_enc[..., :3]
     R = quat_to_mat(pose_enc[..., 3:7])
-    fov_h = pose_enc[..., 7]
-    fov_w = pose_enc[..., 8]
+    # VGGT's FoV activation is a ReLU: a FoV of exactly 0 (common in an untrained or
+    # drifting model) gives an infinite focal length, and tan's infinite derivative there
+    # turns every zero upstream gradient into NaN.  Clamping *before* tan keeps the focal
+    # length finite and gives a zero (finite) gradient outside the range.
+    fov_h = pose_enc[..., 7].clamp(FOV_MIN, FOV_MAX)
+    fov_w = pose_enc[..., 8].clamp(FOV_MIN, FOV_MAX)
     fy = (H / 2.0) / torch.tan(fov_h / 2.0)
     fx = (W / 2.0) / torch.tan(fov_w / 2.0)
     zeros = torch.zeros_like(fx)

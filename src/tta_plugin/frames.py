@@ -91,8 +91,13 @@ def load_image(path: str) -> torch.Tensor:
     return t.permute(2, 0, 1).contiguous()
 
 
-def _resize(img: torch.Tensor, resolution: int) -> torch.Tensor:
-    """(N,3,h,w) -> (N,3,H,W) VGGT-style resize + centre crop."""
+def _resize(img: torch.Tensor, resolution: int, no_upscale: bool = False) -> torch.Tensor:
+    """(N,3,h,w) -> (N,3,H,W) VGGT-style resize + centre crop.
+
+    :param no_upscale: cap the width at the frames' own width (rounded down to 14 px).
+    """
+    if no_upscale:
+        resolution = min(int(resolution), max(PATCH, (img.shape[-1] // PATCH) * PATCH))
     (new_h, new_w), final_h = target_size(img.shape[-2], img.shape[-1], resolution)
     if (new_h, new_w) != tuple(img.shape[-2:]):
         img = F.interpolate(img, size=(new_h, new_w), mode="bilinear", align_corners=False, antialias=True)
@@ -113,8 +118,12 @@ def _as_frame_tensor(images: torch.Tensor) -> torch.Tensor:
 
 
 def prepare_frames(images: Any, n: int, resolution: int, selection: str = "center", stride: int = 1,
-                   device: torch.device | str | None = None) -> PreparedFrames:
+                   device: torch.device | str | None = None, no_upscale: bool = False) -> PreparedFrames:
     """Select ``n`` frames of a chunk and resize them.
+
+    :param no_upscale: never resize above the frames' own width: the width used is
+        ``min(resolution, frame width)`` (rounded down to a multiple of 14).  A host that
+        infers on 182 px frames is adapted at 182 px, not upscaled to 336.
 
     :param images: a sequence of image paths, or a (F,3,H,W) / (1,F,3,H,W) tensor (float
         in [0,1] or uint8).  The input is never modified.
@@ -127,7 +136,7 @@ def prepare_frames(images: Any, n: int, resolution: int, selection: str = "cente
         sel = sel.float() / 255.0 if sel.dtype == torch.uint8 else sel.float()
         if device is not None:
             sel = sel.to(device)
-        return PreparedFrames(_resize(sel, resolution), pos)
+        return PreparedFrames(_resize(sel, resolution, no_upscale), pos)
     if isinstance(images, (str, bytes)) or not isinstance(images, Sequence):
         raise TypeError(f"images: expected a list of paths or a tensor, got {type(images).__name__}")
     pos = select_frames(len(images), n, selection, stride)
@@ -139,4 +148,4 @@ def prepare_frames(images: Any, n: int, resolution: int, selection: str = "cente
     batch = torch.stack(loaded)
     if device is not None:
         batch = batch.to(device)
-    return PreparedFrames(_resize(batch, resolution), pos)
+    return PreparedFrames(_resize(batch, resolution, no_upscale), pos)

@@ -54,6 +54,17 @@ class LossTerms:
                 "valid_fraction": float(self.valid_fraction)}
 
 
+def _project(depth_t: torch.Tensor, K_t: torch.Tensor, K_s: torch.Tensor, s_from_t: torch.Tensor,
+             hw: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor]:
+    """Projection of the target's pixels into the source: (proj (N,H,W,3) = K_s X_s, z (N,H,W))."""
+    pts_t = pixel_rays(K_t, hw) * depth_t[..., None]                              # (N,H,W,3)
+    R = s_from_t[:, None, None, :3, :3]
+    t = s_from_t[:, None, None, :3, 3]
+    pts_s = (R @ pts_t[..., None])[..., 0] + t                                    # (N,H,W,3)
+    proj = (K_s[:, None, None] @ pts_s[..., None])[..., 0]
+    return proj, pts_s[..., 2]
+
+
 def inverse_warp(source: torch.Tensor, depth_t: torch.Tensor, K_t: torch.Tensor, K_s: torch.Tensor,
                  s_from_t: torch.Tensor, min_depth: float = 1e-3) -> tuple[torch.Tensor, torch.Tensor]:
     """Sample the source image at the projections of the target's pixels.
@@ -65,27 +76,34 @@ def inverse_warp(source: torch.Tensor, depth_t: torch.Tensor, K_t: torch.Tensor,
     :return: warped (N,C,H,W) (the source as seen from the target) and valid (N,H,W) bool:
         finite positive target depth, projection in front of the source camera and inside
         its image.  ``valid`` carries no gradient.
+
+    Gradient safety ("double where"): validity is decided first, without gradients, from
+    the same operations; the differentiable pass then replaces the depth and the
+    projective division of every invalid pixel by safe values *before* those operations.
+    A masked division whose discarded branch is infinite would otherwise turn the zero
+    gradient of the mask into 0 * inf = NaN (zero valid pixels must give a zero, finite
+    gradient).  For the valid pixels, |u/W|, |v/H| <= 1 and z > ``min_depth``, so the
+    derivatives of the division are bounded.
     """
     N, C, H, W = source.shape
-    good = torch.isfinite(depth_t) & (depth_t > min_depth)
-    depth_safe = torch.where(good, depth_t, torch.ones_like(depth_t))
-    pts_t = pixel_rays(K_t, (H, W)) * depth_safe[..., None]                      # (N,H,W,3)
-    R = s_from_t[:, None, None, :3, :3]
-    t = s_from_t[:, None, None, :3, 3]
-    pts_s = (R @ pts_t[..., None])[..., 0] + t                                    # (N,H,W,3)
-    z = pts_s[..., 2]
-    in_front = z > min_depth
-    z_safe = torch.where(in_front, z, torch.full_like(z, min_depth))
-    proj = (K_s[:, None, None] @ pts_s[..., None])[..., 0]
-    u = proj[..., 0] / z_safe
-    v = proj[..., 1] / z_safe
+    with torch.no_grad():
+        good = torch.isfinite(depth_t) & (depth_t > min_depth)
+        proj0, z0 = _project(torch.where(good, depth_t, torch.ones_like(depth_t)), K_t, K_s, s_from_t, (H, W))
+        in_front = torch.isfinite(z0) & (z0 > min_depth)
+        z_div = torch.where(in_front, z0, torch.ones_like(z0))
+        gx0 = 2.0 * proj0[..., 0] / z_div / W - 1.0
+        gy0 = 2.0 * proj0[..., 1] / z_div / H - 1.0
+        inside = (gx0 > -1) & (gx0 < 1) & (gy0 > -1) & (gy0 < 1)                  # False for NaN
+        valid = good & in_front & inside
+    depth_safe = torch.where(valid, depth_t, torch.ones_like(depth_t))
+    proj, z = _project(depth_safe, K_t, K_s, s_from_t, (H, W))
+    z_safe = torch.where(valid, z, torch.ones_like(z))
+    proj_safe = torch.where(valid[..., None], proj, torch.zeros_like(proj))
     # align_corners=False: normalised -1 / +1 are the outer edges of the border pixels.
-    gx = 2.0 * u / W - 1.0
-    gy = 2.0 * v / H - 1.0
-    grid = torch.stack((gx, gy), dim=-1)
-    inside = (gx > -1) & (gx < 1) & (gy > -1) & (gy < 1)
-    valid = (good & in_front & inside & torch.isfinite(gx) & torch.isfinite(gy)).detach()
-    grid = torch.where(valid[..., None], grid, torch.zeros_like(grid))
+    gx = 2.0 * (proj_safe[..., 0] / z_safe) / W - 1.0
+    gy = 2.0 * (proj_safe[..., 1] / z_safe) / H - 1.0
+    grid = torch.where(valid[..., None], torch.stack((gx, gy), dim=-1), torch.zeros(1, dtype=gx.dtype,
+                                                                                      device=gx.device))
     warped = F.grid_sample(source, grid.to(source.dtype), mode="bilinear", padding_mode="border",
                            align_corners=False)
     return warped, valid

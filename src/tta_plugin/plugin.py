@@ -31,7 +31,7 @@ from .frames import prepare_frames
 
 log = logging.getLogger(__name__)
 
-__all__ = ["TTAPlugin", "install", "find_model"]
+__all__ = ["TTAPlugin", "install", "find_model", "host_resolution"]
 
 
 def find_model(pipeline: Any, hook_model: Any = None) -> nn.Module | None:
@@ -46,6 +46,19 @@ def find_model(pipeline: Any, hook_model: Any = None) -> nn.Module | None:
         return host_model
     if isinstance(hook_model, nn.Module):
         return hook_model
+    return None
+
+
+def host_resolution(pipeline: Any) -> int | None:
+    """The width (px) the host infers at, where the host says: ``pipeline.model.resolution``
+    (the in-tree ``TorchChunkModel``), ``pipeline.model.img_size`` or ``pipeline.img_size``
+    (an int).  None otherwise: then only the frames' own width caps adaptation (a
+    SwiftVGGT-style host hands over its model-input tensor, already at its width)."""
+    host_model = getattr(pipeline, "model", None)
+    for obj, name in ((host_model, "resolution"), (host_model, "img_size"), (pipeline, "img_size")):
+        v = getattr(obj, name, None) if obj is not None else None
+        if isinstance(v, int) and not isinstance(v, bool) and v >= 14:
+            return v
     return None
 
 
@@ -67,6 +80,9 @@ class TTAPlugin:
     :param output_adapter: decoder for a non-VGGT output format.
     :param forward: ``forward(model, images (1,S,3,H,W)) -> outputs`` for a model that is
         not called as ``model(images)``.
+    :param host_resolution_override: the width the host infers at; None finds it at the
+        first hook call (:func:`host_resolution`).  Adaptation runs at
+        ``min(config.resolution, host width, the frames' own width)``.
 
     Attributes:
         stats: one :class:`~tta_plugin.adapter.ChunkStats` per hook call, in order.
@@ -75,13 +91,14 @@ class TTAPlugin:
 
     def __init__(self, config: TTAConfig | None = None, model: nn.Module | None = None,
                  output_adapter: OutputAdapter | None = None, forward: ModelForward | None = None,
-                 **overrides: Any) -> None:
+                 host_resolution_override: int | None = None, **overrides: Any) -> None:
         cfg = config or TTAConfig()
         self.config = cfg.replace(**overrides) if overrides else cfg
         self.model = model
         self.output_adapter = output_adapter
         self.forward = forward
         self.pipeline: Any = None
+        self.host_resolution: int | None = host_resolution_override
         self.stats: list[ChunkStats] = []
         self._adapters: list[TestTimeAdapter] = []
         self._held: _HeldChunk | None = None
@@ -101,7 +118,7 @@ class TTAPlugin:
             if ad.model is model:
                 return ad
         ad = TestTimeAdapter(model, self.config, output_adapter=self.output_adapter, forward=self.forward,
-                             weak=self.model is None)
+                             weak=self.model is None, host_resolution=self.host_resolution)
         self._adapters.append(ad)
         return ad
 
@@ -137,7 +154,10 @@ class TTAPlugin:
             if model is None:
                 self.stats.append(ChunkStats(chunk=chunk_index, skip_reason="no model found"))
                 return
+            if self.host_resolution is None:
+                self.host_resolution = host_resolution(pipeline)
             adapter = self.adapter_for(model)
+            adapter.host_resolution = self.host_resolution
             if cfg.source == "current":
                 self.stats.append(adapter.adapt(images, chunk_index, indices, source_chunk=chunk_index))
             elif self._held is None:
@@ -160,7 +180,9 @@ class TTAPlugin:
         (so the host's full-resolution chunk is not held alive)."""
         if isinstance(images, torch.Tensor):
             cfg = self.config
-            frames = prepare_frames(images, cfg.n_frames, cfg.resolution, cfg.frame_selection, cfg.frame_stride)
+            res = cfg.resolution if not self.host_resolution else min(cfg.resolution, self.host_resolution)
+            frames = prepare_frames(images, cfg.n_frames, res, cfg.frame_selection, cfg.frame_stride,
+                                    no_upscale=True)
             kept = [indices[p] for p in frames.positions] if len(indices) == images.shape[-4] else []
             return _HeldChunk(chunk_index, frames.images.detach().clone(), kept)
         return _HeldChunk(chunk_index, list(images), indices)

@@ -37,26 +37,29 @@ and returns VGGT's dict: ``pose_enc`` (B,S,9), ``pose_enc_list``, ``depth`` (B,S
 and, in eval mode, ``images``.  As VGGT, the heads run with autocast disabled (in the
 parameters' own dtype); the aggregator runs under whatever autocast the caller set.
 
-Not built: VGGT's track head (TTA does not use it).  VGGT-1B's checkpoint is 5.03 GB of
-float32, 1.26 B parameters; without the track head :func:`vggt_1b_config` builds
-:data:`VGGT_1B_PARAMS` within 5 % of that (``tests/test_tta_vggt_arch.py`` counts it on
-the meta device).
+Not built: VGGT's track head (TTA does not use it).  At :func:`vggt_1b_config` the model
+has 1.19 B parameters (aggregator 909 M, of which the ViT-L/14 patch embedding 304 M;
+camera head 216 M; each DPT head 33 M): 0.8 % below the paper's "1.2 billion"
+(:data:`VGGT_1B_PARAMS`; ``tests/test_tta_vggt_arch.py`` counts it on the meta device,
+allocating nothing).  VGGT-1B's released checkpoint (about 5 GB of float32, so about
+1.26 B) also holds the track head, which is the rest of the difference.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from typing import Any, Sequence
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-__all__ = ["VGGTArchConfig", "VGGTArch", "vggt_1b_config", "small_config", "VGGT_1B_PARAMS", "count_parameters"]
+__all__ = ["VGGTArchConfig", "VGGTArch", "vggt_1b_config", "small_config", "trained_config", "load_trained_small",
+           "VGGT_1B_PARAMS", "TRAINED_WEIGHTS", "count_parameters"]
 
-#: VGGT-1B's parameter count (its released checkpoint: 5.03 GB of float32 weights).
-VGGT_1B_PARAMS = 1.26e9
+#: VGGT-1B's parameter count as the paper states it ("1.2 billion parameters").
+VGGT_1B_PARAMS = 1.2e9
 
 _MEAN = (0.485, 0.456, 0.406)
 _STD = (0.229, 0.224, 0.225)
@@ -75,7 +78,8 @@ class VGGTArchConfig:
     :param dpt_features: DPT fusion width (256); ``dpt_out_channels`` of the 4 projections
         ((256, 512, 1024, 1024)); ``intermediate_layers``: which aggregator layers feed
         them (VGGT: (4, 11, 17, 23); None: the same fractions of ``depth``).
-    :param img_size: square size the patch ViT's position table is built for (518).
+    :param img_size: square size the patch ViT's position table is built for (VGGT: 518;
+        the small default 56 keeps the table small; it is interpolated to any input).
     """
 
     embed_dim: int = 32
@@ -90,9 +94,9 @@ class VGGTArchConfig:
     camera_heads: int = 2
     camera_iters: int = 4
     dpt_features: int = 16
-    dpt_out_channels: tuple[int, ...] = (16, 32, 64, 64)
+    dpt_out_channels: tuple[int, ...] = (16, 16, 32, 32)
     intermediate_layers: tuple[int, ...] | None = None
-    img_size: int = 518
+    img_size: int = 56
     rope_freq: float = 100.0
     init_values: float = 0.01
 
@@ -109,14 +113,41 @@ def vggt_1b_config() -> VGGTArchConfig:
     """VGGT-1B's published sizes (ViT-L/14 patch embedding, 24 AA pairs at 1024, heads at 2048)."""
     return VGGTArchConfig(embed_dim=1024, depth=24, num_heads=16, patch_dim=1024, patch_depth=24, patch_heads=16,
                           camera_trunk_depth=4, camera_heads=16, dpt_features=256,
-                          dpt_out_channels=(256, 512, 1024, 1024), intermediate_layers=(4, 11, 17, 23))
+                          dpt_out_channels=(256, 512, 1024, 1024), intermediate_layers=(4, 11, 17, 23), img_size=518)
 
 
-def small_config(width: int = 32, depth: int = 2, heads: int = 2) -> VGGTArchConfig:
-    """A CPU-sized model of ``width`` (a multiple of 4 * heads) and ``depth`` pairs."""
+def small_config(width: int = 32, depth: int = 2, heads: int = 2, img_size: int = 518) -> VGGTArchConfig:
+    """A CPU-sized model of ``width`` (a multiple of 4 * heads) and ``depth`` pairs, with
+    VGGT's proportions (one patch-ViT block, a one-block camera trunk, DPT heads at width/2)."""
     return VGGTArchConfig(embed_dim=width, depth=depth, num_heads=heads, patch_dim=width, patch_depth=1,
                           patch_heads=heads, camera_trunk_depth=1, camera_heads=heads,
-                          dpt_features=max(8, width // 2), dpt_out_channels=(width // 2, width, 2 * width, 2 * width))
+                          dpt_features=max(8, width // 2), dpt_out_channels=(width // 2, width, 2 * width, 2 * width),
+                          img_size=img_size)
+
+
+#: package-data file of the small model trained on the rendered drive (float16 state dict)
+TRAINED_WEIGHTS = "weights/vggt_arch_small.pt"
+
+
+def trained_config() -> VGGTArchConfig:
+    """The size of the shipped trained model: :class:`VGGTArchConfig`'s defaults."""
+    return VGGTArchConfig()
+
+
+def load_trained_small(dtype: torch.dtype = torch.float32) -> "VGGTArch":
+    """The small model briefly trained (supervised) on the clean rendered drive, in eval mode.
+
+    Weights: ``tta_plugin/testing/weights/vggt_arch_small.pt`` (float16, written by
+    ``benchmarks/bench_tta_domain_shift.py --train``); returned in ``dtype``.
+    """
+    from importlib import resources
+
+    ref = resources.files("tta_plugin.testing").joinpath(TRAINED_WEIGHTS)
+    with resources.as_file(ref) as path:
+        blob = torch.load(path, map_location="cpu", weights_only=True)
+    model = VGGTArch(VGGTArchConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in blob["config"].items()}))
+    model.load_state_dict({k: v.float() for k, v in blob["state_dict"].items()})
+    return model.to(dtype).eval()
 
 
 def count_parameters(module: nn.Module) -> int:

@@ -2,7 +2,7 @@
 
 VGGT-Long's pipeline calls ``self.model.infer_chunk(image_paths)`` on an adapter object
 whose ``.model`` is the torch VGGT.  :class:`TorchChunkModel` is that object for the
-in-tree loop (with :class:`~tta_plugin.tiny_model.TinyVGGT`, or a real VGGT): it loads
+in-tree loop (with :class:`~tta_plugin.testing.tiny_model.TinyVGGT`, or a real VGGT): it loads
 and resizes the chunk's images, runs the model without gradients and returns the chunk
 dict in VGGT-Long's format (frames F, maps H x W):
 
@@ -20,8 +20,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from .decoding import OutputAdapter, decode_vggt_outputs
-from .frames import prepare_frames
+from ..decoding import OutputAdapter, decode_vggt_outputs
+from ..frames import prepare_frames
 
 __all__ = ["TorchChunkModel"]
 
@@ -32,12 +32,17 @@ class TorchChunkModel:
     :param model: a VGGT-format torch module (``model(images (1,S,3,H,W))`` -> VGGT dict).
     :param resolution: inference width (VGGT: 518), a multiple of 14.
     :param output_adapter: decoder for other output formats.
+    :param autocast: run inference under ``torch.autocast`` as VGGT-Long's
+        ``VGGTAdapter.infer_chunk`` does (bfloat16 where supported, else float16); None:
+        on CUDA only; True: also on CPU (bfloat16).  Inputs go to the model's dtype.
     """
 
-    def __init__(self, model: nn.Module, resolution: int = 518, output_adapter: OutputAdapter | None = None) -> None:
+    def __init__(self, model: nn.Module, resolution: int = 518, output_adapter: OutputAdapter | None = None,
+                 autocast: bool | None = None) -> None:
         self.model = model
         self.resolution = int(resolution)
         self.output_adapter = output_adapter or decode_vggt_outputs
+        self.autocast = autocast
         self.calls = 0
 
     def _device(self) -> torch.device:
@@ -53,13 +58,21 @@ class TorchChunkModel:
         was_training = self.model.training
         self.model.eval()
         try:
+            dtype = next((p.dtype for p in self.model.parameters() if p.is_floating_point()), torch.float32)
+            x = frames.images[None].to(dtype)
+            use_ac = device.type == "cuda" if self.autocast is None else bool(self.autocast)
             with torch.no_grad():
-                if device.type == "cuda":
-                    dtype = torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
-                    with torch.autocast("cuda", dtype=dtype):
-                        out = self.model(frames.images[None])
+                if use_ac:
+                    if dtype in (torch.bfloat16, torch.float16):
+                        ac = dtype                  # a half-precision model: autocast in its dtype
+                    elif device.type == "cuda":
+                        ac = torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
+                    else:
+                        ac = torch.bfloat16
+                    with torch.autocast(device.type, dtype=ac):
+                        out = self.model(x)
                 else:
-                    out = self.model(frames.images[None])
+                    out = self.model(x)
                 dec = self.output_adapter(out, frames.image_hw).float()
         finally:
             self.model.train(was_training)
@@ -82,6 +95,6 @@ class TorchChunkModel:
 
 
 def _unproject(dec: Any) -> torch.Tensor:
-    from .decoding import unproject_depth
+    from ..decoding import unproject_depth
 
     return unproject_depth(dec.depth, dec.intrinsics, dec.world_from_cam)

@@ -198,7 +198,7 @@ def supervised_targets(cam_from_world: torch.Tensor, intrinsics: torch.Tensor, d
     :return: ``pose_enc`` (S,9) relative to the first camera (VGGT's world frame) and
         ``world_points`` (S,H,W,3) in that frame.
     """
-    from .decoding import extri_intri_to_pose_encoding, invert_rigid, unproject_depth
+    from ..decoding import extri_intri_to_pose_encoding, invert_rigid, unproject_depth
 
     rel = cam_from_world @ invert_rigid(cam_from_world[:1])
     hw = tuple(depth.shape[-2:])
