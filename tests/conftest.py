@@ -11,6 +11,16 @@ PROJECT_ROOT = Path(__file__).resolve().parents[1]
 KITTI_DIR = PROJECT_ROOT.parent / "shared" / "data" / "kitti_odometry_gt"
 
 
+def drifted(T: np.ndarray, step: int, factor: float) -> np.ndarray:
+    """An estimate of the (N,4,4) camera-to-world poses ``T`` whose chunk k (increments
+    i // step == k) is scaled by factor**k along the path: compounding scale drift."""
+    P = T[:, :3, 3]
+    d = np.diff(P, axis=0) * (factor ** (np.arange(P.shape[0] - 1) // step))[:, None]
+    out = T.copy()
+    out[:, :3, 3] = np.concatenate([P[:1], P[:1] + np.cumsum(d, axis=0)])
+    return out
+
+
 def kitti_path(seq: str) -> Path:
     """Path of a KITTI ground-truth sequence in ../shared/data, or skip the test."""
     p = KITTI_DIR / f"{seq}.txt"

@@ -29,6 +29,7 @@ from vggt_align.evaluation import (
 from chunk_adapters.io.pose_io import write_poses
 from chunk_adapters.core.sim3 import Sim3
 from chunk_adapters.sim.model import load_trajectory
+from conftest import drifted
 
 @pytest.fixture(scope="module")
 def kitti() -> np.ndarray:
@@ -48,15 +49,6 @@ def _noisy(T: np.ndarray, seed: int, sigma_t: float = 0.3, sigma_r_deg: float = 
     out[:, :3, 3] += rng.normal(0, sigma_t, (T.shape[0], 3))
     dR = Rotation.from_rotvec(np.radians(sigma_r_deg) * rng.normal(size=(T.shape[0], 3))).as_matrix()
     out[:, :3, :3] = T[:, :3, :3] @ dR
-    return out
-
-
-def _drifted(T: np.ndarray, step: int, factor: float) -> np.ndarray:
-    """An estimate whose chunk k (increments i // step == k) is scaled by factor**k along the path."""
-    P = T[:, :3, 3]
-    d = np.diff(P, axis=0) * (factor ** (np.arange(P.shape[0] - 1) // step))[:, None]
-    out = T.copy()
-    out[:, :3, 3] = np.concatenate([P[:1], P[:1] + np.cumsum(d, axis=0)])
     return out
 
 
@@ -130,7 +122,7 @@ def test_rpe_known_rotation_drift(kitti):
 
 def test_rpe_translation_scale_error(kitti):
     """Doubling the path in the second half gives a clear translation error; identical gives none."""
-    est = _drifted(kitti, 150, 2.0)
+    est = drifted(kitti, 150, 2.0)
     r = rpe(kitti, est, delta_m=KITTI_SEGMENT_LENGTHS)
     assert r["trans_pct"] > 5.0
     assert r["per_length"]["100"]["n_segments"] > 0
@@ -152,7 +144,7 @@ def test_scale_ratio_sigma_zero_for_perfect_scale(kitti):
 
 def test_scale_ratio_detects_two_percent_drift(kitti):
     step = 50
-    est = _random_sim3(10, 0.3).apply_to_poses(_drifted(kitti, step, 1.02))
+    est = _random_sim3(10, 0.3).apply_to_poses(drifted(kitti, step, 1.02))
     # Non-overlapping chunks aligned with the drift: each ratio is exactly 1.02 x the previous.
     r0 = chunk_scale_ratios(kitti, est, chunk_ranges(len(kitti), step, 0))
     assert len(r0) == 6
@@ -169,7 +161,7 @@ def test_scale_ratio_displacement_method(kitti):
     perfect = _random_sim3(15, 0.7).apply_to_poses(kitti)
     r = chunk_scale_ratios(kitti, perfect, chunk_ranges(len(kitti), 60, 30), method="displacement")
     assert np.allclose(r, 1.0, atol=1e-9)
-    drift = chunk_scale_ratios(kitti, _drifted(kitti, step, 1.02), chunk_ranges(len(kitti), step, 0),
+    drift = chunk_scale_ratios(kitti, drifted(kitti, step, 1.02), chunk_ranges(len(kitti), step, 0),
                                method="displacement")
     assert np.allclose(drift[1:] / drift[:-1], 1.02, rtol=1e-9)
     assert scale_ratio_std(drift) > 0.01
@@ -275,7 +267,7 @@ def test_evaluate_trajectory_report(kitti):
 @pytest.mark.parametrize("fmt", ["kitti", "vggt_long", "tum"])
 def test_evaluate_files_all_formats(kitti, tmp_path, fmt):
     gt_path = write_poses(tmp_path / "gt.txt", kitti, "kitti")
-    est = _random_sim3(14, 2.0).apply_to_poses(_drifted(kitti, 60, 1.02))
+    est = _random_sim3(14, 2.0).apply_to_poses(drifted(kitti, 60, 1.02))
     est_path = write_poses(tmp_path / f"est_{fmt}.txt", est, fmt)
     res = evaluate_files(gt_path, est_path, chunk_size=60, overlap=0)
     assert res["est_format"] == fmt and res["gt_format"] == "kitti"

@@ -12,6 +12,7 @@ pytest.importorskip("matplotlib", reason="matplotlib not installed (pip install 
 from vggt_align.evaluation import EvaluationError, chunk_ranges, chunk_scale_ratios  # noqa: E402
 from vggt_align.plots import plot_scale_ratios, plot_trajectories, write_evaluation_plots  # noqa: E402
 from chunk_adapters.core.sim3 import Sim3  # noqa: E402
+from conftest import drifted
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
@@ -26,21 +27,13 @@ def _loop(n: int = 200) -> np.ndarray:
     return T
 
 
-def _drifted(T: np.ndarray, step: int, factor: float) -> np.ndarray:
-    P = T[:, :3, 3]
-    d = np.diff(P, axis=0) * (factor ** (np.arange(P.shape[0] - 1) // step))[:, None]
-    out = T.copy()
-    out[:, :3, 3] = np.concatenate([P[:1], P[:1] + np.cumsum(d, axis=0)])
-    return out
-
-
 def _is_png(p: Path) -> bool:
     return p.is_file() and p.stat().st_size > 1000 and p.read_bytes()[:8] == PNG_MAGIC
 
 
 def test_plot_trajectories_writes_png(tmp_path):
     gt = _loop()
-    ests = {"without SGIA": Sim3(0.3, np.eye(3), [1, 2, 3]).apply_to_poses(_drifted(gt, 40, 1.05)),
+    ests = {"without SGIA": Sim3(0.3, np.eye(3), [1, 2, 3]).apply_to_poses(drifted(gt, 40, 1.05)),
             "with SGIA": Sim3(0.3).apply_to_poses(gt)}
     out = plot_trajectories(gt, ests, tmp_path / "sub" / "traj.png", title="loop")
     assert out == tmp_path / "sub" / "traj.png" and _is_png(out)
@@ -55,7 +48,7 @@ def test_plot_scale_ratios_writes_png_with_gaps(tmp_path):
 def test_write_evaluation_plots(tmp_path):
     gt = _loop()
     ranges = chunk_ranges(len(gt), 40, 20)
-    est = _drifted(gt, 20, 1.02)
+    est = drifted(gt, 20, 1.02)
     paths = write_evaluation_plots(gt, {"estimate": est}, tmp_path, chunk_ranges=ranges)
     assert [p.name for p in paths] == ["trajectory.png", "scale_ratios.png"]
     assert all(_is_png(p) for p in paths)

@@ -161,8 +161,7 @@ def test_install_rejects_an_unsupported_pipeline_and_bad_config():
 
 
 def test_install_end_to_end_on_the_in_tree_vggt_long_loop(tmp_path):
-    pytest.importorskip("chunk_adapters.hosts.vggt_long")
-    loop = pytest.importorskip("chunk_adapters.loops.vggt_long")
+    import chunk_adapters.loops.vggt_long as loop
     from tta_plugin.testing.chunk_model import TorchChunkModel
 
     n, chunk, overlap = 14, 6, 2

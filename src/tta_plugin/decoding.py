@@ -322,8 +322,3 @@ def unproject_depth(depth: torch.Tensor, K: torch.Tensor, world_from_cam: torch.
     R = world_from_cam[..., None, None, :3, :3]
     t = world_from_cam[..., None, None, :3, 3]
     return (R @ pts[..., None])[..., 0] + t
-
-
-def fov_from_focal(focal: float, size: int) -> float:
-    """Field of view (radians) of a focal length in pixels over ``size`` pixels."""
-    return 2.0 * math.atan((size / 2.0) / focal)

@@ -23,6 +23,7 @@ import torch
 from torch import nn
 
 from chunk_adapters.core.hookspecs import hookimpl
+from chunk_adapters.hosts.base import resolve_torch_model
 
 from .adapter import ChunkStats, ModelForward, TestTimeAdapter
 from .config import TTAConfig
@@ -35,18 +36,14 @@ __all__ = ["TTAPlugin", "install", "find_model", "host_resolution"]
 
 
 def find_model(pipeline: Any, hook_model: Any = None) -> nn.Module | None:
-    """The torch model to adapt: ``pipeline.model.model`` (VGGT-Long's adapter object holds
-    the torch VGGT as ``.model``), else ``pipeline.model`` if it is a module, else the
-    hook's ``model`` argument."""
-    host_model = getattr(pipeline, "model", None)
-    inner = getattr(host_model, "model", None) if host_model is not None else None
-    if isinstance(inner, nn.Module):
-        return inner
-    if isinstance(host_model, nn.Module):
-        return host_model
-    if isinstance(hook_model, nn.Module):
-        return hook_model
-    return None
+    """The torch model to adapt: the module behind the host's ``pipeline.model``
+    (VGGT-Long's adapter object holds the torch VGGT as ``.model``; SwiftVGGT's
+    ``pipeline.model`` is the module itself), found as the adapters find it
+    (:func:`chunk_adapters.hosts.base.resolve_torch_model`), else the hook's ``model``."""
+    found = resolve_torch_model(getattr(pipeline, "model", None))
+    if isinstance(found, nn.Module):
+        return found
+    return hook_model if isinstance(hook_model, nn.Module) else None
 
 
 def host_resolution(pipeline: Any) -> int | None:

@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 from typing import Sequence
 
+from chunk_adapters.core.chunking import DEFAULT_CHUNK_SIZE, DEFAULT_OVERLAP
 from vggt_align import __version__
 from vggt_align.realign_hosts import HOSTS
 
@@ -88,8 +89,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--gt", type=Path, default=None, help="KITTI pose file (12 numbers per line); default: the "
                    "shipped KITTI sequence 07")
     p.add_argument("--out", type=Path, required=True, help="output folder for chunk_<i>.npy")
-    p.add_argument("--chunk-size", type=_positive_int, default=60)
-    p.add_argument("--overlap", type=_nonneg_int, default=30)
+    p.add_argument("--chunk-size", type=_positive_int, default=DEFAULT_CHUNK_SIZE)
+    p.add_argument("--overlap", type=_nonneg_int, default=DEFAULT_OVERLAP)
     p.add_argument("--seed", type=_seed, default=0)
     p.add_argument("--height", type=_positive_int, default=None, help="point-map height in pixels (default 56)")
     p.add_argument("--width", type=_positive_int, default=None, help="point-map width in pixels (default 182)")
@@ -149,8 +150,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--est", type=Path, required=True)
     p.add_argument("--json", type=Path, default=None, help="write the metrics here")
     p.add_argument("--plot", type=Path, default=None, help="write trajectory.png and scale_ratio.png here")
-    p.add_argument("--chunk-size", type=_positive_int, default=60, help="for the per-chunk scale ratio")
-    p.add_argument("--overlap", type=_nonneg_int, default=30)
+    p.add_argument("--chunk-size", type=_positive_int, default=DEFAULT_CHUNK_SIZE, help="for the per-chunk scale ratio")
+    p.add_argument("--overlap", type=_nonneg_int, default=DEFAULT_OVERLAP)
     p.add_argument("--se3", action="store_true", help="align with SE(3) instead of Sim(3) before the ATE")
     p.add_argument("--scale-method", choices=("path", "displacement"), default="path",
                    help="per-chunk scale ratio: path-length ratio (the paper's) or least-squares displacement fit")
@@ -162,8 +163,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, default=Path("demo_out"))
     p.add_argument("--gt", type=Path, default=None)
     p.add_argument("--max-frames", type=_positive_int, default=None)
-    p.add_argument("--chunk-size", type=_positive_int, default=60)
-    p.add_argument("--overlap", type=_positive_int, default=30)
+    p.add_argument("--chunk-size", type=_positive_int, default=DEFAULT_CHUNK_SIZE)
+    p.add_argument("--overlap", type=_positive_int, default=DEFAULT_OVERLAP)
     p.add_argument("--seed", type=_seed, default=0)
     p.add_argument("--no-plots", action="store_true")
     return ap
