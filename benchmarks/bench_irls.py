@@ -1,16 +1,20 @@
-"""Overlap IRLS speed: the vectorised ``weighted_align_point_maps`` against a straightforward
-numpy implementation of the same procedure in the style of VGGT-Long's numpy path
-(per-frame masking and concatenation, centred copies and a fresh weighted fit per iteration).
+"""Overlap IRLS speed: the vectorised ``weighted_align_point_maps`` against VGGT-Long's numpy and
+numba procedures, written as straightforward reference code (``irls_reference.py``: per-frame
+masking and concatenation, centred copies and a fresh weighted fit per iteration; the numba
+column uses ``@njit`` kernels as the host does, and is left out when numba is not installed).
 
-Both run on the same 30-frame overlap at 294x518 (4.6 M correspondences), side by side,
-several repeats; prints medians and the ratio and writes JSON.
+All run on the same overlap (default 30 frames at 294x518: 4.6 M correspondences), in a
+shuffled order per repeat; the whole call is timed (correspondences included); numba's
+compilation is done before timing, as the host warms it up.  Prints medians, spread and the
+speed-ups of each vectorised path over its host procedure, and how far the results agree.
 
-    python benchmarks/bench_irls.py [--frames 30 --height 294 --width 518 --repeats 3 --json F]
+    python benchmarks/bench_irls.py [--frames 30 --height 294 --width 518 --repeats 5 --json F]
 """
 
 from __future__ import annotations
 
 import argparse
+import random
 import statistics
 import time
 from pathlib import Path
@@ -18,66 +22,36 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from chunk_adapters.io.atomic import atomic_write_json
-from chunk_adapters.align.irls import weighted_align_point_maps
+import irls_reference as ref
+from chunk_adapters.align.irls import conf_threshold_rule, weighted_align_point_maps
 from chunk_adapters.core.sim3 import Sim3
+from chunk_adapters.io.atomic import atomic_write_json
 from chunk_adapters.loops.vggt_long import default_config
 
 
-# --------------------------------------------------------------- straightforward reference
-def _ref_weighted_sim3(src, tgt, w, with_scale=True):
-    wn = w / w.sum()
-    mu_s = np.sum(wn[:, None] * src, axis=0)
-    mu_t = np.sum(wn[:, None] * tgt, axis=0)
-    sc = src - mu_s
-    tc = tgt - mu_t
-    if with_scale:
-        s = np.sqrt(np.sum(wn * np.sum(tc ** 2, axis=1))) / np.sqrt(np.sum(wn * np.sum(sc ** 2, axis=1)))
-    else:
-        s = 1.0
-    H = ((s * sc) * np.sqrt(wn)[:, None]).T @ (tc * np.sqrt(wn)[:, None])
-    U, _, Vt = np.linalg.svd(H)
-    R = Vt.T @ U.T
-    if np.linalg.det(R) < 0:
-        Vt[2, :] *= -1
-        R = Vt.T @ U.T
-    return s, R, mu_t - s * R @ mu_s
-
-
-def reference_align(p1, c1, p2, c2, thr, delta=0.1, max_iters=5, tol=1e-9):
-    a, b, ws = [], [], []
-    for i in range(min(len(p1), len(p2))):
-        idx = np.where((c1[i] > thr) & (c2[i] > thr))
-        a.append(p1[i][idx])
-        b.append(p2[i][idx])
-        ws.append(np.sqrt(c1[i][idx] * c2[i][idx]))
-    tgt, src, w0 = np.concatenate(a), np.concatenate(b), np.concatenate(ws)
-    s, R, t = _ref_weighted_sim3(src, tgt, w0)
-    prev = np.inf
-    for _ in range(max_iters):
-        res = np.linalg.norm(tgt - (s * (src @ R.T) + t), axis=1)
-        hw = np.ones_like(res)
-        big = res > delta
-        hw[big] = delta / res[big]
-        cw = w0 * hw
-        cw /= cw.sum() + 1e-12
-        s2, R2, t2 = _ref_weighted_sim3(src, tgt, cw)
-        err = np.sum(np.where(res <= delta, 0.5 * res ** 2, delta * (res - 0.5 * delta)) * w0)
-        if abs(prev - err) < tol * prev:
-            break
-        s, R, t, prev = s2, R2, t2, err
-    return s, R, t
-
-
 def make_overlap(frames, h, w, seed=0):
+    """Two overlap point maps (chunk a = true Sim(3) of chunk b, 1 cm noise, 10 % gross outliers)."""
     rng = np.random.default_rng(seed)
     true = Sim3(1.23, Rotation.from_rotvec([0.01, 0.2, -0.02]).as_matrix(), [0.3, 0.0, 1.5])
     pb = rng.normal(0, 1, size=(frames, h, w, 3)).astype(np.float32) * np.float32(3)
-    pa = true.apply(pb) + rng.normal(0, 0.01, size=pb.shape).astype(np.float32)
+    pa = true.apply(pb).astype(np.float32) + rng.normal(0, 0.01, size=pb.shape).astype(np.float32)
     out = rng.random((frames, h, w)) < 0.1
     pa[out] += rng.normal(0, 2, size=(int(out.sum()), 3)).astype(np.float32)
-    conf = rng.uniform(1, 10, size=(frames, h, w)).astype(np.float32)
-    return pa, conf, pb, conf.copy(), true
+    conf1 = rng.uniform(1, 10, size=(frames, h, w)).astype(np.float32)
+    conf2 = rng.uniform(1, 10, size=(frames, h, w)).astype(np.float32)
+    return pa, conf1, pb, conf2, true
+
+
+def _host(proc):
+    def run(pa, c1, pb, c2, thr):
+        tgt, src, w = ref.correspondences(pa, c1, pb, c2, thr)
+        return proc(src, tgt, w)
+    return run
+
+
+def _ours(method):
+    cfg = default_config(align_method=method)
+    return lambda pa, c1, pb, c2, thr: weighted_align_point_maps(pa, c1, pb, c2, thr, cfg)
 
 
 def main(argv=None) -> dict:
@@ -85,33 +59,54 @@ def main(argv=None) -> dict:
     ap.add_argument("--frames", type=int, default=30)
     ap.add_argument("--height", type=int, default=294)
     ap.add_argument("--width", type=int, default=518)
-    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", type=Path, default=Path(__file__).parent / "results" / "irls.json")
     args = ap.parse_args(argv)
-    pa, c1, pb, c2, true = make_overlap(args.frames, args.height, args.width)
-    thr = 0.1 * min(np.median(c1), np.median(c2))
-    ours, ref = [], []
-    for _ in range(args.repeats):  # interleaved, side by side
-        t0 = time.perf_counter()
-        s_o, R_o, _ = weighted_align_point_maps(pa, c1, pb, c2, thr, default_config())
-        ours.append(time.perf_counter() - t0)
-        t0 = time.perf_counter()
-        s_r, R_r, _ = reference_align(pa, c1, pb, c2, thr)
-        ref.append(time.perf_counter() - t0)
+    pa, c1, pb, c2, true = make_overlap(args.frames, args.height, args.width, args.seed)
+    thr = conf_threshold_rule(c1, c2)
+    n_corr = int(((c1 > thr) & (c2 > thr)).sum())
+    runs = {"ours numpy (float64)": _ours("numpy"), "ours numba (float32)": _ours("numba"),
+            "host numpy": _host(ref.robust_numpy)}
+    if ref.HAVE_NUMBA:
+        runs["host numba"] = _host(ref.robust_numba)
+        ref.robust_numba(pb[0, :4].reshape(-1, 3), pa[0, :4].reshape(-1, 3), c1[0, :4].reshape(-1))  # compile
+    times = {k: [] for k in runs}
+    results = {}
+    order_rng = random.Random(args.seed)
+    for _ in range(args.repeats):
+        names = list(runs)
+        order_rng.shuffle(names)
+        for name in names:
+            t0 = time.perf_counter()
+            results[name] = runs[name](pa, c1, pb, c2, thr)
+            times[name].append(time.perf_counter() - t0)
+    med = {k: statistics.median(v) for k, v in times.items()}
     res = {
-        "correspondences": int(pa.shape[0] * pa.shape[1] * pa.shape[2]),
-        "shape": [args.frames, args.height, args.width],
-        "ours_s_median": statistics.median(ours), "reference_s_median": statistics.median(ref),
-        "speedup": statistics.median(ref) / statistics.median(ours),
-        "ours_scale_error": abs(s_o - true.s), "reference_scale_error": abs(s_r - true.s),
-        "repeats": args.repeats,
+        "correspondences": n_corr, "shape": [args.frames, args.height, args.width], "repeats": args.repeats,
+        "numba_installed": ref.HAVE_NUMBA,
+        "median_s": med, "min_s": {k: min(v) for k, v in times.items()}, "max_s": {k: max(v) for k, v in times.items()},
+        "speedup_numpy": med["host numpy"] / med["ours numpy (float64)"],
+        "scale_error": {k: abs(float(r[0]) - true.s) for k, r in results.items()},
+        "agreement_numpy": abs(float(results["ours numpy (float64)"][0]) - float(results["host numpy"][0])),
     }
-    print(f"IRLS on {args.frames}x{args.height}x{args.width} overlap ({res['correspondences']:,} correspondences)")
-    print(f"  vectorised : {res['ours_s_median']:.3f} s   |s - s_true| = {res['ours_scale_error']:.2e}")
-    print(f"  reference  : {res['reference_s_median']:.3f} s   |s - s_true| = {res['reference_scale_error']:.2e}")
-    print(f"  speed-up   : {res['speedup']:.2f}x (median of {args.repeats})")
+    if ref.HAVE_NUMBA:
+        res["speedup_numba"] = med["host numba"] / med["ours numba (float32)"]
+        res["agreement_numba"] = abs(float(results["ours numba (float32)"][0]) - float(results["host numba"][0]))
+    print(f"IRLS on a {args.frames}x{args.height}x{args.width} overlap ({n_corr:,} correspondences), "
+          f"{args.repeats} repeats in shuffled order")
+    print(f"  {'procedure':<22} {'median s':>9} {'min':>7} {'max':>7}  |s - s_true|")
+    for k in runs:
+        print(f"  {k:<22} {med[k]:9.3f} {res['min_s'][k]:7.3f} {res['max_s'][k]:7.3f}  {res['scale_error'][k]:.2e}")
+    print(f"  speed-up over the host's numpy path: {res['speedup_numpy']:.2f}x "
+          f"(scales agree to {res['agreement_numpy']:.1e})")
+    if ref.HAVE_NUMBA:
+        print(f"  speed-up over the host's numba path: {res['speedup_numba']:.2f}x "
+              f"(scales agree to {res['agreement_numba']:.1e})")
+    else:
+        print("  numba not installed: no host numba column")
     atomic_write_json(args.json, res)
-    print(f"  json       : {args.json}")
+    print(f"  json: {args.json}")
     return res
 
 

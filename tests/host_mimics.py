@@ -10,6 +10,12 @@ order, argument lists, the module globals the hosts call through (VGGT-Long's
 with a batch axis from the models, squeezed to numpy; chunk files or ``temp_storage``;
 world-to-camera (F,3,4) extrinsics in SwiftVGGT) and the output files.
 
+The hosts' numerics are the mimics' own, not the library's: VGGT-Long's alignment is the
+benchmark's straightforward reference code (``benchmarks/irls_reference.py``: per-frame masks,
+centred copies, the numpy or the float32 numba path by ``align_method``); SwiftVGGT's depth
+alignment, unprojection, Umeyama and both hosts' accumulation are written below.  So the
+in-tree loops can be checked against them (tests/test_host_reference.py).
+
 What is simplified, because no adapter reaches it: image loading (images are virtual
 paths / rendered frames; SwiftVGGT's rendered frames carry their frame number in pixel
 (0, 0) of channel 0 so that the mimic VGGT knows which frames it sees), loop *detection*
@@ -27,6 +33,7 @@ from __future__ import annotations
 import bisect
 import glob
 import os
+import sys
 from argparse import Namespace
 from pathlib import Path
 
@@ -34,11 +41,12 @@ import numpy as np
 import torch
 from torch import nn
 
-from chunk_adapters.align.irls import irls_config_from_host, overlap_correspondences, robust_sim3
 from chunk_adapters.core.sim3 import Sim3
-from chunk_adapters.align.swift import (align_intrinsics_and_depth, apply_sim3_direct,  # noqa: F401
-                                        umeyama_sim3, unproject_depth_map_to_point_map)
-from chunk_adapters.loops.swiftvggt import accumulate_sim3_transforms
+
+_BENCH = str(Path(__file__).resolve().parents[1] / "benchmarks")
+if _BENCH not in sys.path:
+    sys.path.insert(0, _BENCH)
+import irls_reference  # noqa: E402 - benchmarks/: the host's alignment as straightforward reference code
 
 # Every call of the module-level alignment functions, for the tests: (function, n_points or shape).
 CALLS: list = []
@@ -55,6 +63,18 @@ class TinyNormNet(nn.Module):
 
     def forward(self, x):  # pragma: no cover - never called by the mimics
         return self.head(self.norm(x))
+
+
+def accumulate_sim3_transforms(transforms):
+    """Both hosts' chaining: entry i (chunk i+1 -> chunk i) becomes chunk i+1 -> chunk 0."""
+    out = []
+    for s_n, R_n, t_n in transforms:
+        if not out:
+            out.append((s_n, R_n, t_n))
+            continue
+        s_c, R_c, t_c = out[-1]
+        out.append((s_c * s_n, R_c @ R_n, s_c * (R_c @ t_n) + t_c))
+    return out
 
 
 def remove_duplicates(data_list):
@@ -108,11 +128,17 @@ def compute_sim3_ij(S_i, S_j):
 
 
 class Sim3LoopOptimizer:
-    """Records what it is given; returns a *new* list equal to the sequential transforms."""
+    """Records what it is given; returns a *new* list equal to the sequential transforms, or,
+    with ``mimic_optimise`` in the config (VGGT-Long: ``config['Loop']``; SwiftVGGT: ``args``),
+    the sequential transforms of a solved Sim(3) pose graph (our own,
+    :func:`chunk_adapters.align.posegraph.optimize_pose_graph`: the hosts solve the same graph
+    with pypose)."""
 
     def __init__(self, config):
         self.config = config
         self.inputs = []
+        loop_cfg = config.get("Loop", {}) if isinstance(config, dict) else vars(config)
+        self.solve = bool(loop_cfg.get("mimic_optimise", False))
 
     def sequential_to_absolute_poses(self, sim3_list):
         acc = accumulate_sim3_transforms(sim3_list)
@@ -120,22 +146,29 @@ class Sim3LoopOptimizer:
 
     def optimize(self, sim3_list, loop_sim3_list):
         self.inputs.append(([tuple(x) for x in sim3_list], list(loop_sim3_list)))
+        if self.solve and len(loop_sim3_list):
+            from chunk_adapters.align.posegraph import optimize_pose_graph
+
+            return optimize_pose_graph(sim3_list, loop_sim3_list).sequential
         return [(s, np.array(R), np.array(t)) for s, R, t in sim3_list]
 
 
 # =========================================================================== VGGT-Long
 def weighted_align_point_maps(point_map1, conf1, point_map2, conf2, mask, conf_threshold, config,
                               precompute_scale=None):
-    """VGGT-Long's module-level aligner (point_map2 -> point_map1), current signature."""
-    p1, p2, c1, c2 = point_map1, point_map2, conf1, conf2
+    """VGGT-Long's module-level aligner (point_map2 -> point_map1): per-frame masks, then the
+    host's numpy or numba-path IRLS (``config['Model']['align_method']``), from the benchmark's
+    straightforward reference code (not the library's vectorised one)."""
+    c1, c2 = conf1, conf2
     if mask is not None:
         m = np.asarray(mask, dtype=bool)
         c1 = np.where(m, c1, -np.inf)
         c2 = np.where(m, c2, -np.inf)
-    pts1, pts2, w = overlap_correspondences(p1, c1, p2, c2, conf_threshold)
-    CALLS.append(("weighted_align_point_maps", int(pts1.shape[0])))
-    T = robust_sim3(pts2, pts1, w, irls_config_from_host(config))
-    return np.float64(T.s), T.R, T.t
+    if precompute_scale is not None:
+        point_map2 = point_map2 * precompute_scale
+    s, R, t = irls_reference.align_point_maps(point_map1, c1, point_map2, c2, conf_threshold, config)
+    CALLS.append(("weighted_align_point_maps", int(np.sum((c1 > conf_threshold) & (c2 > conf_threshold)))))
+    return np.float64(s), np.asarray(R, dtype=np.float64), np.asarray(t, dtype=np.float64)
 
 
 class LoopDetector:
@@ -181,16 +214,17 @@ class VGGTAdapter:
                 "images": t(d["images"]), "mask": None}
 
 
-def vggt_long_config(sim, chunk_size, overlap, loop_list=(), temp_files_location="disk", loop_chunk_size=6):
-    """A VGGT-Long config dict (the keys the host reads) for the mimic."""
+def vggt_long_config(sim, chunk_size, overlap, loop_list=(), temp_files_location="disk", loop_chunk_size=6,
+                     align_method="numba", using_sim3=True, optimise=False):
+    """A VGGT-Long config dict (the keys the host reads, its defaults) for the mimic."""
     return {
         "Weights": {"model": "VGGT", "VGGT": sim},
         "Model": {"chunk_size": chunk_size, "overlap": overlap, "loop_enable": bool(loop_list), "useDBoW": False,
-                  "delete_temp_files": False, "temp_files_location": temp_files_location, "calib": False,
-                  "align_method": "sim3", "scale_compute_method": None, "loop_chunk_size": loop_chunk_size,
-                  "IRLS": {"delta": 0.1, "max_iters": 5, "tol": "1e-9"},
+                  "delete_temp_files": False, "temp_files_location": temp_files_location,
+                  "align_method": align_method, "using_sim3": using_sim3, "reference_frame_mid": False,
+                  "loop_chunk_size": loop_chunk_size, "IRLS": {"delta": 0.1, "max_iters": 5, "tol": "1e-9"},
                   "Pointcloud_Save": {"conf_threshold_coef": 0.75, "sample_ratio": 0.015}},
-        "Loop": {"mimic_loop_list": list(loop_list)},
+        "Loop": {"mimic_loop_list": list(loop_list), "mimic_optimise": bool(optimise)},
     }
 
 
@@ -399,6 +433,62 @@ class VGGT_Long:  # noqa: N801 - the host's name
 
 
 # =========================================================================== SwiftVGGT
+# SwiftVGGT's numerics, written here from its utils (chunk_utils, VGGT's geometry), independent of
+# chunk_adapters.align.swift, so that the in-tree SwiftVGGT loop is checked against them.
+def align_intrinsics_and_depth(Ks, K_ref, depths):
+    """Each frame gets K_ref's focal lengths and principal point; its depth is scaled by the mean focal ratio."""
+    depths_aligned = np.zeros_like(depths)
+    Ks_aligned = np.zeros_like(Ks)
+    for i in range(depths.shape[0]):
+        scale_mean = 0.5 * (K_ref[0, 0] / Ks[i][0, 0] + K_ref[1, 1] / Ks[i][1, 1])
+        K_new = Ks[i].copy()
+        K_new[0, 0], K_new[1, 1], K_new[0, 2], K_new[1, 2] = K_ref[0, 0], K_ref[1, 1], K_ref[0, 2], K_ref[1, 2]
+        Ks_aligned[i] = K_new
+        depths_aligned[i] = depths[i] * scale_mean
+    return Ks_aligned, depths_aligned
+
+
+def unproject_depth_map_to_point_map(depth_map, extrinsics_cam, intrinsics_cam):
+    """Frame by frame: camera points from pixel (u, v) = (column, row) and depth, then world = R^T (x - t)."""
+    depth = np.asarray(depth_map)[..., 0] if np.asarray(depth_map).ndim == 4 else np.asarray(depth_map)
+    out = []
+    for d, E, K in zip(depth, extrinsics_cam, intrinsics_cam):
+        H, W = d.shape
+        u, v = np.meshgrid(np.arange(W), np.arange(H))
+        x = (u - K[0, 2]) / K[0, 0] * d
+        y = (v - K[1, 2]) / K[1, 1] * d
+        cam = np.stack([x, y, d], axis=-1).reshape(-1, 3)
+        R, t = E[:3, :3], E[:3, 3]
+        out.append(((cam - t) @ R).reshape(H, W, 3))              # R^T (x - t), row vectors
+    return np.stack(out).astype(np.float32)
+
+
+def umeyama_sim3(X, Y, with_scale=True, weights=None):
+    """SwiftVGGT's Umeyama: ``Y ~ s R X + t`` (weighted, reflection fixed, variance + 1e-12)."""
+    X = np.asarray(X, dtype=float)
+    Y = np.asarray(Y, dtype=float)
+    w = np.ones(len(X)) if weights is None else np.clip(np.asarray(weights, dtype=float).reshape(-1), 1e-12, None)
+    w = w / np.sum(w)
+    mu_x, mu_y = np.sum(X * w[:, None], axis=0), np.sum(Y * w[:, None], axis=0)
+    Xc, Yc = X - mu_x, Y - mu_y
+    U, D, Vt = np.linalg.svd((Xc * w[:, None]).T @ Yc)
+    sgn = np.sign(np.linalg.det(Vt.T @ U.T))
+    C = np.eye(3)
+    C[-1, -1] = sgn
+    R = Vt.T @ C @ U.T
+    if with_scale:
+        c = np.ones(3)
+        c[-1] = sgn
+        s = (D * c).sum() / (np.sum(w * np.sum(Xc ** 2, axis=1)) + 1e-12)
+    else:
+        s = 1.0
+    return s, R, mu_y - s * (R @ mu_x)
+
+
+def apply_sim3_direct(point_maps, s, R, t):
+    return s * np.squeeze(np.matmul(R, point_maps[..., None]), -1) + t
+
+
 def pose_encoding_to_extri_intri(pose_enc, image_size_hw):
     """Unpack the mimic VGGT's pose encoding (12 numbers of w2c [R|t], 9 of K)."""
     B, S = pose_enc.shape[:2]
@@ -465,13 +555,13 @@ class MimicVGGT(nn.Module):
                 "depth_conf": torch.from_numpy(d["depth_conf"].astype(np.float32))[None]}
 
 
-def swiftvggt_args(sim, image_dir, output_path, chunk_size, overlap_size, loop_list=()):
+def swiftvggt_args(sim, image_dir, output_path, chunk_size, overlap_size, loop_list=(), optimise=False):
     return Namespace(image_dir=str(image_dir), output_path=str(output_path), ckpt=sim, save_points=False,
                      chunk_size=chunk_size, overlap_size=overlap_size, topk=8, similarity_threshold=0.98,
                      neighbor_threshold=100, pooling_batch_size=64, pca_out_dim=512, pca_remove_first_n=1,
                      signed_power_beta=0.5, depth_diff_threshold=0.2, conf_threshold=0.5,
                      loop_max_iteration=1000, loop_lambda_init=1e-6, point_conf_threshold=0.75,
-                     sampling_ratio=0.15, mimic_loop_list=list(loop_list))
+                     sampling_ratio=0.15, mimic_loop_list=list(loop_list), mimic_optimise=bool(optimise))
 
 
 class SwiftVGGT:

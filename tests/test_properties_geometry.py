@@ -178,13 +178,14 @@ def test_umeyama_recovers_noise_free_transforms(T, seed, n):
 @given(sim3s, seeds, st.floats(0.0, 0.1), st.floats(1e-4, 2e-3))
 def test_huber_irls_recovers_transforms_despite_outliers(T, seed, outlier_ratio, noise):
     """60 cases: 400 correspondences, Gaussian noise (1e-4 .. 2e-3 of the cloud's extent),
-    0-10 % gross outliers (displaced by N(0, 0.5) extents), random confidence weights:
-    the scale within 2.5 %, the rotation within 2 deg, the translation within 3 % of the
-    extent, never worse than the plain weighted least-squares fit on the same data (by more
-    than 0.2 % / 0.1 deg); without outliers within 0.5 % / 0.2 deg.  (Huber delta is in
-    target units, so the target is expressed in units of its extent, as VGGT's normalised
-    chunks are.  Huber bounds an outlier's influence but does not remove it: with 5-10 %
-    outliers the error reaches ~1.5 % / 1.4 deg; that is the host's method.)"""
+    0-10 % gross outliers (displaced by N(0, 0.5) extents), random confidence weights.
+    The host's fit (scale = ratio of weighted spreads): the rotation within 2 deg, the
+    translation within 3 % of the extent, the scale within 15 % (outliers widen the target's
+    spread; 300 seeded cases reach 11.8 %); without outliers within 0.5 % / 0.2 deg.
+    The ``scale_rule='umeyama'`` option: the scale within 2.5 % and never worse than the
+    plain weighted least-squares fit on the same data (by more than 0.2 % / 0.1 deg).
+    (Huber delta is in target units, so the target is expressed in units of its extent, as
+    VGGT's normalised chunks are.  Huber bounds an outlier's influence but does not remove it.)"""
     rng = np.random.default_rng(seed)
     src = cloud(seed, 400)
     dst = T.apply(src)
@@ -195,15 +196,17 @@ def test_huber_irls_recovers_transforms_despite_outliers(T, seed, outlier_ratio,
     bad = rng.random(len(dst)) < outlier_ratio
     dst[bad] += rng.normal(scale=0.5, size=(int(bad.sum()), 3))
     w = rng.uniform(1.0, 20.0, size=len(dst))
-    est = robust_sim3(src, dst, w, IRLSConfig(delta=0.1, max_iters=10))
     ls = umeyama(src, dst, w)
-    err_s, err_r = abs(est.s / truth.s - 1.0), angle_deg(est.R, truth.R)
-    if bad.any():
-        assert err_s < 0.025 and err_r < 2.0
-        assert err_s <= abs(ls.s / truth.s - 1.0) + 2e-3 and err_r <= angle_deg(ls.R, truth.R) + 0.1
-    else:
-        assert err_s < 0.005 and err_r < 0.2
-    assert np.linalg.norm(est.t - truth.t) < 0.03
+    for rule in ("spread", "umeyama"):
+        est = robust_sim3(src, dst, w, IRLSConfig(delta=0.1, max_iters=10, scale_rule=rule))
+        err_s, err_r = abs(est.s / truth.s - 1.0), angle_deg(est.R, truth.R)
+        if bad.any():
+            assert err_r < 2.0 and err_s < (0.15 if rule == "spread" else 0.025)
+            if rule == "umeyama":
+                assert err_s <= abs(ls.s / truth.s - 1.0) + 2e-3 and err_r <= angle_deg(ls.R, truth.R) + 0.1
+        else:
+            assert err_s < 0.005 and err_r < 0.2
+        assert np.linalg.norm(est.t - truth.t) < 0.03
 
 
 @cases(40)
@@ -226,8 +229,8 @@ def test_weighted_align_point_maps_recovers_transforms_from_point_maps(T, seed, 
     low = rng.random((B, H, W)) < 0.2
     low.flat[0] = False
     conf_b[low] = 0.01
-    cfg = {"Model": {"align_method": "se3" if se3 else "sim3", "IRLS": {"delta": 1e3, "max_iters": 5,
-                                                                        "tol": "1e-12"}}}
+    cfg = {"Model": {"align_method": "se3" if se3 else "sim3", "align_lib": "numpy",
+                     "IRLS": {"delta": 1e3, "max_iters": 5, "tol": "1e-12"}}}
     s, R, t = weighted_align_point_maps(pts_a, conf_a, pts_b, conf_b, conf_threshold=0.1, config=cfg)
     valid = int((~nan & ~low).sum())
     if valid >= 4:

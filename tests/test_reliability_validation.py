@@ -270,7 +270,7 @@ def test_cli_semantic_errors_exit_2_with_a_message(cache, tmp_path, capsys):
     ({"Model": {"chunk_size": 60, "overlap": 30, "IRLS": [1, 2]}}, "config['Model']['IRLS']: expected a mapping, "
                                                                     "got list"),
     ({"Model": {"chunk_size": 60, "overlap": 30, "align_method": "affine"}},
-     "config['Model']['align_method'] = 'affine': supported are 'sim3' and 'se3'"),
+     "config['Model']['align_method'] = 'affine': supported are 'numba' and 'numpy'"),
     ([("Model", 1)], "config: expected a VGGT-Long config dict, got list"),
 ])
 def test_vggt_long_config_dict_errors_name_the_key_and_value(tmp_path, cfg, text):

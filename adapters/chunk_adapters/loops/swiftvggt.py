@@ -25,8 +25,12 @@ that the adapter that patches the real host is exercised here against the same s
   ``((start, end), {'extrinsic', 'intrinsic', 'depth_map', 'depth_conf', 'points_3d'})``
   to ``self.temporal_chunk_list`` and ``(chunk range, extrinsic)`` to ``camera_extrinsics``.
 
-Differences, on purpose: no loop detection (``loop_results`` is empty; there is no DINO
-descriptor to compute with a simulated model) and no point-cloud export; the model is
+Loop closure as in the host (:mod:`chunk_adapters.loops.swiftvggt_loops`): the loop items
+come from the model's ``loop_pairs()`` or ``args.loop_list`` (there is no DINO descriptor
+to compute with a simulated model), the optimiser is our Sim(3) pose graph
+(:mod:`chunk_adapters.align.posegraph`).
+
+Differences, on purpose: no descriptor-based loop detection and no point-cloud export; the model is
 pluggable (see :class:`~chunk_adapters.sim.swift_model.SimulatedSwiftModel` for the protocol: ``load_images``,
 ``patch_tokens``, ``infer_temporal_chunk``), given as an object or a zero-argument factory;
 ``run()`` runs under ``torch.no_grad()`` when torch is installed, as the host's does;
@@ -49,14 +53,16 @@ import numpy as np
 from chunk_adapters.align.swift import (align_intrinsics_and_depth, apply_sim3_direct, overlap_mask, to_numpy,
                                         umeyama_sim3, unproject_depth_map_to_point_map)
 from chunk_adapters.io.atomic import atomic_write_text
-from chunk_adapters.core.sim3 import Sim3
+from chunk_adapters.align.posegraph import Sim3LoopOptimizer
+from chunk_adapters.loops.swiftvggt_loops import SwiftLoopClosureMixin, compute_sim3_ij  # noqa: F401
+from chunk_adapters.core.sim3 import Sim3, accumulate_sim3_transforms
 
 log = logging.getLogger(__name__)
 
 __all__ = [
     "SwiftVGGT", "Sim3LoopOptimizer", "make_args", "DEFAULT_ARGS",
     "align_intrinsics_and_depth", "unproject_depth_map_to_point_map", "overlap_mask", "umeyama_sim3",
-    "accumulate_sim3_transforms", "apply_sim3_direct", "save_camera_poses",
+    "accumulate_sim3_transforms", "apply_sim3_direct", "save_camera_poses", "compute_sim3_ij",
 ]
 
 #: SwiftVGGT's command-line defaults (run.py), plus the in-tree ``min_overlap_pixels``.
@@ -87,15 +93,6 @@ def make_args(args: Any = None, **overrides: Any) -> argparse.Namespace:
         values.update(vars(args) if isinstance(args, argparse.Namespace) else dict(args))
     values.update(overrides)
     return argparse.Namespace(**values)
-
-
-def accumulate_sim3_transforms(transforms: Sequence[tuple]) -> list[tuple]:
-    """Chain relative ``(s, R, t)`` (entry i maps chunk i+1 into chunk i) into chunk i+1 -> chunk 0."""
-    out, acc = [], Sim3()
-    for srt in transforms:
-        acc = acc.compose(Sim3.from_tuple(srt))
-        out.append(acc.as_tuple())
-    return out
 
 
 def _w2c_to_c2w(extrinsic: np.ndarray) -> np.ndarray:
@@ -153,22 +150,8 @@ def _concat(parts: list) -> Any:
     return np.concatenate(parts, axis=0)
 
 
-# --------------------------------------------------------------------------- optimiser
-class Sim3LoopOptimizer:
-    """Stand-in for SwiftVGGT's loop optimiser: returns a new list of the sequential
-    transforms unchanged (the in-tree loop detects no loops)."""
-
-    def __init__(self, args: Any = None):
-        self.args = args
-
-    def optimize(self, sim3_list: Sequence, loop_sim3_list: Sequence) -> list:
-        if len(loop_sim3_list):
-            raise NotImplementedError("the in-tree SwiftVGGT loop has no loop-closure optimiser")
-        return [tuple(x) for x in sim3_list]
-
-
 # --------------------------------------------------------------------------- the loop
-class SwiftVGGT:
+class SwiftVGGT(SwiftLoopClosureMixin):
     """In-tree SwiftVGGT-style pipeline.
 
     :param args: SwiftVGGT's argument namespace (or a mapping); see :data:`DEFAULT_ARGS`.
@@ -248,13 +231,14 @@ class SwiftVGGT:
 
     # ------------------------------------------------------------------ the host's steps
     def run_loop_detection(self, args: Any):
-        """Patch tokens of every frame, once, in batches of 64; no loop detection in-tree."""
+        """Patch tokens of every frame, once, in batches of 64, and the loop items
+        (:meth:`~chunk_adapters.loops.swiftvggt_loops.SwiftLoopClosureMixin.detect_loops`)."""
         parts = []
         n = len(self.image_paths)
         for start in range(0, n, 64):
             end = min(start + 64, n)
             parts.append(self.model.patch_tokens(self.vgg_input[start:end], range(start, end)))
-        return _concat(parts), []
+        return _concat(parts), self.detect_loops(args)
 
     def run_single_temporal_chunk(self, patch_tokens_chunk, images_chunk, chunk_idx, start_idx, end_idx):
         prediction_chunk = self.model.infer_temporal_chunk(patch_tokens_chunk, images_chunk)
@@ -308,6 +292,8 @@ class SwiftVGGT:
     def _run(self) -> None:
         patch_tokens, loop_results = self.run_loop_detection(self.args)
         self.run_temporal_chunks(patch_tokens)
+        self.run_loop_centric_chunks(patch_tokens, loop_results)
+        self.get_sim3_for_loops()
         sim3_list = self.loop_optimizer.optimize(self.sim3_list, self.loop_sim3_list)
         sim3_list = accumulate_sim3_transforms(sim3_list)
         self.aligned_sim3_list = sim3_list

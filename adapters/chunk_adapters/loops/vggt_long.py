@@ -11,16 +11,30 @@ the real ``VGGT_Long`` is exercised here against the same seams:
 * after all chunks: the model is deleted, each adjacent pair is aligned on the last/first
   ``overlap`` frames by the module-level :func:`weighted_align_point_maps` with
   ``conf_threshold = 0.1 * min(median(conf1), median(conf2))`` and the result is appended
-  to ``self.sim3_list``;
+  to ``self.sim3_list``; the fit is the host's (:mod:`chunk_adapters.align.irls`: spread-ratio
+  scale, Huber IRLS, ``align_method`` 'numba' (float32, default) or 'numpy', ``using_sim3``),
+  and reproduces VGGT-Long's own ``camera_poses.txt`` (tests/test_host_reference.py);
 * ``accumulate_sim3_transforms`` chains them to chunk 0 and ``save_camera_poses()`` writes
   ``camera_poses.txt`` (one camera-to-world 4x4 per line, 16 numbers).
 
-Differences, on purpose: no loop closure (``loop_enable`` must be False); the model may be
+Loop closure (``loop_enable``), in the host's order and names (see
+:mod:`chunk_adapters.loops.vggt_long_loops`): ``get_loop_pairs()`` fills ``loop_list`` with
+frame pairs (from the model's ``loop_pairs()``, ``config['Loop']['loop_list']`` or a
+``loop_closures.txt``); ``process_loop_list`` + ``remove_duplicates`` turn them into chunk
+ranges of ``loop_chunk_size`` frames; each loop chunk is inferred from the frames of both
+ranges (``process_single_chunk(range_1, range_2=range_2, is_loop=True)``, saved as
+``_tmp_results_loop/loop_{a0}_{a1}_{b0}_{b1}.npy``) *before* the sequential chunks; after the
+sequential pairs its first part is aligned to chunk a and its last part to chunk b with
+``weighted_align_point_maps``, ``compute_sim3_ab`` gives the edge (a into b) for
+``loop_sim3_list``, and ``self.loop_optimizer.optimize(self.sim3_list, self.loop_sim3_list)``
+(our Sim(3) pose graph, :mod:`chunk_adapters.align.posegraph`) runs before accumulation.
+
+Differences, on purpose: the model may be
 given as an object or a zero-argument factory (called in ``run()``, as the host loads its
 model late); and when ``model`` is None and a chunk file already exists in
 ``result_unaligned_dir`` it is reused instead of inferred, which is how ``vggt-align
 realign`` re-runs alignment on a cached run without touching the cached files.  Poses are
-written rigid (VGGT-Long writes ``S @ c2w`` with the scale left in the rotation block).
+written rigid, as the reference host's ``camera_poses.txt`` is (rotation blocks of det 1).
 
 Faults, as the host handles them (the default): a model output with the wrong shapes
 raises at once; one with NaN/inf points or poses is saved with a warning (the host saves
@@ -28,7 +42,7 @@ whatever the model returns, so the remaining chunks are still inferred and cache
 pair whose alignment fails (no usable pixel: 'No matching point pairs were found!', a
 chunk file lost since it was written) raises, naming the pair.  With
 ``align_fallback=True`` (``vggt-align realign`` sets it) such a pair is aligned on the
-overlap frames' camera poses instead (:func:`~chunk_adapters.core.sim3.align_poses`, from the
+overlap frames' camera poses instead (:func:`~chunk_adapters.core.sim3.sim3_from_poses`, from the
 poses the loop keeps in memory), a warning is logged and the pair is recorded in
 ``align_fallbacks``; the run completes with one finite pose per frame whenever every
 chunk's own poses are finite.
@@ -46,10 +60,12 @@ import numpy as np
 
 from chunk_adapters.io.atomic import atomic_save_npy, atomic_write_text
 from chunk_adapters.io.chunk_io import chunk_path, load_chunk_file
-from chunk_adapters.align.irls import irls_config_from_host
+from chunk_adapters.align.irls import IRLS_DEFAULTS, conf_threshold_rule, irls_config_from_host
 from chunk_adapters.core.prediction import ChunkPrediction, finite_ratio
-from chunk_adapters.core.sim3 import Sim3, align_poses
-from chunk_adapters.core.chunking import chunk_windows
+from chunk_adapters.core.sim3 import Sim3, accumulate_sim3_transforms, sim3_from_poses
+from chunk_adapters.core.chunking import DEFAULT_CHUNK_SIZE, DEFAULT_OVERLAP, chunk_windows
+from chunk_adapters.align.posegraph import Sim3LoopOptimizer
+from chunk_adapters.loops.vggt_long_loops import LoopClosureMixin
 
 log = logging.getLogger(__name__)
 
@@ -59,27 +75,27 @@ __all__ = ["VGGT_Long", "default_config", "weighted_align_point_maps", "accumula
 from chunk_adapters.align.irls import weighted_align_point_maps  # noqa: E402
 
 
-def accumulate_sim3_transforms(transforms: Sequence[tuple]) -> list[tuple]:
-    """Chain relative ``(s, R, t)`` (entry i maps chunk i+1 into chunk i) into chunk i+1 -> chunk 0."""
-    out = []
-    acc = Sim3()
-    for srt in transforms:
-        acc = acc.compose(Sim3.from_tuple(srt))
-        out.append(acc.as_tuple())
-    return out
-
-
 def default_config(chunk_size: int = 60, overlap: int = 30, using_sim3: bool = True, **model: Any) -> dict:
-    """A VGGT-Long-shaped config dict with the host's defaults."""
+    """A VGGT-Long-shaped config dict with the host's keys and defaults (``configs/base_config.yaml``:
+    ``align_method: numba``, ``using_sim3``, ``IRLS``), loop closure off; ``model`` entries
+    override or add ``config['Model']`` keys (e.g. ``align_method='numpy'``).
+
+    ``save_aligned`` is the in-tree loop's own key (write ``_tmp_results_aligned``)."""
+    irls = IRLS_DEFAULTS
     cfg = {
         "Model": {
             "chunk_size": int(chunk_size),
             "overlap": int(overlap),
+            "loop_chunk_size": 20,
             "loop_enable": False,
             "useDBoW": False,
             "delete_temp_files": False,
-            "align_method": "sim3" if using_sim3 else "se3",
-            "IRLS": {"delta": 0.1, "max_iters": 5, "tol": "1e-9"},
+            "align_method": irls["align_method"],
+            "using_sim3": bool(using_sim3),
+            "reference_frame_mid": False,
+            "IRLS": {"delta": irls["delta"], "max_iters": irls["max_iters"],
+                     "tol": np.format_float_scientific(irls["tol"], trim="-", exp_digits=1)},  # YAML's '1e-9'
+            "Pointcloud_Save": {"sample_ratio": 0.015, "conf_threshold_coef": 0.75},
             "save_aligned": False,
         }
     }
@@ -119,7 +135,7 @@ def _warn_nonfinite(chunk: ChunkPrediction, chunk_idx: int) -> None:
                     ", NaN/inf camera poses" if bad_pose else "")
 
 
-class VGGT_Long:  # noqa: N801 - the host's class name
+class VGGT_Long(LoopClosureMixin):  # noqa: N801 - the host's class name
     """In-tree VGGT-Long-style pipeline.
 
     :param image_dir: folder with the sequence's images (``*.png``/``*.jpg``), or None
@@ -158,8 +174,13 @@ class VGGT_Long:  # noqa: N801 - the host's class name
             raise ValueError(f"[SETTING ERROR] Overlap ({self.overlap}) must be less than chunk size ({self.chunk_size})")
         irls_config_from_host(self.config)  # validates the alignment settings early
         self.loop_enable = bool(m.get("loop_enable", False))
-        if self.loop_enable:
-            raise ValueError("config['Model']['loop_enable']: the in-tree loop has no loop closure; set it False")
+        self.loop_chunk_size = _config_int(m, "loop_chunk_size") if "loop_chunk_size" in m else 20
+        if self.loop_chunk_size < 2:
+            raise ValueError(f"config['Model']['loop_chunk_size'] must be >= 2, got {self.loop_chunk_size}")
+        self.loop_optimizer = Sim3LoopOptimizer(self.config)
+        if bool(m.get("reference_frame_mid", False)):
+            raise ValueError("config['Model']['reference_frame_mid']: the in-tree loop keeps the first frame as "
+                             "each chunk's reference; set it False")
         self.seed = 42
         self.img_dir = None if image_dir is None else str(image_dir)
         self.img_list = None if img_list is None else list(img_list)
@@ -172,6 +193,13 @@ class VGGT_Long:  # noqa: N801 - the host's class name
         self.all_camera_poses: list = []
         self.all_camera_intrinsics: list = []
         self.delete_temp_files = bool(m.get("delete_temp_files", False))
+        # VGGT-Long's ``temp_files_location``: 'disk' (chunk files) or 'cpu_memory' (chunk dicts
+        # kept in ``self.temp_storage['chunk_{i}']``; realign pre-fills it to read each file once)
+        self.temp_files_location = str(m.get("temp_files_location", "disk"))
+        if self.temp_files_location not in ("disk", "cpu_memory"):
+            raise ValueError(f"config['Model']['temp_files_location'] must be 'disk' or 'cpu_memory', "
+                             f"got {self.temp_files_location!r}")
+        self.temp_storage: dict | None = {} if self.temp_files_location == "cpu_memory" else None
         self._model_source = model
         self.model: Any = None
         self.chunk_indices: list[tuple[int, int]] | None = None
@@ -195,20 +223,22 @@ class VGGT_Long:  # noqa: N801 - the host's class name
             raise ValueError(f"[DIR EMPTY] No images found in {self.img_dir}!")
         src = self._model_source
         self.model = src() if callable(src) and not hasattr(src, "infer_chunk") else src
+        if self.loop_enable:
+            self.get_loop_pairs()
         self.process_long_sequence()
 
     def process_single_chunk(self, range_1, chunk_idx=None, range_2=None, is_loop=False):
         start_idx, end_idx = range_1
         chunk_image_paths = self.img_list[start_idx:end_idx]
         if range_2 is not None or is_loop:
-            raise ValueError("the in-tree loop has no loop-closure chunks")
+            return self._process_loop_chunk(range_1, range_2)
         if chunk_idx is None:
             raise ValueError("chunk_idx must be provided when is_loop is False")
         save_path = chunk_path(self.result_unaligned_dir, chunk_idx)
         if self.model is None:
-            if not save_path.is_file():
+            if self.temp_files_location == "disk" and not save_path.is_file():
                 raise FileNotFoundError(f"no model and no cached chunk file {save_path}")
-            predictions = load_chunk_file(save_path)
+            predictions = self._load_chunk(chunk_idx)
         else:
             predictions = dict(self.model.infer_chunk(chunk_image_paths))
             for key, val in predictions.items():
@@ -218,7 +248,10 @@ class VGGT_Long:  # noqa: N801 - the host's class name
             chunk = ChunkPrediction.from_vggt_long(predictions, range(start_idx, end_idx), validate=False)
             chunk.validate_structure()  # shapes and dtypes: a malformed output is a bug of the model adapter
             _warn_nonfinite(chunk, chunk_idx)  # NaN/inf values are saved, as the host saves them
-            atomic_save_npy(save_path, predictions)
+            if self.temp_files_location == "cpu_memory":
+                self.temp_storage[f"chunk_{chunk_idx}"] = predictions
+            else:
+                atomic_save_npy(save_path, predictions)
         chunk_range = self.chunk_indices[chunk_idx]
         self.all_camera_poses.append((chunk_range, np.asarray(predictions["extrinsic"], dtype=np.float64)))
         self.all_camera_intrinsics.append((chunk_range, predictions.get("intrinsic")))
@@ -230,6 +263,8 @@ class VGGT_Long:  # noqa: N801 - the host's class name
         self.chunk_indices = chunk_windows(len(self.img_list), self.chunk_size, self.overlap)
         log.info("Processing %d images in %d chunks of size %d with %d overlap", len(self.img_list),
                  len(self.chunk_indices), self.chunk_size, self.overlap)
+        if self.loop_enable:
+            self._infer_loop_chunks()
         for chunk_idx in range(len(self.chunk_indices)):
             log.debug("[Progress]: %d/%d", chunk_idx, len(self.chunk_indices))
             self.process_single_chunk(self.chunk_indices[chunk_idx], chunk_idx=chunk_idx)
@@ -253,6 +288,9 @@ class VGGT_Long:  # noqa: N801 - the host's class name
             log.warning("%d of %d pairs were aligned on camera poses instead of point maps: pairs %s",
                         len(self.align_fallbacks), len(self.chunk_indices) - 1,
                         [f["pair"] for f in self.align_fallbacks])
+        if self.loop_enable:
+            self._align_loops()
+            self.sim3_list = self.loop_optimizer.optimize(self.sim3_list, self.loop_sim3_list)
         self.sim3_list = accumulate_sim3_transforms(self.sim3_list)
         if self.config["Model"].get("save_aligned", False):
             self._save_aligned_chunks()
@@ -260,18 +298,28 @@ class VGGT_Long:  # noqa: N801 - the host's class name
 
     def _align_pair(self, chunk_idx: int) -> tuple:
         """The host's alignment of chunk ``chunk_idx + 1`` into chunk ``chunk_idx`` (point maps, IRLS)."""
-        chunk_data1 = load_chunk_file(chunk_path(self.result_unaligned_dir, chunk_idx))
-        chunk_data2 = load_chunk_file(chunk_path(self.result_unaligned_dir, chunk_idx + 1))
+        chunk_data1 = self._load_chunk(chunk_idx)
+        chunk_data2 = self._load_chunk(chunk_idx + 1)
         point_map1 = chunk_data1["world_points"][-self.overlap:]
         point_map2 = chunk_data2["world_points"][: self.overlap]
         conf1 = chunk_data1["world_points_conf"][-self.overlap:]
         conf2 = chunk_data2["world_points_conf"][: self.overlap]
-        conf_threshold = min(np.median(conf1), np.median(conf2)) * 0.1
+        conf_threshold = conf_threshold_rule(conf1, conf2)
         # Looked up in this module's globals at call time, as the host does.
         s, R, t = globals()["weighted_align_point_maps"](point_map1, conf1, point_map2, conf2,
                                                          conf_threshold=conf_threshold, config=self.config)
         Sim3.from_tuple((s, R, t))  # raises on a non-finite or non-positive result
         return s, R, t
+
+    def _load_chunk(self, chunk_idx: int):
+        """Chunk ``chunk_idx``'s dict: ``temp_storage['chunk_{i}']`` in 'cpu_memory' mode, else its file."""
+        if self.temp_files_location == "cpu_memory":
+            try:
+                return self.temp_storage[f"chunk_{chunk_idx}"]
+            except KeyError:
+                raise FileNotFoundError(f"chunk {chunk_idx} not in temp_storage (temp_files_location "
+                                        f"'cpu_memory')") from None
+        return load_chunk_file(chunk_path(self.result_unaligned_dir, chunk_idx))
 
     def _fallback_pair(self, chunk_idx: int, exc: Exception) -> tuple:
         """Align pair ``chunk_idx`` on the overlap frames' camera poses (kept in memory);
@@ -281,7 +329,7 @@ class VGGT_Long:  # noqa: N801 - the host's class name
         try:
             (_, c2w_a), (_, c2w_b) = self.all_camera_poses[chunk_idx], self.all_camera_poses[chunk_idx + 1]
             ov = self.overlap
-            T, note = align_poses(np.asarray(c2w_b)[:ov], np.asarray(c2w_a)[-ov:],
+            T, note = sim3_from_poses(np.asarray(c2w_b)[:ov], np.asarray(c2w_a)[-ov:],
                                   with_scale=irls_config_from_host(self.config).with_scale)
             method = "camera poses"
         except Exception as exc2:  # noqa: BLE001
@@ -297,7 +345,7 @@ class VGGT_Long:  # noqa: N801 - the host's class name
         os.makedirs(self.result_aligned_dir, exist_ok=True)
         for chunk_idx in range(len(self.chunk_indices)):
             try:
-                data = load_chunk_file(chunk_path(self.result_unaligned_dir, chunk_idx))
+                data = dict(self._load_chunk(chunk_idx))
             except Exception as exc:  # noqa: BLE001
                 if not self.align_fallback:
                     raise
