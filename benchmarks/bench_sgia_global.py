@@ -52,7 +52,8 @@ from chunk_adapters.sim.model import SimConfig, load_trajectory, occlusion_windo
 from chunk_adapters.sim.run import simulate_chunks
 
 from sgia_plugin import SGIAConfig, SGIAPlugin
-from sgia_plugin.global_solve import GlobalSettings, settings_from_config, solve_chain, solve_fixed_lag
+from sgia_plugin.global_solve import GlobalSettings, settings_from_config, solve_chain
+from sgia_plugin.online import solve_fixed_lag
 from sgia_plugin.scale import inject_scale
 
 ROOT = Path(__file__).resolve().parents[1]

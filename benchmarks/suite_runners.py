@@ -3,13 +3,11 @@
 * **VGGT-Long-style**: :func:`vggt_align.realign.realign` on the simulated chunk files
   (the in-tree ``VGGT_Long`` loop, its IRLS ``weighted_align_point_maps``, SGIA through
   ``sgia_options``).
-* **SwiftVGGT-style**: the in-tree ``SwiftVGGT`` loop (plain Umeyama Sim(3) on the host's
-  overlap mask, no IRLS), SGIA installed with :func:`sgia_plugin.install`.  Its model is
-  :class:`CachedSwiftModel`: the simulated model's SwiftVGGT interface, serving the chunk
-  files already written for the VGGT-Long loop (the simulated model is deterministic, so
-  these are the predictions :class:`~chunk_adapters.sim.swift_model.SimulatedSwiftModel`
-  would compute again; tests check one chunk bit for bit).  Both loops therefore align
-  exactly the same predictions.
+* **SwiftVGGT-style**: :func:`vggt_align.realign.realign` with ``host='swiftvggt'`` (the
+  in-tree ``SwiftVGGT`` loop: plain Umeyama Sim(3) on the host's overlap mask, no IRLS).
+  Its model is :class:`~chunk_adapters.loops.swift_cache.CachedSwiftModel`: SwiftVGGT's
+  decoded model outputs (``depth``, ``depth_conf``, ``pose_enc`` decoded to extrinsics and
+  intrinsics) formed from the same chunk files, so both loops align the same predictions.
 
 Timing: the host's aligner (``weighted_align_point_maps`` / ``umeyama_sim3``, looked up in
 the loops' module globals at call time) is wrapped by a timer for the duration of a run
@@ -31,14 +29,13 @@ from typing import Any
 import numpy as np
 
 from vggt_align import evaluation
-from chunk_adapters.io.chunk_io import chunk_path, load_chunk_file
 from vggt_align.realign import realign
 
 log = logging.getLogger("benchmarks.suite")
 
 __all__ = ["METHODS", "METHOD_LABELS", "METHOD_SHORT", "HOST_ALIGNER", "LOOPS", "LOOP_LABELS", "run_vggt_long",
            "run_swiftvggt",
-           "swiftvggt_status", "CachedSwiftModel", "timed_global"]
+           "swiftvggt_status", "timed_global"]
 
 #: method key -> SGIA options (None: the host's alignment alone).
 #: The paper's pairwise variants are pinned to ``mode="sequential"``; ``global`` is SGIA's default.
@@ -154,90 +151,27 @@ def swiftvggt_status() -> tuple[bool, str]:
     return True, "ok"
 
 
-class _ChunkFileSim:
-    """The parts of :class:`~chunk_adapters.sim.model.SimulatedModel` that
-    :class:`~chunk_adapters.sim.swift_model.SimulatedSwiftModel` uses, served from the chunk
-    files a :func:`~chunk_adapters.sim.run.simulate_chunks` run wrote."""
-
-    def __init__(self, chunk_dir: Path, truth: dict):
-        self.chunk_dir = Path(chunk_dir)
-        self.windows = [tuple(int(x) for x in w) for w in truth["windows"]]
-        self._by_start = {w[0]: i for i, w in enumerate(self.windows)}
-        cfg = truth["config"]
-        self._n = int(truth["n_frames"])
-        self.config = type("Cfg", (), {"height": int(cfg["height"]), "width": int(cfg["width"])})()
-        self.K = np.asarray(load_chunk_file(chunk_path(self.chunk_dir, 0))["intrinsic"][0], dtype=np.float64)
-
-    @property
-    def num_frames(self) -> int:
-        return self._n
-
-    def image_paths(self, root: str = "sim") -> list[str]:
-        return [f"{root}/{i:06d}.png" for i in range(self._n)]
-
-    def predict_chunk(self, frames) -> dict:
-        frames = [int(f) for f in frames]
-        i = self._by_start.get(frames[0])
-        if i is None or self.windows[i][1] - self.windows[i][0] != len(frames):
-            raise KeyError(f"no cached chunk for frames {frames[0]}..{frames[-1]}")
-        return load_chunk_file(chunk_path(self.chunk_dir, i))
-
-
-def _cached_swift_model_class():
-    from chunk_adapters.sim.swift_model import SimulatedSwiftModel
-
-    class CachedSwiftModel(SimulatedSwiftModel):
-        """SimulatedSwiftModel over cached chunk files; images are zeros (nothing in the
-        SwiftVGGT loop or SGIA reads them; TTA, which would, is not benchmarked here)."""
-
-        def __init__(self, chunk_dir: Path, truth: dict):
-            super().__init__(_ChunkFileSim(chunk_dir, truth))
-
-        def load_images(self, image_paths):
-            c = self.sim.config
-            return np.zeros((len(image_paths), 3, c.height, c.width), dtype=np.float32)
-
-    return CachedSwiftModel
-
-
-def CachedSwiftModel(chunk_dir: Path, truth: dict):  # noqa: N802 - a factory that reads like the class
-    return _cached_swift_model_class()(chunk_dir, truth)
-
-
 def run_swiftvggt(chunk_dir: Path, out_dir: Path, truth: dict, gt: np.ndarray, windows: list, overlap: int,
                   method: str, seed: int) -> dict:
-    """One run of the SwiftVGGT-style loop on the cached chunks; metrics, SGIA usage, timings."""
-    from chunk_adapters.loops.swiftvggt import SwiftVGGT
-
+    """One realign run of the SwiftVGGT-style loop (``host='swiftvggt'``: its model outputs
+    formed from the cached chunk files by :class:`~chunk_adapters.loops.swift_cache.CachedSwiftModel`);
+    metrics, SGIA usage, timings.  ``truth`` is the simulator's record (unused; kept for the
+    callers' signature)."""
     opts = METHODS[method]
-    chunk_size = int(truth["chunk_size"])
-    model = CachedSwiftModel(chunk_dir, truth)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    t0 = time.perf_counter()
-    pipeline = SwiftVGGT({"output_path": str(out_dir), "chunk_size": chunk_size, "overlap_size": overlap},
-                         model=model, image_paths=model.image_paths())
-    if [tuple(w) for w in pipeline.chunk_windows()] != [tuple(w) for w in windows]:
-        raise RuntimeError("SwiftVGGT's chunking differs from the cached VGGT-Long chunks")
-    plugin = None
+    kwargs: dict[str, Any] = {}
     if opts is not None:
-        import sgia_plugin
-
-        plugin = sgia_plugin.install(pipeline, camera_height=CAMERA_HEIGHT_M, seed=seed, **opts)
-    try:
-        with timed_global("chunk_adapters.loops.swiftvggt", "umeyama_sim3") as host_ms:
-            pipeline.run()
-        seconds = time.perf_counter() - t0
-        poses = pipeline.camera_poses()
-        pairs = list(plugin.diagnostics) if plugin is not None else []
-        metric = plugin.metric_scale() if plugin is not None else None
-    finally:
-        if plugin is not None:
-            plugin.uninstall()
-    rec = {"loop": "swiftvggt", "method": method, "_poses": poses, **_metrics(gt, poses, windows),
-           "n_frames": int(len(gt)),
-           "n_pairs": len(windows) - 1, "seconds": seconds, "fps": len(gt) / seconds if seconds > 0 else None,
+        kwargs = {"sgia": True, "camera_height": CAMERA_HEIGHT_M, "sgia_options": dict(opts)}
+    with timed_global("chunk_adapters.loops.swiftvggt", "umeyama_sim3") as host_ms:
+        res = realign(chunk_dir, out_dir, overlap=overlap, seed=seed, progress_every=10 ** 9, host="swiftvggt",
+                      **kwargs)
+    if [tuple(w) for w in res.chunk_windows] != [tuple(w) for w in windows]:
+        raise RuntimeError("SwiftVGGT's chunking differs from the cached VGGT-Long chunks")
+    rec = {"loop": "swiftvggt", "method": method, "_poses": res.poses, **_metrics(gt, res.poses, windows),
+           "n_frames": int(len(gt)), "n_pairs": len(res.pairs), "seconds": res.seconds,
+           "fps": len(gt) / res.seconds if res.seconds > 0 else None,
            "host_ms_per_pair": float(np.mean(host_ms)) if host_ms else None}
     if opts is not None:
-        rec.update(_sgia_summary(pairs))
-        rec["metric_scale_error"] = rec["alignment_scale"] / metric - 1.0 if metric else None
+        rec.update(_sgia_summary(res.pairs))
+        # realign put the poses in metres (camera_height / g_0): the residual scale is SGIA's metric error
+        rec["metric_scale_error"] = rec["alignment_scale"] - 1.0 if res.metric_scale is not None else None
     return rec

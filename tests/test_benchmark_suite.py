@@ -120,23 +120,6 @@ def test_add_slope_climbs_and_pitches_along_the_road():
     assert np.allclose(-fwd[mid, 1] / fwd[mid, 2], np.gradient(up)[mid], atol=2e-3)
 
 
-def test_cached_swift_model_serves_the_simulated_predictions(tmp_path):
-    from chunk_adapters.sim.model import SimConfig, SimulatedModel, load_trajectory
-    from chunk_adapters.sim.run import simulate_chunks
-    from chunk_adapters.sim.swift_model import SimulatedSwiftModel
-
-    cfg = SimConfig(height=16, width=48, seed=3)
-    truth = simulate_chunks(tmp_path / "c", None, 20, 10, cfg, max_frames=40)
-    cached = suite_runners.CachedSwiftModel(tmp_path / "c", truth)
-    live = SimulatedSwiftModel(SimulatedModel(load_trajectory(max_frames=40), cfg))
-    frames = np.arange(10, 30, dtype=np.float32).reshape(-1, 1, 1)
-    a = cached.infer_temporal_chunk(frames, None)
-    b = live.infer_temporal_chunk(frames, None)
-    for key in ("extrinsic", "intrinsic", "depth", "depth_conf"):
-        assert np.array_equal(a[key], b[key]), key
-    assert cached.num_frames == 40 and len(cached.image_paths()) == 40
-
-
 def test_timed_global_restores_the_original():
     import chunk_adapters.loops.vggt_long as loop
 

@@ -168,7 +168,9 @@ def test_entry_point_plugins_are_loaded(tmp_path, monkeypatch):
 
 def test_hookspecs_are_documented():
     from chunk_adapters.core import hookspecs
-    for name in ("pre_chunk_inference", "post_irls_alignment", "post_sequential_alignment"):
+    for name in ("pre_chunk_inference", "post_irls_alignment", "post_loop_alignment", "post_sequential_alignment"):
         doc = getattr(hookspecs, name).__doc__
         assert doc and ":param" in doc
-    assert ":return:" in hookspecs.post_irls_alignment.__doc__
+    for name in ("post_irls_alignment", "post_loop_alignment", "post_sequential_alignment"):
+        assert ":return:" in getattr(hookspecs, name).__doc__
+        assert getattr(hookspecs, name).vggt_align_spec["firstresult"] is True

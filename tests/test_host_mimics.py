@@ -54,6 +54,7 @@ class Recorder:
     def post_sequential_alignment(self, pipeline, alignments, chunk_store):
         self.sequential.append({"alignments": list(alignments), "n_loop_sim3": len(pipeline.loop_sim3_list),
                                 "n_loop_pred": len(getattr(pipeline, "loop_prediction_list", []) or []),
+                                "n_optimised": len(pipeline.loop_optimizer.inputs),
                                 "chunk3": chunk_store.get(3)})
         return None
 
@@ -89,7 +90,8 @@ def test_vggt_long_hooks_fire_once_per_sequential_chunk_and_pair(tmp_path, sim, 
         assert q["overlap"].num_frames == OVERLAP
         assert q["n_loop_sim3"] == 0                           # sequential pairs come before loop pairs
     assert len(rec.sequential) == 1 and len(rec.sequential[0]["alignments"]) == 4
-    assert rec.sequential[0]["n_loop_sim3"] == 0                # before loop alignment and optimisation
+    # with loop closure: after the loop edges (which it receives), before loop optimisation
+    assert rec.sequential[0]["n_loop_sim3"] == 2 and rec.sequential[0]["n_optimised"] == 0
     assert list(rec.sequential[0]["chunk3"].frame_indices) == list(range(*WINDOWS[3]))
     assert att.stats.fallbacks == {}
     assert len(p.loop_sim3_list) == 2 and "model" not in vars(p)   # the host deleted its model
@@ -261,7 +263,9 @@ def test_swiftvggt_hooks_fire_once_per_temporal_chunk_and_pair(tmp_path, sim):
         assert q["overlap"].mask is not None and q["overlap"].mask.shape == (OVERLAP, 12, 40)
         assert q["overlap"].valid_mask().sum() == q["overlap"].mask.sum()
     assert len(rec.sequential) == 1 and len(rec.sequential[0]["alignments"]) == 4
-    assert rec.sequential[0]["n_loop_pred"] == 0            # after the temporal chunks, before loop chunks
+    # the run has a loop: after get_sim3_for_loops (it receives the edge), before loop optimisation
+    assert rec.sequential[0]["n_loop_pred"] == 1 and rec.sequential[0]["n_loop_sim3"] == 1
+    assert rec.sequential[0]["n_optimised"] == 0
     assert att.stats.fallbacks == {}
     assert len(p.loop_sim3_list) == 1
     detach(p, rec)
@@ -354,9 +358,7 @@ def test_swiftvggt_failing_plugin_keeps_host_result(tmp_path, sim):
 
 # =========================================================================== the real TTA plugin
 def test_tta_plugin_finds_the_lazily_loaded_model_and_never_breaks_the_host(tmp_path, sim):
-    tta_plugin = pytest.importorskip("tta_plugin")
-    if not hasattr(tta_plugin, "install"):
-        pytest.skip("tta_plugin.install not available")
+    import tta_plugin
     ref = make_vggt_long(tmp_path, sim, "ref")
     ref.run()
     p = make_vggt_long(tmp_path, sim, "tta")

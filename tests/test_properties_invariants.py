@@ -233,7 +233,7 @@ def test_sgia_hook_never_raises_and_answers_a_valid_sim3_or_falls_back_with_a_re
     ov = min(OV, pa.shape[0], pb.shape[0])
     overlap = Overlap(pa[pa.shape[0] - ov:], ca[ca.shape[0] - ov:], pb[:ov], cb[:ov], conf_threshold=0.1)
     host = T.inverse()                      # any valid host transform
-    plugin = sgia.SGIAPlugin(seed=seed)
+    plugin = sgia.SGIAPlugin(mode="sequential", seed=seed)
     result = plugin.post_irls_alignment(pipeline=None, pair_index=0, alignment=host, chunk_a=chunk_a,
                                         chunk_b=chunk_b, overlap=overlap)
     rec = plugin.diagnostics[-1]
@@ -260,7 +260,7 @@ def test_sgia_hook_replaces_the_scale_on_clean_pairs(start, seed):
     overlap = Overlap(chunk_a.world_points[-OV:], chunk_a.conf[-OV:], chunk_b.world_points[:OV],
                       chunk_b.conf[:OV], conf_threshold=0.1)
     truth = a["sim_meta"]["scale"] / b["sim_meta"]["scale"]
-    plugin = sgia.SGIAPlugin(seed=seed, max_host_deviation=None)
+    plugin = sgia.SGIAPlugin(mode="sequential", seed=seed, max_host_deviation=None)
     result = plugin.post_irls_alignment(pipeline=None, pair_index=0, alignment=Sim3(truth), chunk_a=chunk_a,
                                         chunk_b=chunk_b, overlap=overlap)
     assert result is not None, plugin.diagnostics[-1]

@@ -12,8 +12,8 @@ import math
 import numpy as np
 import pytest
 
-from sgia_plugin.global_solve import (FixedLagSolver, GlobalSettings, solve_chain, solve_fixed_lag,
-                                      solve_global_scales, tridiagonal_inverse_bands)
+from sgia_plugin.global_solve import (GlobalSettings, solve_chain, solve_global_scales, tridiagonal_inverse_bands)
+from sgia_plugin.online import FixedLagSolver, solve_fixed_lag
 
 
 def make_chain(n=120, seed=0, bias=0.02, sigma_host=0.005, sigma_inv=0.01, missing=0.1, c=math.log(0.08)):

@@ -204,9 +204,19 @@ def _fed_plugin(n_pairs=6, mode="global", **kw):
     return plugin, host, out
 
 
+def test_global_mode_writes_no_pairwise_answer():
+    plugin, host, out = _fed_plugin()
+    assert all(a is b for a, b in zip(out, host))              # post_irls_alignment answered None
+    assert all(r["s_pairwise"] is not None and r["s_final"] == r["s_host"] for r in plugin.diagnostics)
+    assert not hasattr(plugin, "_host") and not hasattr(plugin, "_returned")   # no shadow of the host's list
+
+
 def test_hook_level_global_solve_uses_the_host_transforms():
     plugin, host, seq = _fed_plugin()
-    res = plugin.post_sequential_alignment(pipeline=None, alignments=seq, chunk_store=None)
+    # what the host holds now does not matter: the hook hands over its own transforms
+    other = [Sim3(2.0 * T.s, T.R, T.t) for T in host]
+    res = plugin.post_sequential_alignment(pipeline=None, alignments=other, host_alignments=host, chunk_store=None,
+                                           loop_edges=[])
     assert isinstance(res, list) and len(res) == len(host)
     for T, R, s in zip(host, res, plugin.global_solution.pair_scales):
         assert R.s == pytest.approx(s)
@@ -215,47 +225,65 @@ def test_hook_level_global_solve_uses_the_host_transforms():
         c2 = np.array([0.0, 0.0, 5.0])
         np.testing.assert_allclose(R.apply(c2[None])[0], T.apply(c2[None])[0], atol=1e-12)
     # deterministic: the same call again gives bit-identical transforms
-    res2 = plugin.post_sequential_alignment(pipeline=None, alignments=seq, chunk_store=None)
+    res2 = plugin.post_sequential_alignment(pipeline=None, alignments=seq, host_alignments=host, chunk_store=None,
+                                            loop_edges=[])
     assert all(a.s == b.s and np.array_equal(a.t, b.t) for a, b in zip(res, res2))
+
+
+def test_global_solve_reads_what_it_lacks_from_the_chunk_store(runs):
+    """A plugin that saw no post_irls_alignment call reads invariants and pivots from
+    chunk_store and gets the run's solution."""
+    from chunk_adapters.io.chunk_io import ChunkStore
+
+    _, _, p_irls, _ = runs("irls")
+    _, _, _, seen = runs("global")
+    acc = [Sim3()] + [Sim3.from_tuple(x) for x in p_irls.sim3_list]      # accumulated by the host
+    host = [acc[i].inverse().compose(acc[i + 1]) for i in range(len(acc) - 1)]
+    fresh = SGIAPlugin(mode="global", camera_height=1.65)
+    res = fresh.post_sequential_alignment(None, None, host, ChunkStore(p_irls.result_unaligned_dir,
+                                                                       p_irls.chunk_indices), [])
+    assert res is not None and fresh.global_solution.status == "global"
+    np.testing.assert_allclose([T.s for T in res], seen.global_solution.pair_scales, rtol=1e-9)
 
 
 def test_no_invariant_at_all_returns_the_host_transforms_exactly():
     plugin, host, seq = _fed_plugin()
     from sgia_plugin.invariants import Invariants
     plugin.chunk_invariants = {k: Invariants(reason="no plane") for k in range(len(host) + 1)}
-    res = plugin.post_sequential_alignment(pipeline=None, alignments=seq, chunk_store=None)
+    res = plugin.post_sequential_alignment(pipeline=None, alignments=seq, host_alignments=host, chunk_store=None,
+                                           loop_edges=[])
     assert plugin.global_solution.status == "host chain (no invariant)"
     assert all(a is b for a, b in zip(res, host))
 
 
-@pytest.mark.parametrize("break_it", ["length", "changed", "missing_pair", "nan_host", "solver"])
-def test_global_solve_falls_back_to_the_per_pair_results(break_it, caplog, monkeypatch):
+@pytest.mark.parametrize("break_it", ["no_host", "missing_pair", "nan_host", "solver"])
+def test_global_solve_falls_back_to_the_host_transforms(break_it, caplog, monkeypatch):
     plugin, host, seq = _fed_plugin()
-    alignments = list(seq)
-    if break_it == "length":
-        alignments = alignments + [seq[0]]
-    elif break_it == "changed":
-        alignments[2] = Sim3(alignments[2].s * 1.1, alignments[2].R, alignments[2].t)
+    host_alignments = list(host)
+    if break_it == "no_host":
+        host_alignments = None
     elif break_it == "missing_pair":
-        del plugin._host[3]
+        del plugin._pivots[3]                                   # and no chunk_store to read it from
     elif break_it == "nan_host":
         plugin._pivots[1] = np.array([np.nan, 0.0, 0.0])       # a pivot that cannot be injected
     elif break_it == "solver":
-        import sgia_plugin.plugin as plugin_mod
+        import sgia_plugin.modes as modes_mod
 
         def boom(*a, **k):
             raise np.linalg.LinAlgError("not positive definite")
-        monkeypatch.setattr(plugin_mod, "solve_chain", boom)
+        monkeypatch.setattr(modes_mod, "solve_chain", boom)
     with caplog.at_level(logging.WARNING, logger="sgia_plugin"):
-        res = plugin.post_sequential_alignment(pipeline=None, alignments=alignments, chunk_store=None)
+        res = plugin.post_sequential_alignment(pipeline=None, alignments=seq, host_alignments=host_alignments,
+                                               chunk_store=None, loop_edges=[])
     assert res is None
     assert plugin.global_solution is None and plugin.global_diagnostics["status"].startswith("fallback")
-    assert any("keeping the per-pair results" in r.message for r in caplog.records)
+    assert any("keeping the host's transforms" in r.message for r in caplog.records)
 
 
 def test_sequential_mode_does_not_answer_the_second_hook():
     plugin, _, seq = _fed_plugin(mode="sequential")
-    assert plugin.post_sequential_alignment(pipeline=None, alignments=seq, chunk_store=None) is None
+    assert plugin.post_sequential_alignment(pipeline=None, alignments=seq, host_alignments=seq,
+                                            chunk_store=None, loop_edges=[]) is None
     assert plugin.global_diagnostics is None
 
 
@@ -263,7 +291,8 @@ def test_online_mode_hook_level_and_its_fallback(caplog):
     plugin, host, out = _fed_plugin(mode="online", online_window=4)
     assert all(r["source"] == "online" for r in plugin.diagnostics)
     assert all(np.isfinite(T.s) and T.s > 0 for T in out)
-    assert plugin.post_sequential_alignment(pipeline=None, alignments=out, chunk_store=None) is None
+    assert plugin.post_sequential_alignment(pipeline=None, alignments=out, host_alignments=host,
+                                            chunk_store=None, loop_edges=[]) is None
     # a pair out of order: the online solve stops, the per-pair rule answers, nothing raises
     with caplog.at_level(logging.WARNING, logger="sgia_plugin"):
         r = plugin.post_irls_alignment(pipeline=None, pair_index=3, alignment=host[3], chunk_a=None, chunk_b=None,

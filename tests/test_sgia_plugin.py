@@ -1,4 +1,7 @@
-"""The SGIA plugin: the hook, no scale accumulation, caching, fallbacks, metric output, install."""
+"""The SGIA plugin: the hook, no scale accumulation, caching, fallbacks, metric output, install.
+
+The hook-level tests use the pairwise rule (`mode="sequential"`): in the default global mode
+`post_irls_alignment` writes no per-pair answer (tests/test_sgia_global_plugin.py)."""
 
 import json
 import logging
@@ -43,7 +46,7 @@ def run_pairs(plugin, chunks, hosts, overlaps):
 
 def test_alpha_one_cumulative_scale_is_g1_over_gk(chain):
     chunks, truths, overlaps, _, scales = chain
-    plugin = SGIAPlugin(use_width=False)
+    plugin = SGIAPlugin(mode="sequential", use_width=False)
     outs = run_pairs(plugin, chunks, host_alignments(truths), overlaps)
     assert all(isinstance(o, Sim3) for o in outs)
     g = [plugin.chunk_invariants[k].g for k in range(len(chunks))]
@@ -59,7 +62,7 @@ def test_alpha_one_cumulative_scale_is_g1_over_gk(chain):
 
 def test_with_width_the_chain_stays_close(chain):
     chunks, truths, overlaps, _, scales = chain
-    plugin = SGIAPlugin()
+    plugin = SGIAPlugin(mode="sequential")
     outs = run_pairs(plugin, chunks, host_alignments(truths), overlaps)
     cum = np.cumprod([o.s for o in outs])
     assert np.allclose(cum, [scales[0] / s for s in scales[1:]], rtol=0.01)
@@ -67,7 +70,7 @@ def test_with_width_the_chain_stays_close(chain):
 
 def test_diagnostics_are_complete_and_json_clean(chain):
     chunks, truths, overlaps, _, _ = chain
-    plugin = SGIAPlugin(camera_height=1.65)
+    plugin = SGIAPlugin(mode="sequential", camera_height=1.65)
     run_pairs(plugin, chunks, host_alignments(truths), overlaps)
     assert len(plugin.diagnostics) == len(truths)
     for i, rec in enumerate(plugin.diagnostics):
@@ -88,7 +91,7 @@ def test_each_chunk_is_extracted_once(chain, monkeypatch):
         return real(*args, **kwargs)
 
     monkeypatch.setattr(plugin_mod, "estimate_invariants", counting)
-    plugin = SGIAPlugin()
+    plugin = SGIAPlugin(mode="sequential")
     run_pairs(plugin, chunks, host_alignments(truths), overlaps)
     assert len(calls) == len(chunks)
     run_pairs(plugin, chunks, host_alignments(truths), overlaps)      # a re-run hits the cache
@@ -97,7 +100,7 @@ def test_each_chunk_is_extracted_once(chain, monkeypatch):
 
 def test_metric_scale_puts_the_trajectory_in_metres(chain):
     chunks, truths, overlaps, _, scales = chain
-    plugin = SGIAPlugin(camera_height=1.65)
+    plugin = SGIAPlugin(mode="sequential", camera_height=1.65)
     assert plugin.metric_scale() is None                 # nothing seen yet
     run_pairs(plugin, chunks, host_alignments(truths), overlaps)
     m = plugin.metric_scale()
@@ -105,15 +108,15 @@ def test_metric_scale_puts_the_trajectory_in_metres(chain):
     assert all(rec["metric_scale"] == m for rec in plugin.diagnostics[1:])
     poses = plugin.to_metric(chunks[0].cam_to_world)
     assert np.allclose(poses[:, :3, 3], chunks[0].cam_to_world[:, :3, 3] * m)
-    assert SGIAPlugin().metric_scale() is None
+    assert SGIAPlugin(mode="sequential").metric_scale() is None
     with pytest.raises(ValueError, match="camera_height"):
-        SGIAPlugin().to_metric(chunks[0].cam_to_world)
+        SGIAPlugin(mode="sequential").to_metric(chunks[0].cam_to_world)
 
 
 def test_metric_scale_when_chunk_0_has_no_ground(chain):
     chunks, truths, overlaps, _, scales = chain
     blind = sc.make_chunk(sc.trajectory(12, pitch_deg=60.0), 64, 128, unit_scale=scales[0])
-    plugin = SGIAPlugin(camera_height=1.65)
+    plugin = SGIAPlugin(mode="sequential", camera_height=1.65)
     run_pairs(plugin, [blind] + chunks[1:], host_alignments(truths), overlaps)
     assert plugin.diagnostics[0]["source"].startswith("fallback:chunk a")
     # chunk 1's height, carried to chunk 0 through the host's scale of pair 0
@@ -129,7 +132,7 @@ def test_no_ground_keeps_the_host_transform_and_records_why(chain, scene, caplog
     else:
         bad = sc.make_chunk(sc.trajectory(12, step=0.1), 64, 128, unit_scale=scales[1], obstacle=sc.Obstacle(z=2.0))
     H = host_alignments(truths)[0]
-    plugin = SGIAPlugin()
+    plugin = SGIAPlugin(mode="sequential")
     with caplog.at_level(logging.INFO, logger="sgia_plugin"):
         out = plugin.post_irls_alignment(pipeline=None, pair_index=0, alignment=H, chunk_a=chunks[0], chunk_b=bad,
                                          overlap=overlaps[0])
@@ -153,7 +156,7 @@ def test_damaged_chunks_never_raise_or_give_nan(chain, damage):
     else:
         conf[:] = 0.0
     bad = type(b)(world_points=pts, conf=conf, cam_to_world=b.cam_to_world, frame_indices=b.frame_indices)
-    plugin = SGIAPlugin()
+    plugin = SGIAPlugin(mode="sequential")
     out = plugin.post_irls_alignment(pipeline=None, pair_index=0, alignment=host_alignments(truths)[0],
                                      chunk_a=chunks[0], chunk_b=bad, overlap=overlaps[0])
     assert out is None and plugin.diagnostics[0]["source"].startswith("fallback:")
@@ -167,7 +170,7 @@ def test_an_internal_error_degrades_to_the_host_result(chain, monkeypatch, caplo
         raise RuntimeError("synthetic failure")
 
     monkeypatch.setattr(plugin_mod, "decide_scale", boom)
-    plugin = SGIAPlugin()
+    plugin = SGIAPlugin(mode="sequential")
     with caplog.at_level(logging.WARNING, logger="sgia_plugin"):
         out = plugin.post_irls_alignment(pipeline=None, pair_index=3, alignment=host_alignments(truths)[0],
                                          chunk_a=chunks[0], chunk_b=chunks[1], overlap=overlaps[0])
@@ -178,8 +181,8 @@ def test_an_internal_error_degrades_to_the_host_result(chain, monkeypatch, caplo
 
 def test_same_input_same_seed_bit_identical(chain):
     chunks, truths, overlaps, _, _ = chain
-    a = run_pairs(SGIAPlugin(), chunks, host_alignments(truths), overlaps)
-    b = run_pairs(SGIAPlugin(), chunks, host_alignments(truths), overlaps)
+    a = run_pairs(SGIAPlugin(mode="sequential"), chunks, host_alignments(truths), overlaps)
+    b = run_pairs(SGIAPlugin(mode="sequential"), chunks, host_alignments(truths), overlaps)
     for x, y in zip(a, b):
         assert x.s == y.s and np.array_equal(x.R, y.R) and np.array_equal(x.t, y.t)
 
@@ -187,7 +190,7 @@ def test_same_input_same_seed_bit_identical(chain):
 def test_hook_through_pluggy(chain):
     chunks, truths, overlaps, _, _ = chain
     pm = make_plugin_manager()
-    pm.register(SGIAPlugin(), name="sgia")
+    pm.register(SGIAPlugin(mode="sequential"), name="sgia")
     out = pm.hook.post_irls_alignment(pipeline=None, pair_index=0, alignment=host_alignments(truths)[0],
                                       chunk_a=chunks[0], chunk_b=chunks[1], overlap=overlaps[0])
     assert isinstance(out, Sim3) and math.isfinite(out.s)
@@ -242,7 +245,7 @@ def test_a_chunk_without_ground_is_bridged_not_accumulated(chain):
                           frame_indices=chunks[2].frame_indices)
     seq = chunks[:2] + [blind] + chunks[3:]
     hosts = host_alignments(truths)
-    plugin = SGIAPlugin(use_width=False)
+    plugin = SGIAPlugin(mode="sequential", use_width=False)
     outs = run_pairs(plugin, seq, hosts, overlaps)
     src = [r["source"] for r in plugin.diagnostics]
     assert src[0] == "ground" and src[1].startswith("fallback:chunk b") and src[2] == "bridge"
@@ -252,6 +255,6 @@ def test_a_chunk_without_ground_is_bridged_not_accumulated(chain):
     for k in (3, 4, 5):
         assert np.prod(s[:k]) == pytest.approx(g[0] / g[k], rel=1e-12)
     # disabled: the host's error on the blind chunk carries on
-    plain = SGIAPlugin(use_width=False, max_bridge_chunks=0)
+    plain = SGIAPlugin(mode="sequential", use_width=False, max_bridge_chunks=0)
     run_pairs(plain, seq, hosts, overlaps)
     assert plain.diagnostics[2]["source"].startswith("fallback:chunk a")

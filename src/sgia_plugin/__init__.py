@@ -12,14 +12,17 @@ Two-line use on a VGGT-Long-style pipeline::
 
 ``mode="global"`` fuses every chunk's invariant with the host's relative scales in one
 robust least-squares solve (``post_sequential_alignment``); ``mode="online"`` does the same
-over a fixed-lag window as each pair arrives.  See docs/sgia.md for the method, every
+over a fixed-lag window as each pair arrives.  Loop-closure edges (``post_loop_alignment``)
+get the invariant scale g_a / g_b (or enter the global solve as measurements) and a false
+loop is rejected against the SGIA-fixed chain.  See docs/sgia.md for the method, every
 config field and the diagnostics.
 """
 
 from .config import KITTI_CAMERA_HEIGHT_M, SGIAConfig
-from .global_solve import (FixedLagSolver, GlobalSettings, GlobalSolution, OnlineSolution, solve_fixed_lag,
-                           solve_global_scales)
+from .global_solve import GlobalSettings, GlobalSolution, solve_global_scales
+from .online import FixedLagSolver, OnlineSolution, solve_fixed_lag
 from .invariants import Invariants, estimate_invariants
+from .loop_solve import LoopFit, solve_with_loops
 from .plane import PlaneFit, fit_ground_plane
 from .plugin import SGIAPlugin, install
 from .scale import ScaleDecision, bridge_scale, decide_scale, fuse_scale, inject_scale, scale_poses
@@ -31,4 +34,5 @@ __all__ = [
     "ScaleDecision", "decide_scale", "bridge_scale", "fuse_scale", "inject_scale", "scale_poses",
     "SGIAPlugin", "install",
     "GlobalSettings", "GlobalSolution", "OnlineSolution", "FixedLagSolver", "solve_global_scales", "solve_fixed_lag",
+    "LoopFit", "solve_with_loops",
 ]

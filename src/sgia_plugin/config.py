@@ -13,10 +13,39 @@ from typing import Any, Mapping
 
 import numpy as np
 
-__all__ = ["SGIAConfig", "KITTI_CAMERA_HEIGHT_M"]
+__all__ = ["SGIAConfig", "KITTI_CAMERA_HEIGHT_M", "GLOBAL_KNOBS", "check_global_fields", "global_default"]
 
 #: Height of the KITTI odometry camera above the road, metres.
 KITTI_CAMERA_HEIGHT_M = 1.65
+
+
+def _finite(x: Any) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+
+
+#: The knobs of the global solve, by their names in :class:`sgia_plugin.global_solve.GlobalSettings`
+#: (``SGIAConfig`` prefixes each with ``global_``).  Their defaults and checks live here only.
+GLOBAL_KNOBS = ("loss", "robust_k", "estimate_bias", "bias_prior", "iterations", "min_sigma", "host_sigma0",
+                "invariant_sigma0", "sigma_prior_obs", "loop_sigma0")
+
+
+def check_global_fields(obj: Any, owner: str, prefix: str) -> None:
+    """Validate the global-solve knobs of ``obj`` (``SGIAConfig`` with ``prefix='global_'``,
+    ``GlobalSettings`` with ``prefix=''``); raise ``ValueError`` naming ``owner.field``."""
+    def check(ok: bool, knob: str, rule: str) -> None:
+        if not ok:
+            name = prefix + knob
+            raise ValueError(f"{owner}.{name}={getattr(obj, name)!r}: must be {rule}")
+
+    get = lambda knob: getattr(obj, prefix + knob)  # noqa: E731
+    check(get("loss") in ("cauchy", "huber", "l2"), "loss", "'cauchy', 'huber' or 'l2'")
+    check(get("robust_k") is None or (_finite(get("robust_k")) and get("robust_k") > 0), "robust_k", "None or > 0")
+    check(isinstance(get("estimate_bias"), bool), "estimate_bias", "True or False")
+    for knob in ("bias_prior", "min_sigma", "host_sigma0", "invariant_sigma0", "loop_sigma0"):
+        check(_finite(get(knob)) and get(knob) > 0, knob, "> 0")
+    check(isinstance(get("iterations"), int) and not isinstance(get("iterations"), bool) and get("iterations") >= 1,
+          "iterations", "an integer >= 1")
+    check(_finite(get("sigma_prior_obs")) and get("sigma_prior_obs") >= 0, "sigma_prior_obs", ">= 0")
 
 
 @dataclass(frozen=True)
@@ -111,7 +140,8 @@ class SGIAConfig:
         mode: 'sequential' (the paper's pairwise rule, decided per pair in
             ``post_irls_alignment``), 'global' (every chunk's scale from one robust
             least-squares over all invariants and all host scales, in
-            ``post_sequential_alignment``; the per-pair answers stay as the fallback) or
+            ``post_sequential_alignment``; no per-pair answer is written, a failed solve
+            leaves the host's transforms) or
             'online' (the same model over a fixed-lag window of the last ``online_window``
             chunks, decided as each pair arrives, for hosts that use every pair at once).
             See :mod:`sgia_plugin.global_solve`.
@@ -130,6 +160,18 @@ class SGIAConfig:
         global_use_width: add the road width as a second invariant (its own offset and noise
             level) to the global and online solves.
         online_window: chunks per window solve in ``mode = 'online'``.
+        global_loop_sigma0: starting noise level of a loop edge's log scale (its loop chunk
+            is aligned to both chunks, so it carries two alignment errors and no per-step
+            host bias); re-estimated like the others.
+
+    Loop closure (``post_loop_alignment`` and the loop edges of ``post_sequential_alignment``)
+        loop_edges: answer the hosts' loop edges (True); False leaves them to the host.
+        loop_gate: reject a loop edge whose rotation or translation disagrees with the
+            SGIA-fixed chain by more than the bounds below; a rejected edge is dropped from
+            the host's pose graph (``REJECT_LOOP``).
+        loop_max_rotation_deg: largest rotation between a loop edge and the chain.
+        loop_max_translation_ratio: largest distance between the pivot mapped by the loop
+            edge and by the chain, as a fraction of the path length between the two chunks.
 
     Metric option
         camera_height: the camera's real height above the ground in metres (KITTI: 1.65);
@@ -201,6 +243,12 @@ class SGIAConfig:
     global_sigma_prior_obs: float = 4.0
     global_use_width: bool = False
     online_window: int = 20
+    global_loop_sigma0: float = 0.02
+    # loop closure
+    loop_edges: bool = True
+    loop_gate: bool = True
+    loop_max_rotation_deg: float = 10.0
+    loop_max_translation_ratio: float = 0.05
     # metric
     camera_height: float | None = None
     # determinism
@@ -277,17 +325,14 @@ class SGIAConfig:
         check(self.max_host_deviation is None or (finite(self.max_host_deviation) and self.max_host_deviation > 0),
               "max_host_deviation", "None or > 0")
         check(self.mode in ("sequential", "global", "online"), "mode", "'sequential', 'global' or 'online'")
-        check(self.global_loss in ("cauchy", "huber", "l2"), "global_loss", "'cauchy', 'huber' or 'l2'")
-        check(self.global_robust_k is None or (finite(self.global_robust_k) and self.global_robust_k > 0),
-              "global_robust_k", "None or > 0")
-        check(isinstance(self.global_estimate_bias, bool), "global_estimate_bias", "True or False")
+        check_global_fields(self, "SGIAConfig", "global_")
         check(isinstance(self.global_use_width, bool), "global_use_width", "True or False")
-        for name in ("global_bias_prior", "global_min_sigma", "global_host_sigma0", "global_invariant_sigma0"):
-            check(finite(getattr(self, name)) and getattr(self, name) > 0, name, "> 0")
-        check(isinstance(self.global_iterations, int) and not isinstance(self.global_iterations, bool)
-              and self.global_iterations >= 1, "global_iterations", "an integer >= 1")
-        check(finite(self.global_sigma_prior_obs) and self.global_sigma_prior_obs >= 0, "global_sigma_prior_obs",
-              ">= 0")
+        for name in ("loop_edges", "loop_gate"):
+            check(isinstance(getattr(self, name), bool), name, "True or False")
+        check(finite(self.loop_max_rotation_deg) and 0 < self.loop_max_rotation_deg <= 180, "loop_max_rotation_deg",
+              "in (0, 180]")
+        check(finite(self.loop_max_translation_ratio) and self.loop_max_translation_ratio > 0,
+              "loop_max_translation_ratio", "> 0")
         check(isinstance(self.online_window, int) and not isinstance(self.online_window, bool)
               and self.online_window >= 2, "online_window", "an integer >= 2")
         check(self.camera_height is None or (finite(self.camera_height) and self.camera_height > 0),
@@ -315,3 +360,10 @@ class SGIAConfig:
         d = asdict(self)
         d["camera_down"] = list(self.camera_down)
         return d
+
+
+def global_default(knob: str) -> Any:
+    """The default of global-solve knob ``knob`` (:data:`GLOBAL_KNOBS`): ``SGIAConfig``'s."""
+    if knob not in GLOBAL_KNOBS:
+        raise KeyError(f"unknown global-solve knob {knob!r}; known: {GLOBAL_KNOBS}")
+    return {f.name: f.default for f in fields(SGIAConfig)}["global_" + knob]

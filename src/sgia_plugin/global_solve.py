@@ -36,21 +36,24 @@ c); it turns c into the metric factor: chunk 0's units -> metres is ``height / e
 an average over every chunk's invariant instead of chunk 0's alone.
 
 Pure numpy/scipy, deterministic, no state.  :func:`solve_global_scales` is the offline
-solve; :func:`solve_fixed_lag` is the streaming variant (a fixed-lag window).
+solve; :mod:`sgia_plugin.online` the streaming variant (a fixed-lag window) and
+:mod:`sgia_plugin.loop_solve` the solve with loop-closure edges.
 """
 
 from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from typing import Any, Sequence
 
 import numpy as np
 from scipy.linalg import cho_solve_banded, cholesky_banded
 
-__all__ = ["GlobalSettings", "GlobalSolution", "OnlineSolution", "solve_global_scales", "solve_chain",
-           "solve_fixed_lag", "FixedLagSolver", "settings_from_config", "tridiagonal_inverse_bands"]
+from .config import GLOBAL_KNOBS, check_global_fields, global_default
+
+__all__ = ["GlobalSettings", "GlobalSolution", "solve_global_scales", "solve_chain", "settings_from_config",
+           "tridiagonal_inverse_bands"]
 
 _SIGMA_RTOL = 1e-3             # the noise levels have settled (phase 1 ends)
 _DEFAULT_K = {"huber": 1.345, "cauchy": 2.385, "l2": math.inf}
@@ -58,47 +61,38 @@ _DEFAULT_K = {"huber": 1.345, "cauchy": 2.385, "l2": math.inf}
 
 @dataclass(frozen=True)
 class GlobalSettings:
-    """Knobs of the solve (see :class:`sgia_plugin.SGIAConfig`, fields ``global_*``).
+    """Knobs of the solve: :class:`sgia_plugin.SGIAConfig`'s fields ``global_<name>``, with
+    their defaults and checks (one home: :mod:`sgia_plugin.config`).
 
     loss: 'huber', 'cauchy' (Huber start, then Cauchy) or 'l2' (no reweighting).
     robust_k: tuning constant in standard deviations (None: 1.345 Huber, 2.385 Cauchy).
     estimate_bias: estimate the host's per-step log-scale bias b (else b = 0).
-    bias_prior: standard deviation of a zero-mean prior on b (log units; keeps b defined
-        when the invariants barely constrain it).
+    bias_prior: standard deviation of a zero-mean prior on b (log units).
     iterations: most IRLS iterations (both phases together).
-    tol: convergence on the unknowns (log units) and on the noise levels (relative).
     min_sigma: floor of every estimated noise level (log units).
-    host_sigma0, invariant_sigma0: starting noise levels (log units) and the centre of a
-        weak prior on them.
-    sigma_prior_obs: weight of that prior, in redundant observations (the noise levels of
-        a 9-chunk chain lean on it; of a 90-chunk chain barely).
+    host_sigma0, invariant_sigma0, loop_sigma0: starting noise levels (log units) of the
+        host's pair scales, the invariants and the loop edges, and the centres of weak priors
+        on them.
+    sigma_prior_obs: weight of those priors, in redundant observations.
+    tol: convergence on the unknowns (log units); internal, not an ``SGIAConfig`` field.
     """
 
-    loss: str = "cauchy"
-    robust_k: float | None = None
-    estimate_bias: bool = True
-    bias_prior: float = 0.1
-    iterations: int = 60
+    loss: str = global_default("loss")
+    robust_k: float | None = global_default("robust_k")
+    estimate_bias: bool = global_default("estimate_bias")
+    bias_prior: float = global_default("bias_prior")
+    iterations: int = global_default("iterations")
+    min_sigma: float = global_default("min_sigma")
+    host_sigma0: float = global_default("host_sigma0")
+    invariant_sigma0: float = global_default("invariant_sigma0")
+    loop_sigma0: float = global_default("loop_sigma0")
+    sigma_prior_obs: float = global_default("sigma_prior_obs")
     tol: float = 1e-9
-    min_sigma: float = 1e-5
-    host_sigma0: float = 0.01
-    invariant_sigma0: float = 0.01
-    sigma_prior_obs: float = 4.0
 
     def __post_init__(self) -> None:
-        if self.loss not in _DEFAULT_K:
-            raise ValueError(f"GlobalSettings.loss={self.loss!r}: must be 'huber', 'cauchy' or 'l2'")
-        for name in ("bias_prior", "tol", "min_sigma", "host_sigma0", "invariant_sigma0"):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-                raise ValueError(f"GlobalSettings.{name}={v!r}: must be a finite number > 0")
-        if self.robust_k is not None and not (math.isfinite(self.robust_k) and self.robust_k > 0):
-            raise ValueError(f"GlobalSettings.robust_k={self.robust_k!r}: must be None or > 0")
-        if not (isinstance(self.iterations, int) and self.iterations >= 1):
-            raise ValueError(f"GlobalSettings.iterations={self.iterations!r}: must be an integer >= 1")
-        if not (isinstance(self.sigma_prior_obs, (int, float)) and math.isfinite(self.sigma_prior_obs)
-                and self.sigma_prior_obs >= 0):
-            raise ValueError(f"GlobalSettings.sigma_prior_obs={self.sigma_prior_obs!r}: must be a number >= 0")
+        check_global_fields(self, "GlobalSettings", "")
+        if not (isinstance(self.tol, (int, float)) and math.isfinite(self.tol) and self.tol > 0):
+            raise ValueError(f"GlobalSettings.tol={self.tol!r}: must be a finite number > 0")
 
     @property
     def k(self) -> float:
@@ -107,11 +101,7 @@ class GlobalSettings:
 
 def settings_from_config(config: Any) -> GlobalSettings:
     """:class:`GlobalSettings` from an :class:`~sgia_plugin.SGIAConfig`'s ``global_*`` fields."""
-    return GlobalSettings(loss=config.global_loss, robust_k=config.global_robust_k,
-                          estimate_bias=config.global_estimate_bias, bias_prior=config.global_bias_prior,
-                          iterations=config.global_iterations, min_sigma=config.global_min_sigma,
-                          host_sigma0=config.global_host_sigma0, invariant_sigma0=config.global_invariant_sigma0,
-                          sigma_prior_obs=config.global_sigma_prior_obs)
+    return GlobalSettings(**{knob: getattr(config, "global_" + knob) for knob in GLOBAL_KNOBS})
 
 
 @dataclass(frozen=True)
@@ -575,179 +565,3 @@ def solve_global_scales(host_scales: Sequence[float], invariants: Any, confidenc
     if sol.status.startswith("host chain"):             # bit-exact: the host's own scales
         sol = replace(sol, pair_scales=np.asarray(host_scales, dtype=np.float64).reshape(-1).copy())
     return sol
-
-
-@dataclass(frozen=True)
-class OnlineSolution:
-    """The streaming variant's result: scales committed ``lag`` pairs after they arrived.
-
-    Attributes:
-        log_scales: (n,) committed log-scales (y_0 = 0).
-        pair_scales: (n-1,) committed pair scales exp(y_k - y_{k+1}) (exactly the host's
-            where a window had no invariant information).
-        window, lag: the settings (window in chunks, lag in pairs).
-        solve_ms: (n-1,) time of the window solve run when each pair arrived (0: waiting).
-        statuses: status of each window solve ('waiting' while the lag fills).
-    """
-
-    log_scales: np.ndarray
-    pair_scales: np.ndarray
-    window: int
-    lag: int
-    solve_ms: np.ndarray = field(repr=False)
-    statuses: list = field(default_factory=list, repr=False)
-
-
-class FixedLagSolver:
-    """Incremental fixed-lag solve: :meth:`push` one pair (and its chunk b) at a time.
-
-    When pair k arrives, the chunks ``max(0, k + 2 - window) .. k + 1`` are solved jointly
-    (the same robust model as the offline solve) and chunk ``k + 1 - lag`` is committed: its
-    log-scale never changes again.  A chunk leaving the window is marginalised out (a
-    Schur complement on the information of its observations, at their last robust weights)
-    into a prior on the next chunk's log-scale, the offsets and the bias, so the window
-    keeps what the past said about them and the gauge y_0 = 0, and committed values are
-    never fed back as data (no drift).  Per pair the cost is one solve of ``window``
-    chunks.
-
-    Args:
-        inv0, conf0: chunk 0's invariants ((G,) log values, NaN where missing) and confidences.
-        window: chunks per solve (>= lag + 2).
-        lag: pairs between a chunk's arrival and its commitment (0: at once).
-    """
-
-    def __init__(self, inv0: np.ndarray, conf0: np.ndarray, window: int = 20, lag: int = 0,
-                 settings: GlobalSettings | None = None) -> None:
-        if not (isinstance(lag, int) and not isinstance(lag, bool) and lag >= 0):
-            raise ValueError(f"lag={lag!r}: must be an integer >= 0")
-        if not (isinstance(window, int) and not isinstance(window, bool) and window >= lag + 2):
-            raise ValueError(f"window={window!r}: must be an integer >= lag + 2 = {lag + 2}")
-        self.settings = settings or GlobalSettings()
-        self.window, self.lag = window, lag
-        row = np.asarray(inv0, dtype=np.float64).reshape(-1)
-        self.G = row.shape[0]
-        self.lh: list[float] = []
-        self.lg: list[np.ndarray] = [row]
-        self.cf: list[np.ndarray] = [np.asarray(conf0, dtype=np.float64).reshape(self.G)]
-        self.y: list[float] = [0.0]
-        self.exact: list[bool] = [False]
-        self.lo = 0
-        self.prior: tuple[np.ndarray, np.ndarray] | None = None
-        self.last: GlobalSolution | None = None
-        self.sigma: tuple[float, np.ndarray] | None = None
-        self.statuses: list[str] = []
-        self.solve_ms: list[float] = []
-        self._seen_invariant = False
-
-    @property
-    def n_committed(self) -> int:
-        return len(self.y)
-
-    def push(self, log_host: float, inv: np.ndarray, conf: np.ndarray, final: bool = False) -> list[int]:
-        """Pair k = (number of pairs so far) arrives with chunk k+1's invariants.
-
-        :param final: the last pair: every chunk not yet committed is committed now.
-        :return: the chunks committed by this call.
-        """
-        if not math.isfinite(log_host):
-            raise ValueError(f"non-finite log host scale {log_host!r}")
-        self.lh.append(float(log_host))
-        self.lg.append(np.asarray(inv, dtype=np.float64).reshape(self.G))
-        self.cf.append(np.asarray(conf, dtype=np.float64).reshape(self.G))
-        top = len(self.lh)
-        target = top - self.lag
-        if target < self.n_committed and not final:
-            self.statuses.append("waiting")
-            self.solve_ms.append(0.0)
-            return []
-        t0 = time.perf_counter()
-        lo_new = max(0, top + 1 - self.window)
-        while self.lo < lo_new:
-            self._marginalise()
-        lo = self.lo
-        lh = np.array(self.lh[lo:top])
-        lg = np.array(self.lg[lo:top + 1])
-        cf = np.array(self.cf[lo:top + 1])
-        fixed = np.zeros(1) if lo == 0 else np.zeros(0)
-        sol = solve_chain(lh, lg, cf, self.settings, fixed=fixed, prior=self.prior, sigma_start=self.sigma)
-        self.last, self.sigma = sol, (sol.sigma_host, sol.sigma_invariant.copy())
-        upto = top if final else target
-        committed = []
-        self._seen_invariant = self._seen_invariant or bool(np.isfinite(lg).any())
-        # no invariant so far: nothing to correct, the committed chain is the host's, exactly
-        exact = sol.status.startswith("host chain") or not self._seen_invariant
-        for t in range(self.n_committed, upto + 1):
-            if exact:
-                self.y.append(self.y[t - 1] - self.lh[t - 1])
-            else:
-                self.y.append(float(sol.log_scales[t - lo]))
-            self.exact.append(exact)
-            committed.append(t)
-        self.statuses.append(sol.status)
-        self.solve_ms.append((time.perf_counter() - t0) * 1e3)
-        return committed
-
-    def _marginalise(self) -> None:
-        """Move chunk ``lo``'s observations into the prior on [y_{lo+1}, c, b]."""
-        G, lo, sol = self.G, self.lo, self.last
-        assert sol is not None
-        nv = G + 3                                         # [y_lo, y_lo+1, c_0..c_{G-1}, b]
-        lam = np.zeros((nv, nv))
-        eta = np.zeros(nv)
-        ib = G + 2
-        if self.prior is None:
-            lam[ib, ib] += 1.0 / self.settings.bias_prior ** 2
-        else:
-            idx = [0] + list(range(2, G + 3))             # prior over [y_lo, c, b]
-            lam[np.ix_(idx, idx)] += self.prior[0]
-            eta[idx] += self.prior[1]
-        # host observation lo: h = y_lo - y_{lo+1} + b
-        w = float(sol.host_weights[0]) / sol.sigma_host ** 2
-        a = np.zeros(nv)
-        a[0], a[1], a[ib] = 1.0, -1.0, 1.0
-        lam += w * np.outer(a, a)
-        eta += w * a * self.lh[lo]
-        # invariants of chunk lo: l_j = y_lo + c_j
-        for j in range(G):
-            if math.isfinite(sol.invariant_residuals[0, j]):
-                cfj = float(np.clip(self.cf[lo][j], 0.0, 1.0))
-                w = float(sol.invariant_weights[0, j]) * cfj / float(sol.sigma_invariant[j]) ** 2
-                a = np.zeros(nv)
-                a[0], a[2 + j] = 1.0, 1.0
-                lam += w * np.outer(a, a)
-                eta += w * a * self.lg[lo][j]
-        if lo == 0:                                        # y_0 = 0 is a constant: drop its row and column
-            new_lam, new_eta = lam[1:, 1:], eta[1:]
-        else:                                              # Schur complement on y_lo
-            l00 = lam[0, 0]
-            new_lam = lam[1:, 1:] - np.outer(lam[1:, 0], lam[0, 1:]) / l00
-            new_eta = eta[1:] - lam[1:, 0] * eta[0] / l00
-        self.prior = (0.5 * (new_lam + new_lam.T), new_eta)
-        self.lo += 1
-
-    def result(self, host_scales: np.ndarray | None = None) -> OnlineSolution:
-        y = np.array(self.y)
-        pair = np.exp(y[:-1] - y[1:])
-        if host_scales is not None:
-            hs = np.asarray(host_scales, dtype=np.float64).reshape(-1)
-            ex = np.array(self.exact[1:], dtype=bool)
-            pair[ex] = hs[: len(pair)][ex]
-        return OnlineSolution(log_scales=y, pair_scales=pair, window=self.window, lag=self.lag,
-                              solve_ms=np.array(self.solve_ms), statuses=list(self.statuses))
-
-
-def solve_fixed_lag(host_scales: Sequence[float], invariants: Any, confidences: Any = None,
-                    window: int = 20, lag: int = 0, settings: GlobalSettings | None = None) -> OnlineSolution:
-    """Streaming solve of a whole sequence with :class:`FixedLagSolver` (for benchmarks and
-    tests): pair k arrives, the last ``window`` chunks are solved, chunk ``k + 1 - lag`` is
-    committed.  ``lag = 0`` is what a host that uses every pair at once gets (the plugin's
-    ``mode = "online"``); ``lag = D`` delays each chunk's scale by D pairs for the
-    information of the D chunks after it.
-    """
-    g = np.array(invariants, dtype=np.float64)
-    n = int(g.shape[0])
-    lh, lg, cf = _log_inputs(host_scales, g, confidences, n)
-    solver = FixedLagSolver(lg[0], cf[0], window=window, lag=lag, settings=settings)
-    for k in range(n - 1):
-        solver.push(lh[k], lg[k + 1], cf[k + 1], final=(k == n - 2))
-    return solver.result(np.asarray(host_scales, dtype=np.float64))

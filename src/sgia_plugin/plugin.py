@@ -4,16 +4,21 @@ per-chunk caching, diagnostics, install().
 Modes (``SGIAConfig.mode``):
 
 * ``sequential``: the paper's pairwise rule, decided in ``post_irls_alignment``.
-* ``global``: ``post_irls_alignment`` still answers with the pairwise rule (so a host that
-  never fires the second hook, or a failing global solve, leaves exactly the sequential
-  result) and remembers the host's *own* transform and the pair's pivot; then
-  ``post_sequential_alignment`` solves every chunk's scale at once from the host's
-  original scales and the chunks' invariants (:mod:`sgia_plugin.global_solve`) and returns
-  every pair with the solved scale, the host's rotation and the pivot-preserving
-  translation.
+* ``global``: ``post_irls_alignment`` writes no answer (it measures the chunks' invariants
+  and the pair's pivot while the chunks are at hand, and records what the pairwise rule
+  would say); ``post_sequential_alignment`` solves every chunk's scale at once from the
+  host's own transforms (``host_alignments``, handed over by the hook), the invariants
+  (read from ``chunk_store`` for any chunk not seen yet) and the loop edges, if any
+  (:mod:`sgia_plugin.global_solve`, :mod:`sgia_plugin.loop_solve`), and returns every
+  pair (and loop edge) with the solved scale, the host's rotation and the
+  pivot-preserving translation.  When the solve fails the host keeps its own transforms.
 * ``online``: ``post_irls_alignment`` answers each pair from a fixed-lag window solve
   over the last ``online_window`` chunks (for hosts that use a pair as soon as it is
   aligned); ``post_sequential_alignment`` changes nothing.
+
+Loop edges (``post_loop_alignment``, all modes, ``loop_edges=True``): the scale g_a / g_b
+(sequential), the committed chain's (online), or left to the global solve (global); then
+the gate against the chain (:mod:`sgia_plugin.loops`).
 
 The plugin never raises into the host: any failure returns None (the host's transform,
 or the per-pair result, is kept) and is logged and recorded in
@@ -33,7 +38,10 @@ from chunk_adapters.core.hookspecs import hookimpl
 from chunk_adapters.core.sim3 import Sim3
 
 from .config import SGIAConfig
-from .global_solve import FixedLagSolver, GlobalSolution, settings_from_config, solve_chain
+from .global_solve import GlobalSolution
+from .modes import ModeHooks
+from .modes import num_or_none as _num
+from .online import FixedLagSolver
 from .invariants import Invariants, estimate_invariants
 from .scale import ScaleDecision, bridge_scale, decide_scale, inject_scale, scale_poses
 
@@ -52,14 +60,7 @@ def _fingerprint(chunk: Any) -> Hashable:
     return (tuple(int(v) for v in idx.reshape(-1)), tuple(wp.shape), str(wp.dtype), crc)
 
 
-def _num(v: Any) -> float | None:
-    if v is None:
-        return None
-    v = float(v)
-    return v if math.isfinite(v) else None
-
-
-class SGIAPlugin:
+class SGIAPlugin(ModeHooks):
     """Scale anchoring from scene invariants, as a ``vggt_align`` plugin.
 
     Attributes:
@@ -85,10 +86,10 @@ class SGIAPlugin:
         self._cache: dict[Hashable, Invariants] = {}
         self._pipeline: Any = None
         self._run_scales: dict[int, float] = {}     # pair -> scale handed back, this run (pair 0 starts one)
-        # global / online modes: the host's own transforms and the pairs' pivots, this run
-        self._host: dict[int, Sim3] = {}
+        # global / online modes: the pairs' and loop edges' pivots (measured on the chunks), this run
         self._pivots: dict[int, np.ndarray] = {}
-        self._returned: dict[int, Sim3 | None] = {}
+        self._loop_pivots: dict[int, np.ndarray] = {}
+        self.loop_diagnostics: list[dict[str, Any]] = []
         self._online: FixedLagSolver | None = None
         self._online_failed = False
         self.global_solution: GlobalSolution | None = None
@@ -99,8 +100,8 @@ class SGIAPlugin:
             # registers it (the class method stays callable, unmarked, in every mode)
             method = SGIAPlugin.post_sequential_alignment
 
-            def post_sequential_alignment(pipeline, alignments, chunk_store):
-                return method(self, pipeline, alignments, chunk_store)
+            def post_sequential_alignment(pipeline, alignments, host_alignments, chunk_store, loop_edges):
+                return method(self, pipeline, alignments, host_alignments, chunk_store, loop_edges)
 
             self.post_sequential_alignment = hookimpl(post_sequential_alignment)
 
@@ -137,9 +138,9 @@ class SGIAPlugin:
 
     def _new_run(self) -> None:
         self._run_scales.clear()
-        self._host.clear()
         self._pivots.clear()
-        self._returned.clear()
+        self._loop_pivots.clear()
+        self.loop_diagnostics = []
         self._online = None
         self._online_failed = False
         self.global_solution = None
@@ -179,7 +180,6 @@ class SGIAPlugin:
                 self._new_run()
             c2 = None
             if self.config.mode != "sequential":         # what the global / online solve needs
-                self._host[int(pair_index)] = host
                 try:
                     c2 = self._pivot(chunk_b, overlap)
                     if np.all(np.isfinite(c2)):
@@ -192,7 +192,11 @@ class SGIAPlugin:
             if decision.fallback and not inv_a.ok and inv_b.ok and self.config.max_bridge_chunks > 0:
                 decision = self._bridge(host, inv_b, pair_index) or decision
             self._fill(record, decision, inv_a, inv_b)
-            if not decision.fallback:
+            if self.config.mode == "global":
+                # no answer: the global solve writes every pair; the pairwise rule is recorded only
+                record.update(s_pairwise=record["s_final"], s_final=float(host.s))
+                self._run_scales[int(pair_index)] = float(decision.s_final or host.s)
+            elif not decision.fallback:
                 c2 = self._pivot(chunk_b, overlap) if c2 is None else c2
                 if not np.all(np.isfinite(c2)):
                     raise ValueError("non-finite overlap centroid")
@@ -213,170 +217,15 @@ class SGIAPlugin:
             record["alpha"] = 0.0
             record["s_final"] = record["s_host"]
         record["ms"] = (time.perf_counter() - t0) * 1e3
-        self._run_scales[int(pair_index)] = float(result.s) if result is not None else float(record["s_host"] or 0.0)
-        self._returned[int(pair_index)] = result
+        if self.config.mode != "global" or int(pair_index) not in self._run_scales:
+            self._run_scales[int(pair_index)] = (float(result.s) if result is not None
+                                                 else float(record["s_host"] or 0.0))
         self.diagnostics.append(record)
         try:
             record["metric_scale"] = self.metric_scale()
         except Exception:  # noqa: BLE001
             record["metric_scale"] = None
         return result
-
-    # ------------------------------------------------------------------ global / online
-    def _invariant_row(self, inv: Invariants | None) -> tuple[np.ndarray, np.ndarray]:
-        """(G,) log invariants (ground height; road width with ``global_use_width``) and
-        their confidences of one chunk; NaN / 0 where unusable."""
-        G = 2 if self.config.global_use_width else 1
-        logs, confs = np.full(G, np.nan), np.zeros(G)
-        if inv is not None and inv.ok and inv.g is not None and inv.g > 0 and math.isfinite(inv.g):
-            logs[0], confs[0] = math.log(inv.g), float(np.clip(inv.conf_g, 0.0, 1.0))
-            if G == 2 and inv.width_ok and inv.w is not None and inv.w > 0 and math.isfinite(inv.w):
-                logs[1], confs[1] = math.log(inv.w), float(np.clip(inv.conf_w, 0.0, 1.0))
-        return logs, np.where(confs > 0, confs, 0.0)
-
-    def _kinds(self) -> tuple[str, ...]:
-        return ("ground", "width") if self.config.global_use_width else ("ground",)
-
-    def _online_pair(self, host: Sim3, pair_index: int, inv_a: Invariants, inv_b: Invariants,
-                     record: dict[str, Any], sequential: Sim3 | None) -> Sim3 | None:
-        """``mode = 'online'``: the pair's scale from the fixed-lag window solve (lag 0)."""
-        if self._online_failed:
-            return sequential
-        try:
-            if pair_index == 0:
-                row0, conf0 = self._invariant_row(inv_a)
-                self._online = FixedLagSolver(row0, conf0, window=self.config.online_window, lag=0,
-                                              settings=settings_from_config(self.config))
-            solver = self._online
-            if solver is None or len(solver.lh) != pair_index:
-                raise RuntimeError(f"pairs out of order (solver has {0 if solver is None else len(solver.lh)} "
-                                   f"pairs, pair {pair_index} arrived)")
-            if not (math.isfinite(host.s) and host.s > 0):
-                raise ValueError(f"host scale {host.s!r}")
-            row, conf = self._invariant_row(inv_b)
-            t0 = time.perf_counter()
-            solver.push(math.log(host.s), row, conf)
-            ms = (time.perf_counter() - t0) * 1e3
-            sol = solver.last
-            if solver.exact[-1]:
-                s_new, result = float(host.s), None
-            else:
-                s_new = math.exp(solver.y[-2] - solver.y[-1])
-                c2 = self._pivots.get(pair_index)
-                if c2 is None:
-                    raise ValueError("no pivot for this pair")
-                result = inject_scale(host, s_new, c2)
-                if not (result.is_finite() and math.isfinite(s_new) and s_new > 0):
-                    raise ValueError("non-finite online transform")
-            record.update(source="online", s_final=float(s_new), reason=None, online_ms=ms,
-                          online_status=None if sol is None else sol.status)
-            if sol is not None and sol.status == "global":
-                record.update(online_bias=_num(sol.bias), online_sigma_host=_num(sol.sigma_host),
-                              online_sigma_invariant=_num(sol.sigma_invariant[0]),
-                              online_weight_b=_num(sol.invariant_weights[-1, 0])
-                              if math.isfinite(sol.invariant_residuals[-1, 0]) else None)
-            self.global_diagnostics = {"mode": "online", "status": "ok", "window": self.config.online_window,
-                                       "summary": None if sol is None else sol.summary(self._kinds()),
-                                       "committed_log_scales": [float(v) for v in solver.y]}
-            return result
-        except Exception as exc:  # noqa: BLE001 - never raise into the host
-            self._online_failed = True
-            self._online = None
-            log.warning("SGIA online solve failed at pair %d (%s: %s); per-pair results from here on", pair_index,
-                        type(exc).__name__, exc)
-            self.global_diagnostics = {"mode": "online", "status": f"fallback: {type(exc).__name__}: {exc}",
-                                       "summary": None, "chunks": None}
-            record["online_status"] = f"fallback: {type(exc).__name__}: {exc}"
-            return sequential
-
-    def post_sequential_alignment(self, pipeline: Any, alignments: Any, chunk_store: Any) -> list[Sim3] | None:
-        """``mode = 'global'``: every pair's scale from one robust solve over all chunks.
-
-        Uses the host's *original* transforms (remembered by ``post_irls_alignment``), not
-        ``alignments`` (which already hold the per-pair answers), and keeps the per-pair
-        results (returns None, with a warning) when anything is missing or fails.
-
-        Registered as a hook implementation only when the plugin is built with
-        ``mode = 'global'`` (see ``__init__``): in the other modes SGIA leaves the hook to
-        other plugins and the host's hook statistics are those of the paper's rule.  A
-        direct call in another mode returns None.
-        """
-        if self.config.mode != "global":
-            return None
-        t0 = time.perf_counter()
-        try:
-            n_pairs = len(alignments)
-            result = self._global(alignments)
-            ms = (time.perf_counter() - t0) * 1e3
-            if self.global_diagnostics is not None:
-                self.global_diagnostics["hook_ms"] = ms
-            log.info("SGIA global solve: %d pairs, bias %.4g, %.1f ms", n_pairs,
-                     self.global_solution.bias if self.global_solution is not None else float("nan"), ms)
-            return result
-        except Exception as exc:  # noqa: BLE001 - never raise into the host
-            log.warning("SGIA global solve failed (%s: %s); keeping the per-pair results", type(exc).__name__, exc)
-            self.global_solution = None
-            self.global_diagnostics = {"mode": "global", "status": f"fallback: {type(exc).__name__}: {exc}",
-                                       "summary": None, "chunks": None,
-                                       "hook_ms": (time.perf_counter() - t0) * 1e3}
-            return None
-
-    def _global(self, alignments: Any) -> list[Sim3] | None:
-        n_pairs = len(alignments)
-        if n_pairs == 0:
-            return None
-        missing = [i for i in range(n_pairs) if i not in self._host or i not in self._pivots]
-        if missing:
-            raise ValueError(f"pairs {missing[:5]}{'...' if len(missing) > 5 else ''} were not seen by "
-                             f"post_irls_alignment in this run (or have no pivot)")
-        if len(self._host) != n_pairs:
-            raise ValueError(f"this run saw {len(self._host)} pairs, the host has {n_pairs}")
-        for i in range(n_pairs):                          # the host's list must be the one this plugin answered
-            got = alignments[i] if isinstance(alignments[i], Sim3) else Sim3.from_tuple(alignments[i])
-            expected = self._returned.get(i) or self._host[i]
-            if not got.allclose(expected, atol=1e-9 * max(1.0, float(np.abs(expected.t).max()))):
-                raise ValueError(f"pair {i}: the host's transform is not the one post_irls_alignment handed back")
-        host = [self._host[i] for i in range(n_pairs)]
-        rows = [self._invariant_row(self.chunk_invariants.get(k)) for k in range(n_pairs + 1)]
-        log_inv = np.array([r[0] for r in rows])
-        conf = np.array([r[1] for r in rows])
-        s_host = np.array([T.s for T in host], dtype=np.float64)
-        if not (np.all(np.isfinite(s_host)) and np.all(s_host > 0)):
-            raise ValueError("non-finite or non-positive host scale")
-        sol = solve_chain(np.log(s_host), log_inv, conf, settings_from_config(self.config))
-        exact = sol.status.startswith("host chain")
-        out: list[Sim3] = []
-        for i, T in enumerate(host):
-            if exact:
-                out.append(T)
-                continue
-            R = inject_scale(T, float(sol.pair_scales[i]), self._pivots[i])
-            if not R.is_finite():
-                raise ValueError(f"pair {i}: non-finite transform")
-            out.append(R)
-        self.global_solution = sol
-        kinds = self._kinds()
-        chunks = sol.chunk_records(kinds)
-        for k, rec in enumerate(chunks):
-            inv = self.chunk_invariants.get(k)
-            rec["g"] = _num(inv.g) if inv is not None else None
-            rec["conf_g"] = _num(inv.conf_g) if inv is not None else None
-            rec["invariant_reason"] = None if inv is None else inv.reason
-        self.global_diagnostics = {"mode": "global", "status": sol.status, "summary": sol.summary(kinds),
-                                   "chunks": chunks}
-        by_pair = {rec["pair"]: rec for rec in self.diagnostics if isinstance(rec, dict) and "pair" in rec}
-        for i in range(n_pairs):
-            rec = by_pair.get(i)
-            if rec is None:
-                continue
-            s_new = float(out[i].s)
-            rec.update(s_sequential=rec.get("s_final"), s_final=s_new, s_global=s_new, mode="global",
-                       global_host_residual=_num(sol.host_residuals[i]), global_host_weight=_num(sol.host_weights[i]),
-                       global_log_scale_b=_num(sol.log_scales[i + 1]),
-                       global_ground_residual_b=chunks[i + 1].get("ground_residual"),
-                       global_ground_weight_b=chunks[i + 1].get("ground_weight"),
-                       global_bias=_num(sol.bias), global_status=sol.status)
-        return out
 
     def _bridge(self, host: Sim3, inv_b: Invariants, pair_index: int) -> ScaleDecision | None:
         """Bridge decision for pair ``pair_index`` whose chunk a has no ground (see

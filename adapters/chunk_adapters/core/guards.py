@@ -202,12 +202,18 @@ def valid_sim3(value: Any) -> bool:
 valid_sim3.explain = sim3_problem  # type: ignore[attr-defined]
 
 
-def valid_sim3_list(expected_len: int) -> Callable[[Any], bool]:
+def valid_sim3_list(expected_len: int, *other_lengths: int) -> Callable[[Any], bool]:
+    """Validator for ``post_sequential_alignment`` answers: a list of valid Sim3 of length
+    ``expected_len`` (or one of ``other_lengths``: the loop-aware answer also replaces the
+    loop edges)."""
+    lengths = (int(expected_len),) + tuple(int(n) for n in other_lengths if int(n) != int(expected_len))
+    names = " or ".join(str(n) for n in lengths)
+
     def _problem(value: Any) -> str | None:
         if not isinstance(value, (list, tuple)):
-            return f"expected a list of {expected_len} Sim3, got {type(value).__name__}"
-        if len(value) != expected_len:
-            return f"expected {expected_len} transforms, got {len(value)}"
+            return f"expected a list of {names} Sim3, got {type(value).__name__}"
+        if len(value) not in lengths:
+            return f"expected {names} transforms, got {len(value)}"
         for i, v in enumerate(value):
             why = sim3_problem(v)
             if why:

@@ -65,17 +65,57 @@ def post_irls_alignment(pipeline: Any, pair_index: int, alignment: Any, chunk_a:
 
 
 @hookspec(firstresult=True)
-def post_sequential_alignment(pipeline: Any, alignments: Sequence[Any], chunk_store: Any) -> Any:
-    """Called once all sequential pairs are aligned, before the host uses them.
+def post_loop_alignment(pipeline: Any, loop_index: int, chunk_a_index: int, chunk_b_index: int, alignment: Any,
+                        chunk_a: Any, chunk_b: Any, loop_chunk: Any, overlap_a: Any, overlap_b: Any,
+                        sequential: Sequence[Any]) -> Any:
+    """Called after the host estimated the transform of loop-closure edge ``loop_index``.
 
-    VGGT-Long: before loop optimisation and accumulation.  SwiftVGGT: after the last
-    temporal chunk, before loop optimisation.
+    The host aligned a loop chunk (inferred from frames of both places) to chunk a and to
+    chunk b and composed the two; this hook sees that edge *as b into a's frame*
+    (``x_a = s R x_b + t``), whatever order the host stores it in (both hosts store a into b).
+
+    :param pipeline: the host object.
+    :param loop_index: 0-based index of the edge in the host's ``loop_sim3_list``.
+    :param chunk_a_index, chunk_b_index: the two sequential chunks the edge joins (either
+        may be the later one).
+    :param alignment: the host's :class:`~chunk_adapters.core.sim3.Sim3`, chunk b into chunk a.
+    :param chunk_a, chunk_b: :class:`~chunk_adapters.core.prediction.ChunkPrediction` of the
+        two sequential chunks.
+    :param loop_chunk: ``ChunkPrediction`` of the loop chunk (its own frame and units).
+    :param overlap_a, overlap_b: :class:`~chunk_adapters.core.prediction.Overlap` the host
+        aligned: ``points_a`` in chunk a (resp. b), ``points_b`` the loop chunk's.
+    :param sequential: the sequential transforms as the host holds them now (``Sim3``,
+        entry i maps chunk i+1 into chunk i, after ``post_irls_alignment``).
+    :return: a replacement ``Sim3`` (chunk b into chunk a), None to keep the host's, or
+        :data:`~chunk_adapters.core.loop_edges.REJECT_LOOP` to have the adapter drop the edge
+        from ``loop_sim3_list`` before the host's loop optimisation (a false loop: the
+        host's pose graph has no weights, so any edge it keeps pulls on the trajectory).
+        First non-None answer wins; guarded and validated like ``post_irls_alignment``.
+    """
+
+
+@hookspec(firstresult=True)
+def post_sequential_alignment(pipeline: Any, alignments: Sequence[Any], host_alignments: Sequence[Any],
+                              chunk_store: Any, loop_edges: Sequence[Any]) -> Any:
+    """Called once all sequential pairs (and loop edges, when the host closes loops) are in,
+    before the host uses them.
+
+    VGGT-Long: before loop optimisation and accumulation (after the loop edges when
+    ``loop_enable``).  SwiftVGGT: after the last temporal chunk, or after
+    ``get_sim3_for_loops`` when the run detected loops; before loop optimisation.
 
     :param pipeline: the host object.
     :param alignments: list of ``Sim3``, entry i maps chunk i+1 into chunk i; these are
         the values after ``post_irls_alignment``.
+    :param host_alignments: the host's *own* transforms of the same pairs, before any
+        plugin answered (a global solve starts from these).
     :param chunk_store: a :class:`~chunk_adapters.io.chunk_io.ChunkStore` that loads any
         chunk's :class:`~chunk_adapters.core.prediction.ChunkPrediction` on demand.
-    :return: a list of the same length with replacement ``Sim3`` values (a global solve),
-        or None to keep ``alignments``.  First non-None answer wins.
+    :param loop_edges: list of :class:`~chunk_adapters.core.loop_edges.LoopEdge` (chunk
+        indices a, b; the host's transform and the current one, b into a's frame); empty
+        when the host closes no loop.
+    :return: None to keep everything; or a list of ``Sim3``: ``len(alignments)`` entries
+        replace the sequential transforms, ``len(alignments) + len(loop_edges)`` entries
+        replace the loop edges too (b into a's frame, in ``loop_edges`` order; an entry may
+        be ``REJECT_LOOP`` to drop that edge).  First non-None answer wins.
     """

@@ -5,13 +5,52 @@ from __future__ import annotations
 import logging
 from typing import Any, Sequence
 
-from chunk_adapters.core.guards import Attachment, valid_sim3, valid_sim3_list
+from chunk_adapters.core.guards import Attachment, sim3_problem, valid_sim3, valid_sim3_list
+from chunk_adapters.core.loop_edges import LoopEdge, host_from_hook, is_reject, parse_host_loop_entry
 from chunk_adapters.core.prediction import ChunkPrediction, Overlap
 from chunk_adapters.core.sim3 import Sim3
 
 log = logging.getLogger(__name__)
 
-__all__ = ["PairHookAdapter", "ABSENT", "resolve_torch_model"]
+__all__ = ["PairHookAdapter", "ABSENT", "resolve_torch_model", "valid_loop_answer", "valid_sequential_answer"]
+
+
+def _loop_problem(value: Any) -> str | None:
+    return None if is_reject(value) else sim3_problem(value)
+
+
+def valid_loop_answer(value: Any) -> bool:
+    """Validator for ``post_loop_alignment``: a valid Sim3 or ``REJECT_LOOP``."""
+    return _loop_problem(value) is None
+
+
+valid_loop_answer.explain = _loop_problem  # type: ignore[attr-defined]
+
+
+def valid_sequential_answer(n_pairs: int, n_loops: int):
+    """Validator for ``post_sequential_alignment``: ``n_pairs`` Sim3, optionally followed by
+    ``n_loops`` loop answers (Sim3 or ``REJECT_LOOP``)."""
+    seq_check = valid_sim3_list(n_pairs)
+
+    def _problem(value: Any) -> str | None:
+        if not isinstance(value, (list, tuple)):
+            return f"expected a list of {n_pairs} or {n_pairs + n_loops} answers, got {type(value).__name__}"
+        if len(value) not in (n_pairs, n_pairs + n_loops):
+            return f"expected {n_pairs} or {n_pairs + n_loops} transforms, got {len(value)}"
+        why = seq_check.explain(list(value[:n_pairs]))
+        if why:
+            return why
+        for j, v in enumerate(value[n_pairs:]):
+            why = _loop_problem(v)
+            if why:
+                return f"loop entry {j}: {why}"
+        return None
+
+    def _check(value: Any) -> bool:
+        return _problem(value) is None
+
+    _check.explain = _problem  # type: ignore[attr-defined]
+    return _check
 
 
 class _Absent:
@@ -34,9 +73,15 @@ def resolve_torch_model(obj: Any, depth: int = 3) -> Any:
 
 
 class PairHookAdapter:
-    """Base of the host adapters: ``post_irls_alignment`` per pair and
-    ``post_sequential_alignment`` once, both guarded, with one record per pair
-    (``pair``, ``s_host``, ``s_final``, ``replaced``) in :attr:`pair_records`.
+    """Base of the host adapters: ``post_irls_alignment`` per pair,
+    ``post_loop_alignment`` per loop edge and ``post_sequential_alignment`` once, all
+    guarded, with one record per pair (``pair``, ``s_host``, ``s_final``, ``replaced``) in
+    :attr:`pair_records` and one per loop edge (``loop``, ``a``, ``b``, ``s_host``,
+    ``s_final``, ``replaced``; scales of b into a) in :attr:`loop_records`.
+
+    The host's own sequential transforms are kept in :attr:`host_transforms` (pair ->
+    ``Sim3``) and handed to ``post_sequential_alignment`` as ``host_alignments``, so no
+    plugin has to shadow them.
 
     Subclasses provide :meth:`chunk_store` (chunk i as a ChunkPrediction) and
     :meth:`make_overlap` (the overlap the host aligned).
@@ -48,6 +93,10 @@ class PairHookAdapter:
         self.pipeline = pipeline
         self.att = attachment
         self.pair_records: list[dict] = []
+        self.loop_records: list[dict] = []
+        self.host_transforms: dict[int, Sim3] = {}
+        self.loop_edges: list[LoopEdge] = []
+        self.rejected_loops: set[int] = set()
 
     # ------------------------------------------------------------ to provide
     def chunk_store(self) -> Any:  # pragma: no cover - abstract
@@ -79,6 +128,7 @@ class PairHookAdapter:
         try:
             host = Sim3.from_tuple(item)
             record["s_host"] = record["s_final"] = host.s
+            self.host_transforms[int(pair_index)] = host
         except Exception as exc:  # noqa: BLE001 - the host's own value is kept as is
             log.warning("pair %d: cannot read the host's transform (%s); left unchanged", pair_index, exc)
             return item
@@ -102,10 +152,63 @@ class PairHookAdapter:
         record["replaced"] = True
         return result.as_tuple()
 
-    def sequential_replacements(self, items: Sequence[Any]) -> list[tuple] | None:
-        """Fire ``post_sequential_alignment`` on the host's sequential transforms.
+    def start_loops(self) -> None:
+        """A run starts: forget the previous run's host transforms and loop edges."""
+        self.host_transforms = {}
+        self.loop_records = []
+        self.loop_edges = []
+        self.rejected_loops = set()
 
-        :return: replacement ``(s, R, t)`` tuples, one per pair, or None to keep ``items``.
+    def on_loop_aligned(self, loop_index: int, entry: Any, chunk_a: ChunkPrediction, chunk_b: ChunkPrediction,
+                        loop_chunk: ChunkPrediction, overlap_a: Overlap, overlap_b: Overlap,
+                        sequential: Sequence[Any], fire: bool = True) -> Any:
+        """The host's loop entry ``(a, b, (s, R, t))`` (a into b) -> what the host should store.
+
+        Fires ``post_loop_alignment`` with the edge as b into a; a plugin's answer is
+        converted back to the host's layout.  Returns ``entry`` itself when no plugin
+        answers or anything fails (``fire=False``: only record the edge).
+        """
+        a, b, host = parse_host_loop_entry(entry)
+        record = {"loop": int(loop_index), "a": a, "b": b, "s_host": host.s, "s_final": host.s, "replaced": False}
+        self.loop_records.append(record)
+        edge = LoopEdge(index=int(loop_index), chunk_a=a, chunk_b=b, host=host, alignment=host)
+        self.loop_edges.append(edge)
+        if not fire or not self.att.pm.hook.post_loop_alignment.get_hookimpls():
+            return entry
+        seq = [x if isinstance(x, Sim3) else Sim3.from_tuple(x) for x in sequential]
+        result = self.att.guarded("post_loop_alignment", loop_index, validate=valid_loop_answer, pipeline=self.pipeline,
+                                  loop_index=int(loop_index), chunk_a_index=a, chunk_b_index=b, alignment=host,
+                                  chunk_a=chunk_a, chunk_b=chunk_b, loop_chunk=loop_chunk, overlap_a=overlap_a,
+                                  overlap_b=overlap_b, sequential=seq)
+        if result is None:
+            return entry
+        if is_reject(result):
+            record.update(rejected=True)
+            self.rejected_loops.add(int(loop_index))
+            self.loop_edges[-1] = LoopEdge(index=edge.index, chunk_a=a, chunk_b=b, host=host, alignment=host,
+                                           rejected=True)
+            return entry
+        record.update(s_final=result.s, replaced=True)
+        self.loop_edges[-1] = LoopEdge(index=edge.index, chunk_a=a, chunk_b=b, host=host, alignment=result)
+        return (entry[0], entry[1], host_from_hook(result))
+
+    def drop_rejected(self, loop_list: list) -> None:
+        """Remove the rejected loop edges from the host's ``loop_sim3_list`` (in place),
+        right before the host's loop optimisation."""
+        for k in sorted(self.rejected_loops, reverse=True):
+            if 0 <= k < len(loop_list):
+                log.info("loop edge %d (chunks %s, %s) dropped at a plugin's request", k, loop_list[k][0],
+                         loop_list[k][1])
+                list.__delitem__(loop_list, k)
+        self.rejected_loops = set()
+
+    def sequential_replacements(self, items: Sequence[Any], with_loops: bool = False) -> list[tuple] | None:
+        """Fire ``post_sequential_alignment`` on the host's sequential transforms (and, with
+        ``with_loops``, the loop edges recorded in this run).
+
+        :return: None to keep ``items``; or replacement ``(s, R, t)`` tuples: one per pair,
+            followed, when the plugin also answered the loop edges, by one per loop edge in
+            the *host's* layout (a into b), None for an edge to drop (see :meth:`drop_rejected`).
         """
         if not items or not self.att.pm.hook.post_sequential_alignment.get_hookimpls():
             return None
@@ -114,13 +217,30 @@ class PairHookAdapter:
         except Exception as exc:  # noqa: BLE001
             log.warning("post_sequential_alignment skipped: unreadable transforms (%s)", exc)
             return None
-        result = self.att.guarded("post_sequential_alignment", None, validate=valid_sim3_list(len(current)),
-                                  pipeline=self.pipeline, alignments=current, chunk_store=self.chunk_store())
+        host = [self.host_transforms.get(i, T) for i, T in enumerate(current)]
+        loops = list(self.loop_edges) if with_loops else []
+        result = self.att.guarded("post_sequential_alignment", None,
+                                  validate=valid_sequential_answer(len(current), len(loops)),
+                                  pipeline=self.pipeline, alignments=current, host_alignments=host,
+                                  chunk_store=self.chunk_store(), loop_edges=loops)
         if result is None:
             return None
-        for i, T in enumerate(result):
+        n = len(current)
+        for i, T in enumerate(result[:n]):
             for rec in self.pair_records:
                 if rec["pair"] == i:
                     rec["s_final"] = T.s
                     rec["replaced"] = True
-        return [T.as_tuple() for T in result]
+        out = [T.as_tuple() for T in result[:n]]
+        for j, T in enumerate(result[n:]):
+            k = loops[j].index
+            rec = next((r for r in self.loop_records if r["loop"] == k), {})
+            if is_reject(T):
+                self.rejected_loops.add(k)
+                rec.update(rejected=True)
+                out.append(None)
+                continue
+            self.rejected_loops.discard(k)
+            rec.update(s_final=T.s, replaced=True, rejected=False)
+            out.append(host_from_hook(T))
+        return out

@@ -25,10 +25,19 @@ Seam (one, per instance; the class, the module and its globals are untouched)
   written back into ``sim3_list`` in place; after the last temporal chunk
   ``post_sequential_alignment`` fires, before loop optimisation.
 
+Loop closure (per instance too): ``run_loop_detection`` is wrapped to count the loop items
+it returns; when there are any, ``post_sequential_alignment`` waits for
+``get_sim3_for_loops`` (also wrapped): after it, each new ``loop_sim3_list`` entry
+``(i, j, compute_sim3_ij(S_i, S_j))`` (i into j) goes through ``post_loop_alignment`` (as j
+into i, with both temporal chunks, the loop chunk of ``loop_prediction_list`` and the host's
+loop masks) and is written back in place; then ``post_sequential_alignment`` fires with
+every loop edge, before ``self.loop_optimizer.optimize(...)``; edges a plugin answered
+``REJECT_LOOP`` are removed from ``loop_sim3_list`` then.
+
 Working from the lists' growth during the call (not from their absolute lengths) makes the
 seam indifferent to the order of the two appends and to a host that runs twice.
 Loop-centric chunks (``run_single_loop_centric_chunks``) and loop transforms
-(``loop_sim3_list``) are left alone.
+are seen only through the loop seams above.
 
 Chunk data for the hooks comes from ``temporal_chunk_list`` (SwiftVGGT keeps every chunk in
 memory): world-to-camera ``extrinsic`` (F,3,4) is inverted to camera-to-world,
@@ -135,6 +144,26 @@ def grad_enabled():
     return torch.enable_grad() if torch is not None else contextlib.nullcontext()
 
 
+def swift_loop_overlap(chunk: ChunkPrediction, chunk_range: Any, chunk_start: int, loop: ChunkPrediction,
+                       first: bool, args: Any) -> Overlap:
+    """The pixels SwiftVGGT aligns between a temporal chunk and a loop chunk: the chunk's
+    frames ``chunk_range``, the loop chunk's first (``first``) or last ``n`` frames, masked
+    by depth agreement (``2 * depth_diff_threshold``) and both confidences above
+    ``conf_threshold`` times their frame's mean (the host's ``get_sim3_for_single_loop``)."""
+    n = int(chunk_range[1]) - int(chunk_range[0])
+    r0 = int(chunk_range[0]) - int(chunk_start)
+    sl = slice(None, n) if first else slice(-n, None)
+    ca, cl = chunk.conf[r0:r0 + n], loop.conf[sl]
+    mask = None
+    if chunk.depth is not None and loop.depth is not None:
+        thr = float(getattr(args, "conf_threshold", 0.5))
+        diff = float(getattr(args, "depth_diff_threshold", 0.2)) * 2
+        mask = (np.abs(loop.depth[sl] - chunk.depth[r0:r0 + n]) < diff) \
+            & (cl > cl.mean(axis=(1, 2), keepdims=True) * thr) & (ca > ca.mean(axis=(1, 2), keepdims=True) * thr)
+    return Overlap(points_a=chunk.world_points[r0:r0 + n], conf_a=ca, points_b=loop.world_points[sl], conf_b=cl,
+                   conf_threshold=0.0, frame_indices=np.arange(int(chunk_range[0]), int(chunk_range[1])), mask=mask)
+
+
 class SwiftVGGTAdapter(PairHookAdapter):
     """Installs the hook seam on one ``SwiftVGGT`` instance; ``uninstall`` restores it."""
 
@@ -149,6 +178,9 @@ class SwiftVGGTAdapter(PairHookAdapter):
         self._done: set[int] = set()
         self._finished = False
         self._store: MemoryChunkStore | None = None
+        self._saved_loops: dict[str, Any] = {}
+        self._expected_loops = 0
+        self._deferred = False
 
     # -------------------------------------------------------------- install
     def install(self) -> None:
@@ -177,7 +209,35 @@ class SwiftVGGTAdapter(PairHookAdapter):
 
         run_single_temporal_chunk.__wrapped__ = orig  # type: ignore[attr-defined]
         p.run_single_temporal_chunk = run_single_temporal_chunk
+        self._install_loop_seams()
         self._installed = True
+
+    def _install_loop_seams(self) -> None:
+        p = self.pipeline
+        for name in ("run_loop_detection", "get_sim3_for_loops"):
+            if callable(getattr(p, name, None)):
+                self._saved_loops[name] = vars(p).get(name, _ABSENT)
+        if "run_loop_detection" in self._saved_loops:
+            orig_detect = getattr(p, "run_loop_detection")
+
+            def run_loop_detection(*args, **kwargs):
+                result = orig_detect(*args, **kwargs)
+                self.shielded("post_sequential_alignment", None, self.count_loops, result)
+                return result
+
+            run_loop_detection.__wrapped__ = orig_detect  # type: ignore[attr-defined]
+            p.run_loop_detection = run_loop_detection
+        if "get_sim3_for_loops" in self._saved_loops:
+            orig_loops = getattr(p, "get_sim3_for_loops")
+
+            def get_sim3_for_loops(*args, **kwargs):
+                n_before = len(p.loop_sim3_list)
+                result = orig_loops(*args, **kwargs)
+                self.shielded("post_loop_alignment", None, self.after_loops, n_before)
+                return result
+
+            get_sim3_for_loops.__wrapped__ = orig_loops  # type: ignore[attr-defined]
+            p.get_sim3_for_loops = get_sim3_for_loops
 
     def uninstall(self) -> None:
         if not self._installed:
@@ -187,6 +247,12 @@ class SwiftVGGTAdapter(PairHookAdapter):
         else:
             self.pipeline.run_single_temporal_chunk = self._saved
         self._saved = _ABSENT
+        for name, value in self._saved_loops.items():
+            if value is _ABSENT:
+                vars(self.pipeline).pop(name, None)
+            else:
+                setattr(self.pipeline, name, value)
+        self._saved_loops = {}
         self._store = None
         self._installed = False
 
@@ -197,7 +263,72 @@ class SwiftVGGTAdapter(PairHookAdapter):
         self.pair_records = []
         self._done = set()
         self._finished = False
+        self._deferred = False
         self._store = None
+        self.start_loops()
+
+    def count_loops(self, result: Any) -> None:
+        """``run_loop_detection`` returned ``(patch_tokens, loop_results)``: remember how many
+        loop items this run will align (``post_sequential_alignment`` waits for them)."""
+        self._expected_loops = 0
+        if isinstance(result, tuple) and len(result) == 2:
+            try:
+                self._expected_loops = len(result[1])
+            except TypeError:
+                self._expected_loops = 0
+
+    def after_loops(self, n_before: int) -> None:
+        """After ``get_sim3_for_loops``: each new loop edge through ``post_loop_alignment``,
+        then the deferred ``post_sequential_alignment`` with every edge."""
+        p = self.pipeline
+        for k in range(n_before, len(p.loop_sim3_list)):
+            entry = p.loop_sim3_list[k]
+            p.loop_sim3_list[k] = self.shielded("post_loop_alignment", k, self.on_loop_entry, k, entry,
+                                                default=entry)
+        if self._deferred:
+            self._deferred = False
+            self.finish_with_loops(n_before)
+        self.drop_rejected(p.loop_sim3_list)
+
+    def on_loop_entry(self, k: int, entry: Any) -> Any:
+        p = self.pipeline
+        if not self.att.pm.hook.post_loop_alignment.get_hookimpls():
+            return self.on_loop_aligned(k, entry, None, None, None, None, None, (), fire=False)
+        try:
+            item, data = p.loop_prediction_list[k]
+            i, j = int(item[0]), int(item[2])
+            if (i, j) != (int(entry[0]), int(entry[1])):
+                raise ValueError(f"the edge joins chunks {entry[0]}, {entry[1]} but its loop chunk was made for "
+                                 f"chunks {i}, {j}")
+            frames = list(range(*item[1])) + list(range(*item[3]))
+            loop_chunk = chunk_from_swiftvggt(data, frames, validate=False)
+            store = self.chunk_store()
+            chunk_a, chunk_b = store.get(i), store.get(j)
+            ov_a = swift_loop_overlap(chunk_a, item[1], p.chunk_list[i][0], loop_chunk, True, p.args)
+            ov_b = swift_loop_overlap(chunk_b, item[3], p.chunk_list[j][0], loop_chunk, False, p.args)
+        except Exception as exc:  # noqa: BLE001 - a missing chunk must not stop the host
+            log.warning("loop edge %d: chunk data unavailable (%s); keeping the host's transform", k, exc)
+            self.att.stats.record_fallback("post_loop_alignment", k, f"chunk data: {exc}")
+            return self.on_loop_aligned(k, entry, None, None, None, None, None, (), fire=False)
+        seq = list(p.sim3_list[self._sim_base:self._sim_base + self.num_chunks() - 1])
+        return self.on_loop_aligned(k, entry, chunk_a, chunk_b, loop_chunk, ov_a, ov_b, seq)
+
+    def finish_with_loops(self, n_before: int) -> None:
+        p = self.pipeline
+        n_pairs, base = self.num_chunks() - 1, self._sim_base
+        if n_pairs < 1 or len(p.sim3_list) - base != n_pairs:
+            log.warning("post_sequential_alignment skipped: %d transforms for %d pairs", len(p.sim3_list) - base,
+                        n_pairs)
+            return
+        replacement = self.sequential_replacements(list(p.sim3_list[base:base + n_pairs]), with_loops=True)
+        if not replacement:
+            return
+        for i, srt in enumerate(replacement[:n_pairs]):
+            p.sim3_list[base + i] = srt
+        for edge, srt in zip(self.loop_edges, replacement[n_pairs:]):
+            k = edge.index
+            if srt is not None:
+                p.loop_sim3_list[k] = (p.loop_sim3_list[k][0], p.loop_sim3_list[k][1], srt)
 
     def num_chunks(self) -> int:
         p = self.pipeline
@@ -250,6 +381,9 @@ class SwiftVGGTAdapter(PairHookAdapter):
         if self._finished:
             return
         self._finished = True
+        if self._expected_loops > 0 and "get_sim3_for_loops" in self._saved_loops:
+            self._deferred = True           # after get_sim3_for_loops, with the loop edges
+            return
         p = self.pipeline
         n_pairs = self.num_chunks() - 1
         if n_pairs < 1:
@@ -260,7 +394,7 @@ class SwiftVGGTAdapter(PairHookAdapter):
                         n_pairs)
             return
         replacement = self.sequential_replacements(list(p.sim3_list[base:base + n_pairs]))
-        for i, srt in enumerate(replacement or []):
+        for i, srt in enumerate((replacement or [])[:n_pairs]):
             p.sim3_list[base + i] = srt
 
 

@@ -10,8 +10,15 @@ Seams (all per instance; the host's class, module and source are untouched):
   run, ``sim3_list`` is a list whose ``append`` fires ``post_irls_alignment`` for each
   sequential pair (index = the list's length) and stores the plugin's answer instead of
   the host's; when the last sequential pair is in, ``post_sequential_alignment`` fires,
-  before loop optimisation and accumulation.  Loop-closure pairs go to
-  ``loop_sim3_list`` and are left alone.  The module-global ``weighted_align_point_maps``
+  before loop optimisation and accumulation;
+* with ``loop_enable`` and loop chunks in ``loop_predict_list``, ``loop_sim3_list`` is, for
+  the run, a list whose ``append`` fires ``post_loop_alignment`` for each loop edge (the
+  host appends ``(chunk_idx_a, chunk_idx_b, compute_sim3_ab(S_a, S_b))``: a into b; the
+  hook sees b into a) and stores the answer; ``post_sequential_alignment`` then waits for
+  the last loop edge and receives every edge (``loop_edges``), right before
+  ``self.loop_optimizer.optimize(self.sim3_list, self.loop_sim3_list)``; edges a plugin
+  answered ``REJECT_LOOP`` are then removed from ``loop_sim3_list``.
+  The module-global ``weighted_align_point_maps``
   is never touched, so the host deleting its model or calling the aligner through its
   own globals makes no difference.
 
@@ -33,7 +40,7 @@ from chunk_adapters.hosts.base import ABSENT as _ABSENT
 from chunk_adapters.hosts.base import PairHookAdapter, resolve_torch_model
 from chunk_adapters.io.chunk_io import ChunkStore, MemoryChunkStore
 from chunk_adapters.core.guards import Attachment
-from chunk_adapters.core.prediction import Overlap
+from chunk_adapters.core.prediction import ChunkPrediction, Overlap
 
 log = logging.getLogger(__name__)
 
@@ -67,6 +74,35 @@ class _HookedSim3List(list):
         ad.shielded("post_sequential_alignment", None, ad.maybe_finish_sequential, self)
 
 
+class _HookedLoopList(list):
+    """``loop_sim3_list`` stand-in: each ``append`` goes through ``post_loop_alignment`` first."""
+
+    def __init__(self, adapter: "VGGTLongAdapter", items=()):
+        super().__init__(items)
+        self._adapter = adapter
+
+    def append(self, item):  # noqa: D401 - list API
+        loop_index = len(self)
+        ad = self._adapter
+        super().append(ad.shielded("post_loop_alignment", loop_index, ad.on_loop_entry, loop_index, item,
+                                   default=item))
+        ad.shielded("post_sequential_alignment", None, ad.maybe_finish_loops, self)
+
+
+def loop_overlap(chunk: ChunkPrediction, chunk_range: tuple, chunk_start: int, loop: ChunkPrediction,
+                 first: bool) -> Overlap:
+    """The frames VGGT-Long aligns between a sequential chunk and a loop chunk: the chunk's
+    frames ``chunk_range`` and the loop chunk's first (``first``) or last ``n`` frames, with
+    the host's threshold ``0.1 * min(median(conf_chunk), median(conf_loop))``."""
+    n = int(chunk_range[1]) - int(chunk_range[0])
+    r0 = int(chunk_range[0]) - int(chunk_start)
+    sl = slice(None, n) if first else slice(-n, None)
+    ca, cl = chunk.conf[r0:r0 + n], loop.conf[sl]
+    return Overlap(points_a=chunk.world_points[r0:r0 + n], conf_a=ca, points_b=loop.world_points[sl], conf_b=cl,
+                   conf_threshold=float(min(np.median(ca), np.median(cl)) * 0.1),
+                   frame_indices=np.arange(int(chunk_range[0]), int(chunk_range[1])))
+
+
 class VGGTLongAdapter(PairHookAdapter):
     """Installs the hook seams on one ``VGGT_Long`` instance; ``uninstall`` restores it."""
 
@@ -78,6 +114,8 @@ class VGGTLongAdapter(PairHookAdapter):
         self._installed = False
         self._store: ChunkStore | None = None
         self._finished = False
+        self._deferred = False
+        self._loops_done = False
 
     # -------------------------------------------------------------- install
     def install(self) -> None:
@@ -107,14 +145,26 @@ class VGGTLongAdapter(PairHookAdapter):
             original_list = p.sim3_list
             hooked = _HookedSim3List(self, original_list)
             p.sim3_list = hooked
+            original_loops = getattr(p, "loop_sim3_list", None)
+            hooked_loops = None
+            if isinstance(original_loops, list):
+                hooked_loops = _HookedLoopList(self, original_loops)
+                p.loop_sim3_list = hooked_loops
             self._store = None
-            self._finished = False
+            self._finished = self._deferred = self._loops_done = False
+            self.start_loops()
             try:
                 return orig_seq(*args, **kwargs)
             finally:
                 if p.sim3_list is hooked:  # the host failed before replacing it
                     original_list[:] = list(hooked)
                     p.sim3_list = original_list
+                if hooked_loops is not None and p.loop_sim3_list is hooked_loops:
+                    original_loops[:] = list(hooked_loops)
+                    p.loop_sim3_list = original_loops
+                if self._deferred and not self._loops_done:
+                    log.warning("VGGT-Long run: %d of %d loop edges arrived; post_sequential_alignment was not "
+                                "called", len(self.loop_edges), self._expected_loops())
                 self._store = None
                 if self.att.stats.total_fallbacks:  # the end-of-run summary
                     log.warning("VGGT-Long run: %d hook fallbacks to the host's result (%s)",
@@ -137,6 +187,8 @@ class VGGTLongAdapter(PairHookAdapter):
                 setattr(p, name, value)
         if isinstance(getattr(p, "sim3_list", None), _HookedSim3List):
             p.sim3_list = list(p.sim3_list)
+        if isinstance(getattr(p, "loop_sim3_list", None), _HookedLoopList):
+            p.loop_sim3_list = list(p.loop_sim3_list)
         self._saved.clear()
         self._installed = False
 
@@ -176,15 +228,65 @@ class VGGTLongAdapter(PairHookAdapter):
                        conf_b=conf2, conf_threshold=float(min(np.median(conf1), np.median(conf2)) * 0.1),
                        frame_indices=chunk_b.frame_indices[:ov], mask=mask)
 
+    def _expected_loops(self) -> int:
+        p = self.pipeline
+        if not getattr(p, "loop_enable", False):
+            return 0
+        return len(getattr(p, "loop_predict_list", None) or [])
+
     def maybe_finish_sequential(self, lst: list) -> None:
-        """After the last sequential pair: fire ``post_sequential_alignment`` once."""
+        """After the last sequential pair: fire ``post_sequential_alignment`` once, or, when
+        the run has loop chunks, leave it to the last loop edge (:meth:`maybe_finish_loops`)."""
         indices = getattr(self.pipeline, "chunk_indices", None)
         if self._finished or indices is None or len(lst) != len(indices) - 1:
             return
         self._finished = True
+        if self._expected_loops() > 0:
+            self._deferred = True
+            return
         replacement = self.sequential_replacements(list(lst))
-        for i, srt in enumerate(replacement or []):
+        for i, srt in enumerate((replacement or [])[:len(lst)]):
             list.__setitem__(lst, i, srt)
+
+    def on_loop_entry(self, loop_index: int, entry: Any) -> Any:
+        """One ``loop_sim3_list.append``: chunk data for ``post_loop_alignment``, then the hook."""
+        p = self.pipeline
+        a, b = int(entry[0]), int(entry[1])
+        if not self.att.pm.hook.post_loop_alignment.get_hookimpls():
+            return self.on_loop_aligned(loop_index, entry, None, None, None, None, None, (), fire=False)
+        try:
+            item, predictions = p.loop_predict_list[loop_index]
+            range_a, range_b = tuple(item[1]), tuple(item[3])
+            if (int(item[0]), int(item[2])) != (a, b):
+                raise ValueError(f"the edge joins chunks {a}, {b} but its loop chunk was made for chunks "
+                                 f"{item[0]}, {item[2]}")
+            frames = list(range(*range_a)) + list(range(*range_b))
+            loop_chunk = ChunkPrediction.from_vggt_long(predictions, frames, validate=False)
+            store = self.chunk_store()
+            chunk_a, chunk_b = store.get(a), store.get(b)
+            ov_a = loop_overlap(chunk_a, range_a, p.chunk_indices[a][0], loop_chunk, first=True)
+            ov_b = loop_overlap(chunk_b, range_b, p.chunk_indices[b][0], loop_chunk, first=False)
+        except Exception as exc:  # noqa: BLE001 - a missing chunk must not stop the host
+            log.warning("loop edge %d: chunk data unavailable (%s); keeping the host's transform", loop_index, exc)
+            self.att.stats.record_fallback("post_loop_alignment", loop_index, f"chunk data: {exc}")
+            return self.on_loop_aligned(loop_index, entry, None, None, None, None, None, (), fire=False)
+        return self.on_loop_aligned(loop_index, entry, chunk_a, chunk_b, loop_chunk, ov_a, ov_b, list(p.sim3_list))
+
+    def maybe_finish_loops(self, loops: list) -> None:
+        """After the last loop edge: ``post_sequential_alignment`` with every loop edge."""
+        if not self._deferred or self._loops_done or len(loops) != self._expected_loops():
+            return
+        self._loops_done = True
+        seq = self.pipeline.sim3_list
+        replacement = self.sequential_replacements(list(seq), with_loops=True) or []
+        n = len(seq)
+        for i, srt in enumerate(replacement[:n]):
+            list.__setitem__(seq, i, srt)
+        for edge, srt in zip(self.loop_edges, replacement[n:]):
+            k = edge.index
+            if srt is not None:
+                list.__setitem__(loops, k, (loops[k][0], loops[k][1], srt))
+        self.drop_rejected(loops)
 
 
 #: What :mod:`chunk_adapters.hosts.registry` lists for this host.

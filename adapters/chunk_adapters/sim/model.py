@@ -311,7 +311,13 @@ class SimulatedModel:
 
     # ---------------------------------------------------------------- chunks
     def chunk_rng(self, frames: Sequence[int]) -> np.random.Generator:
-        return np.random.default_rng([int(self.config.seed), int(frames[0]), int(len(frames))])
+        """The chunk's generator: seeded by the seed, its first frame and its length; a chunk
+        of non-consecutive frames (a loop chunk, two places) also by its last frame, so it
+        never shares the draws of a sequential chunk."""
+        key = [int(self.config.seed), int(frames[0]), int(len(frames))]
+        if len(frames) > 1 and int(frames[-1]) - int(frames[0]) != len(frames) - 1:
+            key += [int(frames[-1]), 104729]
+        return np.random.default_rng(key)
 
     def chunk_truth(self, frames: Sequence[int]) -> dict:
         """The simulator's hidden per-chunk parameters (true scale at the chunk centre, bias, bend)."""

@@ -1,0 +1,261 @@
+"""Loop closure with SGIA on KITTI 00, 05 and 07, both in-tree loops, several seeds.
+
+For every (host, sequence, seed) the simulated model (``SimConfig`` at small point maps,
+12 x 40 pixels) predicts each chunk once (a cache shared by all variants), and these
+variants run on the same predictions:
+
+* ``host``            the host's sequential alignment only;
+* ``host+LC``         plus its loop closure (loop chunks, loop edges, our Sim(3) pose graph);
+* ``SGIA``            SGIA's pairwise rule (``mode='sequential'``), no loop closure;
+* ``SGIA+LC host``    SGIA on the sequential pairs, the host's own loop edges;
+* ``SGIA+LC SGIA``    SGIA on the pairs and on the loop edges (g_a / g_b, the gate);
+* ``global+LC``       the global solve with the loop edges as measurements;
+* ``host+LC false`` / ``SGIA+LC false``: the same with one injected false loop (two places
+  at least 150 m apart predicted as one, :class:`chunk_adapters.sim.loops.LoopSimulatedModel`).
+
+Loop pairs come from the ground truth (:func:`chunk_adapters.sim.loops.loop_pairs_from_trajectory`:
+within 5 m, at least 100 frames apart, same heading within 30 deg, NMS 25 frames).  The
+simulator's error model is its default (``SimConfig``): a per-chunk scale bias of
+N(4 %, 1 %) across each chunk (about +2 % per overlap step, the same sign every step), a
+yaw bend of N(0, 0.2 deg) per chunk, 1 % depth noise, 2 % outliers.
+
+ATE is the RMSE after a Sim(3) Umeyama alignment to the ground truth (metres), averaged
+over the seeds, with the standard deviation over the seeds.  The timing columns are per loop
+edge: the host's loop alignment (two alignments and the composition), SGIA's
+``post_loop_alignment`` and the pose graph (divided by the number of edges), medians over
+the runs, on this machine's CPU.
+
+Run (about 8 minutes on one core):  ``python benchmarks/bench_loop_closure.py``
+Writes ``benchmarks/results/loop_closure.json`` and ``benchmarks/results/loop_closure.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import logging
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+import sgia_plugin
+from chunk_adapters.loops.swiftvggt import SwiftVGGT
+from chunk_adapters.loops.vggt_long import VGGT_Long, default_config
+from chunk_adapters.sim.loops import LoopSimulatedModel, far_pair, loop_pairs_from_trajectory
+from chunk_adapters.sim.model import SimConfig, SimulatedModel, load_trajectory
+from chunk_adapters.sim.swift_model import SimulatedSwiftModel
+from vggt_align import evaluation
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "benchmarks" / "results"
+KITTI = ROOT.parent / "shared" / "data" / "kitti_odometry_gt"
+CHUNK, OVERLAP = 60, 30
+
+VARIANTS = {                         # name -> (loop closure, SGIA options or None, false loop)
+    "host": (False, None, False),
+    "host+LC": (True, None, False),
+    "SGIA": (False, {"mode": "sequential"}, False),
+    "SGIA+LC host edges": (True, {"mode": "sequential", "loop_edges": False}, False),
+    "SGIA+LC SGIA edges": (True, {"mode": "sequential"}, False),
+    "global+LC": (True, {"mode": "global"}, False),
+    "host+LC false loop": (True, None, True),
+    "SGIA+LC false loop": (True, {"mode": "sequential"}, True),
+}
+TABLE = ["host", "host+LC", "SGIA", "SGIA+LC host edges", "SGIA+LC SGIA edges", "global+LC"]
+
+log = logging.getLogger("bench_loop_closure")
+
+
+class CachedModel:
+    """Memoises ``predict_chunk`` by frame list (every variant sees the same predictions);
+    returns copies so that no host can change the cache."""
+
+    def __init__(self, model):
+        self.model = model
+        self._cache: dict[tuple, dict] = {}
+
+    def __getattr__(self, name):
+        return getattr(self.model, name)
+
+    def predict_chunk(self, frames):
+        key = tuple(int(f) for f in frames)
+        if key not in self._cache:
+            self._cache[key] = self.model.predict_chunk(list(key))
+        return copy.deepcopy(self._cache[key])
+
+    def infer_chunk(self, image_paths):
+        from chunk_adapters.sim.model import frame_number
+
+        return self.predict_chunk([frame_number(p) for p in image_paths])
+
+
+def trajectory(seq: str) -> np.ndarray:
+    path = KITTI / f"{seq}.txt"
+    if path.is_file():
+        return load_trajectory(path)
+    if seq == "07":
+        return load_trajectory()
+    raise FileNotFoundError(f"KITTI {seq} ground truth not found at {path}")
+
+
+def _timed(obj, name, sink: list):
+    orig = getattr(obj, name)
+
+    def wrapper(*a, **k):
+        t0 = time.perf_counter()
+        try:
+            return orig(*a, **k)
+        finally:
+            sink.append((time.perf_counter() - t0) * 1e3)
+
+    setattr(obj, name, wrapper)
+
+
+def run_variant(host: str, gt: np.ndarray, models: dict, loops: bool, sgia: dict | None, false: bool,
+                workdir: str) -> dict:
+    model = models["false" if false else "true"]
+    align_ms: list = []
+    if host == "vggt-long":
+        cfg = default_config(CHUNK, OVERLAP, loop_enable=loops, temp_files_location="cpu_memory")
+        p = VGGT_Long(None, workdir, cfg, model=model, img_list=model.image_paths())
+        _timed(p, "_align_loops", align_ms)
+    else:
+        args = {"output_path": workdir, "chunk_size": CHUNK, "overlap_size": OVERLAP, "min_overlap_pixels": 1000}
+        m = SimulatedSwiftModel(model if loops else model.model)
+        p = SwiftVGGT(args, model=m, image_paths=model.image_paths())
+        _timed(p, "get_sim3_for_loops", align_ms)
+    plugin = sgia_plugin.install(p, **sgia) if sgia is not None else None
+    t0 = time.perf_counter()
+    try:
+        p.run()
+    finally:
+        if plugin is not None:
+            plugin.uninstall()
+    wall = time.perf_counter() - t0
+    poses = p.camera_poses()
+    ate = float(evaluation.evaluate_trajectory(gt, poses)["ate_rmse"])
+    n_edges = len(p.loop_sim3_list)
+    n_items = len(getattr(p, "loop_predict_list", None) or getattr(p, "loop_prediction_list", None) or [])
+    graph = p.loop_optimizer.last if loops else None
+    sgia_loop_ms = [r.get("ms", 0.0) for r in (plugin.loop_diagnostics if plugin is not None else [])]
+    rejected = sum(1 for r in (plugin.loop_diagnostics if plugin is not None else []) if r.get("source") == "rejected")
+    return {"ate": ate, "wall_s": wall, "loop_items": n_items, "loop_edges_kept": n_edges, "rejected": rejected,
+            "host_loop_align_ms_per_edge": (sum(align_ms) / n_items) if (loops and n_items) else None,
+            "sgia_loop_ms_per_edge": float(np.mean(sgia_loop_ms)) if sgia_loop_ms else None,
+            "pose_graph_ms_per_edge": (graph.ms / max(n_edges, 1)) if graph is not None and graph.ms else None}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--seqs", nargs="+", default=["00", "05", "07"])
+    ap.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    ap.add_argument("--hosts", nargs="+", default=["vggt-long", "swiftvggt"], choices=["vggt-long", "swiftvggt"])
+    ap.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
+    ap.add_argument("--out", type=Path, default=RESULTS)
+    ap.add_argument("--resummarise", type=Path, default=None, help="only rebuild the tables from a JSON file")
+    args = ap.parse_args(argv)
+    if args.resummarise is not None:
+        data = json.loads(args.resummarise.read_text())
+        data["summary"] = summarise(data["rows"])
+        args.seeds = sorted({r["seed"] for r in data["rows"]})
+        args.out.mkdir(parents=True, exist_ok=True)
+        (args.out / "loop_closure.json").write_text(json.dumps(data, indent=1, default=float))
+        (args.out / "loop_closure.md").write_text(markdown(data["summary"], args))
+        print(markdown(data["summary"], args))
+        return 0
+    logging.basicConfig(level=logging.ERROR)
+    sim = SimConfig(height=12, width=40)
+    rows = []
+    t_all = time.perf_counter()
+    for seq in args.seqs:
+        gt = trajectory(seq)
+        pairs = loop_pairs_from_trajectory(gt)
+        for seed in args.seeds:
+            cfg = SimConfig(**{**sim.__dict__, "seed": int(seed)})
+            base = CachedModel(SimulatedModel(gt, cfg))
+            fp = far_pair(gt, seed=seed)
+            models = {"true": LoopSimulatedModel(base, loop_pairs=pairs),
+                      "false": LoopSimulatedModel(base, loop_pairs=pairs, false_loops=[fp])}
+            for host in args.hosts:
+                for name in args.variants:
+                    loops, sgia, false = VARIANTS[name]
+                    with tempfile.TemporaryDirectory() as d:
+                        rec = run_variant(host, gt, models, loops, sgia, false, d)
+                    rec.update(host=host, seq=seq, seed=seed, variant=name, n_frames=len(gt), loop_pairs=len(pairs),
+                               false_pair=list(fp) if false else None)
+                    rows.append(rec)
+                    print(f"{host:9s} {seq} seed {seed} {name:20s} ATE {rec['ate']:8.3f} m  "
+                          f"({rec['wall_s']:.1f} s, {rec['loop_edges_kept']} edges)", flush=True)
+    summary = summarise(rows)
+    out = {"command": "python benchmarks/bench_loop_closure.py " + " ".join(argv or sys.argv[1:]),
+           "sim": {**sim.__dict__}, "chunk_size": CHUNK, "overlap": OVERLAP, "rows": rows, "summary": summary,
+           "total_s": time.perf_counter() - t_all}
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "loop_closure.json").write_text(json.dumps(out, indent=1, default=float))
+    md = markdown(summary, args)
+    (args.out / "loop_closure.md").write_text(md)
+    print(md)
+    return 0
+
+
+def summarise(rows: list[dict]) -> dict:
+    out: dict = {}
+    keys = sorted({(r["host"], r["seq"]) for r in rows})
+    for host, seq in keys:
+        sub = [r for r in rows if r["host"] == host and r["seq"] == seq]
+        cell = {}
+        for name in VARIANTS:
+            v = [r["ate"] for r in sub if r["variant"] == name]
+            if v:
+                cell[name] = {"mean": float(np.mean(v)), "std": float(np.std(v)), "n": len(v)}
+        for clean, false in (("host+LC", "host+LC false loop"), ("SGIA+LC SGIA edges", "SGIA+LC false loop")):
+            ch = []
+            for seed in sorted({r["seed"] for r in sub}):
+                a = [r["ate"] for r in sub if r["variant"] == clean and r["seed"] == seed]
+                b = [r["ate"] for r in sub if r["variant"] == false and r["seed"] == seed]
+                if a and b:
+                    ch.append(b[0] / a[0] - 1.0)
+            if ch:
+                cell[f"false loop change {clean}"] = {"mean": float(np.mean(ch)), "max_abs": float(np.max(np.abs(ch)))}
+        for key in ("host_loop_align_ms_per_edge", "sgia_loop_ms_per_edge", "pose_graph_ms_per_edge"):
+            v = [r[key] for r in sub if r.get(key) is not None]
+            cell[key] = float(np.median(v)) if v else None
+        cell["loop_items"] = max(r["loop_items"] for r in sub if r["variant"] == "host+LC") \
+            if any(r["variant"] == "host+LC" for r in sub) else None
+        out[f"{host} {seq}"] = cell
+    return out
+
+
+def markdown(summary: dict, args) -> str:
+    lines = ["ATE RMSE (m) after Sim(3) alignment, mean ± σ over seeds " + ", ".join(map(str, args.seeds)) +
+             f"; simulated VGGT on the KITTI trajectories (12x40 point maps, chunks {CHUNK}/{OVERLAP}; "
+             "scale bias N(4 %, 1 %) across each chunk). `python benchmarks/bench_loop_closure.py`", "",
+             "| host | seq | loops | " + " | ".join(TABLE) + " |", "|" + "---|" * (3 + len(TABLE))]
+    for key, cell in summary.items():
+        host, seq = key.split()
+        vals = [f"{cell[n]['mean']:.2f} ± {cell[n]['std']:.2f}" if n in cell else "–" for n in TABLE]
+        lines.append(f"| {host} | {seq} | {cell['loop_items']} | " + " | ".join(vals) + " |")
+    lines += ["", "Injected false loop: relative ATE change (mean over seeds; largest |change| in brackets)", "",
+              "| host | seq | host+LC | SGIA+LC (SGIA edges) |", "|---|---|---|---|"]
+    for key, cell in summary.items():
+        host, seq = key.split()
+        f = lambda k: (f"{100 * cell[k]['mean']:+.1f} % ({100 * cell[k]['max_abs']:.1f} %)"  # noqa: E731
+                       if k in cell else "–")
+        lines.append(f"| {host} | {seq} | {f('false loop change host+LC')} | "
+                     f"{f('false loop change SGIA+LC SGIA edges')} |")
+    lines += ["", "Loop closure run time per loop edge (ms, median over runs; this machine's CPU)", "",
+              "| host | seq | host loop alignment | SGIA post_loop_alignment | pose graph |", "|---|---|---|---|---|"]
+    for key, cell in summary.items():
+        host, seq = key.split()
+        g = lambda k: f"{cell[k]:.1f}" if cell.get(k) is not None else "–"  # noqa: E731
+        lines.append(f"| {host} | {seq} | {g('host_loop_align_ms_per_edge')} | {g('sgia_loop_ms_per_edge')} | "
+                     f"{g('pose_graph_ms_per_edge')} |")
+    return "\n".join(lines) + "\n"
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,108 @@
+"""SGIA on loop-closure edges: the pivot, the gate against the chain, the edge's answer.
+
+A loop edge maps chunk b into chunk a (the hooks' convention).  SGIA keeps its rotation,
+replaces its scale (``g_a / g_b`` in the pairwise mode; the solved ``exp(y_a - y_b)`` in
+the global mode; the committed chain's in the online mode) and moves its translation so
+that the pivot (a point of chunk b that the loop chunk saw) lands where the host's edge
+put it, as for sequential pairs.
+
+Then the gate: once the scales are anchored, the chain between a and b is trustworthy
+enough to catch a false loop (a place mistaken for another).  An edge whose rotation
+differs from the chain's by more than ``loop_max_rotation_deg``, or that moves the pivot
+away from where the chain puts it by more than ``loop_max_translation_ratio`` of the path
+length between the two chunks (plus a chunk step at each end and twice the pivot's depth,
+see :func:`chain_path_length`), is answered ``REJECT_LOOP``: the adapter drops it before the
+host's pose graph runs (that graph has no weights; an edge it keeps always pulls).  The
+host's chain (before SGIA) cannot do this check: its scale drift makes the true loops
+disagree with it too.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, Sequence
+
+import numpy as np
+from chunk_adapters.core.loop_edges import chain_between
+from chunk_adapters.core.sim3 import Sim3
+
+__all__ = ["GateResult", "loop_pivot", "chain_path_length", "gate_loop"]
+
+
+@dataclass(frozen=True)
+class GateResult:
+    """The gate's verdict on one edge: ``ok``; the rotation (degrees) and the pivot offset
+    (fraction of the path length) between the edge and the chain; ``reason`` when rejected."""
+
+    ok: bool
+    rotation_deg: float
+    translation_ratio: float
+    reason: str | None = None
+
+
+def loop_pivot(overlap_b: Any, chunk_b: Any, mode: str = "overlap_points") -> np.ndarray:
+    """(3,) the point of chunk b whose image a corrected loop edge keeps.
+
+    ``overlap_b`` is the overlap the host aligned between chunk b (``points_a``) and the
+    loop chunk (``points_b``): the confidence-weighted centroid of chunk b's valid
+    overlap points; with ``mode='overlap_cameras'`` the centroid of chunk b's camera
+    centres at those frames.
+    """
+    if mode == "overlap_cameras":
+        frames = set(int(f) for f in np.asarray(overlap_b.frame_indices).reshape(-1))
+        idx = [i for i, f in enumerate(np.asarray(chunk_b.frame_indices).reshape(-1)) if int(f) in frames]
+        c2w = np.asarray(chunk_b.cam_to_world, dtype=np.float64)
+        return c2w[idx or [0], :3, 3].mean(axis=0)
+    n = overlap_b.num_frames
+    m = overlap_b.valid_mask()
+    pts = np.asarray(overlap_b.points_a[:n][m], dtype=np.float64)
+    if pts.shape[0] == 0:
+        allp = np.asarray(overlap_b.points_a, dtype=np.float64).reshape(-1, 3)
+        allp = allp[np.isfinite(allp).all(1)]
+        return allp.mean(0) if allp.shape[0] else np.zeros(3)
+    w = np.sqrt(np.clip(overlap_b.conf_a[:n][m], 0, None) * np.clip(overlap_b.conf_b[:n][m], 0, None))
+    w = w.astype(np.float64)
+    return (w @ pts) / w.sum() if np.isfinite(w.sum()) and w.sum() > 0 else pts.mean(0)
+
+
+def chain_path_length(sequential: Sequence[Sim3], a: int, b: int, pivot_b: np.ndarray | None = None) -> float:
+    """Length of the polyline through the chunk origins a..b along the chain, plus one chunk
+    step on each side and, with ``pivot_b``, twice the pivot's distance from chunk b's origin
+    (a loop chunk's own alignment error scales with the scene's depth and a chunk's extent,
+    not with the distance driven: a loop between chunks close in time, or a car that stood
+    still, is not judged on a path of almost nothing), in chunk a's units."""
+    lo, hi = min(a, b), max(a, b)
+    T = Sim3()
+    pts = [np.zeros(3)]
+    for i in range(lo, hi):
+        T = T.compose(sequential[i])
+        pts.append(T.t.copy())
+    length_lo = float(np.sum(np.linalg.norm(np.diff(np.array(pts), axis=0), axis=1)))
+    n = len(sequential)
+    for k in (lo, hi):                                   # the steps next to each end, in chunk lo's units
+        i = min(k, n - 1)
+        length_lo += float(np.linalg.norm(sequential[i].t)) * chain_between(sequential, lo, i).s
+    length_a = length_lo * chain_between(sequential, a, lo).s
+    if pivot_b is not None:
+        depth_b = float(np.linalg.norm(np.asarray(pivot_b, dtype=np.float64)))
+        length_a += 2.0 * depth_b * chain_between(sequential, a, b).s
+    return length_a
+
+
+def gate_loop(edge: Sim3, sequential: Sequence[Sim3], a: int, b: int, pivot_b: np.ndarray,
+              max_rotation_deg: float, max_translation_ratio: float) -> GateResult:
+    """Compare ``edge`` (b into a) with the chain's transform between a and b."""
+    chain = chain_between(sequential, a, b)
+    cos = (np.trace(edge.R.T @ chain.R) - 1.0) / 2.0
+    rot = math.degrees(math.acos(float(np.clip(cos, -1.0, 1.0))))
+    p = np.asarray(pivot_b, dtype=np.float64).reshape(1, 3)
+    gap = float(np.linalg.norm(edge.apply(p)[0] - chain.apply(p)[0]))
+    path = chain_path_length(sequential, a, b, pivot_b)
+    ratio = gap / path if path > 0 else math.inf
+    if rot > max_rotation_deg:
+        return GateResult(False, rot, ratio, f"rotation {rot:.1f} deg from the chain (max {max_rotation_deg:g})")
+    if ratio > max_translation_ratio:
+        return GateResult(False, rot, ratio, f"pivot {100 * ratio:.1f} % of the path from the chain's "
+                                             f"(max {100 * max_translation_ratio:g} %)")
+    return GateResult(True, rot, ratio)
