@@ -19,10 +19,10 @@ import statistics
 import time
 from pathlib import Path
 
+import irls_reference as ref
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-import irls_reference as ref
 from chunk_adapters.align.irls import conf_threshold_rule, weighted_align_point_maps
 from chunk_adapters.core.sim3 import Sim3
 from chunk_adapters.io.atomic import atomic_write_json

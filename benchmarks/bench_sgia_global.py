@@ -42,19 +42,19 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
+
 import chunk_adapters.loops.vggt_long as vggt_long_loop
-from vggt_align import evaluation
 from chunk_adapters.core.hookspecs import hookimpl
-from chunk_adapters.hosts.registry import get_attachment
-from vggt_align.realign import realign
 from chunk_adapters.core.sim3 import Sim3
+from chunk_adapters.hosts.registry import get_attachment
 from chunk_adapters.sim.model import SimConfig, load_trajectory, occlusion_windows
 from chunk_adapters.sim.run import simulate_chunks
-
 from sgia_plugin import SGIAConfig, SGIAPlugin
 from sgia_plugin.global_solve import GlobalSettings, settings_from_config, solve_chain
 from sgia_plugin.online import solve_fixed_lag
 from sgia_plugin.scale import inject_scale
+from vggt_align import evaluation
+from vggt_align.realign import realign
 
 ROOT = Path(__file__).resolve().parents[1]
 KITTI = ROOT.parent / "shared" / "data" / "kitti_odometry_gt"

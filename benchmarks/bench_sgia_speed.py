@@ -24,6 +24,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import sgia_scenes as scenes  # noqa: E402
 from bench_sgia_reference import reference_invariants  # noqa: E402
+
 from sgia_plugin import SGIAConfig, estimate_invariants  # noqa: E402
 
 UNIT_SCALE = 0.37          # chunk units per metre (an arbitrary VGGT-like scale)

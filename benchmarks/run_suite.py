@@ -52,16 +52,15 @@ if str(HERE) not in sys.path:
     sys.path.insert(0, str(HERE))
 
 import numpy as np  # noqa: E402
+from suite_cases import CASES, build_case  # noqa: E402
+from suite_report import aggregate, format_markdown  # noqa: E402
+from suite_runners import LOOPS, METHODS, run_swiftvggt, run_vggt_long, swiftvggt_status  # noqa: E402
+from suite_speed import SpeedPlan, run_speed, speed_table  # noqa: E402
 
 from chunk_adapters.io.atomic import atomic_write_json, atomic_write_text  # noqa: E402
 from chunk_adapters.io.pose_io import read_poses, write_poses  # noqa: E402
 from chunk_adapters.sim.model import SimConfig, default_trajectory_path, load_trajectory  # noqa: E402
 from chunk_adapters.sim.run import simulate_chunks  # noqa: E402
-
-from suite_cases import CASES, build_case  # noqa: E402
-from suite_report import aggregate, format_markdown  # noqa: E402
-from suite_runners import LOOPS, METHODS, run_swiftvggt, run_vggt_long, swiftvggt_status  # noqa: E402
-from suite_speed import SpeedPlan, run_speed, speed_table  # noqa: E402
 
 log = logging.getLogger("benchmarks.suite")
 
@@ -195,9 +194,10 @@ PLOT_FILES = {"trajectory": "suite_{seq}_trajectory.png", "scale_ratio": "suite_
 def write_plots(records: list[dict], gt: np.ndarray, windows: list, out: Path, unit: Unit) -> dict:
     """Bird's-eye trajectories and per-chunk scale ratios of the VGGT-Long-style loop's runs
     of one unit (IRLS only and each SGIA variant), as PNGs in ``out``."""
+    from suite_runners import METHOD_LABELS
+
     from vggt_align import evaluation
     from vggt_align import plots as plotting
-    from suite_runners import METHOD_LABELS
 
     runs = [r for r in records if r["loop"] == "vggt_long" and "_poses" in r]
     if not runs:
@@ -240,9 +240,9 @@ def _import_everything() -> None:
     """Import every module the runs use now, so that one process uses one version of the
     code from the start (sgia_plugin is otherwise imported at the first SGIA run)."""
     import sgia_plugin  # noqa: F401
-    from vggt_align import evaluation# noqa: F401
-    from vggt_align import realign
     from chunk_adapters.loops import vggt_long as vggt_long_loop
+    from vggt_align import evaluation  # noqa: F401
+    from vggt_align import realign
 
     swiftvggt_status()
 

@@ -7,7 +7,6 @@ from collections import OrderedDict
 from typing import Any, Iterable, Sequence
 
 import numpy as np
-
 from suite_cases import CASE_LABELS
 from suite_runners import HOST_ALIGNER, LOOP_LABELS, METHOD_LABELS, METHOD_SHORT, METHODS
 

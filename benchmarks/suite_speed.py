@@ -17,11 +17,11 @@ from pathlib import Path
 from typing import Sequence
 
 import numpy as np
+from suite_runners import run_swiftvggt, run_vggt_long
 
 from chunk_adapters.io.pose_io import read_poses, write_poses
 from chunk_adapters.sim.model import SimConfig, load_trajectory
 from chunk_adapters.sim.run import simulate_chunks
-from suite_runners import run_swiftvggt, run_vggt_long
 
 __all__ = ["SpeedPlan", "run_speed", "speed_table"]
 

@@ -56,11 +56,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> dict:
     args = build_parser().parse_args(argv)
-    from vggt_align.evaluation import evaluate_trajectory
     from chunk_adapters.io.pose_io import read_poses
-    from vggt_align.realign import realign
     from chunk_adapters.sim.model import SimConfig
     from chunk_adapters.sim.run import simulate_chunks
+    from vggt_align.evaluation import evaluate_trajectory
+    from vggt_align.realign import realign
 
     tmp = tempfile.TemporaryDirectory(prefix="realign_cached_run_") if args.out is None else None
     out = Path(tmp.name if tmp else args.out)

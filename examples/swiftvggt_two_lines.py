@@ -67,10 +67,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def run_once(out_dir: Path, gt, args, use_sgia: bool) -> dict:
-    from vggt_align.evaluation import evaluate_trajectory
+    from chunk_adapters.loops.swiftvggt import SwiftVGGT
     from chunk_adapters.sim.model import SimConfig, SimulatedModel
     from chunk_adapters.sim.swift_model import SimulatedSwiftModel
-    from chunk_adapters.loops.swiftvggt import SwiftVGGT
+    from vggt_align.evaluation import evaluate_trajectory
 
     cfg = dict(height=args.height, width=args.width, seed=args.seed)
     if args.scale_jitter is not None:
@@ -81,7 +81,7 @@ def run_once(out_dir: Path, gt, args, use_sgia: bool) -> dict:
     model = SwiftVGGT(host_args, "cpu", None, model=SimulatedSwiftModel(sim), image_paths=sim.image_paths())
     sgia = None
     if use_sgia:
-        import sgia_plugin                                                   # line 1
+        import sgia_plugin  # line 1
         options = {} if args.max_host_deviation == "default" else {"max_host_deviation": args.max_host_deviation}
         sgia = sgia_plugin.install(model, camera_height=1.65, **options)     # line 2
     try:

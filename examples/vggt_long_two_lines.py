@@ -54,9 +54,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def run_once(out_dir: Path, gt, args, use_sgia: bool) -> dict:
-    from vggt_align.evaluation import evaluate_trajectory
-    from chunk_adapters.sim.model import SimConfig, SimulatedModel
     from chunk_adapters.loops.vggt_long import VGGT_Long, default_config
+    from chunk_adapters.sim.model import SimConfig, SimulatedModel
+    from vggt_align.evaluation import evaluate_trajectory
 
     model = SimulatedModel(gt, SimConfig(height=args.height, width=args.width, seed=args.seed))
     config = default_config(args.chunk_size, args.overlap)
@@ -64,7 +64,7 @@ def run_once(out_dir: Path, gt, args, use_sgia: bool) -> dict:
     pipeline = VGGT_Long(None, out_dir, config, model=model, img_list=model.image_paths())   # the host object
     sgia = tta = None
     if use_sgia:
-        import sgia_plugin                                                  # line 1
+        import sgia_plugin  # line 1
         sgia = sgia_plugin.install(pipeline, camera_height=1.65)            # line 2
         if args.tta:
             import tta_plugin

@@ -13,6 +13,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+
 from chunk_adapters.core.prediction import ChunkPrediction, Overlap
 from chunk_adapters.core.sim3 import Sim3
 

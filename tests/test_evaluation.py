@@ -6,30 +6,19 @@ import json
 
 import numpy as np
 import pytest
+from conftest import drifted
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
-from chunk_adapters.io.atomic import atomic_write_json
-from vggt_align.evaluation import (
-    KITTI_SEGMENT_LENGTHS,
-    EvaluationError,
-    align_trajectory,
-    ate_rmse,
-    chunk_ranges,
-    chunk_scale_ratios,
-    evaluate_files,
-    evaluate_trajectory,
-    evo_ate_rmse,
-    format_metrics,
-    path_length,
-    rpe,
-    scale_ratio_std,
-)
-from chunk_adapters.io.pose_io import write_poses
 from chunk_adapters.core.sim3 import Sim3
+from chunk_adapters.io.atomic import atomic_write_json
+from chunk_adapters.io.pose_io import write_poses
 from chunk_adapters.sim.model import load_trajectory
-from conftest import drifted
+from vggt_align.evaluation import (KITTI_SEGMENT_LENGTHS, EvaluationError, align_trajectory, ate_rmse, chunk_ranges,
+                                   chunk_scale_ratios, evaluate_files, evaluate_trajectory, evo_ate_rmse,
+                                   format_metrics, path_length, rpe, scale_ratio_std)
+
 
 @pytest.fixture(scope="module")
 def kitti() -> np.ndarray:

@@ -20,13 +20,13 @@ import numpy as np
 import pytest
 
 from chunk_adapters import hookimpl
+from chunk_adapters.hosts.registry import attach, detach
 from chunk_adapters.io.chunk_io import ChunkFileError, chunk_path
+from chunk_adapters.loops.vggt_long import VGGT_Long, default_config
+from chunk_adapters.sim.model import SimConfig, SimulatedModel, frame_number
 from vggt_align.cli import main
 from vggt_align.evaluation import evaluate_trajectory
-from chunk_adapters.hosts.registry import attach, detach
 from vggt_align.realign import realign
-from chunk_adapters.sim.model import SimConfig, SimulatedModel, frame_number
-from chunk_adapters.loops.vggt_long import VGGT_Long, default_config
 
 N_FRAMES, CHUNK, OVERLAP = 70, 20, 5          # chunks (0,20) (15,35) (30,50) (45,65) (60,70)
 N_CHUNKS, N_PAIRS = 5, 4

@@ -12,10 +12,11 @@ import pytest
 torch = pytest.importorskip("torch")
 
 import host_mimics as hm  # noqa: E402
-from chunk_adapters import hookimpl# noqa: E402
-from chunk_adapters.hosts.registry import AlreadyInstalledError, attach, detach, get_attachment# noqa: E402
+
+from chunk_adapters import hookimpl  # noqa: E402
 from chunk_adapters.core.prediction import ChunkPrediction, Overlap  # noqa: E402
 from chunk_adapters.core.sim3 import Sim3  # noqa: E402
+from chunk_adapters.hosts.registry import AlreadyInstalledError, attach, detach, get_attachment  # noqa: E402
 from chunk_adapters.sim.model import SimConfig, SimulatedModel  # noqa: E402
 
 N, CHUNK, OVERLAP = 70, 20, 5          # chunks (0,20) (15,35) (30,50) (45,65) (60,70): 5 chunks, 4 pairs

@@ -15,13 +15,13 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import host_mimics as hm
+import irls_reference as ref
 import numpy as np
 import pytest
 
-import host_mimics as hm
-import irls_reference as ref
-from chunk_adapters.align.irls import (IRLS_DEFAULTS, IRLSConfig, irls_config_from_host,
-                                       robust_weighted_estimate_sim3, weighted_align_point_maps)
+from chunk_adapters.align.irls import (IRLS_DEFAULTS, IRLSConfig, irls_config_from_host, robust_weighted_estimate_sim3,
+                                       weighted_align_point_maps)
 from chunk_adapters.core.sim3 import Sim3
 from chunk_adapters.loops.swift_cache import CachedSwiftModel, swift_outputs_from_chunk
 from chunk_adapters.loops.swiftvggt import SwiftVGGT, make_args

@@ -9,9 +9,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from chunk_adapters.align.loop_closure import (compute_sim3_ab, get_frame_range, loop_chunk_filename,
-                                               process_loop_list, read_loop_closures, remove_duplicates,
-                                               write_loop_closures)
+from chunk_adapters.align.loop_closure import (compute_sim3_ab, get_frame_range, loop_chunk_filename, process_loop_list,
+                                               read_loop_closures, remove_duplicates, write_loop_closures)
 from chunk_adapters.align.posegraph import Sim3LoopOptimizer, optimize_pose_graph
 from chunk_adapters.core.chunking import chunk_windows
 from chunk_adapters.core.loop_edges import chain_between, hook_from_host, host_from_hook

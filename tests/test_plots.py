@@ -9,10 +9,11 @@ import pytest
 
 pytest.importorskip("matplotlib", reason="matplotlib not installed (pip install matplotlib)")
 
+from conftest import drifted
+
+from chunk_adapters.core.sim3 import Sim3  # noqa: E402
 from vggt_align.evaluation import EvaluationError, chunk_ranges, chunk_scale_ratios  # noqa: E402
 from vggt_align.plots import plot_scale_ratios, plot_trajectories, write_evaluation_plots  # noqa: E402
-from chunk_adapters.core.sim3 import Sim3  # noqa: E402
-from conftest import drifted
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 

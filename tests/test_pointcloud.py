@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 import trimesh
 
-from vggt_align.pointcloud import chunk_colour, collect_points, export_point_cloud
 from chunk_adapters.core.prediction import ChunkPrediction
 from chunk_adapters.core.sim3 import Sim3
+from vggt_align.pointcloud import chunk_colour, collect_points, export_point_cloud
 
 F, H, W = 3, 8, 10
 

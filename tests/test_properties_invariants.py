@@ -20,11 +20,10 @@ from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
+import sgia_plugin as sgia  # noqa: E402
 from chunk_adapters.core.guards import sim3_problem
 from chunk_adapters.core.prediction import ChunkPrediction, Overlap
 from chunk_adapters.core.sim3 import Sim3
-
-import sgia_plugin as sgia  # noqa: E402
 
 PROFILE = settings(derandomize=True, deadline=None, database=None, print_blob=True,
                    suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])

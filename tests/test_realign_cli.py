@@ -5,8 +5,8 @@ import json
 import numpy as np
 import pytest
 
-from vggt_align.cli import build_parser, main
 from chunk_adapters.io.pose_io import read_poses
+from vggt_align.cli import build_parser, main
 from vggt_align.realign import infer_chunking
 
 SIM = ["--max-frames", "130", "--chunk-size", "30", "--overlap", "10", "--height", "16", "--width", "52"]

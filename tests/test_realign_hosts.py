@@ -13,12 +13,12 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from chunk_adapters.align.swift import extri_intri_to_pose_encoding, pose_encoding_to_extri_intri
 from chunk_adapters.io.chunk_run import scan_chunk_run
 from chunk_adapters.io.pose_io import read_poses
+from chunk_adapters.loops.swift_cache import CachedSwiftModel
 from vggt_align.cli import main
 from vggt_align.realign import realign
-from chunk_adapters.align.swift import extri_intri_to_pose_encoding, pose_encoding_to_extri_intri
-from chunk_adapters.loops.swift_cache import CachedSwiftModel
 
 SIM = ["--max-frames", "130", "--chunk-size", "30", "--overlap", "10", "--height", "16", "--width", "52"]
 REFERENCE = Path(__file__).resolve().parents[2] / "shared" / "data" / "host_reference" / "vggt_long_kitti04"

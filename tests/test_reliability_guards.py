@@ -15,14 +15,15 @@ import numpy as np
 import pytest
 
 from chunk_adapters import hookimpl
-from vggt_align.cli import main
-from chunk_adapters.core.guards import HookStats, call_guarded, make_plugin_manager, sim3_problem, valid_sim3, valid_sim3_list
-from chunk_adapters.hosts.registry import attach, detach
-from vggt_align.realign import realign
+from chunk_adapters.core.guards import (HookStats, call_guarded, make_plugin_manager, sim3_problem, valid_sim3,
+                                        valid_sim3_list)
 from chunk_adapters.core.sim3 import Sim3
+from chunk_adapters.hosts.registry import attach, detach
+from chunk_adapters.loops.vggt_long import VGGT_Long, default_config
 from chunk_adapters.sim.model import SimConfig, SimulatedModel
 from chunk_adapters.sim.run import simulate_chunks
-from chunk_adapters.loops.vggt_long import VGGT_Long, default_config
+from vggt_align.cli import main
+from vggt_align.realign import realign
 
 N_FRAMES, CHUNK, OVERLAP = 70, 20, 5
 SIM = SimConfig(height=12, width=40)

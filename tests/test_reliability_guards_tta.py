@@ -10,6 +10,7 @@ torch = pytest.importorskip("torch", reason="TTA tests need torch")
 
 from test_reliability_guards import pipeline  # noqa: E402,F401  (fixture)
 
+
 def test_tta_internal_failure_is_a_skip_reason_not_a_crash(pipeline):
     """TTA whose frames cannot be loaded (the simulated model's image paths do not exist):
     TTA's own guard records the error per chunk ('error: FileNotFoundError ...' naming the

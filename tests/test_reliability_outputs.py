@@ -18,10 +18,10 @@ import pytest
 
 from chunk_adapters.io import atomic
 from chunk_adapters.io.atomic import atomic_save_npy, atomic_write_json, atomic_write_text
-from vggt_align.cli import main
-from vggt_align.realign import realign
 from chunk_adapters.sim.model import SimConfig
 from chunk_adapters.sim.run import simulate_chunks
+from vggt_align.cli import main
+from vggt_align.realign import realign
 
 OVERLAP = 5
 

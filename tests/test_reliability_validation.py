@@ -10,15 +10,15 @@ import re
 import numpy as np
 import pytest
 
-from chunk_adapters.io.chunk_io import ChunkFileError, load_chunk_file
-from vggt_align.cli import main
+import sgia_plugin as sgia
 from chunk_adapters.align.irls import irls_config_from_host
 from chunk_adapters.core.prediction import ChunkPrediction, ChunkValidationError
-from vggt_align.realign import infer_chunking
+from chunk_adapters.io.chunk_io import ChunkFileError, load_chunk_file
+from chunk_adapters.loops.vggt_long import VGGT_Long
 from chunk_adapters.sim.model import SimConfig, SimulatedModel
 from chunk_adapters.sim.run import simulate_chunks
-from chunk_adapters.loops.vggt_long import VGGT_Long
-import sgia_plugin as sgia
+from vggt_align.cli import main
+from vggt_align.realign import infer_chunking
 
 
 def chunk(F=3, H=4, W=5) -> ChunkPrediction:

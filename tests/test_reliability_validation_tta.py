@@ -7,8 +7,10 @@ import pytest
 
 pytest.importorskip("torch", reason="TTA tests need torch")
 
-import tta_plugin as tta  # noqa: E402
 from test_reliability_validation import raises  # noqa: E402
+
+import tta_plugin as tta  # noqa: E402
+
 
 @pytest.mark.parametrize("kw,text", [
     ({"lr": "1e-4"}, "TTAConfig.lr: expected a finite number > 0, got '1e-4'"),

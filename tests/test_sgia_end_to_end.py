@@ -6,10 +6,10 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from conftest import run_in_tree_vggt_long
 
 import sgia_plugin
 from chunk_adapters.sim.model import SimConfig, load_trajectory
-from conftest import run_in_tree_vggt_long
 from vggt_align import evaluation
 
 N_FRAMES, CHUNK, OVERLAP = 240, 40, 20

@@ -12,7 +12,7 @@ import math
 import numpy as np
 import pytest
 
-from sgia_plugin.global_solve import (GlobalSettings, solve_chain, solve_global_scales, tridiagonal_inverse_bands)
+from sgia_plugin.global_solve import GlobalSettings, solve_chain, solve_global_scales, tridiagonal_inverse_bands
 from sgia_plugin.online import FixedLagSolver, solve_fixed_lag
 
 

@@ -10,20 +10,19 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from conftest import run_in_tree_vggt_long
 
-from vggt_align import evaluation
-from vggt_align.realign import realign
+import sgia_plugin
 from chunk_adapters.core.sim3 import Sim3
+from chunk_adapters.loops.swiftvggt import SwiftVGGT
+from chunk_adapters.loops.vggt_long import VGGT_Long, default_config
 from chunk_adapters.sim.model import SimConfig, SimulatedModel, load_trajectory
 from chunk_adapters.sim.run import simulate_chunks
 from chunk_adapters.sim.swift_model import SimulatedSwiftModel
-from chunk_adapters.loops.swiftvggt import SwiftVGGT
-from chunk_adapters.loops.vggt_long import VGGT_Long, default_config
-
-import sgia_plugin
 from sgia_plugin import SGIAConfig, SGIAPlugin
 from sgia_plugin.global_solve import GlobalSettings, solve_chain
-from conftest import run_in_tree_vggt_long
+from vggt_align import evaluation
+from vggt_align.realign import realign
 
 N_FRAMES, CHUNK, OVERLAP = 330, 40, 20                        # 15 chunks
 SIM = SimConfig(height=28, width=92)

@@ -6,8 +6,8 @@ import tracemalloc
 
 import numpy as np
 import pytest
-
 import sgia_scenes as sc
+
 from sgia_plugin import Invariants, SGIAConfig, estimate_invariants
 
 UNIT = 0.37   # chunk units per metre: an arbitrary, VGGT-like scale

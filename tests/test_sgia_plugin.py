@@ -9,13 +9,13 @@ import math
 
 import numpy as np
 import pytest
-from chunk_adapters.hosts.registry import get_attachment
-from chunk_adapters.core.guards import make_plugin_manager
-from chunk_adapters.core.sim3 import Sim3
+import sgia_scenes as sc
 
 import sgia_plugin
 import sgia_plugin.plugin as plugin_mod
-import sgia_scenes as sc
+from chunk_adapters.core.guards import make_plugin_manager
+from chunk_adapters.core.sim3 import Sim3
+from chunk_adapters.hosts.registry import get_attachment
 from sgia_plugin import SGIAPlugin
 
 RECORD_KEYS = {"pair", "s_host", "s_sgia", "s_final", "alpha", "source", "g_a", "g_b", "w_a", "w_b", "ms",
@@ -197,8 +197,8 @@ def test_hook_through_pluggy(chain):
 
 
 def _small_vggt_long(tmp_path, n_frames=60, chunk_size=20, overlap=10):
-    from chunk_adapters.sim.model import SimConfig, SimulatedModel, load_trajectory
     from chunk_adapters.loops.vggt_long import VGGT_Long, default_config
+    from chunk_adapters.sim.model import SimConfig, SimulatedModel, load_trajectory
 
     model = SimulatedModel(load_trajectory(max_frames=n_frames), SimConfig(height=24, width=80))
     return VGGT_Long(None, tmp_path, default_config(chunk_size, overlap), model=model,

@@ -4,10 +4,10 @@ import math
 
 import numpy as np
 import pytest
-from chunk_adapters.core.sim3 import Sim3
+import sgia_scenes as sc
 from scipy.spatial.transform import Rotation
 
-import sgia_scenes as sc
+from chunk_adapters.core.sim3 import Sim3
 from sgia_plugin import Invariants, SGIAConfig, decide_scale, estimate_invariants, fuse_scale, inject_scale
 from sgia_plugin.scale import blend_alpha, scale_poses
 

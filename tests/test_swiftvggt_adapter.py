@@ -8,17 +8,16 @@ import logging
 
 import numpy as np
 import pytest
+from conftest import kitti_path
 
 from chunk_adapters import hookimpl
-from vggt_align.evaluation import evaluate_trajectory
-from chunk_adapters.hosts.registry import attach, detach, get_attachment
 from chunk_adapters.core.prediction import ChunkPrediction
 from chunk_adapters.core.sim3 import Sim3
+from chunk_adapters.hosts.registry import attach, detach, get_attachment
+from chunk_adapters.loops.swiftvggt import SwiftVGGT
 from chunk_adapters.sim.model import SimConfig, SimulatedModel, load_trajectory
 from chunk_adapters.sim.swift_model import SimulatedSwiftModel
-from chunk_adapters.loops.swiftvggt import SwiftVGGT
-
-from conftest import kitti_path
+from vggt_align.evaluation import evaluate_trajectory
 
 log = logging.getLogger(__name__)
 

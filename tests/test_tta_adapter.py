@@ -7,14 +7,11 @@ import math
 import numpy as np
 import pytest
 import torch
+from tta_fixtures import CHUNK, RES, fitted_model, norm_and_other_params, random_model, sequence, tensor
 
 from tta_plugin.adapter import TestTimeAdapter
 from tta_plugin.config import TTAConfig
 from tta_plugin.testing.synthetic import brightness_contrast, write_images
-
-from tta_fixtures import (CHUNK, RES, fitted_model, norm_and_other_params,
-                          random_model, sequence, tensor)
-
 
 pytestmark = pytest.mark.usefixtures("torch_one_thread")
 

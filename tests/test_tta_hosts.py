@@ -9,9 +9,11 @@ from __future__ import annotations
 
 import math
 
+import host_mimics as hm
 import numpy as np
 import pytest
 import torch
+from tta_fixtures import DTYPES, changed_parameters, norm_module_params, sequence, trained_vggt_arch, vggt_arch
 
 import tta_plugin
 from chunk_adapters.loops.swiftvggt import SwiftVGGT
@@ -20,10 +22,6 @@ from chunk_adapters.sim.model import SimConfig, SimulatedModel, load_trajectory
 from tta_plugin.testing.chunk_model import TorchChunkModel
 from tta_plugin.testing.swift_model import TorchSwiftModel
 from tta_plugin.testing.synthetic import write_images
-
-import host_mimics as hm
-from tta_fixtures import (DTYPES, changed_parameters, norm_module_params, sequence, trained_vggt_arch,
-                          vggt_arch)
 
 pytestmark = pytest.mark.usefixtures("torch_one_thread")
 

@@ -7,17 +7,13 @@ import math
 import numpy as np
 import pytest
 import torch
+from tta_fixtures import HW, random_model, sequence, tensor, truth_outputs
 
-from tta_plugin.decoding import (decode_vggt_outputs, extri_intri_to_pose_encoding, invert_rigid,
-                                 mat_to_quat, matrix_output_adapter, pose_encoding_to_extri_intri, quat_to_mat,
-                                 unproject_depth)
-from tta_plugin.losses import (compute_losses, geometric_loss, inverse_warp, photometric_loss,
-                               smoothness_loss)
+from tta_plugin.decoding import (decode_vggt_outputs, extri_intri_to_pose_encoding, invert_rigid, mat_to_quat,
+                                 matrix_output_adapter, pose_encoding_to_extri_intri, quat_to_mat, unproject_depth)
+from tta_plugin.losses import compute_losses, geometric_loss, inverse_warp, photometric_loss, smoothness_loss
 from tta_plugin.ssim import ssim, ssim_map
 from tta_plugin.testing.synthetic import relative_to_first
-
-from tta_fixtures import (HW, random_model, sequence, tensor, truth_outputs)
-
 
 pytestmark = pytest.mark.usefixtures("torch_one_thread")
 

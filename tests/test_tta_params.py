@@ -6,15 +6,13 @@ import numpy as np
 import pytest
 import torch
 from torch import nn
+from tta_fixtures import random_model, sequence, tensor
 
 from tta_plugin.checkpointing import checkpointable_blocks, gradient_checkpointing
 from tta_plugin.config import TTAConfig
 from tta_plugin.frames import load_image, prepare_frames, select_frames, target_size
 from tta_plugin.params import frozen_except, select_norm_parameters
 from tta_plugin.testing.synthetic import write_images
-
-from tta_fixtures import (random_model, sequence, tensor)
-
 
 pytestmark = pytest.mark.usefixtures("torch_one_thread")
 

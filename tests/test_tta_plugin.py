@@ -7,15 +7,12 @@ import gc
 import numpy as np
 import pytest
 import torch
+from tta_fixtures import CHUNK, RES, FakePipeline, FakeVGGTLongModel, random_model, sequence, tensor
 
 import tta_plugin
 from chunk_adapters.core.guards import make_plugin_manager
 from tta_plugin.plugin import TTAPlugin, find_model
 from tta_plugin.testing.synthetic import write_images
-
-from tta_fixtures import (CHUNK, RES, FakePipeline, FakeVGGTLongModel,
-                          random_model, sequence, tensor)
-
 
 pytestmark = pytest.mark.usefixtures("torch_one_thread")
 

@@ -9,14 +9,13 @@ import math
 import numpy as np
 import pytest
 import torch
+from tta_fixtures import CHUNK, DTYPES, sequence, tensor, vggt_arch
 
 from tta_plugin.adapter import TestTimeAdapter
 from tta_plugin.config import TTAConfig
 from tta_plugin.decoding import decode_vggt_outputs
 from tta_plugin.losses import compute_losses, photometric_loss
 from tta_plugin.testing.synthetic import write_images
-
-from tta_fixtures import DTYPES, CHUNK, sequence, tensor, vggt_arch
 
 pytestmark = pytest.mark.usefixtures("torch_one_thread")
 
@@ -110,7 +109,7 @@ def test_bfloat16_norm_parameters_move_through_float32_master_copies():
 
     model = vggt_arch(4, torch.bfloat16)
     ad = TestTimeAdapter(model, TTAConfig(resolution=56, lr=1.5e-3, grad_clip=None, revert_on_divergence=False))
-    assert all(m is not None and m.dtype == torch.float32 for m in ad._masters)
+    assert all(m is not None and m.dtype == torch.float32 for m in ad.masters.masters)
     weights = [(n, p) for n, p in zip(ad.norm.names, ad.norm.params) if n.endswith("weight")]
     ones = [n for n, p in weights if bool((p == 1).all())]
     before = {n: p.detach().clone() for n, p in weights}
@@ -118,7 +117,7 @@ def test_bfloat16_norm_parameters_move_through_float32_master_copies():
     assert st.steps == 3 and st.model_dtype == "bfloat16"
     moved = [n for n in ones if not torch.equal(before[n], dict(weights)[n].detach())]
     assert len(ones) > 10 and len(moved) >= len(ones) // 2, (len(moved), len(ones))
-    for p, m in zip(ad.norm.params, ad._masters):                         # written back = rounded master
+    for p, m in zip(ad.norm.params, ad.masters.masters):                         # written back = rounded master
         assert torch.equal(p.detach(), m.to(torch.bfloat16))
     assert all(p.dtype == torch.bfloat16 for p in model.parameters())
 

@@ -6,13 +6,11 @@ from __future__ import annotations
 import pytest
 import torch
 from torch import nn
+from tta_fixtures import norm_module_params, vggt_arch
 
 from tta_plugin.checkpointing import checkpointable_blocks
 from tta_plugin.params import select_norm_parameters
-from tta_plugin.testing.vggt_arch import (VGGT_1B_PARAMS, VGGTArch, count_parameters, small_config,
-                                          vggt_1b_config)
-
-from tta_fixtures import norm_module_params, vggt_arch
+from tta_plugin.testing.vggt_arch import VGGT_1B_PARAMS, VGGTArch, count_parameters, small_config, vggt_1b_config
 
 pytestmark = pytest.mark.usefixtures("torch_one_thread")
 

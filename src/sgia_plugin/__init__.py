@@ -20,9 +20,9 @@ config field and the diagnostics.
 
 from .config import KITTI_CAMERA_HEIGHT_M, SGIAConfig
 from .global_solve import GlobalSettings, GlobalSolution, solve_global_scales
-from .online import FixedLagSolver, OnlineSolution, solve_fixed_lag
 from .invariants import Invariants, estimate_invariants
 from .loop_solve import LoopFit, solve_with_loops
+from .online import FixedLagSolver, OnlineSolution, solve_fixed_lag
 from .plane import PlaneFit, fit_ground_plane
 from .plugin import SGIAPlugin, install
 from .scale import ScaleDecision, bridge_scale, decide_scale, fuse_scale, inject_scale, scale_poses

@@ -279,6 +279,21 @@ def _update_sigma(sigma: float, sigma0: float, r: np.ndarray, conf: np.ndarray, 
     return max(new, settings.min_sigma) if math.isfinite(new) else sigma
 
 
+def chain_inputs(log_host: np.ndarray, log_inv: np.ndarray, conf: np.ndarray
+                 ) -> tuple[np.ndarray, int, np.ndarray, np.ndarray, np.ndarray]:
+    """The chain solves' inputs as float arrays: ``(h (n-1,), n, L (n,G), cf (n,G), have (n,G))``.
+
+    ``have`` marks the usable invariants (finite value, finite positive confidence); the
+    others get ``L = nan`` and ``cf = 0``.  Log-scales are natural logs of chunk units.
+    """
+    h = np.asarray(log_host, dtype=np.float64).reshape(-1)
+    n = h.shape[0] + 1
+    L = np.asarray(log_inv, dtype=np.float64).reshape(n, -1)
+    cf = np.asarray(conf, dtype=np.float64).reshape(n, L.shape[1])
+    have = np.isfinite(L) & np.isfinite(cf) & (cf > 0)
+    return h, n, np.where(have, L, np.nan), np.where(have, cf, 0.0), have
+
+
 def solve_chain(log_host: np.ndarray, log_inv: np.ndarray, conf: np.ndarray, settings: GlobalSettings,
                 fixed: np.ndarray | None = None, prior: tuple[np.ndarray, np.ndarray] | None = None,
                 sigma_start: tuple[float, np.ndarray] | None = None) -> GlobalSolution:
@@ -298,14 +313,8 @@ def solve_chain(log_host: np.ndarray, log_inv: np.ndarray, conf: np.ndarray, set
         sigma_start: (sigma_host, (G,) sigma_invariant) to start from (default: the settings').
     """
     t0 = time.perf_counter()
-    h = np.asarray(log_host, dtype=np.float64).reshape(-1)
-    n = h.shape[0] + 1
-    L = np.asarray(log_inv, dtype=np.float64).reshape(n, -1)
+    h, n, L, cf, have = chain_inputs(log_host, log_inv, conf)
     G = L.shape[1]
-    cf = np.asarray(conf, dtype=np.float64).reshape(n, G)
-    have = np.isfinite(L) & np.isfinite(cf) & (cf > 0)
-    L = np.where(have, L, np.nan)
-    cf = np.where(have, cf, 0.0)
     if fixed is None:
         yf = np.zeros(0 if prior is not None else 1)
     else:

@@ -31,7 +31,7 @@ from typing import Sequence
 import numpy as np
 
 from .global_solve import (_DEFAULT_K, _SIGMA_RTOL, GlobalSettings, GlobalSolution, _robust_weights, _update_sigma,
-                           solve_chain)
+                           chain_inputs, solve_chain)
 
 __all__ = ["LoopFit", "solve_with_loops"]
 
@@ -89,11 +89,8 @@ def solve_with_loops(log_host: np.ndarray, log_inv: np.ndarray, conf: np.ndarray
         FloatingPointError: a non-finite result.
     """
     t0 = time.perf_counter()
-    h = np.asarray(log_host, dtype=np.float64).reshape(-1)
-    n = h.shape[0] + 1
-    L = np.asarray(log_inv, dtype=np.float64).reshape(n, -1)
+    h, n, L, cf, have = chain_inputs(log_host, log_inv, conf)
     G = L.shape[1]
-    cf = np.asarray(conf, dtype=np.float64).reshape(n, G)
     la = np.asarray(loop_a, dtype=np.int64).reshape(-1)
     lb = np.asarray(loop_b, dtype=np.int64).reshape(-1)
     lz = np.asarray(log_loop, dtype=np.float64).reshape(-1)
@@ -105,15 +102,12 @@ def solve_with_loops(log_host: np.ndarray, log_inv: np.ndarray, conf: np.ndarray
         raise ValueError("non-finite host or loop log scale")
     if la.size and np.any(la == lb):
         raise ValueError("a loop edge joins a chunk to itself")
-    have = np.isfinite(L) & np.isfinite(cf) & (cf > 0)
     n_inv_chunks = int(np.count_nonzero(have.any(axis=1)))
     if la.size == 0 or n_inv_chunks < 2 or n < 3:
         sol = solve_chain(h, L, cf, settings)
         r = lz - (sol.log_scales[la] - sol.log_scales[lb])
         return sol, LoopFit(residuals=r, weights=np.ones(la.size), leverage=np.zeros(la.size),
                             sigma_loop=float(settings.loop_sigma0), log_scales=sol.log_scales[la] - sol.log_scales[lb])
-    L = np.where(have, L, np.nan)
-    cf = np.where(have, cf, 0.0)
     kinds = [j for j in range(G) if have[:, j].any()]
     est_bias = bool(settings.estimate_bias)
     m = n - 1                                              # free log-scales y_1..y_{n-1}

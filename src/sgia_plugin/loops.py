@@ -24,6 +24,7 @@ from dataclasses import dataclass
 from typing import Any, Sequence
 
 import numpy as np
+
 from chunk_adapters.core.loop_edges import chain_between
 from chunk_adapters.core.sim3 import Sim3
 

@@ -16,8 +16,11 @@ import time
 from typing import Any
 
 import numpy as np
+
+from chunk_adapters.align.irls import conf_threshold_rule
 from chunk_adapters.core.hookspecs import hookimpl
 from chunk_adapters.core.loop_edges import REJECT_LOOP, chain_between
+from chunk_adapters.core.prediction import Overlap
 from chunk_adapters.core.sim3 import Sim3
 
 from .global_solve import settings_from_config, solve_chain
@@ -167,12 +170,10 @@ class ModeHooks:
         shared = np.isin(np.asarray(b.frame_indices), np.asarray(a.frame_indices))
         if not shared.any():
             raise ValueError(f"pair {i}: chunks {i} and {i + 1} share no frame")
-        from chunk_adapters.core.prediction import Overlap
-
         ia = np.isin(np.asarray(a.frame_indices), np.asarray(b.frame_indices))
         cb, ca = b.conf[shared], a.conf[ia]
         ov = Overlap(points_a=a.world_points[ia], conf_a=ca, points_b=b.world_points[shared], conf_b=cb,
-                     conf_threshold=float(min(np.median(ca), np.median(cb)) * 0.1),
+                     conf_threshold=conf_threshold_rule(ca, cb),
                      frame_indices=np.asarray(b.frame_indices)[shared])
         c2 = self._pivot(b, ov)
         self._pivots[i] = c2

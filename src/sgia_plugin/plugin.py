@@ -34,15 +34,16 @@ import zlib
 from typing import Any, Hashable
 
 import numpy as np
+
 from chunk_adapters.core.hookspecs import hookimpl
 from chunk_adapters.core.sim3 import Sim3
 
 from .config import SGIAConfig
 from .global_solve import GlobalSolution
+from .invariants import Invariants, estimate_invariants
 from .modes import ModeHooks
 from .modes import num_or_none as _num
 from .online import FixedLagSolver
-from .invariants import Invariants, estimate_invariants
 from .scale import ScaleDecision, bridge_scale, decide_scale, inject_scale, scale_poses
 
 log = logging.getLogger(__name__)

@@ -15,6 +15,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+
 from chunk_adapters.core.sim3 import Sim3
 
 from .config import SGIAConfig

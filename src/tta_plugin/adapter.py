@@ -29,8 +29,7 @@ import logging
 import math
 import time
 import weakref
-from dataclasses import asdict, dataclass, field
-from typing import Any, Callable, Iterator
+from typing import Any, Callable
 
 import torch
 from torch import nn
@@ -41,6 +40,8 @@ from .decoding import OutputAdapter, decode_vggt_outputs
 from .frames import PreparedFrames, prepare_frames
 from .losses import LossTerms, compute_losses
 from .params import NormParameters, ParameterSnapshot, frozen_except, select_norm_parameters
+from .precision import MasterCopies, autocast, autocast_dtype, autocast_in_use, model_dtype, use_autocast
+from .stats import ChunkStats
 
 log = logging.getLogger(__name__)
 
@@ -60,83 +61,6 @@ def is_out_of_memory(exc: BaseException) -> bool:
     if oom_type is not None and isinstance(exc, oom_type):
         return True
     return isinstance(exc, RuntimeError) and "out of memory" in str(exc).lower()
-
-
-@dataclass
-class ChunkStats:
-    """What happened when the model was adapted before one chunk's inference.
-
-    Attributes:
-        chunk: index of the chunk about to be inferred (the hook's ``chunk_index``).
-        source_chunk: the chunk whose frames were adapted on (chunk - 1 under the
-            'previous' protocol), or None.
-        steps: optimiser steps actually taken.
-        skipped_steps: steps skipped by the NaN/inf guard.
-        loss_before: total loss at the parameters before the first step (None if never
-            evaluated).
-        loss_after: total loss after the last step (needs ``measure_after``).
-        terms_before / terms_after: the unweighted photo / geo / smooth terms.
-        seconds: wall time of the adaptation.
-        skip_reason: None when all steps ran; otherwise why steps were skipped or the
-            chunk was not adapted ('warmup', 'no previous chunk', 'no model',
-            'non-finite loss', 'out of memory ...', 'error: ...').
-        n_frames, image_hw: frames and (H, W) actually used (after any OOM fallback).
-        frame_indices: global frame numbers of the frames used.
-        oom_retries: rungs of the out-of-memory ladder that failed.
-        grad_norm: global gradient norm (before clipping) of the last step taken.
-        reverted: the steps were undone by the divergence guard (``skip_reason`` says why).
-        grad_repairs: steps whose gradient still held non-finite entries after the loss
-            was finite (the losses are built so that this does not happen; if it does, the
-            entries are zeroed, logged, and the step is taken).
-        scaler_retries: float16 gradient-scaler overflows retried at a lower scale.
-        model_dtype: the adapted parameters' dtype ('float32', 'bfloat16', 'float16').
-        autocast: the autocast dtype of the forward, or None without autocast.
-    """
-
-    chunk: int
-    source_chunk: int | None = None
-    steps: int = 0
-    skipped_steps: int = 0
-    loss_before: float | None = None
-    loss_after: float | None = None
-    terms_before: dict[str, float] = field(default_factory=dict)
-    terms_after: dict[str, float] = field(default_factory=dict)
-    seconds: float = 0.0
-    skip_reason: str | None = None
-    n_frames: int = 0
-    image_hw: tuple[int, int] | None = None
-    frame_indices: list[int] = field(default_factory=list)
-    oom_retries: int = 0
-    grad_norm: float | None = None
-    reverted: bool = False
-    grad_repairs: int = 0
-    scaler_retries: int = 0
-    model_dtype: str | None = None
-    autocast: str | None = None
-
-    @property
-    def adapted(self) -> bool:
-        """True when steps were taken and kept (not undone by the divergence guard)."""
-        return self.steps > 0 and not self.reverted
-
-    def note(self, reason: str) -> None:
-        """Record a skip reason (the first one is kept, later ones are appended once)."""
-        if self.skip_reason is None:
-            self.skip_reason = reason
-        elif reason not in self.skip_reason:
-            self.skip_reason = f"{self.skip_reason}; {reason}"
-
-    def to_dict(self) -> dict[str, Any]:
-        """JSON-friendly (non-finite floats become None)."""
-        def clean(v: Any) -> Any:
-            if isinstance(v, float) and not math.isfinite(v):
-                return None
-            if isinstance(v, dict):
-                return {k: clean(x) for k, x in v.items()}
-            if isinstance(v, (list, tuple)):
-                return [clean(x) for x in v]
-            return v
-        return clean(asdict(self))
 
 
 class TestTimeAdapter:
@@ -173,14 +97,9 @@ class TestTimeAdapter:
         self._model_ref = weakref.ref(model)
         self.norm: NormParameters = select_norm_parameters(model)
         self.original: ParameterSnapshot = self.norm.snapshot()
-        # float32 master copies of half-precision norm parameters: the optimiser steps
-        # these, and each step is written back in the model's dtype (a bf16 LayerNorm
-        # weight near 1.0 has a spacing of 2^-7, so Adam's 1e-4 steps applied to it
-        # directly would round to no change at all)
-        self._masters: list[torch.Tensor | None] = [
-            None if p.dtype == torch.float32 else p.detach().float().clone() for p in self.norm.params]
-        self._opt_params: list[torch.Tensor] = [p if m is None else m
-                                                for p, m in zip(self.norm.params, self._masters)]
+        # float32 master copies of half-precision norm parameters (see tta_plugin.precision)
+        self.masters = MasterCopies(self.norm.params)
+        self._opt_params: list[torch.Tensor] = self.masters.opt_params
         self.optimizer = self._make_optimizer()
         self.stats: list[ChunkStats] = []
         self.last_grad_norms: dict[str, float] = {}
@@ -216,40 +135,12 @@ class TestTimeAdapter:
         """Original values and requires_grad flags, fresh optimiser (uninstall); bit-exact in
         every dtype (the saved copies are in the parameters' own dtype)."""
         self.original.restore()
-        self._sync_masters()
+        self.masters.sync()
         self.optimizer = self._make_optimizer()
 
     def _restore_values(self, snap: ParameterSnapshot) -> None:
         snap.restore_values()
-        self._sync_masters()
-
-    def _sync_masters(self) -> None:
-        """Master copies := the parameters' current values."""
-        with torch.no_grad():
-            for p, m in zip(self.norm.params, self._masters):
-                if m is not None:
-                    m.copy_(p.detach().float())
-
-    def _write_back(self) -> None:
-        """Parameters := their master copies, rounded to the parameters' dtype."""
-        with torch.no_grad():
-            for p, m in zip(self.norm.params, self._masters):
-                if m is not None:
-                    p.copy_(m.to(p.dtype))
-
-    def _grads_to_masters(self) -> list[torch.Tensor]:
-        """Move half-precision gradients onto the float32 masters; return the gradient of
-        every optimised tensor (a zero placeholder where there is none: a parameter the loss
-        does not reach keeps ``grad = None`` and is not stepped)."""
-        grads = []
-        for p, m in zip(self.norm.params, self._masters):
-            g = p.grad
-            if m is not None:
-                m.grad = None if g is None else g.detach().float()
-                p.grad = None
-                g = m.grad
-            grads.append(g if g is not None else torch.zeros((), device=p.device))
-        return grads
+        self.masters.sync()
 
     def optimizer_steps(self) -> int:
         """Steps the optimiser has taken since it was (re)created (Adam's step counter)."""
@@ -267,53 +158,19 @@ class TestTimeAdapter:
             return p.device
         return torch.device("cpu")
 
-    def _use_autocast(self, device: torch.device) -> bool:
-        mp = self.config.mixed_precision
-        return device.type == "cuda" if mp == "auto" else bool(mp)
-
     def _use_checkpointing(self, device: torch.device) -> bool:
         gc = self.config.gradient_checkpointing
         return device.type == "cuda" if gc == "auto" else bool(gc)
 
     def model_dtype(self, model: nn.Module | None = None) -> torch.dtype:
         """The dtype inputs are cast to: that of the model's first floating-point parameter."""
-        model = model if model is not None else self.model
-        for p in (model.parameters() if model is not None else ()):
-            if p.is_floating_point():
-                return p.dtype
-        return torch.float32
-
-    def _autocast_dtype(self, device: torch.device, model_dtype: torch.dtype = torch.float32) -> torch.dtype:
-        if model_dtype in (torch.bfloat16, torch.float16):
-            return model_dtype              # a half-precision model: autocast in its own dtype
-        if device.type == "cuda":
-            return torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
-        return torch.bfloat16
-
-    def _autocast_used(self, device: torch.device, model_dtype: torch.dtype) -> torch.dtype | None:
-        """The autocast dtype the forward runs under: ours, else the host's active one, else None."""
-        if self._use_autocast(device):
-            return self._autocast_dtype(device, model_dtype)
-        try:
-            if torch.is_autocast_enabled(device.type):
-                return torch.get_autocast_dtype(device.type)
-        except (TypeError, AttributeError, RuntimeError):  # older torch: no per-device query
-            pass
-        return None
-
-    @contextlib.contextmanager
-    def _autocast(self, device: torch.device, model_dtype: torch.dtype = torch.float32) -> Iterator[None]:
-        if self._use_autocast(device):
-            with torch.autocast(device_type=device.type, dtype=self._autocast_dtype(device, model_dtype)):
-                yield
-        else:
-            yield           # no autocast of ours; a host's active autocast region still applies
+        return model_dtype(model if model is not None else self.model)
 
     # --------------------------------------------------------------- losses
     def _loss(self, model: nn.Module, frames: PreparedFrames, device: torch.device) -> LossTerms:
         cfg = self.config
         dtype = self.model_dtype(model)
-        with self._autocast(device, dtype):
+        with autocast(self.config.mixed_precision, device, dtype):
             outputs = self.forward(model, frames.images[None].to(dtype))
             decoded = self.output_adapter(outputs, frames.image_hw)
         self._health = _output_health(decoded)
@@ -410,9 +267,9 @@ class TestTimeAdapter:
         device = self._device(model)
         dtype = self.model_dtype(model)
         st.model_dtype = str(dtype).replace("torch.", "")
-        ac = self._autocast_used(device, dtype)
+        ac = autocast_in_use(self.config.mixed_precision, device, dtype)
         st.autocast = None if ac is None else str(ac).replace("torch.", "")
-        self._sync_masters()            # the host (or the user) may have changed the parameters
+        self.masters.sync()            # the host (or the user) may have changed the parameters
         self._last_good = start = self.norm.snapshot()
         self._health_before = None
         with frozen_except(model, self.norm.params), \
@@ -504,7 +361,7 @@ class TestTimeAdapter:
         assert opt is not None
         dtype = self.model_dtype(model)
         use_scaler = device.type == "cuda" and (dtype == torch.float16 or (
-            self._use_autocast(device) and self._autocast_dtype(device, dtype) == torch.float16))
+            use_autocast(self.config.mixed_precision, device) and autocast_dtype(device, dtype) == torch.float16))
         scaler = torch.amp.GradScaler("cuda") if use_scaler else None
         retries = 0
         while st.steps + st.skipped_steps < cfg.steps:
@@ -523,7 +380,7 @@ class TestTimeAdapter:
                 scaler.scale(terms.total).backward()
             else:
                 terms.total.backward()
-            grads = self._grads_to_masters()
+            grads = self.masters.grads_to_masters()
             if scaler is not None:
                 scaler.unscale_(opt)
             norms = torch.stack([g.detach().float().norm() for g in grads])
@@ -552,7 +409,7 @@ class TestTimeAdapter:
                 scaler.update()
             else:
                 opt.step()
-            self._write_back()
+            self.masters.write_back()
             if not self.norm.all_finite():
                 self._skip(st, "non-finite parameters after the step")
                 continue

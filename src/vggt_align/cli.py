@@ -33,46 +33,22 @@ def _float(text: str, rule: str) -> float:
     return v
 
 
-def _positive_int(text: str) -> int:
-    v = _int(text, "a positive integer")
-    if v <= 0:
-        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text}")
-    return v
+def _checked(parse, what: str, ok, rule: str):
+    """An argparse type: ``parse(text, what)``, then ``ok(value)`` or 'must be <rule>, got <text>'."""
+    def check(text: str):
+        v = parse(text, what)
+        if not ok(v):
+            raise argparse.ArgumentTypeError(f"must be {rule}, got {text}")
+        return v
+    return check
 
 
-def _nonneg_int(text: str) -> int:
-    v = _int(text, "an integer >= 0")
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"must be >= 0, got {text}")
-    return v
-
-
-def _seed(text: str) -> int:
-    v = _int(text, "an integer >= 0")
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"must be an integer >= 0, got {text}")
-    return v
-
-
-def _unit_float(text: str) -> float:
-    v = _float(text, "a number in [0, 1]")
-    if not 0.0 <= v <= 1.0:
-        raise argparse.ArgumentTypeError(f"must be in [0, 1], got {text}")
-    return v
-
-
-def _nonneg_float(text: str) -> float:
-    v = _float(text, "a number >= 0")
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"must be a number >= 0, got {text}")
-    return v
-
-
-def _positive_float(text: str) -> float:
-    v = _float(text, "a positive number")
-    if not v > 0:
-        raise argparse.ArgumentTypeError(f"must be a positive number, got {text}")
-    return v
+_positive_int = _checked(_int, "a positive integer", lambda v: v > 0, "a positive integer")
+_nonneg_int = _checked(_int, "an integer >= 0", lambda v: v >= 0, ">= 0")
+_seed = _checked(_int, "an integer >= 0", lambda v: v >= 0, "an integer >= 0")
+_unit_float = _checked(_float, "a number in [0, 1]", lambda v: 0.0 <= v <= 1.0, "in [0, 1]")
+_nonneg_float = _checked(_float, "a number >= 0", lambda v: v >= 0, "a number >= 0")
+_positive_float = _checked(_float, "a positive number", lambda v: v > 0, "a positive number")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -238,8 +214,8 @@ def cmd_eval(args) -> int:
         from chunk_adapters.io.atomic import atomic_write_json
         atomic_write_json(args.json, res)
     if args.plot:
-        from vggt_align import plots
         from chunk_adapters.io.pose_io import read_poses
+        from vggt_align import plots
         gt, est = read_poses(args.gt), read_poses(args.est)
         for path in plots.write_evaluation_plots(gt, {"estimate": est}, args.plot,
                                                  chunk_ranges=evaluation.chunk_ranges(len(gt), args.chunk_size,

@@ -9,12 +9,12 @@ import time
 from pathlib import Path
 from typing import Sequence
 
+from chunk_adapters.core.chunking import DEFAULT_CHUNK_SIZE, DEFAULT_OVERLAP
 from chunk_adapters.io.atomic import atomic_write_json
 from chunk_adapters.io.pose_io import read_poses
-from vggt_align.realign import realign
-from chunk_adapters.core.chunking import DEFAULT_CHUNK_SIZE, DEFAULT_OVERLAP
 from chunk_adapters.sim.model import SimConfig
 from chunk_adapters.sim.run import simulate_chunks
+from vggt_align.realign import realign
 
 log = logging.getLogger(__name__)
 
@@ -39,7 +39,7 @@ def run_demo(out_dir: str | os.PathLike = "demo_out", gt_path: str | os.PathLike
     :param gt_path: KITTI pose file (default: the shipped sequence 07, 1,101 frames).
     :return: the results dict also written to ``out_dir/demo_results.json``.
     """
-    from vggt_align import evaluation# local: evaluation needs only numpy/scipy, plots need matplotlib
+    from vggt_align import evaluation  # local: evaluation needs only numpy/scipy, plots need matplotlib
 
     out = Path(out_dir)
     t0 = time.perf_counter()

@@ -19,13 +19,7 @@ from typing import Iterable, Mapping, Sequence
 import numpy as np
 
 from chunk_adapters.io.atomic import atomic_write
-from vggt_align.evaluation import (
-    EvaluationError,
-    align_poses,
-    ate_errors,
-    chunk_scale_ratios,
-    scale_ratio_std,
-)
+from vggt_align.evaluation import EvaluationError, align_poses, ate_errors, chunk_scale_ratios, scale_ratio_std
 
 __all__ = ["plot_trajectories", "plot_scale_ratios", "write_evaluation_plots"]
 

@@ -15,9 +15,9 @@ from typing import Sequence
 
 import numpy as np
 
-from chunk_adapters.io.atomic import atomic_write
 from chunk_adapters.core.prediction import ChunkPrediction, finite_points
 from chunk_adapters.core.sim3 import Sim3
+from chunk_adapters.io.atomic import atomic_write
 
 __all__ = ["export_point_cloud", "chunk_colour", "collect_points"]
 

@@ -30,6 +30,7 @@ scale or overlap differ from chunk_0's); an ``overlap`` the cache contradicts.
 
 from __future__ import annotations
 
+import gc
 import json
 import logging
 import os
@@ -181,9 +182,15 @@ def realign(chunk_dir: str | os.PathLike, out_dir: str | os.PathLike, overlap: i
     work_dir = Path(tempfile.mkdtemp(prefix=".realign-", dir=out_dir))
     try:
         host_run = run_host(host, run, work_dir, options, session)
+        return _write_outputs(run, out_dir, host, options, session, host_run, camera_height, t0)
     finally:
         shutil.rmtree(work_dir, ignore_errors=True)
-    return _write_outputs(run, out_dir, host, options, session, host_run, camera_height, t0)
+        # The chunks held in memory (up to max_cache_bytes) go now: the host objects that
+        # referred to them form reference cycles (patched lists point back to the pipeline),
+        # which Python would free only at some later garbage collection; a caller running
+        # realign in a loop would hold one run's chunks per call until then.
+        run.storage.clear()
+        gc.collect()
 
 
 def _write_outputs(run: ChunkRun, out_dir: Path, host: str, options: HostOptions, session: PluginSession,

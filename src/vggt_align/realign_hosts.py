@@ -243,8 +243,8 @@ def _loop_chunk_size(loop_dir: Path) -> int:
 
 def run_swiftvggt(run: ChunkRun, work_dir: Path, options: HostOptions, session: PluginSession) -> HostRun:
     """The in-tree SwiftVGGT loop, its model outputs formed from the scanned chunks."""
-    from chunk_adapters.loops.swiftvggt import SwiftVGGT
     from chunk_adapters.loops.swift_cache import CachedSwiftModel
+    from chunk_adapters.loops.swiftvggt import SwiftVGGT
 
     for i, path in enumerate(run.files):  # before anything runs: what SwiftVGGT's heads need
         present = run.keys_set(i)

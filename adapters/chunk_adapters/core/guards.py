@@ -202,29 +202,34 @@ def valid_sim3(value: Any) -> bool:
 valid_sim3.explain = sim3_problem  # type: ignore[attr-defined]
 
 
-def valid_sim3_list(expected_len: int, *other_lengths: int) -> Callable[[Any], bool]:
-    """Validator for ``post_sequential_alignment`` answers: a list of valid Sim3 of length
-    ``expected_len`` (or one of ``other_lengths``: the loop-aware answer also replaces the
-    loop edges)."""
-    lengths = (int(expected_len),) + tuple(int(n) for n in other_lengths if int(n) != int(expected_len))
-    names = " or ".join(str(n) for n in lengths)
-
-    def _problem(value: Any) -> str | None:
-        if not isinstance(value, (list, tuple)):
-            return f"expected a list of {names} Sim3, got {type(value).__name__}"
-        if len(value) not in lengths:
-            return f"expected {names} transforms, got {len(value)}"
-        for i, v in enumerate(value):
-            why = sim3_problem(v)
-            if why:
-                return f"entry {i}: {why}"
-        return None
+def validator(problem: Callable[[Any], str | None]) -> Callable[[Any], bool]:
+    """A validator for :func:`call_guarded` from ``problem(value) -> None | why``: it returns
+    True for a usable answer, and ``.explain`` gives the reason of a rejected one."""
 
     def _check(value: Any) -> bool:
-        return _problem(value) is None
+        return problem(value) is None
 
-    _check.explain = _problem  # type: ignore[attr-defined]
+    _check.explain = problem  # type: ignore[attr-defined]
     return _check
+
+
+def sim3_list_problem(value: Any, lengths: tuple[int, ...]) -> str | None:
+    """Why ``value`` is not a list of valid Sim3 of one of ``lengths``, or None."""
+    names = " or ".join(str(n) for n in lengths)
+    if not isinstance(value, (list, tuple)):
+        return f"expected a list of {names} Sim3, got {type(value).__name__}"
+    if len(value) not in lengths:
+        return f"expected {names} transforms, got {len(value)}"
+    for i, v in enumerate(value):
+        why = sim3_problem(v)
+        if why:
+            return f"entry {i}: {why}"
+    return None
+
+
+def valid_sim3_list(expected_len: int) -> Callable[[Any], bool]:
+    """Validator for ``post_sequential_alignment`` answers: a list of ``expected_len`` valid Sim3."""
+    return validator(lambda value: sim3_list_problem(value, (int(expected_len),)))
 
 
 @dataclass

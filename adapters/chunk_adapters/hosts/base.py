@@ -5,7 +5,7 @@ from __future__ import annotations
 import logging
 from typing import Any, Sequence
 
-from chunk_adapters.core.guards import Attachment, sim3_problem, valid_sim3, valid_sim3_list
+from chunk_adapters.core.guards import Attachment, sim3_list_problem, sim3_problem, valid_sim3, validator
 from chunk_adapters.core.loop_edges import LoopEdge, host_from_hook, is_reject, parse_host_loop_entry
 from chunk_adapters.core.prediction import ChunkPrediction, Overlap
 from chunk_adapters.core.sim3 import Sim3
@@ -19,25 +19,19 @@ def _loop_problem(value: Any) -> str | None:
     return None if is_reject(value) else sim3_problem(value)
 
 
-def valid_loop_answer(value: Any) -> bool:
-    """Validator for ``post_loop_alignment``: a valid Sim3 or ``REJECT_LOOP``."""
-    return _loop_problem(value) is None
-
-
-valid_loop_answer.explain = _loop_problem  # type: ignore[attr-defined]
+#: Validator for ``post_loop_alignment``: a valid Sim3 or ``REJECT_LOOP``.
+valid_loop_answer = validator(_loop_problem)
 
 
 def valid_sequential_answer(n_pairs: int, n_loops: int):
     """Validator for ``post_sequential_alignment``: ``n_pairs`` Sim3, optionally followed by
     ``n_loops`` loop answers (Sim3 or ``REJECT_LOOP``)."""
-    seq_check = valid_sim3_list(n_pairs)
 
     def _problem(value: Any) -> str | None:
-        if not isinstance(value, (list, tuple)):
-            return f"expected a list of {n_pairs} or {n_pairs + n_loops} answers, got {type(value).__name__}"
-        if len(value) not in (n_pairs, n_pairs + n_loops):
-            return f"expected {n_pairs} or {n_pairs + n_loops} transforms, got {len(value)}"
-        why = seq_check.explain(list(value[:n_pairs]))
+        lengths = (n_pairs, n_pairs + n_loops) if n_loops else (n_pairs,)
+        if not isinstance(value, (list, tuple)) or len(value) not in lengths:
+            return sim3_list_problem(value, lengths)
+        why = sim3_list_problem(list(value[:n_pairs]), (n_pairs,))
         if why:
             return why
         for j, v in enumerate(value[n_pairs:]):
@@ -46,11 +40,7 @@ def valid_sequential_answer(n_pairs: int, n_loops: int):
                 return f"loop entry {j}: {why}"
         return None
 
-    def _check(value: Any) -> bool:
-        return _problem(value) is None
-
-    _check.explain = _problem  # type: ignore[attr-defined]
-    return _check
+    return validator(_problem)
 
 
 class _Absent:

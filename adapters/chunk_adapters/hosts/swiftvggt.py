@@ -56,12 +56,12 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from chunk_adapters.align.swift import overlap_mask
+from chunk_adapters.core.guards import Attachment
+from chunk_adapters.core.prediction import ChunkPrediction, Overlap
 from chunk_adapters.hosts.base import ABSENT as _ABSENT
 from chunk_adapters.hosts.base import PairHookAdapter, resolve_torch_model
 from chunk_adapters.io.chunk_io import MemoryChunkStore
-from chunk_adapters.core.guards import Attachment
-from chunk_adapters.core.prediction import ChunkPrediction, Overlap
-from chunk_adapters.align.swift import overlap_mask
 
 log = logging.getLogger(__name__)
 

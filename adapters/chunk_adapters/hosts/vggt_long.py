@@ -36,11 +36,12 @@ from typing import Any
 
 import numpy as np
 
+from chunk_adapters.align.irls import conf_threshold_rule
+from chunk_adapters.core.guards import Attachment
+from chunk_adapters.core.prediction import ChunkPrediction, Overlap
 from chunk_adapters.hosts.base import ABSENT as _ABSENT
 from chunk_adapters.hosts.base import PairHookAdapter, resolve_torch_model
 from chunk_adapters.io.chunk_io import ChunkStore, MemoryChunkStore
-from chunk_adapters.core.guards import Attachment
-from chunk_adapters.core.prediction import ChunkPrediction, Overlap
 
 log = logging.getLogger(__name__)
 
@@ -99,7 +100,7 @@ def loop_overlap(chunk: ChunkPrediction, chunk_range: tuple, chunk_start: int, l
     sl = slice(None, n) if first else slice(-n, None)
     ca, cl = chunk.conf[r0:r0 + n], loop.conf[sl]
     return Overlap(points_a=chunk.world_points[r0:r0 + n], conf_a=ca, points_b=loop.world_points[sl], conf_b=cl,
-                   conf_threshold=float(min(np.median(ca), np.median(cl)) * 0.1),
+                   conf_threshold=conf_threshold_rule(ca, cl),
                    frame_indices=np.arange(int(chunk_range[0]), int(chunk_range[1])))
 
 
@@ -225,7 +226,7 @@ class VGGTLongAdapter(PairHookAdapter):
         if chunk_a.mask is not None and chunk_b.mask is not None:  # the host ANDs the chunks' masks
             mask = np.asarray(chunk_a.mask[-ov:], dtype=bool) & np.asarray(chunk_b.mask[:ov], dtype=bool)
         return Overlap(points_a=chunk_a.world_points[-ov:], conf_a=conf1, points_b=chunk_b.world_points[:ov],
-                       conf_b=conf2, conf_threshold=float(min(np.median(conf1), np.median(conf2)) * 0.1),
+                       conf_b=conf2, conf_threshold=conf_threshold_rule(conf1, conf2),
                        frame_indices=chunk_b.frame_indices[:ov], mask=mask)
 
     def _expected_loops(self) -> int:

@@ -50,12 +50,12 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from chunk_adapters.align.posegraph import Sim3LoopOptimizer
 from chunk_adapters.align.swift import (align_intrinsics_and_depth, apply_sim3_direct, overlap_mask, to_numpy,
                                         umeyama_sim3, unproject_depth_map_to_point_map)
-from chunk_adapters.io.atomic import atomic_write_text
-from chunk_adapters.align.posegraph import Sim3LoopOptimizer
-from chunk_adapters.loops.swiftvggt_loops import SwiftLoopClosureMixin, compute_sim3_ij  # noqa: F401
 from chunk_adapters.core.sim3 import Sim3, accumulate_sim3_transforms
+from chunk_adapters.io.atomic import atomic_write_text
+from chunk_adapters.loops.swiftvggt_loops import SwiftLoopClosureMixin, compute_sim3_ij  # noqa: F401
 
 log = logging.getLogger(__name__)
 

@@ -58,13 +58,13 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from chunk_adapters.io.atomic import atomic_save_npy, atomic_write_text
-from chunk_adapters.io.chunk_io import chunk_path, load_chunk_file
 from chunk_adapters.align.irls import IRLS_DEFAULTS, conf_threshold_rule, irls_config_from_host
+from chunk_adapters.align.posegraph import Sim3LoopOptimizer
+from chunk_adapters.core.chunking import DEFAULT_CHUNK_SIZE, DEFAULT_OVERLAP, chunk_windows
 from chunk_adapters.core.prediction import ChunkPrediction, finite_ratio
 from chunk_adapters.core.sim3 import Sim3, accumulate_sim3_transforms, sim3_from_poses
-from chunk_adapters.core.chunking import DEFAULT_CHUNK_SIZE, DEFAULT_OVERLAP, chunk_windows
-from chunk_adapters.align.posegraph import Sim3LoopOptimizer
+from chunk_adapters.io.atomic import atomic_save_npy, atomic_write_text
+from chunk_adapters.io.chunk_io import chunk_path, load_chunk_file
 from chunk_adapters.loops.vggt_long_loops import LoopClosureMixin
 
 log = logging.getLogger(__name__)

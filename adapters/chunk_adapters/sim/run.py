@@ -6,10 +6,10 @@ import logging
 import os
 from pathlib import Path
 
+from chunk_adapters.core.chunking import DEFAULT_CHUNK_SIZE, DEFAULT_OVERLAP, chunk_windows
 from chunk_adapters.io.atomic import atomic_save_npy, atomic_write_json
 from chunk_adapters.io.chunk_io import chunk_path
 from chunk_adapters.io.pose_io import write_poses
-from chunk_adapters.core.chunking import DEFAULT_CHUNK_SIZE, DEFAULT_OVERLAP, chunk_windows
 from chunk_adapters.sim.model import SimConfig, SimulatedModel, load_trajectory
 
 log = logging.getLogger(__name__)
