@@ -153,7 +153,8 @@ def replay(host: list[Sim3], pivots: dict, invariants: dict, config: SGIAConfig,
         r = plugin.post_irls_alignment(pipeline=None, pair_index=i, alignment=T, chunk_a=None, chunk_b=None,
                                        overlap=PivotOverlap(pivots[i]))
         per_pair.append(T if r is None else r)
-    glob = plugin.post_sequential_alignment(pipeline=None, alignments=per_pair, chunk_store=None)
+    glob = plugin.post_sequential_alignment(pipeline=None, alignments=per_pair, host_alignments=list(host),
+                                            loop_edges=[], chunk_store=None)
     return per_pair, glob, plugin
 
 
@@ -207,7 +208,10 @@ def run_one(seq: str, seed: int, args, tmp: Path) -> dict:
     host = [rec.host[i] for i in range(n - 1)]
     pivots = dict(plugin._pivots)
     invs = {k: plugin.chunk_invariants[k] for k in range(n)}
-    sequential = [plugin._returned.get(i) or host[i] for i in range(n - 1)]
+    # the pairwise rule's answer of each pair, which global mode records (s_pairwise) but does not return
+    by_pair = {int(r["pair"]): r for r in plugin.diagnostics}
+    s_pair = [float(by_pair[i].get("s_sequential", by_pair[i].get("s_pairwise", host[i].s))) for i in range(n - 1)]
+    sequential = [inject_scale(host[i], s_pair[i], pivots[i]) for i in range(n - 1)]
     sol = plugin.global_solution
     glob = [inject_scale(T, float(s), pivots[i]) for i, (T, s) in enumerate(zip(host, sol.pair_scales))]
     oracle = [inject_scale(T, float(true[i] / true[i + 1]), pivots[i]) for i, T in enumerate(host)]

@@ -20,7 +20,7 @@ configuration are turned into the baseline and the robustness cases.
   :func:`vggt_align.evaluation.chunk_scale_ratios`).
 * ``zero_mean_bias`` and ``varying_bias``: the host's error model changed.  The baseline's
   host has a constant bias: each chunk's scale grows by ``b_k ~ N(+4 %, 1 %)`` across it,
-  so every overlap scale is about 2 % too large, always in the same direction (this is
+  so every overlap scale is a few percent too large, always in the same direction (this is
   exactly the per-step bias that SGIA's global solve estimates).  ``zero_mean_bias`` draws
   ``b_k ~ N(0, 4 %)`` (as large, but no preferred direction); ``varying_bias`` has
   ``b_k = N(0, 1 %) + 4 % sin(2 pi t / 600 frames)`` (a bias that changes sign every

@@ -16,7 +16,8 @@ __all__ = ["aggregate", "format_markdown", "stat", "ERROR_MODEL"]
 ERROR_MODEL = (
     "Error model (the simulator's, `chunk_adapters.sim.model.SimConfig`): each chunk has an unknown scale "
     "(log-normal, sd 0.1) and a scale that grows across the chunk by b_k ~ N(+4 %, 1 %), so every overlap "
-    "scale the host measures is about b_k / 2 = 2 % too large, always in the same direction; plus per-pixel depth "
+    "scale the host measures comes out too large by a few percent (1-5 % against the true ratio of the "
+    "chunks' centre scales, about b_k / 2 and more), always in the same direction; plus per-pixel depth "
     "noise 1 %, pose noise (0.05°, 1 cm per frame), a 0.2° yaw bend per chunk, 2 % outliers and "
     "low-confidence sky. A constant per-step bias is exactly what the global solve's model estimates, so "
     "the *global* column is at its best here; the rows *zero-mean host error* and *slowly varying host "
