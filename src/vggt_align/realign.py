@@ -189,7 +189,7 @@ def realign(chunk_dir: str | os.PathLike, out_dir: str | os.PathLike, overlap: i
         # referred to them form reference cycles (patched lists point back to the pipeline),
         # which Python would free only at some later garbage collection; a caller running
         # realign in a loop would hold one run's chunks per call until then.
-        run.storage.clear()
+        run.release()
         gc.collect()
 
 

@@ -20,12 +20,14 @@ from __future__ import annotations
 import contextlib
 import logging
 import time
+from collections import Counter
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterator, Sequence
 
 import numpy as np
 
+from chunk_adapters.align.loop_closure import parse_loop_chunk_filename
 from chunk_adapters.core.hookspecs import hookimpl
 from chunk_adapters.hosts import registry as manager
 from chunk_adapters.io.chunk_run import ChunkRun
@@ -227,15 +229,11 @@ def _loop_folder(chunk_dir: Path, given: str | None) -> Path:
 def _loop_chunk_size(loop_dir: Path) -> int:
     """VGGT-Long's ``loop_chunk_size`` of the cached run: the commonest frame count of a place
     in the loop chunk names ``loop_{a0}_{a1}_{b0}_{b1}.npy``."""
-    import re
-    from collections import Counter
-
     counts: Counter = Counter()
     for f in Path(loop_dir).glob("loop_*_*_*_*.npy"):
-        m = re.fullmatch(r"loop_(\d+)_(\d+)_(\d+)_(\d+)\.npy", f.name)
-        if m:
-            a0, a1, b0, b1 = (int(x) for x in m.groups())
-            counts.update([a1 - a0, b1 - b0])
+        ranges = parse_loop_chunk_filename(f.name)
+        if ranges is not None:
+            counts.update([b - a for a, b in ranges])
     if not counts:
         raise FileNotFoundError(f"--loops: {loop_dir} holds no loop chunk file (loop_<a0>_<a1>_<b0>_<b1>.npy)")
     return int(counts.most_common(1)[0][0])

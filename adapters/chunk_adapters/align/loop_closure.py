@@ -17,6 +17,7 @@ from __future__ import annotations
 import bisect
 import logging
 import os
+import re
 from pathlib import Path
 from typing import Iterable, Sequence
 
@@ -27,7 +28,7 @@ from chunk_adapters.core.sim3 import Sim3
 log = logging.getLogger(__name__)
 
 __all__ = ["find_chunk_index", "get_frame_range", "process_loop_list", "remove_duplicates", "compute_sim3_ab",
-           "loop_chunk_filename", "read_loop_closures", "write_loop_closures"]
+           "loop_chunk_filename", "parse_loop_chunk_filename", "read_loop_closures", "write_loop_closures"]
 
 
 def find_chunk_index(chunks: Sequence[Sequence[int]], idx: int) -> int:
@@ -90,6 +91,18 @@ def compute_sim3_ab(S_a: Sequence, S_b: Sequence) -> tuple[float, np.ndarray, np
 def loop_chunk_filename(range_1: Sequence[int], range_2: Sequence[int]) -> str:
     """VGGT-Long's loop chunk file name ``loop_{a0}_{a1}_{b0}_{b1}.npy``."""
     return f"loop_{int(range_1[0])}_{int(range_1[1])}_{int(range_2[0])}_{int(range_2[1])}.npy"
+
+
+_LOOP_FILE_RE = re.compile(r"loop_(\d+)_(\d+)_(\d+)_(\d+)\.npy")
+
+
+def parse_loop_chunk_filename(name: str) -> tuple[tuple[int, int], tuple[int, int]] | None:
+    """The two frame ranges ``((a0, a1), (b0, b1))`` of a :func:`loop_chunk_filename`, or None."""
+    m = _LOOP_FILE_RE.fullmatch(name)
+    if m is None:
+        return None
+    a0, a1, b0, b1 = (int(x) for x in m.groups())
+    return (a0, a1), (b0, b1)
 
 
 def read_loop_closures(path: str | os.PathLike) -> list[tuple[int, int]]:

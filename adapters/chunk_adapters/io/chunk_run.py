@@ -96,6 +96,13 @@ class ChunkRun:
     def n_chunks(self) -> int:
         return len(self.files)
 
+    def release(self) -> None:
+        """Drop the chunk dicts held in memory (:attr:`storage` empties); after this the run
+        only describes its folder.  Whoever still holds a chunk dict keeps that one alive."""
+        for chunk in self.storage.values():
+            chunk.release()
+        self.storage.clear()
+
     def keys_set(self, index: int) -> tuple[str, ...]:
         """The keys of chunk ``index``'s dict whose value is not None (known from the scan)."""
         return self.storage[f"chunk_{index}"].keys_set()
@@ -119,6 +126,11 @@ class _Reader:
         self.small: dict[int, dict] = {}
         self.full: dict[int, dict] = {}
         self.lru: "OrderedDict[int, dict]" = OrderedDict()
+
+    def release(self) -> None:
+        """Forget every cached chunk dict (the small arrays stay)."""
+        self.full.clear()
+        self.lru.clear()
 
     def read(self, i: int) -> dict:
         self.reads[i] += 1
@@ -150,6 +162,10 @@ class _CachedChunk(Mapping):
         if key in small:
             return small[key]
         return self._reader.full_dict(self._index)[key]
+
+    def release(self) -> None:
+        """Drop the reader's cached dicts (shared by every chunk of the run)."""
+        self._reader.release()
 
     def keys_set(self) -> tuple[str, ...]:
         """Keys whose value is not None, known without reading the file again."""
