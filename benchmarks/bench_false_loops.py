@@ -19,8 +19,8 @@ from pathlib import Path
 import numpy as np
 
 import sgia_plugin
-from chunk_adapters.loops.vggt_long import VGGT_Long, default_config
-from chunk_adapters.sim.loops import LoopSimulatedModel, loop_pairs_from_trajectory
+from chunk_adapters.reference_hosts.vggt_long import VGGT_Long, default_config
+from chunk_adapters.sim.loop_model import LoopSimulatedModel, loop_pairs_from_trajectory
 from chunk_adapters.sim.model import SimConfig, SimulatedModel, load_trajectory
 from vggt_align import evaluation
 

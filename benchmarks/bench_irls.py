@@ -26,7 +26,7 @@ from scipy.spatial.transform import Rotation
 from chunk_adapters.align.irls import conf_threshold_rule, weighted_align_point_maps
 from chunk_adapters.core.sim3 import Sim3
 from chunk_adapters.io.atomic import atomic_write_json
-from chunk_adapters.loops.vggt_long import default_config
+from chunk_adapters.reference_hosts.vggt_long import default_config
 
 
 def make_overlap(frames, h, w, seed=0):

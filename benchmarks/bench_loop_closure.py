@@ -11,9 +11,9 @@ variants run on the same predictions:
 * ``SGIA+LC SGIA``    SGIA on the pairs and on the loop edges (g_a / g_b, the gate);
 * ``global+LC``       the global solve with the loop edges as measurements;
 * ``host+LC false`` / ``SGIA+LC false``: the same with one injected false loop (two places
-  at least 150 m apart predicted as one, :class:`chunk_adapters.sim.loops.LoopSimulatedModel`).
+  at least 150 m apart predicted as one, :class:`chunk_adapters.sim.loop_model.LoopSimulatedModel`).
 
-Loop pairs come from the ground truth (:func:`chunk_adapters.sim.loops.loop_pairs_from_trajectory`:
+Loop pairs come from the ground truth (:func:`chunk_adapters.sim.loop_model.loop_pairs_from_trajectory`:
 within 5 m, at least 100 frames apart, same heading within 30 deg, NMS 25 frames).  The
 simulator's error model is its default (``SimConfig``): a per-chunk scale bias of
 N(4 %, 1 %) across each chunk (about +2 % per overlap step, the same sign every step), a
@@ -43,11 +43,11 @@ from pathlib import Path
 import numpy as np
 
 import sgia_plugin
-from chunk_adapters.loops.swiftvggt import SwiftVGGT
-from chunk_adapters.loops.vggt_long import VGGT_Long, default_config
-from chunk_adapters.sim.loops import LoopSimulatedModel, far_pair, loop_pairs_from_trajectory
+from chunk_adapters.reference_hosts.swiftvggt import SwiftVGGT
+from chunk_adapters.reference_hosts.vggt_long import VGGT_Long, default_config
+from chunk_adapters.sim.loop_model import LoopSimulatedModel, far_pair, loop_pairs_from_trajectory
 from chunk_adapters.sim.model import SimConfig, SimulatedModel, load_trajectory
-from chunk_adapters.sim.swift_model import SimulatedSwiftModel
+from chunk_adapters.sim.simulated_swift import SimulatedSwiftModel
 from vggt_align import evaluation
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -37,7 +37,7 @@ from chunk_adapters.core.prediction import Overlap
 from chunk_adapters.core.sim3 import Sim3, accumulate
 from chunk_adapters.hosts.registry import attach, detach
 from chunk_adapters.io.chunk_io import ChunkStore
-from chunk_adapters.loops.vggt_long import VGGT_Long, default_config
+from chunk_adapters.reference_hosts.vggt_long import VGGT_Long, default_config
 from chunk_adapters.sim.model import SimConfig, SimulatedModel, load_trajectory, occlusion_windows
 from sgia_plugin import SGIAConfig, SGIAPlugin
 from vggt_align import evaluation

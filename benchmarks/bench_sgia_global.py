@@ -43,16 +43,16 @@ from pathlib import Path
 
 import numpy as np
 
-import chunk_adapters.loops.vggt_long as vggt_long_loop
+import chunk_adapters.reference_hosts.vggt_long as vggt_long_loop
 from chunk_adapters.core.hookspecs import hookimpl
 from chunk_adapters.core.sim3 import Sim3
 from chunk_adapters.hosts.registry import get_attachment
 from chunk_adapters.sim.model import SimConfig, load_trajectory, occlusion_windows
 from chunk_adapters.sim.run import simulate_chunks
 from sgia_plugin import SGIAConfig, SGIAPlugin
-from sgia_plugin.global_solve import GlobalSettings, settings_from_config, solve_chain
-from sgia_plugin.online import solve_fixed_lag
-from sgia_plugin.scale import inject_scale
+from sgia_plugin.solve.chain import GlobalSettings, settings_from_config, solve_chain
+from sgia_plugin.solve.online import solve_fixed_lag
+from sgia_plugin.solve.pairwise import inject_scale
 from vggt_align import evaluation
 from vggt_align.realign import realign
 

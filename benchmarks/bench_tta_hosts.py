@@ -37,13 +37,13 @@ import numpy as np
 import torch
 
 import tta_plugin
-from chunk_adapters.loops.swiftvggt import SwiftVGGT
-from chunk_adapters.loops.vggt_long import VGGT_Long, default_config
+from chunk_adapters.reference_hosts.swiftvggt import SwiftVGGT
+from chunk_adapters.reference_hosts.vggt_long import VGGT_Long, default_config
 from chunk_adapters.sim.model import SimConfig, SimulatedModel, load_trajectory
 from tta_plugin.params import NORM_TYPES
 from tta_plugin.testing.chunk_model import TorchChunkModel
-from tta_plugin.testing.swift_model import TorchSwiftModel
 from tta_plugin.testing.synthetic import render_sequence, write_images
+from tta_plugin.testing.torch_swift import TorchSwiftModel
 from tta_plugin.testing.vggt_arch import VGGTArch, load_trained_small
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -12,7 +12,7 @@ chunks of the sequence once per seed; both loops then align exactly those chunks
 host's alignment alone and with SGIA (ground only, ground + width, adaptive blending):
 
 * the VGGT-Long-style loop through ``vggt_align.realign.realign`` (IRLS),
-* the SwiftVGGT-style loop (``chunk_adapters.loops.swiftvggt``, Umeyama) with
+* the SwiftVGGT-style loop (``chunk_adapters.reference_hosts.swiftvggt``, Umeyama) with
   ``sgia_plugin.install``.
 
 Robustness cases on one sequence (see ``suite_cases.py``): the ground occluded in 30 % of
@@ -240,7 +240,7 @@ def _import_everything() -> None:
     """Import every module the runs use now, so that one process uses one version of the
     code from the start (sgia_plugin is otherwise imported at the first SGIA run)."""
     import sgia_plugin  # noqa: F401
-    from chunk_adapters.loops import vggt_long as vggt_long_loop
+    from chunk_adapters.reference_hosts import vggt_long as vggt_long_loop
     from vggt_align import evaluation  # noqa: F401
     from vggt_align import realign
 

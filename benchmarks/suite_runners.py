@@ -5,7 +5,7 @@
   ``sgia_options``).
 * **SwiftVGGT-style**: :func:`vggt_align.realign.realign` with ``host='swiftvggt'`` (the
   in-tree ``SwiftVGGT`` loop: plain Umeyama Sim(3) on the host's overlap mask, no IRLS).
-  Its model is :class:`~chunk_adapters.loops.swift_cache.CachedSwiftModel`: SwiftVGGT's
+  Its model is :class:`~chunk_adapters.reference_hosts.swift_cache.CachedSwiftModel`: SwiftVGGT's
   decoded model outputs (``depth``, ``depth_conf``, ``pose_enc`` decoded to extrinsics and
   intrinsics) formed from the same chunk files, so both loops align the same predictions.
 
@@ -119,7 +119,7 @@ def run_vggt_long(chunk_dir: Path, out_dir: Path, gt: np.ndarray, windows: list,
     kwargs: dict[str, Any] = {}
     if opts is not None:
         kwargs = {"sgia": True, "camera_height": CAMERA_HEIGHT_M, "sgia_options": dict(opts)}
-    with timed_global("chunk_adapters.loops.vggt_long", "weighted_align_point_maps") as host_ms:
+    with timed_global("chunk_adapters.reference_hosts.vggt_long", "weighted_align_point_maps") as host_ms:
         res = realign(chunk_dir, out_dir, overlap=overlap, seed=seed, progress_every=10 ** 9, **kwargs)
     rec = {"loop": "vggt_long", "method": method, "_poses": res.poses, **_metrics(gt, res.poses, windows),
            "n_frames": int(len(gt)), "n_pairs": len(res.pairs), "seconds": res.seconds,
@@ -138,10 +138,10 @@ def swiftvggt_status() -> tuple[bool, str]:
     """(available, reason): whether the in-tree SwiftVGGT loop and its adapter import."""
     try:
         from chunk_adapters.hosts import swiftvggt as swiftvggt_adapter  # noqa: F401
-        from chunk_adapters.loops import swiftvggt as swiftvggt_loop
+        from chunk_adapters.reference_hosts import swiftvggt as swiftvggt_loop
         for name in ("SwiftVGGT", "umeyama_sim3"):
             if not hasattr(swiftvggt_loop, name):
-                return False, f"chunk_adapters.loops.swiftvggt has no {name}"
+                return False, f"chunk_adapters.reference_hosts.swiftvggt has no {name}"
     except Exception as exc:  # noqa: BLE001 - reported in the output
         return False, f"{type(exc).__name__}: {exc}"
     try:  # the loop converts images to a torch tensor when torch is there: import it before timing
@@ -154,14 +154,14 @@ def swiftvggt_status() -> tuple[bool, str]:
 def run_swiftvggt(chunk_dir: Path, out_dir: Path, truth: dict, gt: np.ndarray, windows: list, overlap: int,
                   method: str, seed: int) -> dict:
     """One realign run of the SwiftVGGT-style loop (``host='swiftvggt'``: its model outputs
-    formed from the cached chunk files by :class:`~chunk_adapters.loops.swift_cache.CachedSwiftModel`);
+    formed from the cached chunk files by :class:`~chunk_adapters.reference_hosts.swift_cache.CachedSwiftModel`);
     metrics, SGIA usage, timings.  ``truth`` is the simulator's record (unused; kept for the
     callers' signature)."""
     opts = METHODS[method]
     kwargs: dict[str, Any] = {}
     if opts is not None:
         kwargs = {"sgia": True, "camera_height": CAMERA_HEIGHT_M, "sgia_options": dict(opts)}
-    with timed_global("chunk_adapters.loops.swiftvggt", "umeyama_sim3") as host_ms:
+    with timed_global("chunk_adapters.reference_hosts.swiftvggt", "umeyama_sim3") as host_ms:
         res = realign(chunk_dir, out_dir, overlap=overlap, seed=seed, progress_every=10 ** 9, host="swiftvggt",
                       **kwargs)
     if [tuple(w) for w in res.chunk_windows] != [tuple(w) for w in windows]:

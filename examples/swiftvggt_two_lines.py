@@ -67,9 +67,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def run_once(out_dir: Path, gt, args, use_sgia: bool) -> dict:
-    from chunk_adapters.loops.swiftvggt import SwiftVGGT
+    from chunk_adapters.reference_hosts.swiftvggt import SwiftVGGT
     from chunk_adapters.sim.model import SimConfig, SimulatedModel
-    from chunk_adapters.sim.swift_model import SimulatedSwiftModel
+    from chunk_adapters.sim.simulated_swift import SimulatedSwiftModel
     from vggt_align.evaluation import evaluate_trajectory
 
     cfg = dict(height=args.height, width=args.width, seed=args.seed)

@@ -54,7 +54,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def run_once(out_dir: Path, gt, args, use_sgia: bool) -> dict:
-    from chunk_adapters.loops.vggt_long import VGGT_Long, default_config
+    from chunk_adapters.reference_hosts.vggt_long import VGGT_Long, default_config
     from chunk_adapters.sim.model import SimConfig, SimulatedModel
     from vggt_align.evaluation import evaluate_trajectory
 

@@ -53,7 +53,7 @@ def run_in_tree_vggt_long(root, sim, n_frames, chunk, overlap, install=None):
 
     :return: (evaluation dict, (N,4,4) poses, the pipeline, the plugin or None)
     """
-    from chunk_adapters.loops.vggt_long import VGGT_Long, default_config
+    from chunk_adapters.reference_hosts.vggt_long import VGGT_Long, default_config
     from chunk_adapters.sim.model import SimulatedModel, load_trajectory
     from vggt_align import evaluation
 

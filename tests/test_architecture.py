@@ -12,7 +12,7 @@ rank  room                                            what it is
 3     ``chunk_adapters.hosts``                        adapters that patch real hosts, registry
 3.5   ``chunk_adapters`` (the package ``__init__``)   the public names
 4     ``sgia_plugin``, ``tta_plugin``,                the plugins; the in-tree loops; the
-      ``chunk_adapters.loops``, ``chunk_adapters.sim``  simulated models
+      ``chunk_adapters.reference_hosts``, ``chunk_adapters.sim``  simulated models
 5     ``tta_plugin.testing``                          test models and scenes for TTA
 6     ``vggt_align``                                  the user tools (realign, eval, plots, CLI)
 ====  ==============================================  ==========================================
@@ -40,7 +40,7 @@ ROOMS: list[tuple[str, float]] = [       # longest prefix wins
     ("chunk_adapters.align", 2),
     ("chunk_adapters.hosts", 3),
     ("chunk_adapters", 3.5),
-    ("chunk_adapters.loops", 4),
+    ("chunk_adapters.reference_hosts", 4),
     ("chunk_adapters.sim", 4),
     ("sgia_plugin", 4),
     ("tta_plugin", 4),
@@ -100,7 +100,7 @@ GRAPH = {m: imports_of(m, p) for m, p in MODULES.items()}
 
 
 def test_the_packages_are_found():
-    assert {"chunk_adapters.core.hookspecs", "chunk_adapters.hosts.registry", "chunk_adapters.loops.vggt_long",
+    assert {"chunk_adapters.core.hookspecs", "chunk_adapters.hosts.registry", "chunk_adapters.reference_hosts.vggt_long",
             "sgia_plugin.plugin", "tta_plugin.plugin", "vggt_align.cli"} <= set(MODULES)
     assert sum(len(v) for v in GRAPH.values()) > 50
 

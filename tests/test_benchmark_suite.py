@@ -121,10 +121,10 @@ def test_add_slope_climbs_and_pitches_along_the_road():
 
 
 def test_timed_global_restores_the_original():
-    import chunk_adapters.loops.vggt_long as loop
+    import chunk_adapters.reference_hosts.vggt_long as loop
 
     orig = loop.weighted_align_point_maps
-    with suite_runners.timed_global("chunk_adapters.loops.vggt_long", "weighted_align_point_maps") as ms:
+    with suite_runners.timed_global("chunk_adapters.reference_hosts.vggt_long", "weighted_align_point_maps") as ms:
         assert loop.weighted_align_point_maps is not orig
     assert loop.weighted_align_point_maps is orig and ms == []
 

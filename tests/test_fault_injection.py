@@ -22,7 +22,7 @@ import pytest
 from chunk_adapters import hookimpl
 from chunk_adapters.hosts.registry import attach, detach
 from chunk_adapters.io.chunk_io import ChunkFileError, chunk_path
-from chunk_adapters.loops.vggt_long import VGGT_Long, default_config
+from chunk_adapters.reference_hosts.vggt_long import VGGT_Long, default_config
 from chunk_adapters.sim.model import SimConfig, SimulatedModel, frame_number
 from vggt_align.cli import main
 from vggt_align.evaluation import evaluate_trajectory

@@ -14,7 +14,7 @@ torch = pytest.importorskip("torch", reason="TTA tests need torch")
 from test_fault_injection import assert_one_finite_pose_per_frame  # noqa: E402
 
 from chunk_adapters.io.chunk_io import chunk_path  # noqa: E402
-from chunk_adapters.loops.vggt_long import VGGT_Long, default_config  # noqa: E402
+from chunk_adapters.reference_hosts.vggt_long import VGGT_Long, default_config  # noqa: E402
 
 try:
     from tta_fixtures import RES, random_model, sequence, single_thread

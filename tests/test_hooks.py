@@ -12,7 +12,7 @@ from chunk_adapters.core.guards import load_entry_point_plugins, make_plugin_man
 from chunk_adapters.core.prediction import ChunkPrediction, Overlap
 from chunk_adapters.core.sim3 import Sim3
 from chunk_adapters.hosts.registry import attach, detach, get_attachment
-from chunk_adapters.loops.vggt_long import VGGT_Long, default_config
+from chunk_adapters.reference_hosts.vggt_long import VGGT_Long, default_config
 from chunk_adapters.sim.model import SimConfig, SimulatedModel
 
 N_FRAMES, CHUNK, OVERLAP = 70, 20, 5   # chunks (0,20) (15,35) (30,50) (45,65) (60,70)

@@ -23,9 +23,9 @@ import pytest
 from chunk_adapters.align.irls import (IRLS_DEFAULTS, IRLSConfig, irls_config_from_host, robust_weighted_estimate_sim3,
                                        weighted_align_point_maps)
 from chunk_adapters.core.sim3 import Sim3
-from chunk_adapters.loops.swift_cache import CachedSwiftModel, swift_outputs_from_chunk
-from chunk_adapters.loops.swiftvggt import SwiftVGGT, make_args
-from chunk_adapters.loops.vggt_long import VGGT_Long, default_config
+from chunk_adapters.reference_hosts.swift_cache import CachedSwiftModel, swift_outputs_from_chunk
+from chunk_adapters.reference_hosts.swiftvggt import SwiftVGGT, make_args
+from chunk_adapters.reference_hosts.vggt_long import VGGT_Long, default_config
 from chunk_adapters.sim.model import SimConfig, SimulatedModel
 
 REF = Path(__file__).resolve().parents[2] / "shared" / "data" / "host_reference" / "vggt_long_kitti04"
@@ -141,7 +141,7 @@ def test_vggt_long_loop_equals_the_host_mimic_on_other_sequences(tmp_path, kitti
 
 
 def test_swiftvggt_loop_equals_the_host_mimic(tmp_path, kitti07_gt):
-    from chunk_adapters.sim.swift_model import SimulatedSwiftModel
+    from chunk_adapters.sim.simulated_swift import SimulatedSwiftModel
 
     n, cs, ov = 150, 30, 12
     sim = _sim(n, 4, kitti07_gt)

@@ -4,7 +4,7 @@ from scipy.spatial.transform import Rotation
 
 from chunk_adapters.align.irls import irls_config_from_host, weighted_align_point_maps
 from chunk_adapters.core.sim3 import Sim3
-from chunk_adapters.loops.vggt_long import default_config
+from chunk_adapters.reference_hosts.vggt_long import default_config
 
 TRUE = Sim3(1.37, Rotation.from_rotvec([0.05, -0.3, 0.02]).as_matrix(), [0.4, -0.1, 2.0])
 

@@ -15,11 +15,11 @@ from chunk_adapters.core.loop_edges import LoopEdge
 from chunk_adapters.core.prediction import ChunkPrediction, Overlap
 from chunk_adapters.core.sim3 import Sim3
 from chunk_adapters.hosts.registry import attach, detach
-from chunk_adapters.loops.swiftvggt import SwiftVGGT
-from chunk_adapters.loops.vggt_long import VGGT_Long, default_config
-from chunk_adapters.sim.loops import LoopSimulatedModel, far_pair
+from chunk_adapters.reference_hosts.swiftvggt import SwiftVGGT
+from chunk_adapters.reference_hosts.vggt_long import VGGT_Long, default_config
+from chunk_adapters.sim.loop_model import LoopSimulatedModel, far_pair
 from chunk_adapters.sim.model import SimConfig, SimulatedModel
-from chunk_adapters.sim.swift_model import SimulatedSwiftModel
+from chunk_adapters.sim.simulated_swift import SimulatedSwiftModel
 from vggt_align import evaluation
 
 SIM = SimConfig(height=14, width=46)

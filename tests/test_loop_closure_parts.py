@@ -15,12 +15,12 @@ from chunk_adapters.align.posegraph import Sim3LoopOptimizer, optimize_pose_grap
 from chunk_adapters.core.chunking import chunk_windows
 from chunk_adapters.core.loop_edges import chain_between, hook_from_host, host_from_hook
 from chunk_adapters.core.sim3 import Sim3, accumulate
-from chunk_adapters.sim.loops import LoopSimulatedModel, far_pair, loop_pairs_from_trajectory
+from chunk_adapters.sim.loop_model import LoopSimulatedModel, far_pair, loop_pairs_from_trajectory
 from chunk_adapters.sim.model import SimConfig, SimulatedModel
 from sgia_plugin import SGIAConfig
-from sgia_plugin.global_solve import GlobalSettings, solve_chain
-from sgia_plugin.loop_solve import solve_with_loops
-from sgia_plugin.loops import gate_loop
+from sgia_plugin.solve.chain import GlobalSettings, solve_chain
+from sgia_plugin.solve.loop_gate import gate_loop
+from sgia_plugin.solve.with_loops import solve_with_loops
 
 
 def _random_sim3(rng, yaw=0.1, scale=0.05):

@@ -16,7 +16,7 @@ from scipy.spatial.transform import Rotation
 from chunk_adapters.align.swift import extri_intri_to_pose_encoding, pose_encoding_to_extri_intri
 from chunk_adapters.io.chunk_run import scan_chunk_run
 from chunk_adapters.io.pose_io import read_poses
-from chunk_adapters.loops.swift_cache import CachedSwiftModel
+from chunk_adapters.reference_hosts.swift_cache import CachedSwiftModel
 from vggt_align.cli import main
 from vggt_align.realign import realign
 
@@ -197,7 +197,7 @@ def test_unknown_host_is_refused(cache, tmp_path, capsys):
 def test_in_tree_loop_keeps_chunks_in_memory_with_cpu_memory(tmp_path):
     """VGGT-Long's ``temp_files_location: cpu_memory``, the seam realign hands its scanned
     chunks through: no chunk file is written, the poses equal the disk mode's."""
-    from chunk_adapters.loops.vggt_long import VGGT_Long, default_config
+    from chunk_adapters.reference_hosts.vggt_long import VGGT_Long, default_config
     from chunk_adapters.sim.model import SimConfig, SimulatedModel, load_trajectory
 
     gt = load_trajectory(max_frames=50)

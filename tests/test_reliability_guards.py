@@ -19,7 +19,7 @@ from chunk_adapters.core.guards import (HookStats, call_guarded, make_plugin_man
                                         valid_sim3_list)
 from chunk_adapters.core.sim3 import Sim3
 from chunk_adapters.hosts.registry import attach, detach
-from chunk_adapters.loops.vggt_long import VGGT_Long, default_config
+from chunk_adapters.reference_hosts.vggt_long import VGGT_Long, default_config
 from chunk_adapters.sim.model import SimConfig, SimulatedModel
 from chunk_adapters.sim.run import simulate_chunks
 from vggt_align.cli import main

@@ -14,7 +14,7 @@ import sgia_plugin as sgia
 from chunk_adapters.align.irls import irls_config_from_host
 from chunk_adapters.core.prediction import ChunkPrediction, ChunkValidationError
 from chunk_adapters.io.chunk_io import ChunkFileError, load_chunk_file
-from chunk_adapters.loops.vggt_long import VGGT_Long
+from chunk_adapters.reference_hosts.vggt_long import VGGT_Long
 from chunk_adapters.sim.model import SimConfig, SimulatedModel
 from chunk_adapters.sim.run import simulate_chunks
 from vggt_align.cli import main

@@ -1,4 +1,4 @@
-"""The global scale solve (sgia_plugin.global_solve) on synthetic chains with known truth.
+"""The global scale solve (sgia_plugin.solve.chain) on synthetic chains with known truth.
 
 Conventions: chunk k has log-scale y_k (y_0 = 0); pair k maps chunk k+1 into chunk k, so
 its true scale is exp(y_k - y_{k+1}); the host measures it with a per-step log bias b; the
@@ -12,8 +12,8 @@ import math
 import numpy as np
 import pytest
 
-from sgia_plugin.global_solve import GlobalSettings, solve_chain, solve_global_scales, tridiagonal_inverse_bands
-from sgia_plugin.online import FixedLagSolver, solve_fixed_lag
+from sgia_plugin.solve.chain import GlobalSettings, solve_chain, solve_global_scales, tridiagonal_inverse_bands
+from sgia_plugin.solve.online import FixedLagSolver, solve_fixed_lag
 
 
 def make_chain(n=120, seed=0, bias=0.02, sigma_host=0.005, sigma_inv=0.01, missing=0.1, c=math.log(0.08)):

@@ -14,13 +14,13 @@ from conftest import run_in_tree_vggt_long
 
 import sgia_plugin
 from chunk_adapters.core.sim3 import Sim3
-from chunk_adapters.loops.swiftvggt import SwiftVGGT
-from chunk_adapters.loops.vggt_long import VGGT_Long, default_config
+from chunk_adapters.reference_hosts.swiftvggt import SwiftVGGT
+from chunk_adapters.reference_hosts.vggt_long import VGGT_Long, default_config
 from chunk_adapters.sim.model import SimConfig, SimulatedModel, load_trajectory
 from chunk_adapters.sim.run import simulate_chunks
-from chunk_adapters.sim.swift_model import SimulatedSwiftModel
+from chunk_adapters.sim.simulated_swift import SimulatedSwiftModel
 from sgia_plugin import SGIAConfig, SGIAPlugin
-from sgia_plugin.global_solve import GlobalSettings, solve_chain
+from sgia_plugin.solve.chain import GlobalSettings, solve_chain
 from vggt_align import evaluation
 from vggt_align.realign import realign
 
@@ -192,7 +192,7 @@ def _fed_plugin(n_pairs=6, mode="global", **kw):
     rng = np.random.default_rng(0)
     y = np.concatenate([[0.0], np.cumsum(rng.normal(0, 0.1, n_pairs))])
     host = [Sim3(float(np.exp(y[i] - y[i + 1] + 0.02)), np.eye(3), rng.normal(0, 1, 3)) for i in range(n_pairs)]
-    from sgia_plugin.invariants import Invariants
+    from sgia_plugin.geometry.invariants import Invariants
     invs = [Invariants(g=float(0.08 * np.exp(y[k])), conf_g=0.9) for k in range(n_pairs + 1)]
     plugin.invariants_for = lambda chunk, index: plugin.chunk_invariants.__setitem__(index, invs[index]) or invs[index]
     out = []
@@ -247,7 +247,7 @@ def test_global_solve_reads_what_it_lacks_from_the_chunk_store(runs):
 
 def test_no_invariant_at_all_returns_the_host_transforms_exactly():
     plugin, host, seq = _fed_plugin()
-    from sgia_plugin.invariants import Invariants
+    from sgia_plugin.geometry.invariants import Invariants
     plugin.chunk_invariants = {k: Invariants(reason="no plane") for k in range(len(host) + 1)}
     res = plugin.post_sequential_alignment(pipeline=None, alignments=seq, host_alignments=host, chunk_store=None,
                                            loop_edges=[])

@@ -197,7 +197,7 @@ def test_hook_through_pluggy(chain):
 
 
 def _small_vggt_long(tmp_path, n_frames=60, chunk_size=20, overlap=10):
-    from chunk_adapters.loops.vggt_long import VGGT_Long, default_config
+    from chunk_adapters.reference_hosts.vggt_long import VGGT_Long, default_config
     from chunk_adapters.sim.model import SimConfig, SimulatedModel, load_trajectory
 
     model = SimulatedModel(load_trajectory(max_frames=n_frames), SimConfig(height=24, width=80))

@@ -9,7 +9,7 @@ from scipy.spatial.transform import Rotation
 
 from chunk_adapters.core.sim3 import Sim3
 from sgia_plugin import Invariants, SGIAConfig, decide_scale, estimate_invariants, fuse_scale, inject_scale
-from sgia_plugin.scale import blend_alpha, scale_poses
+from sgia_plugin.solve.pairwise import blend_alpha, scale_poses
 
 
 def inv(g, w=None, conf_g=1.0, conf_w=1.0, reason=None, width_reason=None):

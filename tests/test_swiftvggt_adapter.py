@@ -14,9 +14,9 @@ from chunk_adapters import hookimpl
 from chunk_adapters.core.prediction import ChunkPrediction
 from chunk_adapters.core.sim3 import Sim3
 from chunk_adapters.hosts.registry import attach, detach, get_attachment
-from chunk_adapters.loops.swiftvggt import SwiftVGGT
+from chunk_adapters.reference_hosts.swiftvggt import SwiftVGGT
 from chunk_adapters.sim.model import SimConfig, SimulatedModel, load_trajectory
-from chunk_adapters.sim.swift_model import SimulatedSwiftModel
+from chunk_adapters.sim.simulated_swift import SimulatedSwiftModel
 from vggt_align.evaluation import evaluate_trajectory
 
 log = logging.getLogger(__name__)
@@ -135,7 +135,7 @@ def test_seam_is_indifferent_to_append_order_and_reruns(tmp_path, kitti07_gt):
 
 
 def test_install_uninstall_leaves_loop_and_module_untouched(tmp_path, kitti07_gt):
-    from chunk_adapters.loops import swiftvggt as swiftvggt_loop
+    from chunk_adapters.reference_hosts import swiftvggt as swiftvggt_loop
 
     p = make(tmp_path, kitti07_gt)
     before, module_before = dict(vars(p)), dict(vars(swiftvggt_loop))

@@ -13,9 +13,9 @@ from chunk_adapters.align.swift import (align_intrinsics_and_depth, overlap_mask
                                         unproject_depth_map_to_point_map)
 from chunk_adapters.core.chunking import chunk_windows
 from chunk_adapters.io.pose_io import read_poses
-from chunk_adapters.loops.swiftvggt import SwiftVGGT, make_args
+from chunk_adapters.reference_hosts.swiftvggt import SwiftVGGT, make_args
 from chunk_adapters.sim.model import SimConfig, SimulatedModel
-from chunk_adapters.sim.swift_model import SimulatedSwiftModel
+from chunk_adapters.sim.simulated_swift import SimulatedSwiftModel
 from vggt_align.evaluation import ate_rmse
 
 N, CHUNK, OVERLAP = 80, 30, 10     # chunks [0,30] [20,50] [40,70] [60,80]

@@ -16,12 +16,12 @@ import torch
 from tta_fixtures import DTYPES, changed_parameters, norm_module_params, sequence, trained_vggt_arch, vggt_arch
 
 import tta_plugin
-from chunk_adapters.loops.swiftvggt import SwiftVGGT
-from chunk_adapters.loops.vggt_long import VGGT_Long, default_config
+from chunk_adapters.reference_hosts.swiftvggt import SwiftVGGT
+from chunk_adapters.reference_hosts.vggt_long import VGGT_Long, default_config
 from chunk_adapters.sim.model import SimConfig, SimulatedModel, load_trajectory
 from tta_plugin.testing.chunk_model import TorchChunkModel
-from tta_plugin.testing.swift_model import TorchSwiftModel
 from tta_plugin.testing.synthetic import write_images
+from tta_plugin.testing.torch_swift import TorchSwiftModel
 
 pytestmark = pytest.mark.usefixtures("torch_one_thread")
 

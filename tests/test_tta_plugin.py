@@ -158,7 +158,7 @@ def test_install_rejects_an_unsupported_pipeline_and_bad_config():
 
 
 def test_install_end_to_end_on_the_in_tree_vggt_long_loop(tmp_path):
-    import chunk_adapters.loops.vggt_long as loop
+    import chunk_adapters.reference_hosts.vggt_long as loop
     from tta_plugin.testing.chunk_model import TorchChunkModel
 
     n, chunk, overlap = 14, 6, 2

@@ -6,7 +6,7 @@ import pytest
 from chunk_adapters.core.sim3 import umeyama
 from chunk_adapters.io.chunk_io import ChunkFileError, chunk_path, load_chunk_file
 from chunk_adapters.io.pose_io import read_poses
-from chunk_adapters.loops.vggt_long import VGGT_Long, default_config
+from chunk_adapters.reference_hosts.vggt_long import VGGT_Long, default_config
 from chunk_adapters.sim.model import SimConfig, SimulatedModel, chunk_windows, road_model
 
 

@@ -9,7 +9,7 @@ Rooms (lower layers never import higher ones; ``tests/test_architecture.py`` che
   SwiftVGGT's overlap mask and Umeyama);
 - :mod:`chunk_adapters.hosts`: the adapters that patch real hosts at their seams, and the
   registry that picks one for a pipeline;
-- :mod:`chunk_adapters.loops`: minimal in-tree VGGT-Long-style and SwiftVGGT-style loops;
+- :mod:`chunk_adapters.reference_hosts`: minimal in-tree VGGT-Long-style and SwiftVGGT-style loops;
 - :mod:`chunk_adapters.sim`: the simulated VGGT models and their data.
 
 The user tools (realign, evaluation, plots, the ``vggt-align`` command) live in

@@ -18,14 +18,14 @@ loop is rejected against the SGIA-fixed chain.  See docs/sgia.md for the method,
 config field and the diagnostics.
 """
 
-from .config import KITTI_CAMERA_HEIGHT_M, SGIAConfig
-from .global_solve import GlobalSettings, GlobalSolution, solve_global_scales
-from .invariants import Invariants, estimate_invariants
-from .loop_solve import LoopFit, solve_with_loops
-from .online import FixedLagSolver, OnlineSolution, solve_fixed_lag
-from .plane import PlaneFit, fit_ground_plane
-from .plugin import SGIAPlugin, install
-from .scale import ScaleDecision, bridge_scale, decide_scale, fuse_scale, inject_scale, scale_poses
+from sgia_plugin.config import KITTI_CAMERA_HEIGHT_M, SGIAConfig
+from sgia_plugin.geometry.invariants import Invariants, estimate_invariants
+from sgia_plugin.geometry.plane import PlaneFit, fit_ground_plane
+from sgia_plugin.plugin import SGIAPlugin, install
+from sgia_plugin.solve.chain import GlobalSettings, GlobalSolution, solve_global_scales
+from sgia_plugin.solve.online import FixedLagSolver, OnlineSolution, solve_fixed_lag
+from sgia_plugin.solve.pairwise import ScaleDecision, bridge_scale, decide_scale, fuse_scale, inject_scale, scale_poses
+from sgia_plugin.solve.with_loops import LoopFit, solve_with_loops
 
 __all__ = [
     "SGIAConfig", "KITTI_CAMERA_HEIGHT_M",

@@ -23,7 +23,7 @@ def _finite(x: Any) -> bool:
     return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
 
 
-#: The knobs of the global solve, by their names in :class:`sgia_plugin.global_solve.GlobalSettings`
+#: The knobs of the global solve, by their names in :class:`sgia_plugin.solve.chain.GlobalSettings`
 #: (``SGIAConfig`` prefixes each with ``global_``).  Their defaults and checks live here only.
 GLOBAL_KNOBS = ("loss", "robust_k", "estimate_bias", "bias_prior", "iterations", "min_sigma", "host_sigma0",
                 "invariant_sigma0", "sigma_prior_obs", "loop_sigma0")
@@ -144,7 +144,7 @@ class SGIAConfig:
             leaves the host's transforms) or
             'online' (the same model over a fixed-lag window of the last ``online_window``
             chunks, decided as each pair arrives, for hosts that use every pair at once).
-            See :mod:`sgia_plugin.global_solve`.
+            See :mod:`sgia_plugin.solve.chain`.
         global_loss: robust loss of the global solve: 'cauchy' (a Huber start, then Cauchy:
             a wrong invariant gets a weight near 0), 'huber' or 'l2'.
         global_robust_k: the loss's tuning constant in standard deviations (None: 1.345 for

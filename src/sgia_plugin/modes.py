@@ -22,13 +22,12 @@ from chunk_adapters.core.hookspecs import hookimpl
 from chunk_adapters.core.loop_edges import REJECT_LOOP, chain_between
 from chunk_adapters.core.prediction import Overlap
 from chunk_adapters.core.sim3 import Sim3
-
-from .global_solve import settings_from_config, solve_chain
-from .invariants import Invariants
-from .loop_solve import solve_with_loops
-from .loops import gate_loop, loop_pivot
-from .online import FixedLagSolver
-from .scale import decide_scale, inject_scale
+from sgia_plugin.geometry.invariants import Invariants
+from sgia_plugin.solve.chain import settings_from_config, solve_chain
+from sgia_plugin.solve.loop_gate import gate_loop, loop_pivot
+from sgia_plugin.solve.online import FixedLagSolver
+from sgia_plugin.solve.pairwise import decide_scale, inject_scale
+from sgia_plugin.solve.with_loops import solve_with_loops
 
 log = logging.getLogger("sgia_plugin.plugin")
 
@@ -264,7 +263,7 @@ class ModeHooks:
                             alignment: Any, chunk_a: Any, chunk_b: Any, loop_chunk: Any, overlap_a: Any,
                             overlap_b: Any, sequential: Any) -> Any:
         """A loop edge (b into a): SGIA's scale, then the gate against the chain (see
-        :mod:`sgia_plugin.loops`); a rejected edge is answered ``REJECT_LOOP`` (dropped).
+        :mod:`sgia_plugin.solve.loop_gate`); a rejected edge is answered ``REJECT_LOOP`` (dropped).
         Global mode only measures here (the solve answers)."""
         if not self.config.loop_edges:
             return None

@@ -9,7 +9,7 @@ Modes (``SGIAConfig.mode``):
   would say); ``post_sequential_alignment`` solves every chunk's scale at once from the
   host's own transforms (``host_alignments``, handed over by the hook), the invariants
   (read from ``chunk_store`` for any chunk not seen yet) and the loop edges, if any
-  (:mod:`sgia_plugin.global_solve`, :mod:`sgia_plugin.loop_solve`), and returns every
+  (:mod:`sgia_plugin.solve.chain`, :mod:`sgia_plugin.solve.with_loops`), and returns every
   pair (and loop edge) with the solved scale, the host's rotation and the
   pivot-preserving translation.  When the solve fails the host keeps its own transforms.
 * ``online``: ``post_irls_alignment`` answers each pair from a fixed-lag window solve
@@ -18,7 +18,7 @@ Modes (``SGIAConfig.mode``):
 
 Loop edges (``post_loop_alignment``, all modes, ``loop_edges=True``): the scale g_a / g_b
 (sequential), the committed chain's (online), or left to the global solve (global); then
-the gate against the chain (:mod:`sgia_plugin.loops`).
+the gate against the chain (:mod:`sgia_plugin.solve.loop_gate`).
 
 The plugin never raises into the host: any failure returns None (the host's transform,
 or the per-pair result, is kept) and is logged and recorded in
@@ -37,14 +37,13 @@ import numpy as np
 
 from chunk_adapters.core.hookspecs import hookimpl
 from chunk_adapters.core.sim3 import Sim3
-
-from .config import SGIAConfig
-from .global_solve import GlobalSolution
-from .invariants import Invariants, estimate_invariants
-from .modes import ModeHooks
-from .modes import num_or_none as _num
-from .online import FixedLagSolver
-from .scale import ScaleDecision, bridge_scale, decide_scale, inject_scale, scale_poses
+from sgia_plugin.config import SGIAConfig
+from sgia_plugin.geometry.invariants import Invariants, estimate_invariants
+from sgia_plugin.modes import ModeHooks
+from sgia_plugin.modes import num_or_none as _num
+from sgia_plugin.solve.chain import GlobalSolution
+from sgia_plugin.solve.online import FixedLagSolver
+from sgia_plugin.solve.pairwise import ScaleDecision, bridge_scale, decide_scale, inject_scale, scale_poses
 
 log = logging.getLogger(__name__)
 
@@ -71,7 +70,7 @@ class SGIAPlugin(ModeHooks):
             conf_w_a, conf_w_b, ratio_g, ratio_w, weight_g, weight_w, note, ms,
             metric_scale (all JSON-friendly; None where undefined).
         chunk_invariants: chunk index -> :class:`Invariants`.
-        global_solution: the last :class:`~sgia_plugin.global_solve.GlobalSolution`
+        global_solution: the last :class:`~sgia_plugin.solve.chain.GlobalSolution`
             (``mode = 'global'``), None before the solve or when it fell back.
         global_diagnostics: JSON-ready ``{"mode", "status", "summary", "chunks"}`` of the
             last global (or online) solve: per chunk the solved scale, its standard error,
@@ -169,7 +168,7 @@ class SGIAPlugin(ModeHooks):
     @hookimpl
     def post_irls_alignment(self, pipeline: Any, pair_index: int, alignment: Any, chunk_a: Any, chunk_b: Any,
                             overlap: Any) -> Sim3 | None:
-        """Replace the host's overlap scale by the invariant ratio (see :mod:`sgia_plugin.scale`)."""
+        """Replace the host's overlap scale by the invariant ratio (see :mod:`sgia_plugin.solve.pairwise`)."""
         t0 = time.perf_counter()
         record: dict[str, Any] = {"pair": int(pair_index), "s_host": None, "s_sgia": None, "s_final": None,
                                   "alpha": 0.0, "source": "fallback:error", "reason": None}
@@ -230,7 +229,7 @@ class SGIAPlugin(ModeHooks):
 
     def _bridge(self, host: Sim3, inv_b: Invariants, pair_index: int) -> ScaleDecision | None:
         """Bridge decision for pair ``pair_index`` whose chunk a has no ground (see
-        :func:`sgia_plugin.scale.bridge_scale`), anchored on the nearest earlier chunk
+        :func:`sgia_plugin.solve.pairwise.bridge_scale`), anchored on the nearest earlier chunk
         of this run that has one, at most ``max_bridge_chunks`` chunks back."""
         for k in range(pair_index - 1, max(pair_index - 1 - self.config.max_bridge_chunks, -1), -1):
             if any(j not in self._run_scales for j in range(k, pair_index)):

@@ -12,7 +12,7 @@ one host (loop closure, say), means adding or extending one runner in :data:`RUN
   point maps cannot be aligned fall back to the overlap frames' camera poses.
 * ``swiftvggt``: the in-tree ``SwiftVGGT`` loop with SwiftVGGT's ``depth_diff_threshold``
   and ``conf_threshold``, its model outputs formed from the chunk files
-  (:class:`~chunk_adapters.loops.swift_cache.CachedSwiftModel`, reading the scan's storage).
+  (:class:`~chunk_adapters.reference_hosts.swift_cache.CachedSwiftModel`, reading the scan's storage).
 """
 
 from __future__ import annotations
@@ -184,7 +184,7 @@ class PluginSession:
 # --------------------------------------------------------------------------- runners
 def run_vggt_long(run: ChunkRun, work_dir: Path, options: HostOptions, session: PluginSession) -> HostRun:
     """The in-tree VGGT-Long loop on the scanned chunks (no model; chunks from the scan)."""
-    from chunk_adapters.loops.vggt_long import VGGT_Long, default_config
+    from chunk_adapters.reference_hosts.vggt_long import VGGT_Long, default_config
 
     model_keys: dict[str, Any] = {"temp_files_location": "cpu_memory"}
     if options.align_method is not None:
@@ -241,8 +241,8 @@ def _loop_chunk_size(loop_dir: Path) -> int:
 
 def run_swiftvggt(run: ChunkRun, work_dir: Path, options: HostOptions, session: PluginSession) -> HostRun:
     """The in-tree SwiftVGGT loop, its model outputs formed from the scanned chunks."""
-    from chunk_adapters.loops.swift_cache import CachedSwiftModel
-    from chunk_adapters.loops.swiftvggt import SwiftVGGT
+    from chunk_adapters.reference_hosts.swift_cache import CachedSwiftModel
+    from chunk_adapters.reference_hosts.swiftvggt import SwiftVGGT
 
     for i, path in enumerate(run.files):  # before anything runs: what SwiftVGGT's heads need
         present = run.keys_set(i)

@@ -2,7 +2,7 @@
 
 The one home of the host's IRLS defaults (``configs/base_config.yaml``: ``IRLS: {delta: 0.1,
 max_iters: 5, tol: '1e-9'}``, ``align_method: 'numba'``, ``using_sim3: True``); the in-tree
-loop's :func:`~chunk_adapters.loops.vggt_long.default_config` and the fits in
+loop's :func:`~chunk_adapters.reference_hosts.vggt_long.default_config` and the fits in
 :mod:`chunk_adapters.align.irls` take them from here.
 """
 

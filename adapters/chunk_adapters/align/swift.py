@@ -1,7 +1,7 @@
 """SwiftVGGT's alignment numerics: depth alignment to reference intrinsics, unprojection,
 the overlap mask and the Umeyama Sim(3) it fits on the overlap.
 
-Shared by the in-tree SwiftVGGT-style loop (:mod:`chunk_adapters.loops.swiftvggt`) and the
+Shared by the in-tree SwiftVGGT-style loop (:mod:`chunk_adapters.reference_hosts.swiftvggt`) and the
 real-host adapter (:mod:`chunk_adapters.hosts.swiftvggt`), which builds the same overlap
 for the ``post_irls_alignment`` hook.  Frames: extrinsics are world-to-camera (SwiftVGGT's
 convention); points are in the chunk's frame, in chunk units.

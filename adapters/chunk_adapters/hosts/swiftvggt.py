@@ -43,7 +43,7 @@ Chunk data for the hooks comes from ``temporal_chunk_list`` (SwiftVGGT keeps eve
 memory): world-to-camera ``extrinsic`` (F,3,4) is inverted to camera-to-world,
 ``points_3d`` becomes ``world_points``, ``depth_conf`` the confidence.  The
 :class:`~chunk_adapters.core.prediction.Overlap` carries the host's own pixel selection
-(:func:`~chunk_adapters.loops.swiftvggt.overlap_mask` with the host's ``args``) as ``mask``.
+(:func:`~chunk_adapters.reference_hosts.swiftvggt.overlap_mask` with the host's ``args``) as ``mask``.
 """
 
 from __future__ import annotations

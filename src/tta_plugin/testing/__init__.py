@@ -9,6 +9,6 @@
 - ``synthetic``: a rendered driving scene with exact depth and poses, and domain shifts;
 - ``chunk_model``: ``TorchChunkModel``, VGGT-Long's ``infer_chunk`` model adapter around
   any VGGT-format module (with the host's no-grad + autocast inference);
-- ``swift_model``: ``TorchSwiftModel``, the in-tree SwiftVGGT loop's model protocol
+- ``torch_swift``: ``TorchSwiftModel``, the in-tree SwiftVGGT loop's model protocol
   around any VGGT-format module.
 """

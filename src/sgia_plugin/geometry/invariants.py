@@ -30,11 +30,11 @@ from typing import Any
 
 import numpy as np
 
-from .candidates import Candidates, as_conf_map, select_candidates
-from .config import SGIAConfig
-from .local import fit_local_planes
-from .plane import PlaneFit, fit_ground_plane
-from .stats import median, robust_spread
+from sgia_plugin.config import SGIAConfig
+from sgia_plugin.geometry.candidates import Candidates, as_conf_map, select_candidates
+from sgia_plugin.geometry.local import fit_local_planes
+from sgia_plugin.geometry.order_stats import median, robust_spread
+from sgia_plugin.geometry.plane import PlaneFit, fit_ground_plane
 
 log = logging.getLogger(__name__)
 

@@ -1,9 +1,9 @@
 """Loop closure of the in-tree VGGT-Long loop (a mixin of
-:class:`chunk_adapters.loops.vggt_long.VGGT_Long`), with the host's names and order:
+:class:`chunk_adapters.reference_hosts.vggt_long.VGGT_Long`), with the host's names and order:
 
 1. ``get_loop_pairs()`` (in ``run()``, before ``process_long_sequence``): ``self.loop_list``
    of frame pairs ``(i, j)``, i the later frame, from the model's ``loop_pairs()`` (the
-   simulator's, :class:`~chunk_adapters.sim.loops.LoopSimulatedModel`), else
+   simulator's, :class:`~chunk_adapters.sim.loop_model.LoopSimulatedModel`), else
    ``config['Loop']['loop_list']``, else the ``loop_closures.txt`` named by
    ``config['Loop']['loop_file']`` or found in the output folder;
 2. loop chunks (before the sequential chunks): ``process_loop_list(chunk_indices,

@@ -18,7 +18,7 @@ the real ``VGGT_Long`` is exercised here against the same seams:
   ``camera_poses.txt`` (one camera-to-world 4x4 per line, 16 numbers).
 
 Loop closure (``loop_enable``), in the host's order and names (see
-:mod:`chunk_adapters.loops.vggt_long_loops`): ``get_loop_pairs()`` fills ``loop_list`` with
+:mod:`chunk_adapters.reference_hosts.vggt_long_loop_closure`): ``get_loop_pairs()`` fills ``loop_list`` with
 frame pairs (from the model's ``loop_pairs()``, ``config['Loop']['loop_list']`` or a
 ``loop_closures.txt``); ``process_loop_list`` + ``remove_duplicates`` turn them into chunk
 ranges of ``loop_chunk_size`` frames; each loop chunk is inferred from the frames of both
@@ -65,7 +65,7 @@ from chunk_adapters.core.prediction import ChunkPrediction, finite_ratio
 from chunk_adapters.core.sim3 import Sim3, accumulate_sim3_transforms, sim3_from_poses
 from chunk_adapters.io.atomic import atomic_save_npy, atomic_write_text
 from chunk_adapters.io.chunk_io import chunk_path, load_chunk_file
-from chunk_adapters.loops.vggt_long_loops import LoopClosureMixin
+from chunk_adapters.reference_hosts.vggt_long_loop_closure import LoopClosureMixin
 
 log = logging.getLogger(__name__)
 

@@ -20,10 +20,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .candidates import Candidates
-from .config import SGIAConfig
-from .plane import PlaneFit
-from .stats import column_mean
+from sgia_plugin.config import SGIAConfig
+from sgia_plugin.geometry.candidates import Candidates
+from sgia_plugin.geometry.order_stats import column_mean
+from sgia_plugin.geometry.plane import PlaneFit
 
 __all__ = ["LocalPlanes", "fit_local_planes"]
 

@@ -18,8 +18,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .config import SGIAConfig
-from .stats import column_mean
+from sgia_plugin.config import SGIAConfig
+from sgia_plugin.geometry.order_stats import column_mean
 
 __all__ = ["PlaneFit", "fit_ground_plane"]
 

@@ -13,7 +13,7 @@ holds what SwiftVGGT's heads predicted, up to its pose head's encoding.  SwiftVG
 
 :class:`CachedSwiftModel` serves them through the in-tree SwiftVGGT's model protocol
 (``load_images``, ``patch_tokens``, ``infer_temporal_chunk``; see
-:class:`~chunk_adapters.loops.swiftvggt.SwiftVGGT`).
+:class:`~chunk_adapters.reference_hosts.swiftvggt.SwiftVGGT`).
 """
 
 from __future__ import annotations

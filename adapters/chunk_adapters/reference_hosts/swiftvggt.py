@@ -25,13 +25,13 @@ that the adapter that patches the real host is exercised here against the same s
   ``((start, end), {'extrinsic', 'intrinsic', 'depth_map', 'depth_conf', 'points_3d'})``
   to ``self.temporal_chunk_list`` and ``(chunk range, extrinsic)`` to ``camera_extrinsics``.
 
-Loop closure as in the host (:mod:`chunk_adapters.loops.swiftvggt_loops`): the loop items
+Loop closure as in the host (:mod:`chunk_adapters.reference_hosts.swiftvggt_loop_closure`): the loop items
 come from the model's ``loop_pairs()`` or ``args.loop_list`` (there is no DINO descriptor
 to compute with a simulated model), the optimiser is our Sim(3) pose graph
 (:mod:`chunk_adapters.align.posegraph`).
 
 Differences, on purpose: no descriptor-based loop detection and no point-cloud export; the model is
-pluggable (see :class:`~chunk_adapters.sim.swift_model.SimulatedSwiftModel` for the protocol: ``load_images``,
+pluggable (see :class:`~chunk_adapters.sim.simulated_swift.SimulatedSwiftModel` for the protocol: ``load_images``,
 ``patch_tokens``, ``infer_temporal_chunk``), given as an object or a zero-argument factory;
 ``run()`` runs under ``torch.no_grad()`` when torch is installed, as the host's does;
 ``camera_poses.txt`` is written rigid (SwiftVGGT writes ``(S @ c2w)[:3]`` with the chunk
@@ -55,7 +55,7 @@ from chunk_adapters.align.swift import (align_intrinsics_and_depth, apply_sim3_d
                                         umeyama_sim3, unproject_depth_map_to_point_map)
 from chunk_adapters.core.sim3 import Sim3, accumulate_sim3_transforms
 from chunk_adapters.io.atomic import atomic_write_text
-from chunk_adapters.loops.swiftvggt_loops import SwiftLoopClosureMixin, compute_sim3_ij  # noqa: F401
+from chunk_adapters.reference_hosts.swiftvggt_loop_closure import SwiftLoopClosureMixin, compute_sim3_ij  # noqa: F401
 
 log = logging.getLogger(__name__)
 
@@ -158,7 +158,7 @@ class SwiftVGGT(SwiftLoopClosureMixin):
         ``output_path`` is required; ``image_dir`` unless ``image_paths`` is given.
     :param device: kept for the host's signature (``'cpu'``).
     :param dtype: kept for the host's signature.
-    :param model: a model object following :class:`~chunk_adapters.sim.swift_model.SimulatedSwiftModel`'s protocol, or a
+    :param model: a model object following :class:`~chunk_adapters.sim.simulated_swift.SimulatedSwiftModel`'s protocol, or a
         zero-argument factory returning one.
     :param image_paths: image paths to use instead of listing ``args.image_dir``.
     """
@@ -232,7 +232,7 @@ class SwiftVGGT(SwiftLoopClosureMixin):
     # ------------------------------------------------------------------ the host's steps
     def run_loop_detection(self, args: Any):
         """Patch tokens of every frame, once, in batches of 64, and the loop items
-        (:meth:`~chunk_adapters.loops.swiftvggt_loops.SwiftLoopClosureMixin.detect_loops`)."""
+        (:meth:`~chunk_adapters.reference_hosts.swiftvggt_loop_closure.SwiftLoopClosureMixin.detect_loops`)."""
         parts = []
         n = len(self.image_paths)
         for start in range(0, n, 64):

@@ -1,6 +1,6 @@
 """The global scale solve with loop-closure edges as extra relative measurements.
 
-The chain model of :mod:`sgia_plugin.global_solve` (log-scales ``y_k = log(sigma_k /
+The chain model of :mod:`sgia_plugin.solve.chain` (log-scales ``y_k = log(sigma_k /
 sigma_0)``, ``y_0 = 0``) gains one observation per loop edge l joining chunks a and b; the
 edge maps b into a, so its scale is ``sigma_a / sigma_b``:
 
@@ -18,7 +18,7 @@ is down-weighted, not obeyed.
 
 A loop edge breaks the chain's tridiagonal structure, so the normal equations are solved
 densely (n + 2 unknowns; 150 chunks take well under a millisecond per iteration).  Without
-loop edges :func:`solve_with_loops` is :func:`~sgia_plugin.global_solve.solve_chain`.
+loop edges :func:`solve_with_loops` is :func:`~sgia_plugin.solve.chain.solve_chain`.
 """
 
 from __future__ import annotations
@@ -30,8 +30,8 @@ from typing import Sequence
 
 import numpy as np
 
-from .global_solve import (_DEFAULT_K, _SIGMA_RTOL, GlobalSettings, GlobalSolution, _robust_weights, _update_sigma,
-                           chain_inputs, solve_chain)
+from sgia_plugin.solve.chain import (_DEFAULT_K, _SIGMA_RTOL, GlobalSettings, GlobalSolution, _robust_weights,
+                                     _update_sigma, chain_inputs, solve_chain)
 
 __all__ = ["LoopFit", "solve_with_loops"]
 
@@ -75,11 +75,11 @@ def solve_with_loops(log_host: np.ndarray, log_inv: np.ndarray, conf: np.ndarray
         conf: (n, G) their confidences.
         loop_a, loop_b: (L,) chunk indices of each edge (the edge maps b into a).
         log_loop: (L,) log scales of the edges (finite).
-        settings: :class:`~sgia_plugin.global_solve.GlobalSettings` (``loop_sigma0`` used here).
+        settings: :class:`~sgia_plugin.solve.chain.GlobalSettings` (``loop_sigma0`` used here).
 
     Returns:
         ``(solution, loop_fit)``: the chain part as a
-        :class:`~sgia_plugin.global_solve.GlobalSolution` (its ``pair_scales`` replace the
+        :class:`~sgia_plugin.solve.chain.GlobalSolution` (its ``pair_scales`` replace the
         host's) and a :class:`LoopFit`.  With fewer than two chunks with an invariant the
         chain is the host's ('host chain ...', as in ``solve_chain``) and the loops are only
         scored against it.

@@ -1,8 +1,8 @@
 """Streaming variant of the global scale solve: a fixed-lag window over the last chunks.
 
-The model and the robust loss are those of :mod:`sgia_plugin.global_solve`; here pairs
+The model and the robust loss are those of :mod:`sgia_plugin.solve.chain`; here pairs
 arrive one at a time (``mode = "online"``), each window of ``window`` chunks is solved with
-:func:`~sgia_plugin.global_solve.solve_chain`, chunks leaving the window are marginalised
+:func:`~sgia_plugin.solve.chain.solve_chain`, chunks leaving the window are marginalised
 into a prior (a Schur complement), and each chunk's log-scale is committed ``lag`` pairs
 after it arrived and never changes again.
 """
@@ -16,7 +16,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from .global_solve import GlobalSettings, GlobalSolution, _log_inputs, solve_chain
+from sgia_plugin.solve.chain import GlobalSettings, GlobalSolution, _log_inputs, solve_chain
 
 __all__ = ["OnlineSolution", "FixedLagSolver", "solve_fixed_lag"]
 

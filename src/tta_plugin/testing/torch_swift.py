@@ -1,6 +1,6 @@
 """The in-tree SwiftVGGT loop's model protocol around any VGGT-format torch module.
 
-The in-tree ``SwiftVGGT`` (``chunk_adapters.loops.swiftvggt``) calls its model object as
+The in-tree ``SwiftVGGT`` (``chunk_adapters.reference_hosts.swiftvggt``) calls its model object as
 ``load_images(paths) -> (N,3,H,W)``, ``patch_tokens(images, frame_indices)`` once for the
 whole sequence, and ``infer_temporal_chunk(patch_tokens_chunk, images_chunk) -> dict``
 per chunk.  :class:`TorchSwiftModel` implements that with a real torch model: the frames

@@ -17,9 +17,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from chunk_adapters.core.sim3 import Sim3
-
-from .config import SGIAConfig
-from .invariants import Invariants
+from sgia_plugin.config import SGIAConfig
+from sgia_plugin.geometry.invariants import Invariants
 
 __all__ = ["ScaleDecision", "fuse_scale", "blend_alpha", "inject_scale", "decide_scale", "bridge_scale",
            "scale_poses"]

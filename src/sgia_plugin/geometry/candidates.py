@@ -16,8 +16,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .config import SGIAConfig
-from .stats import percentile
+from sgia_plugin.config import SGIAConfig
+from sgia_plugin.geometry.order_stats import percentile
 
 __all__ = ["Candidates", "bottom_row_start", "as_conf_map", "select_candidates"]
 

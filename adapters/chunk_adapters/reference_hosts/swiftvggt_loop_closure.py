@@ -1,5 +1,5 @@
 """Loop closure of the in-tree SwiftVGGT loop (a mixin of
-:class:`chunk_adapters.loops.swiftvggt.SwiftVGGT`), with the host's names and order:
+:class:`chunk_adapters.reference_hosts.swiftvggt.SwiftVGGT`), with the host's names and order:
 
 * ``run_loop_detection(args)`` returns ``(patch_tokens, loop_results)``; SwiftVGGT finds
   loops from its own DINO tokens, the in-tree loop takes the model's ``loop_pairs()``

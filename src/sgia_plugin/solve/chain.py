@@ -36,8 +36,8 @@ c); it turns c into the metric factor: chunk 0's units -> metres is ``height / e
 an average over every chunk's invariant instead of chunk 0's alone.
 
 Pure numpy/scipy, deterministic, no state.  :func:`solve_global_scales` is the offline
-solve; :mod:`sgia_plugin.online` the streaming variant (a fixed-lag window) and
-:mod:`sgia_plugin.loop_solve` the solve with loop-closure edges.
+solve; :mod:`sgia_plugin.solve.online` the streaming variant (a fixed-lag window) and
+:mod:`sgia_plugin.solve.with_loops` the solve with loop-closure edges.
 """
 
 from __future__ import annotations
@@ -50,7 +50,7 @@ from typing import Any, Sequence
 import numpy as np
 from scipy.linalg import cho_solve_banded, cholesky_banded
 
-from .config import GLOBAL_KNOBS, check_global_fields, global_default
+from sgia_plugin.config import GLOBAL_KNOBS, check_global_fields, global_default
 
 __all__ = ["GlobalSettings", "GlobalSolution", "solve_global_scales", "solve_chain", "settings_from_config",
            "tridiagonal_inverse_bands"]

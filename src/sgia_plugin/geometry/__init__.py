@@ -1,0 +1,1 @@
+"""SGIA's geometry: ground candidates, plane fits, per-frame planes, the invariants."""

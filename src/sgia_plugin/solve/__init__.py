@@ -1,0 +1,1 @@
+"""SGIA's scale solves: the pairwise rule, the chain (global), loops, online, the loop gate."""
