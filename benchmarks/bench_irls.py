@@ -51,7 +51,7 @@ def _host(proc):
 
 def _ours(method):
     cfg = default_config(align_method=method)
-    return lambda pa, c1, pb, c2, thr: weighted_align_point_maps(pa, c1, pb, c2, thr, cfg)
+    return lambda pa, c1, pb, c2, thr: weighted_align_point_maps(pa, c1, pb, c2, None, thr, cfg)
 
 
 def main(argv=None) -> dict:

@@ -33,7 +33,7 @@ import numpy as np
 
 import sgia_plugin
 from chunk_adapters.core.hookspecs import hookimpl
-from chunk_adapters.core.prediction import Overlap
+from chunk_adapters.core.overlap import Overlap
 from chunk_adapters.core.sim3 import Sim3, accumulate
 from chunk_adapters.hosts.registry import attach, detach
 from chunk_adapters.io.chunk_io import ChunkStore

@@ -88,11 +88,12 @@ def timed_global(module_name: str, attr: str):
 
 def _sgia_summary(pairs: list[dict]) -> dict:
     sources: dict[str, int] = {}
-    for p in pairs:
-        src = str(p.get("source", "host"))
+    sgia = [p.get("sgia") or {} for p in pairs]
+    for p, s in zip(pairs, sgia):
+        src = str(s.get("source", "host")) if p["source"] != "host" or s else "host"
         key = "fallback" if src.startswith("fallback") else src
         sources[key] = sources.get(key, 0) + 1
-    ms = [float(p["ms"]) for p in pairs if p.get("ms") is not None]
+    ms = [float(s["ms"]) for s in sgia if s.get("ms") is not None]
     used = sum(v for k, v in sources.items() if k not in ("host", "fallback"))
     # every chunk's invariants are extracted once (cached for the next pair): total / chunks
     return {"sources": sources, "sgia_pairs_used": used,

@@ -14,7 +14,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from chunk_adapters.core.prediction import ChunkPrediction, Overlap
+from chunk_adapters.core.overlap import Overlap
+from chunk_adapters.core.prediction import ChunkPrediction
 from chunk_adapters.core.sim3 import Sim3
 
 CAMERA_HEIGHT = 1.65

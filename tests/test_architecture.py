@@ -1,4 +1,5 @@
-"""The packages' import graph: no cycle, and no import from a lower layer to a higher one.
+"""The packages' import graph: no cycle, no import from a lower layer to a higher one, and
+plugins that import only the contract.
 
 The layers, lowest first (a module may import modules of its own room or of a lower layer;
 rooms of the same layer are independent of each other):
@@ -18,6 +19,10 @@ rank  room                                            what it is
 ====  ==============================================  ==========================================
 
 Every import is read from the source with :mod:`ast`, including imports inside functions.
+
+The plugins see the host side only through its contract: ``sgia_plugin`` and ``tta_plugin``
+(not ``tta_plugin.testing``) import from ``chunk_adapters`` nothing but ``chunk_adapters.core``
+and the package face ``chunk_adapters`` itself.
 """
 
 from __future__ import annotations
@@ -153,6 +158,24 @@ def test_no_import_from_a_lower_layer_to_a_higher_one(module):
     assert not bad, f"{module} (room {name}, layer {rank}) imports " + ", ".join(bad)
 
 
+PLUGINS = ("sgia_plugin", "tta_plugin")
+CONTRACT = ("chunk_adapters", "chunk_adapters.core")
+
+
+def _is_plugin(module: str) -> bool:
+    return room(module)[0] in PLUGINS
+
+
+def _in_contract(target: str) -> bool:
+    return target == CONTRACT[0] or target == CONTRACT[1] or target.startswith(CONTRACT[1] + ".")
+
+
+@pytest.mark.parametrize("module", sorted(m for m in MODULES if _is_plugin(m)))
+def test_plugins_import_only_the_contract(module):
+    bad = sorted(t for t in GRAPH[module] if t.split(".")[0] == "chunk_adapters" and not _in_contract(t))
+    assert not bad, f"plugin module {module} reaches past the contract into " + ", ".join(bad)
+
+
 def test_the_checker_sees_a_violation_and_a_cycle():
     """The checks above can fail: a synthetic upward import and a synthetic cycle."""
     saved = {k: set(v) for k, v in GRAPH.items()}
@@ -163,6 +186,10 @@ def test_the_checker_sees_a_violation_and_a_cycle():
         GRAPH["chunk_adapters.core.chunking"].add("chunk_adapters.core.sim3")
         GRAPH["chunk_adapters.core.sim3"].add("chunk_adapters.core.chunking")
         assert _cycle() is not None
+        GRAPH["sgia_plugin.plugin"].add("chunk_adapters.align.irls")     # a plugin reaching into a host's numerics
+        with pytest.raises(AssertionError, match="chunk_adapters.align.irls"):
+            test_plugins_import_only_the_contract("sgia_plugin.plugin")
+        assert not _is_plugin("tta_plugin.testing.vggt_arch") and _in_contract("chunk_adapters.core.records")
     finally:
         GRAPH.clear()
         GRAPH.update(saved)

@@ -133,9 +133,11 @@ def test_all_nan_chunk_realign_with_sgia_reports_the_skipped_pairs(nan_run, tmp_
     assert all("world_points: 100.0% of values are NaN/inf" in e["reason"] for e in res.stats["events"])
     by_pair = {p["pair"]: p for p in res.pairs}
     for k in (1, 2):
-        assert by_pair[k]["source"].startswith("fallback:") and "100.0% of values are NaN/inf" in by_pair[k]["source"]
+        assert by_pair[k]["source"] == "fallback"
+        assert [e["hook"] for e in by_pair[k]["events"]] == ["post_irls_alignment"]
+        assert "100.0% of values are NaN/inf" in by_pair[k]["events"][0]["reason"]
         assert by_pair[k]["s_final"] == by_pair[k]["s_host"]
-    assert not by_pair[0]["source"].startswith("fallback") and not by_pair[3]["source"].startswith("fallback")
+    assert by_pair[0]["events"] == by_pair[3]["events"] == []
 
 
 def test_all_nan_chunk_in_tree_loop_with_align_fallback_completes(tmp_path, kitti07_gt, caplog):
@@ -260,8 +262,8 @@ def test_raising_plugin_does_not_change_sgia_or_the_trajectory(clean_run, tmp_pa
                                       "post_sequential_alignment": 1}
     assert {e["reason"].split(":")[0] for e in res.stats["events"]} == {"RuntimeError", "ZeroDivisionError",
                                                                         "MemoryError"}
-    assert [p["hook_fallbacks"] for p in res.pairs] == [[f"ZeroDivisionError: boom at pair {i}"]
-                                                        for i in range(N_PAIRS)]
+    assert [[e["reason"] for e in p["events"]] for p in res.pairs] == [[f"ZeroDivisionError: boom at pair {i}"]
+                                                                       for i in range(N_PAIRS)]
 
     import vggt_align.realign as realign_mod
     monkeypatch.setattr(realign_mod, "realign", lambda *a, **k: realign(*a, **k, plugins=[Raiser()]))
@@ -284,6 +286,6 @@ def test_raising_plugin_on_the_in_tree_loop_logs_a_summary_at_the_end(tmp_path, 
     finally:
         detach(p, plugin)
     assert_one_finite_pose_per_frame(p.camera_poses())
-    assert att.stats.total_fallbacks == N_CHUNKS + N_PAIRS + 1
+    assert att.ledger.total_fallbacks == N_CHUNKS + N_PAIRS + 1
     assert "VGGT-Long run: 10 hook fallbacks to the host's result" in caplog.text
     assert "post_irls_alignment failed at index 2 in plugin" in caplog.text

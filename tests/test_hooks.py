@@ -9,7 +9,8 @@ import pytest
 
 from chunk_adapters import hookimpl
 from chunk_adapters.core.guards import load_entry_point_plugins, make_plugin_manager
-from chunk_adapters.core.prediction import ChunkPrediction, Overlap
+from chunk_adapters.core.overlap import Overlap
+from chunk_adapters.core.prediction import ChunkPrediction
 from chunk_adapters.core.sim3 import Sim3
 from chunk_adapters.hosts.registry import attach, detach, get_attachment
 from chunk_adapters.reference_hosts.vggt_long import VGGT_Long, default_config
@@ -109,7 +110,7 @@ def test_failing_plugin_falls_back_to_host(tmp_path, kitti07_gt, caplog):
     att = attach(p, plugin)
     with caplog.at_level(logging.WARNING):
         p.run()
-    assert att.stats.fallbacks == {"pre_chunk_inference": 5, "post_irls_alignment": 2}
+    assert att.ledger.fallbacks == {"pre_chunk_inference": 5, "post_irls_alignment": 2}
     assert "post_irls_alignment failed at index 1" in caplog.text
     for (s1, R1, t1), (s2, R2, t2) in zip(ref.sim3_list, p.sim3_list):
         assert s1 == s2 and np.array_equal(R1, R2) and np.array_equal(t1, t2)

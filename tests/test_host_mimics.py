@@ -14,7 +14,8 @@ torch = pytest.importorskip("torch")
 import host_mimics as hm  # noqa: E402
 
 from chunk_adapters import hookimpl  # noqa: E402
-from chunk_adapters.core.prediction import ChunkPrediction, Overlap  # noqa: E402
+from chunk_adapters.core.overlap import Overlap  # noqa: E402
+from chunk_adapters.core.prediction import ChunkPrediction  # noqa: E402
 from chunk_adapters.core.sim3 import Sim3  # noqa: E402
 from chunk_adapters.hosts.registry import AlreadyInstalledError, attach, detach, get_attachment  # noqa: E402
 from chunk_adapters.sim.model import SimConfig, SimulatedModel  # noqa: E402
@@ -94,7 +95,7 @@ def test_vggt_long_hooks_fire_once_per_sequential_chunk_and_pair(tmp_path, sim, 
     # with loop closure: after the loop edges (which it receives), before loop optimisation
     assert rec.sequential[0]["n_loop_sim3"] == 2 and rec.sequential[0]["n_optimised"] == 0
     assert list(rec.sequential[0]["chunk3"].frame_indices) == list(range(*WINDOWS[3]))
-    assert att.stats.fallbacks == {}
+    assert att.ledger.fallbacks == {}
     assert len(p.loop_sim3_list) == 2 and "model" not in vars(p)   # the host deleted its model
     detach(p, rec)
 
@@ -267,7 +268,7 @@ def test_swiftvggt_hooks_fire_once_per_temporal_chunk_and_pair(tmp_path, sim):
     # the run has a loop: after get_sim3_for_loops (it receives the edge), before loop optimisation
     assert rec.sequential[0]["n_loop_pred"] == 1 and rec.sequential[0]["n_loop_sim3"] == 1
     assert rec.sequential[0]["n_optimised"] == 0
-    assert att.stats.fallbacks == {}
+    assert att.ledger.fallbacks == {}
     assert len(p.loop_sim3_list) == 1
     detach(p, rec)
 
@@ -351,7 +352,7 @@ def test_swiftvggt_failing_plugin_keeps_host_result(tmp_path, sim):
     att = attach(p, plugin)
     p.run()
     detach(p, plugin)
-    assert att.stats.fallbacks == {"pre_chunk_inference": 5, "post_irls_alignment": 4}
+    assert att.ledger.fallbacks == {"pre_chunk_inference": 5, "post_irls_alignment": 4}
     for (s1, R1, t1), (s2, R2, t2) in zip(ref.sim3_list, p.sim3_list):
         assert s1 == s2 and np.array_equal(R1, R2) and np.array_equal(t1, t2)
     assert (tmp_path / "fail" / "camera_poses.txt").read_text() == (tmp_path / "ref" / "camera_poses.txt").read_text()

@@ -221,6 +221,6 @@ def test_float32_path_matches_the_float64_path_closely():
     T = Sim3(0.8, np.eye(3), [1.0, 2.0, 3.0])
     pa = (T.apply(pb) + rng.normal(0, 0.01, pb.shape)).astype(np.float32)
     c = rng.uniform(1, 5, size=pb.shape[:3]).astype(np.float32)
-    s32, R32, t32 = weighted_align_point_maps(pa, c, pb, c, 0.5, default_config(align_method="numba"))
-    s64, R64, t64 = weighted_align_point_maps(pa, c, pb, c, 0.5, default_config(align_method="numpy"))
+    s32, R32, t32 = weighted_align_point_maps(pa, c, pb, c, None, 0.5, default_config(align_method="numba"))
+    s64, R64, t64 = weighted_align_point_maps(pa, c, pb, c, None, 0.5, default_config(align_method="numpy"))
     assert abs(s32 - s64) < 1e-5 and np.abs(t32 - t64).max() < 1e-4 and abs(s64 - 0.8) < 1e-3

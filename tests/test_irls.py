@@ -47,9 +47,9 @@ def test_se3_when_using_sim3_false():
     pa = rigid.apply(pb)
     c = np.full(pb.shape[:3], 3.0)
     old_style = {"Model": {"using_sim3": False}}
-    s, R, t = weighted_align_point_maps(pa, c, pb * 1.0, c, 0.1, config=old_style)
+    s, R, t = weighted_align_point_maps(pa, c, pb * 1.0, c, None, 0.1, config=old_style)
     assert s == 1.0 and np.allclose(R, rigid.R, atol=1e-8) and np.allclose(t, rigid.t, atol=1e-8)
-    s2, _, _ = weighted_align_point_maps(pa, c, pb, c, 0.1, config=default_config(using_sim3=False))
+    s2, _, _ = weighted_align_point_maps(pa, c, pb, c, None, 0.1, config=default_config(using_sim3=False))
     assert s2 == 1.0
 
 
@@ -59,7 +59,7 @@ def test_confidence_threshold_and_errors():
     with pytest.raises(ValueError, match="No matching point pairs"):
         weighted_align_point_maps(pa, c, pb, c, conf_threshold=1e9)
     with pytest.raises(ValueError, match="must be \\(B,H,W,3\\)"):
-        weighted_align_point_maps(pa[..., :2], c, pb, c, 0.1)
+        weighted_align_point_maps(pa[..., :2], c, pb, c, None, 0.1)
     with pytest.raises(ValueError, match="align_method"):
         irls_config_from_host({"Model": {"align_method": "affine"}})
     cfg = irls_config_from_host({"Model": {"IRLS": {"delta": 0.2, "max_iters": 7, "tol": "1e-6"}}})
@@ -70,5 +70,5 @@ def test_nan_points_are_ignored():
     rng = np.random.default_rng(4)
     pa, pb, c = _maps(rng)
     pa[0, :5] = np.nan
-    s, R, t = weighted_align_point_maps(pa, c, pb, c, 0.5)
+    s, R, t = weighted_align_point_maps(pa, c, pb, c, None, 0.5)
     assert abs(s - TRUE.s) < 1e-6

@@ -12,7 +12,8 @@ import pytest
 import sgia_plugin
 from chunk_adapters.core.hookspecs import hookimpl
 from chunk_adapters.core.loop_edges import LoopEdge
-from chunk_adapters.core.prediction import ChunkPrediction, Overlap
+from chunk_adapters.core.overlap import Overlap
+from chunk_adapters.core.prediction import ChunkPrediction
 from chunk_adapters.core.sim3 import Sim3
 from chunk_adapters.hosts.registry import attach, detach
 from chunk_adapters.reference_hosts.swiftvggt import SwiftVGGT
@@ -151,7 +152,7 @@ def test_vggt_long_loop_seam_hands_over_b_into_a_and_writes_back(tmp_path, kitti
     plain = p.loop_sim3_list
     p.run()
     detach(p, rec)
-    assert type(p.loop_sim3_list) is list and att.stats.fallbacks == {}
+    assert type(p.loop_sim3_list) is list and att.ledger.fallbacks == {}
     assert len(rec.loops) == len(p.loop_sim3_list) >= 1
     for q, (a, b, srt) in zip(rec.loops, p.loop_sim3_list):
         assert (q["a"], q["b"]) == (a, b) and q["n_sequential"] == len(p.chunk_indices) - 1
@@ -283,6 +284,6 @@ def test_a_failing_loop_plugin_leaves_the_hosts_edges(tmp_path, kitti07_gt, capl
     with caplog.at_level(logging.WARNING):
         p.run()
     detach(p, plugin)
-    assert att.stats.fallbacks.get("post_loop_alignment", 0) >= 1
+    assert att.ledger.fallbacks.get("post_loop_alignment", 0) >= 1
     assert any("post_loop_alignment failed at index 0" in r.message for r in caplog.records)
     np.testing.assert_allclose(p.camera_poses(), ref.camera_poses(), atol=1e-9)   # the host's result

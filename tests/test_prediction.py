@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 
-from chunk_adapters.core.prediction import ChunkPrediction, ChunkValidationError, Overlap
+from chunk_adapters.core.overlap import Overlap
+from chunk_adapters.core.prediction import ChunkPrediction, ChunkValidationError
 
 
 def make(F=3, H=4, W=5):

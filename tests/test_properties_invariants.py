@@ -22,7 +22,8 @@ from scipy.spatial.transform import Rotation
 
 import sgia_plugin as sgia  # noqa: E402
 from chunk_adapters.core.guards import sim3_problem
-from chunk_adapters.core.prediction import ChunkPrediction, Overlap
+from chunk_adapters.core.overlap import Overlap
+from chunk_adapters.core.prediction import ChunkPrediction
 from chunk_adapters.core.sim3 import Sim3
 
 PROFILE = settings(derandomize=True, deadline=None, database=None, print_blob=True,

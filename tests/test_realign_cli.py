@@ -37,7 +37,7 @@ def test_realign_writes_three_files_one_pose_per_frame(chunk_dir, tmp_path):
         assert len(lines) == 130 and all(len(l.split()) == cols for l in lines)
     diag = json.loads((out / "diagnostics.json").read_text())
     assert len(diag["pairs"]) == 5
-    assert all({"pair", "s_host", "s_final", "source", "alpha"} <= set(p) for p in diag["pairs"])
+    assert all({"pair", "s_host", "s_final", "source", "host_method", "events"} <= set(p) for p in diag["pairs"])
     assert all(p["s_host"] == p["s_final"] and p["source"] == "host" for p in diag["pairs"])
     assert np.allclose(read_poses(out / "camera_poses.txt"), read_poses(out / "poses_kitti.txt"), atol=1e-6)
     # the cached input was only read
@@ -103,7 +103,7 @@ def test_realign_sgia_modes(chunk_dir, tmp_path):
                      "--sgia-mode", mode]) == 0
         diags[mode] = json.loads((out / "diagnostics.json").read_text())
     assert diags["global"]["sgia_global"]["mode"] == "global"
-    assert {p.get("mode") for p in diags["global"]["pairs"]} == {"global"}
+    assert {p["sgia"].get("mode") for p in diags["global"]["pairs"]} == {"global"}
     assert diags["sequential"]["sgia_global"] is None
     assert main(["realign", str(chunk_dir), "--overlap", "10", "--out", str(tmp_path / "x"), "--sgia-mode",
                  "global"]) == 2

@@ -146,7 +146,7 @@ def test_swiftvggt_with_sgia_records_every_pair(cache, tmp_path):
     res = realign(cache, tmp_path / "sgia", host="swiftvggt", sgia=True, sgia_options={"mode": "sequential"})
     assert [p["pair"] for p in res.pairs] == [0, 1, 2, 3, 4]
     assert all(p["host_method"] == "umeyama" for p in res.pairs)
-    used = [p for p in res.pairs if p["source"] in ("ground", "ground+width")]
+    used = [p for p in res.pairs if p["sgia"]["source"] in ("ground", "ground+width")]
     assert len(used) >= 3 and all(p["s_final"] != p["s_host"] for p in used)
     assert res.chunk_reads == [1] * 6
 

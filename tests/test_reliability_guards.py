@@ -15,8 +15,8 @@ import numpy as np
 import pytest
 
 from chunk_adapters import hookimpl
-from chunk_adapters.core.guards import (HookStats, call_guarded, make_plugin_manager, sim3_problem, valid_sim3,
-                                        valid_sim3_list)
+from chunk_adapters.core.guards import call_guarded, make_plugin_manager, sim3_problem, valid_sim3, valid_sim3_list
+from chunk_adapters.core.records import Ledger
 from chunk_adapters.core.sim3 import Sim3
 from chunk_adapters.hosts.registry import attach, detach
 from chunk_adapters.reference_hosts.vggt_long import VGGT_Long, default_config
@@ -87,10 +87,10 @@ def test_a_broken_plugin_never_stops_another_one(pipeline):
         detach(pipeline, broken)
         detach(pipeline, rec)
     assert rec.chunks == [0, 1, 2, 3, 4] and rec.pairs == [0, 1, 2, 3]
-    assert att.stats.fallbacks == {"pre_chunk_inference": 5, "post_irls_alignment": 4}
-    assert all(e["plugin"].startswith("Broken@") for e in att.stats.events)
-    assert all(r["replaced"] for r in att.adapter.pair_records)
-    assert [round(r["s_final"] / r["s_host"], 12) for r in att.adapter.pair_records] == [0.5] * 4
+    assert att.ledger.fallbacks == {"pre_chunk_inference": 5, "post_irls_alignment": 4}
+    assert all(e.plugin.startswith("Broken@") for e in att.ledger.events)
+    assert all(r.source.value == "plugin" for r in att.ledger.pair_list())
+    assert [round(r.final.s / r.host.s, 12) for r in att.ledger.pair_list()] == [0.5] * 4
 
 
 @pytest.mark.parametrize("answer,reason", [
@@ -111,9 +111,9 @@ def test_invalid_answers_are_rejected_with_a_reason_and_the_next_plugin_answers(
     finally:
         detach(pipeline, broken)
         detach(pipeline, rec)
-    assert [e["reason"] for e in att.stats.events if e["hook"] == "post_irls_alignment"] == [reason] * 4
+    assert [e.reason for e in att.ledger.events if e.hook == "post_irls_alignment"] == [reason] * 4
     assert f"post_irls_alignment returned an {reason} at index 0 in plugin 'Broken@" in caplog.text
-    assert rec.pairs == [0, 1, 2, 3] and all(r["replaced"] for r in att.adapter.pair_records)
+    assert rec.pairs == [0, 1, 2, 3] and all(r.source.value == "plugin" for r in att.ledger.pair_list())
 
 
 def test_validators_explain_what_is_wrong():
@@ -158,9 +158,9 @@ def test_unhashable_plugins_fall_back_to_one_guard_for_the_whole_call():
         pm.register(Answer(3.0), name="b")
     except TypeError:
         pytest.skip("this pluggy cannot register unhashable plugins")
-    stats = HookStats()
+    stats = Ledger()
     out = call_guarded(pm, stats, "post_irls_alignment", 0, validate=valid_sim3, pipeline=None, pair_index=0,
-                       alignment=Sim3(), chunk_a=None, chunk_b=None, overlap=None)
+                       alignment=Sim3(), chunk_a=None, chunk_b=None, overlap=None, record=stats.pair(0))
     assert out is not None and out.s in (2.0, 3.0) and stats.fallbacks == {}
 
 
@@ -184,7 +184,7 @@ def test_adapter_preparation_errors_are_guarded_and_counted(pipeline, monkeypatc
             pipeline.run()
     finally:
         detach(pipeline, rec)
-    assert att.stats.fallbacks == {"pre_chunk_inference": 5, "post_irls_alignment": 4}
+    assert att.ledger.fallbacks == {"pre_chunk_inference": 5, "post_irls_alignment": 4}
     assert "pre_chunk_inference at index 0: adapter error (IndexError: no such image)" in caplog.text
     assert ("post_irls_alignment at index 3: adapter error (RuntimeError: cannot build the pair); "
             "the host's own result is kept") in caplog.text
@@ -210,7 +210,7 @@ def test_sgia_internal_failure_keeps_the_host_and_is_reported_everywhere(cache, 
     stdout = capsys.readouterr().out
     assert "SGIA fell back on 4 pairs" in stdout and "fallbacks: hooks 0" in stdout
     diag = json.loads((out / "diagnostics.json").read_text())
-    assert all(p["source"] == "fallback:error: FloatingPointError: injected" for p in diag["pairs"])
+    assert all(p["sgia"]["source"] == "fallback:error: FloatingPointError: injected" for p in diag["pairs"])
     assert all(p["s_final"] == p["s_host"] for p in diag["pairs"])
     assert np.array_equal(np.loadtxt(out / "camera_poses.txt").reshape(-1, 4, 4), host.poses)
 

@@ -71,7 +71,7 @@ def test_hooks_on_the_in_tree_loop(tmp_path, kitti07_gt):
     assert [s for s, _, _ in p.sim3_list] == [0.9] * 3
     assert [round(s, 12) for s, _, _ in p.aligned_sim3_list] == [0.9, 0.81, 0.729]
     assert len(rec.sequential) == 1 and [T.s for T in rec.sequential[0]] == [0.9] * 3
-    assert [r["replaced"] for r in att.adapter.pair_records] == [True] * 3
+    assert [r.source.value == "plugin" for r in att.ledger.pair_list()] == [True] * 3
     detach(p, rec)
     assert "run_single_temporal_chunk" not in vars(p)
 
@@ -230,7 +230,7 @@ def test_adapter_errors_never_reach_the_host(tmp_path, kitti07_gt, monkeypatch, 
     monkeypatch.setattr(att.adapter, "after_temporal_chunk", boom)
     with caplog.at_level(logging.WARNING):
         p.run()
-    assert att.stats.fallbacks == {"pre_chunk_inference": 4, "post_irls_alignment": 4}
+    assert att.ledger.fallbacks == {"pre_chunk_inference": 4, "post_irls_alignment": 4}
     assert "adapter error (RuntimeError: adapter bug)" in caplog.text
     for (s1, R1, t1), (s2, R2, t2) in zip(ref.sim3_list, p.sim3_list):
         assert s1 == s2 and np.array_equal(R1, R2) and np.array_equal(t1, t2)

@@ -18,7 +18,8 @@ The user tools (realign, evaluation, plots, the ``vggt-align`` command) live in
 
 from chunk_adapters.core.guards import load_entry_point_plugins, make_plugin_manager
 from chunk_adapters.core.hookspecs import ENTRY_POINT_GROUP, PROJECT_NAME, hookimpl, hookspec
-from chunk_adapters.core.prediction import ChunkPrediction, ChunkValidationError, Overlap
+from chunk_adapters.core.overlap import Overlap
+from chunk_adapters.core.prediction import ChunkPrediction, ChunkValidationError
 from chunk_adapters.core.sim3 import Sim3, accumulate, umeyama
 from chunk_adapters.hosts.registry import attach, detach, get_attachment
 

@@ -17,10 +17,8 @@ from typing import Any
 
 import numpy as np
 
-from chunk_adapters.align.irls import conf_threshold_rule
 from chunk_adapters.core.hookspecs import hookimpl
 from chunk_adapters.core.loop_edges import REJECT_LOOP, chain_between
-from chunk_adapters.core.prediction import Overlap
 from chunk_adapters.core.sim3 import Sim3
 from sgia_plugin.geometry.invariants import Invariants
 from sgia_plugin.solve.chain import settings_from_config, solve_chain
@@ -116,7 +114,7 @@ class ModeHooks:
             return sequential
 
     def post_sequential_alignment(self, pipeline: Any, alignments: Any, host_alignments: Any = None,
-                                  chunk_store: Any = None, loop_edges: Any = ()) -> list[Sim3] | None:
+                                  chunk_store: Any = None, loop_edges: Any = (), ledger: Any = None) -> list[Sim3] | None:
         """``mode = 'global'``: every pair's scale (and every loop edge's) from one robust solve.
 
         Starts from ``host_alignments`` (the host's own transforms, handed over by the hook;
@@ -135,7 +133,7 @@ class ModeHooks:
         try:
             if host_alignments is None:
                 raise ValueError("the host's own transforms (host_alignments) were not handed over")
-            result = self._global(list(host_alignments), chunk_store, list(loop_edges or ()))
+            result = self._global(list(host_alignments), chunk_store, list(loop_edges or ()), ledger)
             ms = (time.perf_counter() - t0) * 1e3
             if self.global_diagnostics is not None:
                 self.global_diagnostics["hook_ms"] = ms
@@ -158,27 +156,18 @@ class ModeHooks:
         return inv
 
     def _pair_pivot(self, i: int, chunk_store: Any) -> np.ndarray:
-        """Pair i's pivot: measured in ``post_irls_alignment``, else from the two chunks in
-        ``chunk_store`` (chunk b's points at the frames both chunks share)."""
+        """Pair i's pivot: measured in ``post_irls_alignment``, else from the overlap the host
+        aligned (``chunk_store.overlap(i)``)."""
         c2 = self._pivots.get(i)
         if c2 is not None:
             return c2
         if chunk_store is None:
             raise ValueError(f"pair {i}: no pivot (not seen by post_irls_alignment, no chunk_store)")
-        a, b = chunk_store.get(i), chunk_store.get(i + 1)
-        shared = np.isin(np.asarray(b.frame_indices), np.asarray(a.frame_indices))
-        if not shared.any():
-            raise ValueError(f"pair {i}: chunks {i} and {i + 1} share no frame")
-        ia = np.isin(np.asarray(a.frame_indices), np.asarray(b.frame_indices))
-        cb, ca = b.conf[shared], a.conf[ia]
-        ov = Overlap(points_a=a.world_points[ia], conf_a=ca, points_b=b.world_points[shared], conf_b=cb,
-                     conf_threshold=conf_threshold_rule(ca, cb),
-                     frame_indices=np.asarray(b.frame_indices)[shared])
-        c2 = self._pivot(b, ov)
+        c2 = self._pivot(chunk_store.get(i + 1), chunk_store.overlap(i))
         self._pivots[i] = c2
         return c2
 
-    def _global(self, host: list, chunk_store: Any, loop_edges: list) -> list | None:
+    def _global(self, host: list, chunk_store: Any, loop_edges: list, ledger: Any = None) -> list | None:
         n_pairs = len(host)
         if n_pairs == 0:
             return None
@@ -231,6 +220,8 @@ class ModeHooks:
                 rec.update(source="global", reason=None, s_final=fixed.s)
                 loop_out.append(fixed)
             loop_recs.append(rec)
+            if ledger is not None and e.index in ledger.loops:
+                ledger.loops[e.index].details[self.plugin_key] = rec
         self.global_solution = sol
         kinds = self._kinds()
         chunks = sol.chunk_records(kinds)
@@ -261,7 +252,7 @@ class ModeHooks:
     @hookimpl
     def post_loop_alignment(self, pipeline: Any, loop_index: int, chunk_a_index: int, chunk_b_index: int,
                             alignment: Any, chunk_a: Any, chunk_b: Any, loop_chunk: Any, overlap_a: Any,
-                            overlap_b: Any, sequential: Any) -> Any:
+                            overlap_b: Any, sequential: Any, record: Any = None) -> Any:
         """A loop edge (b into a): SGIA's scale, then the gate against the chain (see
         :mod:`sgia_plugin.solve.loop_gate`); a rejected edge is answered ``REJECT_LOOP`` (dropped).
         Global mode only measures here (the solve answers)."""
@@ -271,6 +262,8 @@ class ModeHooks:
         a, b = int(chunk_a_index), int(chunk_b_index)
         rec: dict[str, Any] = {"loop": int(loop_index), "a": a, "b": b, "s_host": None, "s_sgia": None,
                                "s_final": None, "source": "fallback:error", "reason": None}
+        if record is not None:
+            record.details[self.plugin_key] = rec
         result: Sim3 | None = None
         try:
             host = alignment if isinstance(alignment, Sim3) else Sim3.from_tuple(alignment)

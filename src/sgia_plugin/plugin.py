@@ -78,6 +78,9 @@ class SGIAPlugin(ModeHooks):
             bias and noise levels in ``summary``.  None before a solve.
     """
 
+    #: The key of SGIA's diagnostics in every pair record (``record.details['sgia']``).
+    plugin_key = "sgia"
+
     def __init__(self, config: SGIAConfig | None = None, **overrides: Any) -> None:
         base = config if config is not None else SGIAConfig()
         self.config: SGIAConfig = base.with_(**overrides) if overrides else base
@@ -100,15 +103,15 @@ class SGIAPlugin(ModeHooks):
             # registers it (the class method stays callable, unmarked, in every mode)
             method = SGIAPlugin.post_sequential_alignment
 
-            def post_sequential_alignment(pipeline, alignments, host_alignments, chunk_store, loop_edges):
-                return method(self, pipeline, alignments, host_alignments, chunk_store, loop_edges)
+            def post_sequential_alignment(pipeline, alignments, host_alignments, chunk_store, loop_edges, ledger):
+                return method(self, pipeline, alignments, host_alignments, chunk_store, loop_edges, ledger)
 
             self.post_sequential_alignment = hookimpl(post_sequential_alignment)
 
     # ------------------------------------------------------------------ lifecycle
     def install(self, pipeline: Any) -> "SGIAPlugin":
         """Attach to ``pipeline`` (installs the host adapter on first use)."""
-        from chunk_adapters.hosts.registry import attach
+        from chunk_adapters import attach
 
         attach(pipeline, self, name=f"sgia-{id(self):x}")
         self._pipeline = pipeline
@@ -118,7 +121,7 @@ class SGIAPlugin(ModeHooks):
         """Detach; the last plugin to detach restores the pipeline exactly."""
         if self._pipeline is None:
             return
-        from chunk_adapters.hosts.registry import detach
+        from chunk_adapters import detach
 
         try:
             detach(self._pipeline, self)
@@ -167,11 +170,15 @@ class SGIAPlugin(ModeHooks):
     # ------------------------------------------------------------------ hook
     @hookimpl
     def post_irls_alignment(self, pipeline: Any, pair_index: int, alignment: Any, chunk_a: Any, chunk_b: Any,
-                            overlap: Any) -> Sim3 | None:
-        """Replace the host's overlap scale by the invariant ratio (see :mod:`sgia_plugin.solve.pairwise`)."""
+                            overlap: Any, record: Any = None) -> Sim3 | None:
+        """Replace the host's overlap scale by the invariant ratio (see :mod:`sgia_plugin.solve.pairwise`);
+        SGIA's diagnostics of the pair go to ``record.details['sgia']`` (and :attr:`diagnostics`)."""
         t0 = time.perf_counter()
+        pair_record = record
         record: dict[str, Any] = {"pair": int(pair_index), "s_host": None, "s_sgia": None, "s_final": None,
                                   "alpha": 0.0, "source": "fallback:error", "reason": None}
+        if pair_record is not None:
+            pair_record.details[self.plugin_key] = record
         result: Sim3 | None = None
         try:
             host = alignment if isinstance(alignment, Sim3) else Sim3.from_tuple(alignment)

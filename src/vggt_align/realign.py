@@ -43,11 +43,10 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from chunk_adapters.core.sim3 import Sim3
-from chunk_adapters.hosts import registry as manager
-from chunk_adapters.io.atomic import atomic_write, atomic_write_json
+from chunk_adapters.core.trajectory import Trajectory
+from chunk_adapters.io.atomic import atomic_write_json
 from chunk_adapters.io.chunk_run import DEFAULT_CACHE_BYTES, ChunkRun, scan_chunk_run
-from chunk_adapters.io.pose_io import write_poses
+from chunk_adapters.io.pose_io import write_intrinsics, write_poses
 from vggt_align.realign_hosts import HOSTS, HostOptions, HostRun, PluginSession, ProgressPlugin, run_host
 
 log = logging.getLogger(__name__)
@@ -69,18 +68,39 @@ def infer_chunking(chunk_dir: str | os.PathLike, overlap: int | None = None
 
 @dataclass
 class RealignResult:
+    """What :func:`realign` wrote, and the run's facts.
+
+    Attributes:
+        trajectory: camera-to-world poses, chunk 0's frame (metres with ``camera_height``).
+        pairs: one record per pair (:meth:`~chunk_adapters.core.records.PairRecord.to_dict`).
+        loops: one record per loop edge, same layout (``--loops``).
+        stats: hook calls, fallbacks per hook and the fallback events.
+    """
+
     out_dir: Path
-    poses: np.ndarray                  # (N,4,4) camera-to-world, chunk-0 frame (metres with camera_height)
+    trajectory: Trajectory
     chunk_windows: list
     pairs: list = field(default_factory=list)
+    loops: list = field(default_factory=list)
     seconds: float = 0.0
     metric_scale: float | None = None
-    stats: dict = field(default_factory=dict)          # hook calls / fallbacks / events
-    host_fallbacks: list = field(default_factory=list)  # pairs aligned on camera poses (see module doc)
+    stats: dict = field(default_factory=dict)
     host: str = "vggt-long"
     overlap: int | None = None
     overlap_source: str | None = None  # 'images', 'given' or 'single chunk'
     chunk_reads: list = field(default_factory=list)     # reads per chunk file
+
+    @property
+    def poses(self) -> np.ndarray:
+        """(N,4,4) camera-to-world poses (:attr:`trajectory`'s)."""
+        return self.trajectory.poses
+
+    @property
+    def host_fallbacks(self) -> list[dict]:
+        """The pairs the host aligned otherwise than by its own rule (``host_method`` camera
+        poses / identity), with the reason."""
+        return [{"pair": p["pair"], "method": p["host_method"], "reason": p["host_note"]} for p in self.pairs
+                if p.get("host_note")]
 
     @property
     def n_hook_fallbacks(self) -> int:
@@ -88,10 +108,10 @@ class RealignResult:
 
     @property
     def n_sgia_fallbacks(self) -> int:
-        """Pairs where SGIA fell back and the host's scale was kept (in global mode a pair
-        without its own invariant is usually bridged by the solve, which changes its scale)."""
-        return sum(1 for p in self.pairs
-                   if str(p.get("source", "")).startswith("fallback") and p.get("s_final") == p.get("s_host"))
+        """Pairs where SGIA kept the host's scale because it had no answer (in global mode a
+        pair without its own invariant is usually bridged by the solve, which changes its scale)."""
+        return sum(1 for p in self.pairs if p.get("sgia") is not None and p["s_final"] == p["s_host"]
+                   and str(p["sgia"].get("source", "")).startswith("fallback"))
 
 
 def _check_out_dir(chunk_dir: Path, out_dir: Path) -> None:
@@ -178,7 +198,8 @@ def realign(chunk_dir: str | os.PathLike, out_dir: str | os.PathLike, overlap: i
                             progress_every=progress_every)
     out_dir.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    # the loop's own outputs go to a private folder: out_dir only ever gets realign's files
+    # the host loop writes its own files as the host does; they go to a private folder, so
+    # out_dir only ever gets realign's files (taken from the pipeline, not from those files)
     work_dir = Path(tempfile.mkdtemp(prefix=".realign-", dir=out_dir))
     try:
         host_run = run_host(host, run, work_dir, options, session)
@@ -195,91 +216,40 @@ def realign(chunk_dir: str | os.PathLike, out_dir: str | os.PathLike, overlap: i
 
 def _write_outputs(run: ChunkRun, out_dir: Path, host: str, options: HostOptions, session: PluginSession,
                    host_run: HostRun, camera_height: float | None, t0: float) -> RealignResult:
-    att = session.attachment
-    stats = att.stats.to_dict()
-    pairs = pair_records(host_run, session, att.stats.events)
-    poses = host_run.poses
+    ledger = session.ledger
+    stats = ledger.stats_dict()
+    pairs = [rec.to_dict() for rec in ledger.pair_list()]
+    loops = [rec.to_dict() for rec in ledger.loop_list()]
+    trajectory = host_run.trajectory
     metric = None
     if camera_height is not None:
         metric = session.metric_scale
         if metric is None:
             log.warning("camera height given but chunk 0 has no ground invariant: output stays in chunk-0 units")
         else:
-            poses = Sim3(metric).apply_to_poses(poses)
+            trajectory = trajectory.to_metric(metric)
     n_frames = run.n_frames
+    poses = trajectory.poses
     if poses.shape[0] != n_frames or not np.all(np.isfinite(poses)):  # the loop guarantees it; never write less
         raise RuntimeError(f"realign produced {int(np.isfinite(poses).all(axis=(1, 2)).sum())} finite poses for "
                            f"{n_frames} frames; nothing written")
     write_poses(out_dir / "camera_poses.txt", poses, fmt=host_run.pose_layout)
     write_poses(out_dir / "poses_kitti.txt", poses, fmt="kitti")
-    if host_run.intrinsics_text is not None:
-        text = host_run.intrinsics_text
-        atomic_write(out_dir / "intrinsic.txt", lambda f: f.write(text), mode="w")
+    if host_run.intrinsics is not None:
+        write_intrinsics(out_dir / "intrinsic.txt", host_run.intrinsics)
     seconds = time.perf_counter() - t0
-    result = RealignResult(out_dir=out_dir, poses=poses, chunk_windows=run.windows, pairs=pairs, seconds=seconds,
-                           metric_scale=metric, stats=stats, host_fallbacks=host_run.host_fallbacks, host=host,
+    result = RealignResult(out_dir=out_dir, trajectory=trajectory, chunk_windows=run.windows, pairs=pairs,
+                           loops=loops, seconds=seconds, metric_scale=metric, stats=stats, host=host,
                            overlap=run.overlap, overlap_source=run.overlap_source, chunk_reads=list(run.reads))
     sgia = session.sgia_options is not None
-    if result.n_hook_fallbacks or host_run.host_fallbacks or (sgia and result.n_sgia_fallbacks):
+    if result.n_hook_fallbacks or result.host_fallbacks or (sgia and result.n_sgia_fallbacks):
         log.warning("realign: %d hook fallbacks (%s); host alignment fell back on %d of %d pairs%s",
-                    result.n_hook_fallbacks, manager.HookStats(**stats).summary(), len(host_run.host_fallbacks),
-                    len(pairs), f"; SGIA kept the host's scale on {result.n_sgia_fallbacks} pairs" if sgia else "")
+                    result.n_hook_fallbacks, ledger.summary(), len(result.host_fallbacks), len(pairs),
+                    f"; SGIA kept the host's scale on {result.n_sgia_fallbacks} pairs" if sgia else "")
     atomic_write_json(out_dir / "diagnostics.json", {
         **run.summary(), "host": host, "host_options": options.to_dict(), "sgia": sgia,
         "se3": not options.using_sim3, "alpha": (session.sgia_options or {}).get("alpha"),
         "camera_height": camera_height, "metric_scale": metric, "seconds": seconds, "hook_stats": stats,
-        "host_fallbacks": host_run.host_fallbacks, "sgia_global": session.sgia_global, "pairs": pairs,
-        "loops": loop_records(host_run, session),
+        "host_fallbacks": result.host_fallbacks, "sgia_global": session.sgia_global, "pairs": pairs, "loops": loops,
     })
     return result
-
-
-def loop_records(host_run: HostRun, session: PluginSession) -> list[dict]:
-    """One record per loop edge (``--loops``): the adapter's scales (b into a) and SGIA's
-    loop diagnostics (source 'sgia' / 'rejected' / ..., the gate's numbers)."""
-    sgia_loops = {}
-    plugin = getattr(session, "sgia", None)
-    for d in list(getattr(plugin, "loop_diagnostics", None) or []):
-        if isinstance(d, dict) and "loop" in d:
-            sgia_loops[int(d["loop"])] = d
-    out = []
-    for rec in host_run.loop_records:
-        r = dict(rec)
-        for k, v in sgia_loops.get(int(rec["loop"]), {}).items():
-            if k not in r:
-                r[k] = v
-        out.append(r)
-    return out
-
-
-def pair_records(host_run: HostRun, session: PluginSession, hook_events: Sequence[dict] = ()) -> list[dict]:
-    """One record per pair: the adapter's scales, SGIA's diagnostics, the host's fallback
-    (``host_method``, ``host_fallback_reason``) and the hook fallbacks of that pair."""
-    sgia = session.sgia_options is not None
-    by_pair = {int(d["pair"]): d for d in session.sgia_diagnostics if isinstance(d, dict) and "pair" in d}
-    host_fb = {int(f["pair"]): f for f in host_run.host_fallbacks}
-    events: dict[int, list[str]] = {}
-    for e in hook_events:
-        if e.get("hook") == "post_irls_alignment" and e.get("index") is not None:
-            events.setdefault(int(e["index"]), []).append(str(e.get("reason")))
-    out = []
-    for rec in host_run.pair_records:
-        pair = rec["pair"]
-        fb = host_fb.get(pair)
-        r = {"pair": pair, "s_host": rec["s_host"], "s_final": rec["s_final"],
-             "source": "host", "alpha": 0.0, "host_method": host_run.host_method if fb is None else fb["method"],
-             "host_fallback_reason": None if fb is None else fb["reason"]}
-        extra = by_pair.get(pair)
-        if extra is not None:
-            for k, v in extra.items():
-                if k not in ("pair", "s_final", "s_host"):
-                    r[k] = v
-            if not rec["replaced"] and not str(r.get("source", "")).startswith("fallback"):
-                r["source"] = "host"
-        elif sgia and pair in events:  # SGIA was not consulted (e.g. unreadable chunk data)
-            r["source"] = "fallback:" + "; ".join(events[pair])
-            r["reason"] = "; ".join(events[pair])
-        if pair in events:
-            r["hook_fallbacks"] = events[pair]
-        out.append(r)
-    return out

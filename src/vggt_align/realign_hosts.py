@@ -29,6 +29,8 @@ import numpy as np
 
 from chunk_adapters.align.loop_closure import parse_loop_chunk_filename
 from chunk_adapters.core.hookspecs import hookimpl
+from chunk_adapters.core.records import Ledger
+from chunk_adapters.core.trajectory import Trajectory
 from chunk_adapters.hosts import registry as manager
 from chunk_adapters.io.chunk_run import ChunkRun
 
@@ -94,27 +96,19 @@ class HostOptions:
 
 @dataclass
 class HostRun:
-    """What a runner hands back.
+    """What a runner hands back (the per-pair and per-loop-edge records are in the session's
+    ledger, :attr:`PluginSession.ledger`).
 
     Attributes:
-        poses: (N,4,4) rigid camera-to-world poses, chunk 0's frame, chunk units.
-        pair_records: the adapter's per-pair records (``pair``, ``s_host``, ``s_final``, ``replaced``).
-        host_method: how the host aligned a pair ('irls', 'umeyama').
-        host_fallbacks: pairs the host aligned otherwise (``pair``, ``method``, ``reason``, ...).
-        intrinsics_text: the host's ``intrinsic.txt`` (``fx fy cx cy`` a frame) or None.
+        trajectory: camera-to-world poses of every frame, chunk 0's frame, chunk units.
+        intrinsics: (N,3,3) the host's intrinsics per frame (pixels), or None.
         pose_layout: the layout of the host's own ``camera_poses.txt`` ('vggt_long' 16 numbers,
             'kitti' 12).
-        loop_records: the adapter's per-loop-edge records (``loop``, ``a``, ``b``,
-            ``s_host``, ``s_final``, ``replaced``, ``rejected``), empty without loop closure.
     """
 
-    poses: np.ndarray
-    pair_records: list[dict]
-    host_method: str
-    host_fallbacks: list[dict] = field(default_factory=list)
-    intrinsics_text: str | None = None
+    trajectory: Trajectory
+    intrinsics: np.ndarray | None = None
     pose_layout: str = "vggt_long"
-    loop_records: list[dict] = field(default_factory=list)
 
 
 class ProgressPlugin:
@@ -127,7 +121,7 @@ class ProgressPlugin:
         self.t0 = time.perf_counter()
 
     @hookimpl(wrapper=True)
-    def post_irls_alignment(self, pipeline, pair_index, alignment, chunk_a, chunk_b, overlap):
+    def post_irls_alignment(self, pipeline, pair_index, alignment):
         result = yield
         done = pair_index + 1
         if done % self.every == 0 or done == self.total:
@@ -141,25 +135,24 @@ class PluginSession:
     """The plugins of one realign: a progress logger, the caller's ``plugins`` (registered
     first; pluggy asks the last registered first, so SGIA answers first) and SGIA.
 
-    After :meth:`attached` the results are in :attr:`attachment` (hook stats, the adapter's
-    records) and :attr:`sgia` (the installed SGIA plugin, its diagnostics).
+    After :meth:`attached`: :attr:`ledger` holds the run's records (every pair and loop edge,
+    what each plugin said of it) and :attr:`sgia` the SGIA plugin that was installed.
     """
 
     n_pairs: int
     plugins: Sequence[Any] = ()
     sgia_options: dict | None = None     # None: no SGIA
     progress_every: int = 10
-    attachment: Any = None
+    ledger: Ledger | None = None
     sgia: Any = None
     sgia_global: Any = None
-    sgia_diagnostics: list = field(default_factory=list)
     metric_scale: float | None = None
 
     @contextlib.contextmanager
     def attached(self, pipeline: Any) -> Iterator["PluginSession"]:
         progress = ProgressPlugin(max(self.n_pairs, 1), every=self.progress_every)
         extra = list(self.plugins or ())
-        self.attachment = manager.attach(pipeline, progress, name="progress")
+        self.ledger = manager.attach(pipeline, progress, name="progress").ledger
         try:
             for p in extra:
                 manager.attach(pipeline, p)
@@ -170,7 +163,6 @@ class PluginSession:
             yield self
             if self.sgia is not None:
                 self.sgia_global = getattr(self.sgia, "global_diagnostics", None)
-                self.sgia_diagnostics = list(getattr(self.sgia, "diagnostics", None) or [])
                 if "camera_height" in self.sgia_options:
                     self.metric_scale = self.sgia.metric_scale()
         finally:
@@ -206,13 +198,13 @@ def run_vggt_long(run: ChunkRun, work_dir: Path, options: HostOptions, session: 
         pipeline.result_loop_dir = str(loop_dir)
     with session.attached(pipeline):
         pipeline.run()
-        records = [dict(r) for r in session.attachment.adapter.pair_records]
-        loop_records = [dict(r) for r in session.attachment.adapter.loop_records]
-    intr = work_dir / "intrinsic.txt"
-    return HostRun(poses=pipeline.camera_poses(), pair_records=records, host_method="irls",
-                   host_fallbacks=[dict(f) for f in pipeline.align_fallbacks],
-                   intrinsics_text=intr.read_text() if intr.is_file() else None, pose_layout="vggt_long",
-                   loop_records=loop_records)
+    fallbacks = {int(f["pair"]): f for f in pipeline.align_fallbacks}
+    for rec in session.ledger.pair_list():
+        fb = fallbacks.get(rec.index)
+        rec.host_method = "irls" if fb is None else fb["method"]
+        rec.host_note = None if fb is None else fb["reason"]
+    return HostRun(trajectory=Trajectory(pipeline.camera_poses()), intrinsics=pipeline.frame_intrinsics(),
+                   pose_layout="vggt_long")
 
 
 def _loop_folder(chunk_dir: Path, given: str | None) -> Path:
@@ -261,10 +253,10 @@ def run_swiftvggt(run: ChunkRun, work_dir: Path, options: HostOptions, session: 
                            f"{run.windows[:3]}...")
     with session.attached(pipeline):
         pipeline.run()
-        records = [dict(r) for r in session.attachment.adapter.pair_records]
-    intr = work_dir / "intrinsic.txt"
-    return HostRun(poses=pipeline.camera_poses(), pair_records=records, host_method="umeyama",
-                   intrinsics_text=intr.read_text() if intr.is_file() else None, pose_layout="kitti")
+    for rec in session.ledger.pair_list():
+        rec.host_method = "umeyama"
+    return HostRun(trajectory=Trajectory(pipeline.camera_poses()), intrinsics=pipeline.frame_intrinsics(),
+                   pose_layout="kitti")
 
 
 #: host name -> runner(run, work_dir, options, session) -> HostRun

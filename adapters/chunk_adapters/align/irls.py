@@ -63,10 +63,11 @@ def conf_threshold_rule(conf1: np.ndarray, conf2: np.ndarray) -> float:
 
 
 def overlap_correspondences(point_map1: np.ndarray, conf1: np.ndarray, point_map2: np.ndarray, conf2: np.ndarray,
-                            conf_threshold: float):
+                            conf_threshold: float, mask: np.ndarray | None = None):
     """Per-pixel correspondences of two (B,H,W,3) point maps, in the host's order (frame by
     frame, row-major within a frame): frame f of both is masked by ``conf > conf_threshold``
-    in both; the first ``min(B1, B2)`` frames are used.
+    in both and by ``mask`` (optional (B,H,W[,1]) bool, the chunks' masks ANDed); the first
+    ``min(B1, B2)`` frames are used.
 
     :return: (pts1 (N,3), pts2 (N,3), weights (N,) = sqrt(conf1 * conf2)), in the inputs'
         floating dtype (float32 point maps stay float32, as the host's concatenations do).
@@ -84,11 +85,13 @@ def overlap_correspondences(point_map1: np.ndarray, conf1: np.ndarray, point_map
     if c1.shape[:3] != p1.shape[:3] or c2.shape[:3] != p2.shape[:3]:
         raise ValueError(f"confidence shapes {c1.shape}, {c2.shape} do not match point maps {p1.shape}, {p2.shape}")
     p1, p2, c1, c2 = p1[:b], p2[:b], c1[:b].reshape(p1[:b].shape[:3]), c2[:b].reshape(p2[:b].shape[:3])
-    mask = (c1 > conf_threshold) & (c2 > conf_threshold)
-    mask &= finite_points(p1) & finite_points(p2)
-    if not mask.any():
+    valid = (c1 > conf_threshold) & (c2 > conf_threshold)
+    if mask is not None:
+        valid &= np.asarray(mask, dtype=bool)[:b].reshape(valid.shape)
+    valid &= finite_points(p1) & finite_points(p2)
+    if not valid.any():
         raise ValueError("No matching point pairs were found!")
-    return p1[mask], p2[mask], np.sqrt(c1[mask] * c2[mask])
+    return p1[valid], p2[valid], np.sqrt(c1[valid] * c2[valid])
 
 
 # --------------------------------------------------------------------------- the fits
@@ -315,12 +318,13 @@ def robust_sim3(src: np.ndarray, dst: np.ndarray, weights: np.ndarray, cfg: IRLS
     return Sim3(s, R, t)
 
 
-def weighted_align_point_maps(point_map1, conf1, point_map2, conf2, conf_threshold, config=None,
+def weighted_align_point_maps(point_map1, conf1, point_map2, conf2, mask=None, conf_threshold=0.0, config=None,
                               precompute_scale=None):
-    """VGGT-Long's module-level alignment call: ``point_map2 -> point_map1``.
+    """VGGT-Long's module-level alignment call (its signature): ``point_map2 -> point_map1``.
 
     :param point_map1: (B,H,W,3) chunk a's overlap frames (chunk a units).
     :param point_map2: (B,H,W,3) chunk b's overlap frames (chunk b units).
+    :param mask: optional (B,H,W) bool, the chunks' masks ANDed (None: all pixels).
     :param conf_threshold: pixels with both confidences above it are used.
     :param config: VGGT-Long config dict (see :func:`irls_config_from_host`), or None for the defaults.
     :param precompute_scale: optional scale applied to ``point_map2`` first (not in place).
@@ -330,7 +334,7 @@ def weighted_align_point_maps(point_map1, conf1, point_map2, conf2, conf_thresho
     p2 = np.asarray(point_map2)
     if precompute_scale is not None:
         p2 = p2 * float(precompute_scale)
-    pts1, pts2, w = overlap_correspondences(point_map1, conf1, p2, conf2, conf_threshold)
+    pts1, pts2, w = overlap_correspondences(point_map1, conf1, p2, conf2, conf_threshold, mask)
     log.debug("overlap alignment on %d correspondences (%s, %s)", pts1.shape[0], cfg.align_method,
               "sim3" if cfg.using_sim3 else "se3")
     T = robust_sim3(pts2, pts1, w, cfg)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import logging
 import math
+import types
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
@@ -19,6 +20,7 @@ import pluggy
 
 from chunk_adapters.core import hookspecs
 from chunk_adapters.core.hookspecs import ENTRY_POINT_GROUP, PROJECT_NAME
+from chunk_adapters.core.records import Ledger
 from chunk_adapters.core.sim3 import is_rotation
 
 log = logging.getLogger(__name__)
@@ -27,8 +29,9 @@ __all__ = [
     "make_plugin_manager",
     "load_entry_point_plugins",
     "Attachment",
-    "HookStats",
     "call_guarded",
+    "call_guarded_answer",
+    "plugin_label",
     "valid_sim3",
     "valid_sim3_list",
     "sim3_problem",
@@ -49,42 +52,6 @@ def load_entry_point_plugins(pm: pluggy.PluginManager, name: str | None = None) 
     :return: the number of plugins loaded.
     """
     return pm.load_setuptools_entrypoints(ENTRY_POINT_GROUP, name=name)
-
-
-@dataclass
-class HookStats:
-    """Counts of hook calls and of the fallbacks to the host's own result.
-
-    ``calls[hook]`` counts the adapter's calls of a hook, ``fallbacks[hook]`` the answers
-    that were discarded (one per failing plugin: an exception, or an answer the adapter's
-    validator rejected, or chunk data the adapter could not build for the call), and
-    ``events`` lists each fallback as ``{"hook", "index", "plugin", "reason"}``.
-    """
-
-    calls: dict[str, int] = field(default_factory=dict)
-    fallbacks: dict[str, int] = field(default_factory=dict)
-    events: list[dict] = field(default_factory=list)
-
-    def record_call(self, hook: str) -> None:
-        self.calls[hook] = self.calls.get(hook, 0) + 1
-
-    def record_fallback(self, hook: str, index: int | None, reason: str, plugin: str | None = None) -> None:
-        self.fallbacks[hook] = self.fallbacks.get(hook, 0) + 1
-        self.events.append({"hook": hook, "index": index, "plugin": plugin, "reason": reason})
-
-    @property
-    def total_fallbacks(self) -> int:
-        return int(sum(self.fallbacks.values()))
-
-    def summary(self) -> str:
-        hooks = sorted(set(self.calls) | set(self.fallbacks))
-        parts = [f"{h}: {self.calls.get(h, 0)} calls, {self.fallbacks.get(h, 0)} fallbacks" for h in hooks]
-        return "; ".join(parts) if parts else "no hook calls"
-
-    def to_dict(self) -> dict:
-        """JSON-friendly copy: calls, fallbacks and events."""
-        return {"calls": dict(self.calls), "fallbacks": dict(self.fallbacks),
-                "events": [dict(e) for e in self.events]}
 
 
 def _sim3_is_finite(value: Any) -> bool:
@@ -108,7 +75,7 @@ def _explain(validate: Callable[[Any], bool], result: Any) -> str:
     return "invalid or non-finite result"
 
 
-def _call_checked(caller: Any, stats: HookStats, hook: str, index: int | None, validate: Callable[[Any], bool] | None,
+def _call_checked(caller: Any, ledger: Ledger, hook: str, index: int | None, validate: Callable[[Any], bool] | None,
                   plugin: str | None, alone: bool, kwargs: dict) -> tuple[bool, Any]:
     """One pluggy call; ``(ok, result)``.  A failure is logged, counted and gives ``(False, None)``."""
     who = f" in plugin {plugin!r}" if plugin else ""
@@ -117,7 +84,7 @@ def _call_checked(caller: Any, stats: HookStats, hook: str, index: int | None, v
         result = caller(**kwargs)
     except Exception as exc:  # noqa: BLE001 - a plugin must never break the host
         log.warning("%s failed at index %s%s (%s: %s); %s", hook, index, who, type(exc).__name__, exc, keep)
-        stats.record_fallback(hook, index, f"{type(exc).__name__}: {exc}", plugin)
+        ledger.record_fallback(hook, index, f"{type(exc).__name__}: {exc}", plugin)
         return False, None
     if result is not None and validate is not None:
         try:
@@ -127,47 +94,65 @@ def _call_checked(caller: Any, stats: HookStats, hook: str, index: int | None, v
         if not ok:
             reason = _explain(validate, result)
             log.warning("%s returned an %s at index %s%s; %s", hook, reason, index, who, keep)
-            stats.record_fallback(hook, index, reason, plugin)
+            ledger.record_fallback(hook, index, reason, plugin)
             return False, None
     return True, result
 
 
-def call_guarded(pm: pluggy.PluginManager, stats: HookStats, hook: str, index: int | None,
+def call_guarded(pm: pluggy.PluginManager, ledger: Ledger, hook: str, index: int | None, /,
                  validate: Callable[[Any], bool] | None = None, **kwargs: Any) -> Any:
-    """Call ``pm.hook.<hook>(**kwargs)``, each plugin inside its own guard.
+    """Call ``pm.hook.<hook>(**kwargs)``, each plugin inside its own guard; the answer only
+    (see :func:`call_guarded_answer`)."""
+    return call_guarded_answer(pm, ledger, hook, index, validate=validate, **kwargs)[0]
 
-    A plugin that raises, or whose answer ``validate`` rejects, is logged as a warning
-    naming the hook, the chunk/pair ``index`` and the plugin, and counted in ``stats``;
-    its answer is dropped.  With several plugins each implementation is called on its
-    own (wrappers around every call), in pluggy's order, so one broken plugin never
-    stops another: a ``firstresult`` hook returns the first valid non-None answer, a
-    plain hook the list of the answers that did not fail.  None means: keep the host's
-    own result.  ``KeyboardInterrupt`` and ``SystemExit`` are not caught.
+
+def call_guarded_answer(pm: pluggy.PluginManager, ledger: Ledger, hook: str, index: int | None, /,
+                        validate: Callable[[Any], bool] | None = None, **kwargs: Any) -> tuple[Any, str | None]:
+    """Call ``pm.hook.<hook>(**kwargs)``, each plugin inside its own guard: ``(answer, plugin name)``.
+
+    A plugin that raises, or whose answer ``validate`` rejects, is logged as a warning naming
+    the hook, the chunk/pair ``index`` and the plugin, and recorded in ``ledger`` (on the
+    record of that pair or loop edge); its answer is dropped.  With several plugins each
+    implementation is called on its own (wrappers around every call), in pluggy's order, so
+    one broken plugin never stops another: a ``firstresult`` hook returns the first valid
+    non-None answer and the :func:`plugin_label` of the plugin that gave it, a plain hook the list of the
+    answers that did not fail (name None).  ``(None, None)``: keep the host's own result.
+    ``KeyboardInterrupt`` and ``SystemExit`` are not caught.
     """
-    stats.record_call(hook)
+    ledger.record_call(hook)
     caller = getattr(pm.hook, hook)
     impls = [i for i in caller.get_hookimpls() if not _is_wrapper(i)]
     if len(impls) <= 1:
         name = impls[0].plugin_name if impls else None
-        return _call_checked(caller, stats, hook, index, validate, name, True, kwargs)[1]
+        result = _call_checked(caller, ledger, hook, index, validate, name, True, kwargs)[1]
+        return result, (plugin_label(impls[0].plugin) if impls and result is not None else None)
     spec = getattr(caller, "spec", None)
     firstresult = bool(spec is not None and spec.opts.get("firstresult"))
     try:
-        subsets = [(impl.plugin_name, pm.subset_hook_caller(hook, [j.plugin for j in impls if j is not impl]))
+        subsets = [(impl, pm.subset_hook_caller(hook, [j.plugin for j in impls if j is not impl]))
                    for impl in reversed(impls)]          # pluggy calls the last-registered first
     except Exception:  # noqa: BLE001 - e.g. an unhashable plugin object: one guard for the whole call
-        return _call_checked(caller, stats, hook, index, validate, None, True, kwargs)[1]
+        return _call_checked(caller, ledger, hook, index, validate, None, True, kwargs)[1], None
     answers = []
-    for name, sub in subsets:
-        ok, result = _call_checked(sub, stats, hook, index, validate, name, False, kwargs)
+    for impl, sub in subsets:
+        ok, result = _call_checked(sub, ledger, hook, index, validate, impl.plugin_name, False, kwargs)
         if not ok:
             continue
         if firstresult:
             if result is not None:
-                return result
+                return result, plugin_label(impl.plugin)
         else:
             answers.extend(result or [])
-    return None if firstresult else answers
+    return (None if firstresult else answers), None
+
+
+def plugin_label(plugin: Any) -> str:
+    """A plugin's stable label for the records: its ``plugin_key`` attribute (SGIA: 'sgia'),
+    else its class name (a module: its name)."""
+    key = getattr(plugin, "plugin_key", None)
+    if isinstance(key, str) and key:
+        return key
+    return plugin.__name__ if isinstance(plugin, types.ModuleType) else type(plugin).__name__
 
 
 def sim3_problem(value: Any) -> str | None:
@@ -234,15 +219,22 @@ def valid_sim3_list(expected_len: int) -> Callable[[Any], bool]:
 
 @dataclass
 class Attachment:
-    """What a pipeline carries while plugins are attached: manager, adapter, stats."""
+    """What a pipeline carries while plugins are attached: its plugin manager, the host
+    adapter, and the :class:`~chunk_adapters.core.records.Ledger` of the run's records."""
 
     pipeline: Any
     pm: pluggy.PluginManager
-    stats: HookStats
+    ledger: Ledger
     adapter: Any = None
     host: str = ""
     plugins: list = field(default_factory=list)
 
-    def guarded(self, hook: str, index: int | None, validate: Callable[[Any], bool] | None = None,
+    def guarded(self, hook: str, index: int | None, /, validate: Callable[[Any], bool] | None = None,
                 **kwargs: Any) -> Any:
-        return call_guarded(self.pm, self.stats, hook, index, validate=validate, **kwargs)
+        """:func:`call_guarded` with this attachment's manager and ledger."""
+        return call_guarded(self.pm, self.ledger, hook, index, validate=validate, **kwargs)
+
+    def answer(self, hook: str, index: int | None, /, validate: Callable[[Any], bool] | None = None,
+               **kwargs: Any) -> tuple[Any, str | None]:
+        """:func:`call_guarded_answer` with this attachment's manager and ledger."""
+        return call_guarded_answer(self.pm, self.ledger, hook, index, validate=validate, **kwargs)

@@ -2,15 +2,14 @@
 
 The host side (the adapters in this package) defines and calls these hooks; plugins
 (``sgia_plugin``, ``tta_plugin``, or a third party's) only implement them with
-``@hookimpl``.  Plugins are also discovered through the ``vggt_align.plugins``
-entry-point group, see :mod:`chunk_adapters.hosts.registry`.
+``@hookimpl``, and may leave out any argument they do not use.
 
 Frames: every transform passed to or returned from a hook maps chunk b (the later
 chunk, ``pair_index + 1``) into chunk a's frame (``pair_index``): ``x_a = s R x_b + t``.
 
-Guards: the adapters call every hook through :func:`chunk_adapters.hosts.registry.call_guarded`,
+Guards: the adapters call every hook through :func:`chunk_adapters.core.guards.call_guarded`,
 each plugin on its own, so a plugin that raises or answers nonsense never stops the host
-or another plugin; see docs/reliability.md.
+or another plugin; the failure is written on the pair's :class:`~chunk_adapters.core.records.PairRecord`.
 """
 
 from __future__ import annotations
@@ -46,7 +45,7 @@ def pre_chunk_inference(pipeline: Any, chunk_index: int, frame_indices: Sequence
 
 @hookspec(firstresult=True)
 def post_irls_alignment(pipeline: Any, pair_index: int, alignment: Any, chunk_a: Any, chunk_b: Any,
-                        overlap: Any) -> Any:
+                        overlap: Any, record: Any) -> Any:
     """Called after the host estimated the transform of sequential pair ``pair_index``.
 
     :param pipeline: the host object.
@@ -55,7 +54,11 @@ def post_irls_alignment(pipeline: Any, pair_index: int, alignment: Any, chunk_a:
         chunk a's frame.
     :param chunk_a: :class:`~chunk_adapters.core.prediction.ChunkPrediction` of chunk i.
     :param chunk_b: :class:`~chunk_adapters.core.prediction.ChunkPrediction` of chunk i+1.
-    :param overlap: :class:`~chunk_adapters.core.prediction.Overlap` the host aligned.
+    :param overlap: :class:`~chunk_adapters.core.overlap.Overlap` the host aligned (built once
+        by the adapter with the host's rule; plugins read it, never rebuild it).
+    :param record: the pair's :class:`~chunk_adapters.core.records.PairRecord`; a plugin writes
+        its diagnostics into ``record.plugin_details(<its key>)`` and, when it declines,
+        its reason into ``record.reasons``.
     :return: a replacement ``Sim3``, or None to keep the host's.  The first non-None
         answer wins (``firstresult``).  Each plugin is called inside its own guard: an
         answer that raises, or is not a finite ``Sim3`` with s > 0 and a rotation ``R``,
@@ -67,7 +70,7 @@ def post_irls_alignment(pipeline: Any, pair_index: int, alignment: Any, chunk_a:
 @hookspec(firstresult=True)
 def post_loop_alignment(pipeline: Any, loop_index: int, chunk_a_index: int, chunk_b_index: int, alignment: Any,
                         chunk_a: Any, chunk_b: Any, loop_chunk: Any, overlap_a: Any, overlap_b: Any,
-                        sequential: Sequence[Any]) -> Any:
+                        sequential: Sequence[Any], record: Any) -> Any:
     """Called after the host estimated the transform of loop-closure edge ``loop_index``.
 
     The host aligned a loop chunk (inferred from frames of both places) to chunk a and to
@@ -82,10 +85,11 @@ def post_loop_alignment(pipeline: Any, loop_index: int, chunk_a_index: int, chun
     :param chunk_a, chunk_b: :class:`~chunk_adapters.core.prediction.ChunkPrediction` of the
         two sequential chunks.
     :param loop_chunk: ``ChunkPrediction`` of the loop chunk (its own frame and units).
-    :param overlap_a, overlap_b: :class:`~chunk_adapters.core.prediction.Overlap` the host
+    :param overlap_a, overlap_b: :class:`~chunk_adapters.core.overlap.Overlap` the host
         aligned: ``points_a`` in chunk a (resp. b), ``points_b`` the loop chunk's.
     :param sequential: the sequential transforms as the host holds them now (``Sim3``,
         entry i maps chunk i+1 into chunk i, after ``post_irls_alignment``).
+    :param record: the edge's :class:`~chunk_adapters.core.records.PairRecord` (``kind='loop'``).
     :return: a replacement ``Sim3`` (chunk b into chunk a), None to keep the host's, or
         :data:`~chunk_adapters.core.loop_edges.REJECT_LOOP` to have the adapter drop the edge
         from ``loop_sim3_list`` before the host's loop optimisation (a false loop: the
@@ -96,7 +100,7 @@ def post_loop_alignment(pipeline: Any, loop_index: int, chunk_a_index: int, chun
 
 @hookspec(firstresult=True)
 def post_sequential_alignment(pipeline: Any, alignments: Sequence[Any], host_alignments: Sequence[Any],
-                              chunk_store: Any, loop_edges: Sequence[Any]) -> Any:
+                              chunk_store: Any, loop_edges: Sequence[Any], ledger: Any) -> Any:
     """Called once all sequential pairs (and loop edges, when the host closes loops) are in,
     before the host uses them.
 
@@ -109,11 +113,14 @@ def post_sequential_alignment(pipeline: Any, alignments: Sequence[Any], host_ali
         the values after ``post_irls_alignment``.
     :param host_alignments: the host's *own* transforms of the same pairs, before any
         plugin answered (a global solve starts from these).
-    :param chunk_store: a :class:`~chunk_adapters.io.chunk_io.ChunkStore` that loads any
-        chunk's :class:`~chunk_adapters.core.prediction.ChunkPrediction` on demand.
+    :param chunk_store: loads any chunk's :class:`~chunk_adapters.core.prediction.ChunkPrediction`
+        on demand (``get(i)``) and gives the :class:`~chunk_adapters.core.overlap.Overlap` the
+        host aligned for pair i (``overlap(i)``, built with the host's rule).
     :param loop_edges: list of :class:`~chunk_adapters.core.loop_edges.LoopEdge` (chunk
         indices a, b; the host's transform and the current one, b into a's frame); empty
         when the host closes no loop.
+    :param ledger: the run's :class:`~chunk_adapters.core.records.Ledger` (``ledger.pair(i)``,
+        ``ledger.loop(k)``), for the plugin's per-pair diagnostics.
     :return: None to keep everything; or a list of ``Sim3``: ``len(alignments)`` entries
         replace the sequential transforms, ``len(alignments) + len(loop_edges)`` entries
         replace the loop edges too (b into a's frame, in ``loop_edges`` order; an entry may

@@ -1,4 +1,5 @@
-"""The one data model every module uses: a chunk's prediction and a pair's overlap.
+"""The one data model of a chunk: :class:`ChunkPrediction` (its overlap with another chunk:
+:mod:`chunk_adapters.core.overlap`).
 
 Frames and units
 ----------------
@@ -19,7 +20,6 @@ import numpy as np
 __all__ = [
     "ChunkValidationError",
     "ChunkPrediction",
-    "Overlap",
     "finite_ratio",
     "finite_points",
 ]
@@ -209,7 +209,9 @@ class ChunkPrediction:
         """From a VGGT-Long chunk dict (``chunk_{i}.npy``).
 
         VGGT-Long keeps ``extrinsic`` as camera-to-world (F,4,4).  A (F,3,4) ``extrinsic``
-        is read as VGGT's raw world-to-camera output and inverted.
+        is read as VGGT's raw world-to-camera output and inverted.  A mapping whose
+        ``validated`` attribute is True (a chunk realign's scan has checked already) is not
+        validated again: it raises its recorded ``unusable`` reason, if any.
         """
         for key in ("world_points", "world_points_conf", "extrinsic"):
             if key not in data:
@@ -240,6 +242,10 @@ class ChunkPrediction:
             images=None if data.get("images") is None else np.asarray(data["images"]),
             mask=None if data.get("mask") is None else np.asarray(data["mask"]),
         )
+        if validate and getattr(data, "validated", False):
+            if getattr(data, "unusable", None):
+                raise ChunkValidationError(data.unusable)
+            return chunk
         return chunk.validate() if validate else chunk
 
     def to_vggt_long(self) -> dict:
@@ -254,54 +260,3 @@ class ChunkPrediction:
             "images": self.images,
             "mask": self.mask,
         }
-
-
-@dataclass
-class Overlap:
-    """The frames two adjacent chunks share, as the host aligned them.
-
-    ``points_a``/``conf_a`` are chunk a's last frames (chunk a's frame and units),
-    ``points_b``/``conf_b`` chunk b's first frames (chunk b's frame and units); pixel
-    (f, i, j) of both shows the same scene point.  ``conf_threshold`` is the host's.
-    ``mask`` (optional, (O,H,W) bool) is the host's own pixel selection where it has
-    one that a single confidence threshold cannot express (SwiftVGGT's depth-agreement
-    and per-frame confidence mask; VGGT-Long's chunk masks); :meth:`valid_mask` ANDs it in.
-    """
-
-    points_a: np.ndarray
-    conf_a: np.ndarray
-    points_b: np.ndarray
-    conf_b: np.ndarray
-    conf_threshold: float
-    frame_indices: np.ndarray | None = None
-    mask: np.ndarray | None = None
-
-    @property
-    def num_frames(self) -> int:
-        return int(min(self.points_a.shape[0], self.points_b.shape[0]))
-
-    def valid_mask(self) -> np.ndarray:
-        """(O,H,W) pixels both chunks are confident about and that are finite."""
-        n = self.num_frames
-        m = (self.conf_a[:n] > self.conf_threshold) & (self.conf_b[:n] > self.conf_threshold)
-        m &= finite_points(self.points_a[:n]) & finite_points(self.points_b[:n])
-        if self.mask is not None:
-            m &= np.asarray(self.mask, dtype=bool)[:n].reshape(m.shape)
-        return m
-
-    def centroid_b(self) -> np.ndarray:
-        """(3,) confidence-weighted centroid of the valid overlap points, chunk b's frame.
-
-        Falls back to the plain mean of finite points when no pixel passes the threshold.
-        """
-        n = self.num_frames
-        m = self.valid_mask()
-        pts = self.points_b[:n][m].astype(np.float64)
-        if pts.shape[0] == 0:
-            allp = self.points_b[:n].reshape(-1, 3).astype(np.float64)
-            allp = allp[np.isfinite(allp).all(1)]
-            return allp.mean(0) if allp.shape[0] else np.zeros(3)
-        w = np.sqrt(np.clip(self.conf_a[:n][m], 0, None) * np.clip(self.conf_b[:n][m], 0, None)).astype(np.float64)
-        if not np.isfinite(w.sum()) or w.sum() <= 0:
-            return pts.mean(0)
-        return (w @ pts) / w.sum()

@@ -1,4 +1,4 @@
-"""What every host adapter shares: firing the pair hooks with guards and recording them."""
+"""What every host adapter shares: firing the pair hooks with guards, writing each pair's record."""
 
 from __future__ import annotations
 
@@ -7,12 +7,15 @@ from typing import Any, Sequence
 
 from chunk_adapters.core.guards import Attachment, sim3_list_problem, sim3_problem, valid_sim3, validator
 from chunk_adapters.core.loop_edges import LoopEdge, host_from_hook, is_reject, parse_host_loop_entry
-from chunk_adapters.core.prediction import ChunkPrediction, Overlap
+from chunk_adapters.core.overlap import Overlap
+from chunk_adapters.core.prediction import ChunkPrediction
+from chunk_adapters.core.records import Ledger, PairRecord, Source
 from chunk_adapters.core.sim3 import Sim3
 
 log = logging.getLogger(__name__)
 
-__all__ = ["PairHookAdapter", "ABSENT", "resolve_torch_model", "valid_loop_answer", "valid_sequential_answer"]
+__all__ = ["PairHookAdapter", "PairStore", "ABSENT", "resolve_torch_model", "valid_loop_answer",
+           "valid_sequential_answer"]
 
 
 def _loop_problem(value: Any) -> str | None:
@@ -62,19 +65,37 @@ def resolve_torch_model(obj: Any, depth: int = 3) -> Any:
     return None
 
 
+class PairStore:
+    """What ``post_sequential_alignment`` reads chunks from: ``get(i)`` (a
+    :class:`~chunk_adapters.core.prediction.ChunkPrediction`) and ``overlap(i)``, pair i's
+    :class:`~chunk_adapters.core.overlap.Overlap` cut by the host's own rule."""
+
+    def __init__(self, chunks: Any, make_overlap: Any):
+        self._chunks = chunks
+        self._make_overlap = make_overlap
+
+    def __len__(self) -> int:
+        return len(self._chunks)
+
+    def get(self, index: int) -> ChunkPrediction:
+        return self._chunks.get(index)
+
+    __getitem__ = get
+
+    def overlap(self, pair_index: int) -> Overlap:
+        """The overlap of chunks ``pair_index`` and ``pair_index + 1`` as the host aligned it."""
+        return self._make_overlap(self.get(pair_index), self.get(pair_index + 1))
+
+
 class PairHookAdapter:
-    """Base of the host adapters: ``post_irls_alignment`` per pair,
-    ``post_loop_alignment`` per loop edge and ``post_sequential_alignment`` once, all
-    guarded, with one record per pair (``pair``, ``s_host``, ``s_final``, ``replaced``) in
-    :attr:`pair_records` and one per loop edge (``loop``, ``a``, ``b``, ``s_host``,
-    ``s_final``, ``replaced``; scales of b into a) in :attr:`loop_records`.
+    """Base of the host adapters: ``post_irls_alignment`` per pair, ``post_loop_alignment``
+    per loop edge and ``post_sequential_alignment`` once, all guarded; every pair and loop
+    edge gets one :class:`~chunk_adapters.core.records.PairRecord` in the attachment's
+    :class:`~chunk_adapters.core.records.Ledger`, written by this adapter (host transform,
+    answer, final, source), the guards (fallbacks) and the plugins (their details).
 
-    The host's own sequential transforms are kept in :attr:`host_transforms` (pair ->
-    ``Sim3``) and handed to ``post_sequential_alignment`` as ``host_alignments``, so no
-    plugin has to shadow them.
-
-    Subclasses provide :meth:`chunk_store` (chunk i as a ChunkPrediction) and
-    :meth:`make_overlap` (the overlap the host aligned).
+    Subclasses provide :meth:`chunk_store` (chunk i as a ChunkPrediction, ``get(i)``) and
+    :meth:`make_overlap` (the overlap the host aligned, by the host's rule).
     """
 
     host_name = "host"
@@ -82,11 +103,11 @@ class PairHookAdapter:
     def __init__(self, pipeline: Any, attachment: Attachment):
         self.pipeline = pipeline
         self.att = attachment
-        self.pair_records: list[dict] = []
-        self.loop_records: list[dict] = []
-        self.host_transforms: dict[int, Sim3] = {}
-        self.loop_edges: list[LoopEdge] = []
-        self.rejected_loops: set[int] = set()
+        self._dropped: set[int] = set()
+
+    @property
+    def ledger(self) -> Ledger:
+        return self.att.ledger
 
     # ------------------------------------------------------------ to provide
     def chunk_store(self) -> Any:  # pragma: no cover - abstract
@@ -96,16 +117,25 @@ class PairHookAdapter:
         raise NotImplementedError
 
     # --------------------------------------------------------------- shared
+    def pair_store(self) -> PairStore:
+        """The run's chunks and overlaps for ``post_sequential_alignment``."""
+        return PairStore(self.chunk_store(), self.make_overlap)
+
     def shielded(self, hook: str, index: Any, fn, *args, default: Any = None) -> Any:
         """``fn(*args)``, or ``default`` when the adapter's own code fails: a warning naming
-        ``hook`` and ``index``, and a fallback counted in the stats.  The host never sees it."""
+        ``hook`` and ``index``, and a fallback on the record.  The host never sees it."""
         try:
             return fn(*args)
         except Exception as exc:  # noqa: BLE001 - the adapter must never break the host
             log.warning("%s at index %s: adapter error (%s: %s); the host's own result is kept", hook, index,
                         type(exc).__name__, exc)
-            self.att.stats.record_fallback(hook, index, f"adapter: {exc}")
+            self.ledger.record_fallback(hook, index, f"adapter: {exc}")
             return default
+
+    def start_run(self) -> None:
+        """A host run starts: a fresh ledger of records."""
+        self.ledger.new_run()
+        self._dropped = set()
 
     def on_pair_aligned(self, pair_index: int, item: Any) -> Any:
         """The host's ``(s, R, t)`` of pair ``pair_index`` -> what the host should store.
@@ -113,15 +143,14 @@ class PairHookAdapter:
         Returns ``item`` itself when no plugin answers, when the chunk data cannot be read
         or when the plugin fails; otherwise the plugin's transform as an ``(s, R, t)`` tuple.
         """
-        record = {"pair": pair_index, "s_host": None, "s_final": None, "replaced": False}
-        self.pair_records.append(record)
+        record = self.ledger.pair(pair_index)
         try:
             host = Sim3.from_tuple(item)
-            record["s_host"] = record["s_final"] = host.s
-            self.host_transforms[int(pair_index)] = host
         except Exception as exc:  # noqa: BLE001 - the host's own value is kept as is
             log.warning("pair %d: cannot read the host's transform (%s); left unchanged", pair_index, exc)
+            record.reasons.append(f"unreadable host transform: {exc}")
             return item
+        record.set_host(host)
         if not self.att.pm.hook.post_irls_alignment.get_hookimpls():
             return item
         try:
@@ -131,66 +160,65 @@ class PairHookAdapter:
             overlap = self.make_overlap(chunk_a, chunk_b)
         except Exception as exc:  # noqa: BLE001 - a missing or bad chunk must not stop the host
             log.warning("pair %d: chunk data unavailable (%s); keeping the host's transform", pair_index, exc)
-            self.att.stats.record_fallback("post_irls_alignment", pair_index, f"chunk data: {exc}")
+            self.ledger.record_fallback("post_irls_alignment", pair_index, f"chunk data: {exc}")
             return item
-        result = self.att.guarded("post_irls_alignment", pair_index, validate=valid_sim3, pipeline=self.pipeline,
-                                  pair_index=pair_index, alignment=host, chunk_a=chunk_a, chunk_b=chunk_b,
-                                  overlap=overlap)
+        result, by = self.att.answer("post_irls_alignment", pair_index, validate=valid_sim3, pipeline=self.pipeline,
+                                     pair_index=pair_index, alignment=host, chunk_a=chunk_a, chunk_b=chunk_b,
+                                     overlap=overlap, record=record)
         if result is None:
             return item
-        record["s_final"] = result.s
-        record["replaced"] = True
+        record.apply(result, Source.PLUGIN, by)
         return result.as_tuple()
 
-    def start_loops(self) -> None:
-        """A run starts: forget the previous run's host transforms and loop edges."""
-        self.host_transforms = {}
-        self.loop_records = []
-        self.loop_edges = []
-        self.rejected_loops = set()
+    def loop_edges(self) -> list[LoopEdge]:
+        """This run's loop edges (b into a), from their records, in the host's order."""
+        return [LoopEdge(index=r.index, chunk_a=r.chunk_a, chunk_b=r.chunk_b, host=r.host,
+                         alignment=r.host if r.source is Source.REJECTED or r.final is None else r.final,
+                         rejected=r.source is Source.REJECTED)
+                for r in self.ledger.loop_list() if r.host is not None]
+
+    def loop_record(self, loop_index: int, entry: Any) -> PairRecord:
+        """The record of the host's loop entry ``(a, b, (s, R, t))`` (a into b), its host
+        transform set as b into a.  Raises ValueError for an unreadable entry."""
+        a, b, host = parse_host_loop_entry(entry)
+        record = self.ledger.loop(loop_index, a, b)
+        record.set_host(host)
+        return record
 
     def on_loop_aligned(self, loop_index: int, entry: Any, chunk_a: ChunkPrediction, chunk_b: ChunkPrediction,
                         loop_chunk: ChunkPrediction, overlap_a: Overlap, overlap_b: Overlap,
-                        sequential: Sequence[Any], fire: bool = True) -> Any:
+                        sequential: Sequence[Any]) -> Any:
         """The host's loop entry ``(a, b, (s, R, t))`` (a into b) -> what the host should store.
 
         Fires ``post_loop_alignment`` with the edge as b into a; a plugin's answer is
         converted back to the host's layout.  Returns ``entry`` itself when no plugin
-        answers or anything fails (``fire=False``: only record the edge).
+        answers or anything fails.
         """
-        a, b, host = parse_host_loop_entry(entry)
-        record = {"loop": int(loop_index), "a": a, "b": b, "s_host": host.s, "s_final": host.s, "replaced": False}
-        self.loop_records.append(record)
-        edge = LoopEdge(index=int(loop_index), chunk_a=a, chunk_b=b, host=host, alignment=host)
-        self.loop_edges.append(edge)
-        if not fire or not self.att.pm.hook.post_loop_alignment.get_hookimpls():
-            return entry
+        record = self.loop_record(loop_index, entry)
         seq = [x if isinstance(x, Sim3) else Sim3.from_tuple(x) for x in sequential]
-        result = self.att.guarded("post_loop_alignment", loop_index, validate=valid_loop_answer, pipeline=self.pipeline,
-                                  loop_index=int(loop_index), chunk_a_index=a, chunk_b_index=b, alignment=host,
-                                  chunk_a=chunk_a, chunk_b=chunk_b, loop_chunk=loop_chunk, overlap_a=overlap_a,
-                                  overlap_b=overlap_b, sequential=seq)
+        result, by = self.att.answer("post_loop_alignment", loop_index, validate=valid_loop_answer,
+                                     pipeline=self.pipeline, loop_index=int(loop_index), chunk_a_index=record.chunk_a,
+                                     chunk_b_index=record.chunk_b, alignment=record.host, chunk_a=chunk_a,
+                                     chunk_b=chunk_b, loop_chunk=loop_chunk, overlap_a=overlap_a,
+                                     overlap_b=overlap_b, sequential=seq, record=record)
         if result is None:
             return entry
         if is_reject(result):
-            record.update(rejected=True)
-            self.rejected_loops.add(int(loop_index))
-            self.loop_edges[-1] = LoopEdge(index=edge.index, chunk_a=a, chunk_b=b, host=host, alignment=host,
-                                           rejected=True)
+            record.reject(by)
             return entry
-        record.update(s_final=result.s, replaced=True)
-        self.loop_edges[-1] = LoopEdge(index=edge.index, chunk_a=a, chunk_b=b, host=host, alignment=result)
+        record.apply(result, Source.PLUGIN, by)
         return (entry[0], entry[1], host_from_hook(result))
 
     def drop_rejected(self, loop_list: list) -> None:
         """Remove the rejected loop edges from the host's ``loop_sim3_list`` (in place),
         right before the host's loop optimisation."""
-        for k in sorted(self.rejected_loops, reverse=True):
+        rejected = [r.index for r in self.ledger.loop_list() if r.source is Source.REJECTED and r.index not in self._dropped]
+        self._dropped.update(rejected)
+        for k in sorted(rejected, reverse=True):
             if 0 <= k < len(loop_list):
                 log.info("loop edge %d (chunks %s, %s) dropped at a plugin's request", k, loop_list[k][0],
                          loop_list[k][1])
                 list.__delitem__(loop_list, k)
-        self.rejected_loops = set()
 
     def sequential_replacements(self, items: Sequence[Any], with_loops: bool = False) -> list[tuple] | None:
         """Fire ``post_sequential_alignment`` on the host's sequential transforms (and, with
@@ -207,30 +235,28 @@ class PairHookAdapter:
         except Exception as exc:  # noqa: BLE001
             log.warning("post_sequential_alignment skipped: unreadable transforms (%s)", exc)
             return None
-        host = [self.host_transforms.get(i, T) for i, T in enumerate(current)]
-        loops = list(self.loop_edges) if with_loops else []
-        result = self.att.guarded("post_sequential_alignment", None,
-                                  validate=valid_sequential_answer(len(current), len(loops)),
-                                  pipeline=self.pipeline, alignments=current, host_alignments=host,
-                                  chunk_store=self.chunk_store(), loop_edges=loops)
+        host = [self._host_of(i, T) for i, T in enumerate(current)]
+        loops = self.loop_edges() if with_loops else []
+        result, by = self.att.answer("post_sequential_alignment", None,
+                                     validate=valid_sequential_answer(len(current), len(loops)),
+                                     pipeline=self.pipeline, alignments=current, host_alignments=host,
+                                     chunk_store=self.pair_store(), loop_edges=loops, ledger=self.ledger)
         if result is None:
             return None
         n = len(current)
         for i, T in enumerate(result[:n]):
-            for rec in self.pair_records:
-                if rec["pair"] == i:
-                    rec["s_final"] = T.s
-                    rec["replaced"] = True
+            self.ledger.pair(i).apply(T, Source.SOLVE, by)
         out = [T.as_tuple() for T in result[:n]]
-        for j, T in enumerate(result[n:]):
-            k = loops[j].index
-            rec = next((r for r in self.loop_records if r["loop"] == k), {})
+        for edge, T in zip(loops, result[n:]):
+            record = self.ledger.loop(edge.index)
             if is_reject(T):
-                self.rejected_loops.add(k)
-                rec.update(rejected=True)
+                record.reject(by)
                 out.append(None)
                 continue
-            self.rejected_loops.discard(k)
-            rec.update(s_final=T.s, replaced=True, rejected=False)
+            record.apply(T, Source.SOLVE, by)
             out.append(host_from_hook(T))
         return out
+
+    def _host_of(self, pair_index: int, current: Sim3) -> Sim3:
+        rec = self.ledger.pairs.get(pair_index)
+        return rec.host if rec is not None and rec.host is not None else current

@@ -16,7 +16,8 @@ import logging
 import types
 from typing import Any, Callable
 
-from chunk_adapters.core.guards import Attachment, HookStats, make_plugin_manager
+from chunk_adapters.core.guards import Attachment, make_plugin_manager
+from chunk_adapters.core.records import Ledger
 from chunk_adapters.hosts import swiftvggt, vggt_long
 
 log = logging.getLogger(__name__)
@@ -91,7 +92,7 @@ def attach(pipeline: Any, plugin: Any, name: str | None = None) -> Attachment:
     att = get_attachment(pipeline)
     if att is None:
         host, factory = select_adapter(pipeline)
-        att = Attachment(pipeline=pipeline, pm=make_plugin_manager(), stats=HookStats(), host=host)
+        att = Attachment(pipeline=pipeline, pm=make_plugin_manager(), ledger=Ledger(), host=host)
         att.adapter = factory(pipeline, att)
         att.adapter.install()
         _ATTACHMENTS[id(pipeline)] = att

@@ -1,49 +1,14 @@
-"""Adapter for SwiftVGGT ``SwiftVGGT`` pipelines, the real host's and the in-tree loop's.
+"""Adapter for SwiftVGGT ``SwiftVGGT`` pipelines (the real host's and the reference host's).
 
-Where the host keeps what the hooks need
-----------------------------------------
-SwiftVGGT aligns each temporal chunk to the previous one *inside*
-``run_single_temporal_chunk(patch_tokens_chunk, images_chunk, chunk_idx, start_idx, end_idx)``:
-it fits ``umeyama_sim3(cur_overlap, prev_overlap)`` and appends ``(s, R, t)`` to
-``self.sim3_list`` *before* it appends the current chunk's dict to
-``self.temporal_chunk_list``.  At the moment of the ``sim3_list`` append the current
-chunk exists only in local variables; the first moment both chunks of pair k-1 and the
-pair's transform are reachable from the object is when ``run_single_temporal_chunk``
-returns.  ``sim3_list`` is only read later, by ``self.loop_optimizer.optimize(...)`` in
-``run()``, so a value replaced then is what the rest of the run uses.
-
-Seam (one, per instance; the class, the module and its globals are untouched)
-------------------------------------------------------------------------------
-``run_single_temporal_chunk`` is wrapped on the instance:
-
-* before the call: ``pre_chunk_inference`` with ``images = images_chunk`` (the host's
-  (F,3,H,W) tensor) and ``model`` = the torch module found from ``pipeline.model`` at
-  that moment (SwiftVGGT's ``self.model`` is the VGGT module itself), with autograd
-  enabled for the hook (``run()`` is ``@torch.no_grad()`` in SwiftVGGT);
-* after the call: when the call appended one transform and one chunk, the pair
-  (chunk_idx - 1, chunk_idx) goes through ``post_irls_alignment`` and a replacement is
-  written back into ``sim3_list`` in place; after the last temporal chunk
-  ``post_sequential_alignment`` fires, before loop optimisation.
-
-Loop closure (per instance too): ``run_loop_detection`` is wrapped to count the loop items
-it returns; when there are any, ``post_sequential_alignment`` waits for
-``get_sim3_for_loops`` (also wrapped): after it, each new ``loop_sim3_list`` entry
-``(i, j, compute_sim3_ij(S_i, S_j))`` (i into j) goes through ``post_loop_alignment`` (as j
-into i, with both temporal chunks, the loop chunk of ``loop_prediction_list`` and the host's
-loop masks) and is written back in place; then ``post_sequential_alignment`` fires with
-every loop edge, before ``self.loop_optimizer.optimize(...)``; edges a plugin answered
-``REJECT_LOOP`` are removed from ``loop_sim3_list`` then.
-
-Working from the lists' growth during the call (not from their absolute lengths) makes the
-seam indifferent to the order of the two appends and to a host that runs twice.
-Loop-centric chunks (``run_single_loop_centric_chunks``) and loop transforms
-are seen only through the loop seams above.
-
-Chunk data for the hooks comes from ``temporal_chunk_list`` (SwiftVGGT keeps every chunk in
-memory): world-to-camera ``extrinsic`` (F,3,4) is inverted to camera-to-world,
-``points_3d`` becomes ``world_points``, ``depth_conf`` the confidence.  The
-:class:`~chunk_adapters.core.prediction.Overlap` carries the host's own pixel selection
-(:func:`~chunk_adapters.reference_hosts.swiftvggt.overlap_mask` with the host's ``args``) as ``mask``.
+SwiftVGGT aligns each temporal chunk to the previous one inside
+``run_single_temporal_chunk`` and appends the transform to ``sim3_list`` before the chunk's
+dict reaches ``temporal_chunk_list``; both are reachable when the call returns.  So the one
+sequential seam wraps ``run_single_temporal_chunk`` per instance: ``pre_chunk_inference``
+before it (with autograd on: the host's ``run()`` is ``@torch.no_grad()``), then the pair
+(chunk_idx - 1, chunk_idx) through ``post_irls_alignment``, its answer written back into
+``sim3_list``; after the last chunk, ``post_sequential_alignment``.  With loops,
+``run_loop_detection`` and ``get_sim3_for_loops`` are wrapped too (docs/hosts.md).
+Chunk data comes from ``temporal_chunk_list`` (world-to-camera ``extrinsic`` inverted).
 """
 
 from __future__ import annotations
@@ -58,14 +23,16 @@ import numpy as np
 
 from chunk_adapters.align.swift import overlap_mask
 from chunk_adapters.core.guards import Attachment
-from chunk_adapters.core.prediction import ChunkPrediction, Overlap
+from chunk_adapters.core.overlap import Overlap, no_threshold
+from chunk_adapters.core.prediction import ChunkPrediction, ChunkValidationError
 from chunk_adapters.hosts.base import ABSENT as _ABSENT
 from chunk_adapters.hosts.base import PairHookAdapter, resolve_torch_model
 from chunk_adapters.io.chunk_io import MemoryChunkStore
 
 log = logging.getLogger(__name__)
 
-__all__ = ["SwiftVGGTAdapter", "missing_swiftvggt_attribute", "chunk_from_swiftvggt", "swiftvggt_overlap"]
+__all__ = ["SwiftVGGTAdapter", "missing_swiftvggt_attribute", "chunk_from_swiftvggt", "swiftvggt_overlap",
+           "swift_overlap_rule", "swift_loop_mask_rule"]
 
 _REQUIRED = ("run_single_temporal_chunk", "temporal_chunk_list", "sim3_list", "chunk_list", "args")
 
@@ -91,8 +58,6 @@ def chunk_from_swiftvggt(data: Mapping[str, Any], frame_indices: Any = None, val
     """
     for key in ("points_3d", "depth_conf", "extrinsic"):
         if key not in data:
-            from chunk_adapters.core.prediction import ChunkValidationError
-
             raise ChunkValidationError(f"SwiftVGGT chunk dict: missing key '{key}' (have {sorted(data)})")
     pts = np.asarray(data["points_3d"])
     if pts.dtype != np.float32:
@@ -113,24 +78,24 @@ def chunk_from_swiftvggt(data: Mapping[str, Any], frame_indices: Any = None, val
     return chunk.validate() if validate else chunk
 
 
-def swiftvggt_overlap(chunk_a: ChunkPrediction, chunk_b: ChunkPrediction, args: Any) -> Overlap:
-    """The overlap SwiftVGGT aligned: chunk a's frames from ``chunk_size - overlap_size`` on,
-    chunk b's first ``overlap_size`` frames, and the host's mask (depth agreement and
-    per-frame relative confidence, see :func:`overlap_mask`)."""
-    cut = int(args.chunk_size) - int(args.overlap_size)
-    ov = int(args.overlap_size)
-    da = chunk_a.depth[cut:] if chunk_a.depth is not None else None
-    db = chunk_b.depth[:ov] if chunk_b.depth is not None else None
-    ca, cb = chunk_a.conf[cut:], chunk_b.conf[:ov]
-    mask = None
-    if da is not None and db is not None and da.shape == db.shape:
-        mask = overlap_mask(da, ca, db, cb, float(getattr(args, "depth_diff_threshold", 0.2)),
+def swift_overlap_rule(args: Any):
+    """SwiftVGGT's pixel selection of a sequential pair as a mask rule: depth agreement within
+    ``depth_diff_threshold`` and per-frame relative confidence (:func:`overlap_mask`)."""
+    def rule(ov: Overlap) -> np.ndarray | None:
+        if ov.depth_a is None or ov.depth_b is None or ov.depth_a.shape != ov.depth_b.shape:
+            return None
+        return overlap_mask(ov.depth_a, ov.conf_a, ov.depth_b, ov.conf_b,
+                            float(getattr(args, "depth_diff_threshold", 0.2)),
                             float(getattr(args, "conf_threshold", 0.5)),
                             int(getattr(args, "min_overlap_pixels", 20000)))
-    start_b = int(chunk_b.frame_indices[0]) if len(chunk_b.frame_indices) else 0
-    # SwiftVGGT has no single confidence threshold: the mask carries its selection.
-    return Overlap(points_a=chunk_a.world_points[cut:], conf_a=ca, points_b=chunk_b.world_points[:ov], conf_b=cb,
-                   conf_threshold=0.0, frame_indices=np.arange(start_b, start_b + ov), mask=mask)
+    return rule
+
+
+def swiftvggt_overlap(chunk_a: ChunkPrediction, chunk_b: ChunkPrediction, args: Any) -> Overlap:
+    """The overlap SwiftVGGT aligned: chunk b's first ``overlap_size`` frames against the
+    same frames of chunk a, selected by the host's mask (SwiftVGGT has no single confidence
+    threshold)."""
+    return Overlap.between(chunk_a, chunk_b, int(args.overlap_size), no_threshold, swift_overlap_rule(args))
 
 
 def grad_enabled():
@@ -144,24 +109,18 @@ def grad_enabled():
     return torch.enable_grad() if torch is not None else contextlib.nullcontext()
 
 
-def swift_loop_overlap(chunk: ChunkPrediction, chunk_range: Any, chunk_start: int, loop: ChunkPrediction,
-                       first: bool, args: Any) -> Overlap:
-    """The pixels SwiftVGGT aligns between a temporal chunk and a loop chunk: the chunk's
-    frames ``chunk_range``, the loop chunk's first (``first``) or last ``n`` frames, masked
-    by depth agreement (``2 * depth_diff_threshold``) and both confidences above
-    ``conf_threshold`` times their frame's mean (the host's ``get_sim3_for_single_loop``)."""
-    n = int(chunk_range[1]) - int(chunk_range[0])
-    r0 = int(chunk_range[0]) - int(chunk_start)
-    sl = slice(None, n) if first else slice(-n, None)
-    ca, cl = chunk.conf[r0:r0 + n], loop.conf[sl]
-    mask = None
-    if chunk.depth is not None and loop.depth is not None:
+def swift_loop_mask_rule(args: Any):
+    """SwiftVGGT's selection between a temporal chunk (side a) and a loop chunk (side b), as in
+    its ``get_sim3_for_single_loop``: depths within ``2 * depth_diff_threshold`` and both
+    confidences above ``conf_threshold`` times their frame's mean."""
+    def rule(ov: Overlap) -> np.ndarray | None:
+        if ov.depth_a is None or ov.depth_b is None:
+            return None
         thr = float(getattr(args, "conf_threshold", 0.5))
         diff = float(getattr(args, "depth_diff_threshold", 0.2)) * 2
-        mask = (np.abs(loop.depth[sl] - chunk.depth[r0:r0 + n]) < diff) \
-            & (cl > cl.mean(axis=(1, 2), keepdims=True) * thr) & (ca > ca.mean(axis=(1, 2), keepdims=True) * thr)
-    return Overlap(points_a=chunk.world_points[r0:r0 + n], conf_a=ca, points_b=loop.world_points[sl], conf_b=cl,
-                   conf_threshold=0.0, frame_indices=np.arange(int(chunk_range[0]), int(chunk_range[1])), mask=mask)
+        return (np.abs(ov.depth_b - ov.depth_a) < diff) & (ov.conf_b > ov.conf_b.mean(axis=(1, 2), keepdims=True) * thr) \
+            & (ov.conf_a > ov.conf_a.mean(axis=(1, 2), keepdims=True) * thr)
+    return rule
 
 
 class SwiftVGGTAdapter(PairHookAdapter):
@@ -199,7 +158,7 @@ class SwiftVGGTAdapter(PairHookAdapter):
                 return orig(*args, **kwargs)  # an unexpected call: let the host handle it
             n_sim, n_chunks = len(p.sim3_list), len(p.temporal_chunk_list)
             if chunk_idx == 0:
-                self.shielded("pre_chunk_inference", chunk_idx, self.start_run, n_sim, n_chunks)
+                self.shielded("pre_chunk_inference", chunk_idx, self.start_temporal_run, n_sim, n_chunks)
             self.shielded("pre_chunk_inference", chunk_idx, self.before_temporal_chunk, chunk_idx,
                           a.get("start_idx"), a.get("end_idx"), a.get("images_chunk"))
             result = orig(*args, **kwargs)
@@ -257,15 +216,14 @@ class SwiftVGGTAdapter(PairHookAdapter):
         self._installed = False
 
     # ---------------------------------------------------------------- seams
-    def start_run(self, n_sim: int, n_chunks: int) -> None:
+    def start_temporal_run(self, n_sim: int, n_chunks: int) -> None:
         """A run starts (chunk 0): remember where its entries begin in the host's lists."""
         self._sim_base, self._chunk_base = n_sim, n_chunks
-        self.pair_records = []
         self._done = set()
         self._finished = False
         self._deferred = False
         self._store = None
-        self.start_loops()
+        super().start_run()
 
     def count_loops(self, result: Any) -> None:
         """``run_loop_detection`` returned ``(patch_tokens, loop_results)``: remember how many
@@ -292,8 +250,9 @@ class SwiftVGGTAdapter(PairHookAdapter):
 
     def on_loop_entry(self, k: int, entry: Any) -> Any:
         p = self.pipeline
+        self.loop_record(k, entry)
         if not self.att.pm.hook.post_loop_alignment.get_hookimpls():
-            return self.on_loop_aligned(k, entry, None, None, None, None, None, (), fire=False)
+            return entry
         try:
             item, data = p.loop_prediction_list[k]
             i, j = int(item[0]), int(item[2])
@@ -304,12 +263,13 @@ class SwiftVGGTAdapter(PairHookAdapter):
             loop_chunk = chunk_from_swiftvggt(data, frames, validate=False)
             store = self.chunk_store()
             chunk_a, chunk_b = store.get(i), store.get(j)
-            ov_a = swift_loop_overlap(chunk_a, item[1], p.chunk_list[i][0], loop_chunk, True, p.args)
-            ov_b = swift_loop_overlap(chunk_b, item[3], p.chunk_list[j][0], loop_chunk, False, p.args)
+            rule = swift_loop_mask_rule(p.args)
+            ov_a = Overlap.with_loop_chunk(chunk_a, item[1], loop_chunk, True, no_threshold, rule)
+            ov_b = Overlap.with_loop_chunk(chunk_b, item[3], loop_chunk, False, no_threshold, rule)
         except Exception as exc:  # noqa: BLE001 - a missing chunk must not stop the host
             log.warning("loop edge %d: chunk data unavailable (%s); keeping the host's transform", k, exc)
-            self.att.stats.record_fallback("post_loop_alignment", k, f"chunk data: {exc}")
-            return self.on_loop_aligned(k, entry, None, None, None, None, None, (), fire=False)
+            self.ledger.record_fallback("post_loop_alignment", k, f"chunk data: {exc}")
+            return entry
         seq = list(p.sim3_list[self._sim_base:self._sim_base + self.num_chunks() - 1])
         return self.on_loop_aligned(k, entry, chunk_a, chunk_b, loop_chunk, ov_a, ov_b, seq)
 
@@ -325,7 +285,7 @@ class SwiftVGGTAdapter(PairHookAdapter):
             return
         for i, srt in enumerate(replacement[:n_pairs]):
             p.sim3_list[base + i] = srt
-        for edge, srt in zip(self.loop_edges, replacement[n_pairs:]):
+        for edge, srt in zip(self.loop_edges(), replacement[n_pairs:]):
             k = edge.index
             if srt is not None:
                 p.loop_sim3_list[k] = (p.loop_sim3_list[k][0], p.loop_sim3_list[k][1], srt)
@@ -369,7 +329,7 @@ class SwiftVGGTAdapter(PairHookAdapter):
             else:
                 log.warning("SwiftVGGT chunk %d appended %d transforms and %d chunks (expected 1 and 1); "
                             "pair %d left to the host", chunk_idx, grew_sim, grew_chunks, pair)
-                self.att.stats.record_fallback("post_irls_alignment", pair, "unexpected host list growth")
+                self.ledger.record_fallback("post_irls_alignment", pair, "unexpected host list growth")
         if chunk_idx == self.num_chunks() - 1:
             self.finish_sequential()
 

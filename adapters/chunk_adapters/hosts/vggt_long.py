@@ -1,31 +1,11 @@
-"""Adapter for VGGT-Long ``VGGT_Long`` pipelines, the real host's and the in-tree loop's.
+"""Adapter for VGGT-Long ``VGGT_Long`` pipelines (the real host's and the reference host's).
 
-Seams (all per instance; the host's class, module and source are untouched):
-
-* ``process_single_chunk`` is wrapped on the instance: before a *sequential* chunk
-  (``chunk_idx`` given, not a loop-closure chunk) ``pre_chunk_inference`` fires with the
-  chunk's image paths and the torch model, found lazily (the host loads it inside
-  ``run()``; VGGT-Long's model adapter holds the torch module as ``.model``).
-* ``process_long_sequence`` is wrapped on the instance so that, for the duration of the
-  run, ``sim3_list`` is a list whose ``append`` fires ``post_irls_alignment`` for each
-  sequential pair (index = the list's length) and stores the plugin's answer instead of
-  the host's; when the last sequential pair is in, ``post_sequential_alignment`` fires,
-  before loop optimisation and accumulation;
-* with ``loop_enable`` and loop chunks in ``loop_predict_list``, ``loop_sim3_list`` is, for
-  the run, a list whose ``append`` fires ``post_loop_alignment`` for each loop edge (the
-  host appends ``(chunk_idx_a, chunk_idx_b, compute_sim3_ab(S_a, S_b))``: a into b; the
-  hook sees b into a) and stores the answer; ``post_sequential_alignment`` then waits for
-  the last loop edge and receives every edge (``loop_edges``), right before
-  ``self.loop_optimizer.optimize(self.sim3_list, self.loop_sim3_list)``; edges a plugin
-  answered ``REJECT_LOOP`` are then removed from ``loop_sim3_list``.
-  The module-global ``weighted_align_point_maps``
-  is never touched, so the host deleting its model or calling the aligner through its
-  own globals makes no difference.
-
-Chunk data for the hooks is read from ``result_unaligned_dir/chunk_{i}.npy`` (the files
-the host has just written), or from the host's ``temp_storage`` dict when it keeps chunks
-in memory (``temp_files_location: cpu_memory``), each chunk once per pair at most (a
-2-chunk cache).
+Seams, per instance (docs/hosts.md has the details): ``process_single_chunk`` is wrapped
+(``pre_chunk_inference`` before a sequential chunk); for the duration of
+``process_long_sequence``, ``sim3_list`` and ``loop_sim3_list`` are lists whose ``append``
+fires ``post_irls_alignment`` / ``post_loop_alignment`` and stores the answer, and the last
+append fires ``post_sequential_alignment`` before the host's loop optimisation.  Chunk data
+comes from ``result_unaligned_dir/chunk_{i}.npy`` or the host's ``temp_storage``.
 """
 
 from __future__ import annotations
@@ -34,11 +14,10 @@ import inspect
 import logging
 from typing import Any
 
-import numpy as np
-
 from chunk_adapters.align.irls import conf_threshold_rule
 from chunk_adapters.core.guards import Attachment
-from chunk_adapters.core.prediction import ChunkPrediction, Overlap
+from chunk_adapters.core.overlap import Overlap
+from chunk_adapters.core.prediction import ChunkPrediction
 from chunk_adapters.hosts.base import ABSENT as _ABSENT
 from chunk_adapters.hosts.base import PairHookAdapter, resolve_torch_model
 from chunk_adapters.io.chunk_io import ChunkStore, MemoryChunkStore
@@ -90,20 +69,6 @@ class _HookedLoopList(list):
         ad.shielded("post_sequential_alignment", None, ad.maybe_finish_loops, self)
 
 
-def loop_overlap(chunk: ChunkPrediction, chunk_range: tuple, chunk_start: int, loop: ChunkPrediction,
-                 first: bool) -> Overlap:
-    """The frames VGGT-Long aligns between a sequential chunk and a loop chunk: the chunk's
-    frames ``chunk_range`` and the loop chunk's first (``first``) or last ``n`` frames, with
-    the host's threshold ``0.1 * min(median(conf_chunk), median(conf_loop))``."""
-    n = int(chunk_range[1]) - int(chunk_range[0])
-    r0 = int(chunk_range[0]) - int(chunk_start)
-    sl = slice(None, n) if first else slice(-n, None)
-    ca, cl = chunk.conf[r0:r0 + n], loop.conf[sl]
-    return Overlap(points_a=chunk.world_points[r0:r0 + n], conf_a=ca, points_b=loop.world_points[sl], conf_b=cl,
-                   conf_threshold=conf_threshold_rule(ca, cl),
-                   frame_indices=np.arange(int(chunk_range[0]), int(chunk_range[1])))
-
-
 class VGGTLongAdapter(PairHookAdapter):
     """Installs the hook seams on one ``VGGT_Long`` instance; ``uninstall`` restores it."""
 
@@ -153,7 +118,7 @@ class VGGTLongAdapter(PairHookAdapter):
                 p.loop_sim3_list = hooked_loops
             self._store = None
             self._finished = self._deferred = self._loops_done = False
-            self.start_loops()
+            self.start_run()
             try:
                 return orig_seq(*args, **kwargs)
             finally:
@@ -165,11 +130,11 @@ class VGGTLongAdapter(PairHookAdapter):
                     p.loop_sim3_list = original_loops
                 if self._deferred and not self._loops_done:
                     log.warning("VGGT-Long run: %d of %d loop edges arrived; post_sequential_alignment was not "
-                                "called", len(self.loop_edges), self._expected_loops())
+                                "called", len(self.ledger.loops), self._expected_loops())
                 self._store = None
-                if self.att.stats.total_fallbacks:  # the end-of-run summary
+                if self.ledger.total_fallbacks:  # the end-of-run summary
                     log.warning("VGGT-Long run: %d hook fallbacks to the host's result (%s)",
-                                self.att.stats.total_fallbacks, self.att.stats.summary())
+                                self.ledger.total_fallbacks, self.ledger.summary())
 
         process_single_chunk.__wrapped__ = orig_chunk  # type: ignore[attr-defined]
         process_long_sequence.__wrapped__ = orig_seq  # type: ignore[attr-defined]
@@ -220,14 +185,7 @@ class VGGTLongAdapter(PairHookAdapter):
     def make_overlap(self, chunk_a, chunk_b) -> Overlap:
         """The last/first ``overlap`` frames, with the host's confidence threshold
         ``0.1 * min(median(conf1), median(conf2))`` and the chunks' masks ANDed."""
-        ov = int(self.pipeline.overlap)
-        conf1, conf2 = chunk_a.conf[-ov:], chunk_b.conf[:ov]
-        mask = None
-        if chunk_a.mask is not None and chunk_b.mask is not None:  # the host ANDs the chunks' masks
-            mask = np.asarray(chunk_a.mask[-ov:], dtype=bool) & np.asarray(chunk_b.mask[:ov], dtype=bool)
-        return Overlap(points_a=chunk_a.world_points[-ov:], conf_a=conf1, points_b=chunk_b.world_points[:ov],
-                       conf_b=conf2, conf_threshold=conf_threshold_rule(conf1, conf2),
-                       frame_indices=chunk_b.frame_indices[:ov], mask=mask)
+        return Overlap.between(chunk_a, chunk_b, int(self.pipeline.overlap), conf_threshold_rule)
 
     def _expected_loops(self) -> int:
         p = self.pipeline
@@ -252,9 +210,10 @@ class VGGTLongAdapter(PairHookAdapter):
     def on_loop_entry(self, loop_index: int, entry: Any) -> Any:
         """One ``loop_sim3_list.append``: chunk data for ``post_loop_alignment``, then the hook."""
         p = self.pipeline
+        self.loop_record(loop_index, entry)
         a, b = int(entry[0]), int(entry[1])
         if not self.att.pm.hook.post_loop_alignment.get_hookimpls():
-            return self.on_loop_aligned(loop_index, entry, None, None, None, None, None, (), fire=False)
+            return entry
         try:
             item, predictions = p.loop_predict_list[loop_index]
             range_a, range_b = tuple(item[1]), tuple(item[3])
@@ -265,12 +224,12 @@ class VGGTLongAdapter(PairHookAdapter):
             loop_chunk = ChunkPrediction.from_vggt_long(predictions, frames, validate=False)
             store = self.chunk_store()
             chunk_a, chunk_b = store.get(a), store.get(b)
-            ov_a = loop_overlap(chunk_a, range_a, p.chunk_indices[a][0], loop_chunk, first=True)
-            ov_b = loop_overlap(chunk_b, range_b, p.chunk_indices[b][0], loop_chunk, first=False)
+            ov_a = Overlap.with_loop_chunk(chunk_a, range_a, loop_chunk, True, conf_threshold_rule)
+            ov_b = Overlap.with_loop_chunk(chunk_b, range_b, loop_chunk, False, conf_threshold_rule)
         except Exception as exc:  # noqa: BLE001 - a missing chunk must not stop the host
             log.warning("loop edge %d: chunk data unavailable (%s); keeping the host's transform", loop_index, exc)
-            self.att.stats.record_fallback("post_loop_alignment", loop_index, f"chunk data: {exc}")
-            return self.on_loop_aligned(loop_index, entry, None, None, None, None, None, (), fire=False)
+            self.ledger.record_fallback("post_loop_alignment", loop_index, f"chunk data: {exc}")
+            return entry
         return self.on_loop_aligned(loop_index, entry, chunk_a, chunk_b, loop_chunk, ov_a, ov_b, list(p.sim3_list))
 
     def maybe_finish_loops(self, loops: list) -> None:
@@ -283,7 +242,7 @@ class VGGTLongAdapter(PairHookAdapter):
         n = len(seq)
         for i, srt in enumerate(replacement[:n]):
             list.__setitem__(seq, i, srt)
-        for edge, srt in zip(self.loop_edges, replacement[n:]):
+        for edge, srt in zip(self.loop_edges(), replacement[n:]):
             k = edge.index
             if srt is not None:
                 list.__setitem__(loops, k, (loops[k][0], loops[k][1], srt))

@@ -151,7 +151,15 @@ class _Reader:
 
 class _CachedChunk(Mapping):
     """Chunk i's dict, read-only: camera poses and intrinsics from the scan, the rest from
-    memory or (above the cache budget) from its file, read once per use window."""
+    memory or (above the cache budget) from its file, read once per use window.  The scan
+    validated it (``validated``: converters do not check it again)."""
+
+    validated = True
+
+    @property
+    def unusable(self) -> str | None:
+        """Why the chunk has no usable pixel (its pairs fall back), or None."""
+        return self._reader.small[self._index]["_unusable"]
 
     def __init__(self, reader: _Reader, index: int):
         self._reader = reader
@@ -315,11 +323,16 @@ def scan_chunk_run(folder: str | os.PathLike, overlap: int | None = None,
     prev_images = None
     for i, p in enumerate(files):
         d = reader.read(i)
+        chunk = ChunkPrediction.from_vggt_long(d, validate=False)
+        unusable = None
         try:
-            chunk = ChunkPrediction.from_vggt_long(d, validate=False)
-            chunk.validate(require_usable=False)
+            chunk.validate()
         except ChunkValidationError as exc:
-            raise ChunkFileError(f"chunk file {p}: {exc}") from None
+            try:
+                chunk.validate(require_usable=False)     # fatal unless only the pixels are unusable
+            except ChunkValidationError as fatal:
+                raise ChunkFileError(f"chunk file {p}: {fatal}") from None
+            unusable = str(exc)
         if ref is None:
             ref = {"hw": chunk.image_shape, "K": _intrinsics_summary(chunk.intrinsics), "conf": _conf_scale(chunk.conf)}
         else:
@@ -330,7 +343,7 @@ def scan_chunk_run(folder: str | os.PathLike, overlap: int | None = None,
             per_pair.append(None if images is None or prev_images is None else _image_overlaps(prev_images, images))
         prev_images = images
         reader.small[i] = {"extrinsic": d["extrinsic"], "intrinsic": d.get("intrinsic"), "_keys": tuple(d),
-                           "_set": tuple(k for k, v in d.items() if v is not None)}
+                           "_set": tuple(k for k, v in d.items() if v is not None), "_unusable": unusable}
         if reader.keep:
             reader.full[i] = d
         del d, chunk

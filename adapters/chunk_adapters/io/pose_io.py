@@ -18,7 +18,7 @@ from scipy.spatial.transform import Rotation
 
 from chunk_adapters.io.atomic import atomic_write_text
 
-__all__ = ["read_poses", "write_poses", "detect_format", "PoseFileError", "LAYOUTS"]
+__all__ = ["read_poses", "write_poses", "write_intrinsics", "detect_format", "PoseFileError", "LAYOUTS"]
 
 
 class PoseFileError(ValueError):
@@ -147,4 +147,18 @@ def write_poses(path: str | os.PathLike, poses: np.ndarray, fmt: str = "kitti",
         lines = [" ".join(f"{v:.9f}" for v in (ts[i], *T[i, :3, 3], *q[i])) for i in range(N)]
     else:
         raise ValueError(f"unknown pose format {fmt!r}")
+    return atomic_write_text(path, "\n".join(lines) + "\n")
+
+
+def write_intrinsics(path: str | os.PathLike, intrinsics: np.ndarray) -> Path:
+    """Write VGGT-Long's ``intrinsic.txt`` atomically: ``fx fy cx cy`` (pixels) a frame.
+
+    :param intrinsics: (N,3,3) pinhole matrices, one per frame.
+    """
+    K = np.asarray(intrinsics)
+    if K.ndim != 3 or K.shape[1:] != (3, 3):
+        raise ValueError(f"write_intrinsics: expected (N,3,3) intrinsics, got shape {K.shape}")
+    if not np.all(np.isfinite(K)):
+        raise ValueError("write_intrinsics: intrinsics contain NaN/inf (a frame without intrinsics?)")
+    lines = [f"{k[0, 0]} {k[1, 1]} {k[0, 2]} {k[1, 2]}" for k in K]
     return atomic_write_text(path, "\n".join(lines) + "\n")

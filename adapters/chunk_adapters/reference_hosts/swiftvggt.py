@@ -54,7 +54,7 @@ from chunk_adapters.align.posegraph import Sim3LoopOptimizer
 from chunk_adapters.align.swift import (align_intrinsics_and_depth, apply_sim3_direct, overlap_mask, to_numpy,
                                         umeyama_sim3, unproject_depth_map_to_point_map)
 from chunk_adapters.core.sim3 import Sim3, accumulate_sim3_transforms
-from chunk_adapters.io.atomic import atomic_write_text
+from chunk_adapters.io.pose_io import write_intrinsics, write_poses
 from chunk_adapters.reference_hosts.swiftvggt_loop_closure import SwiftLoopClosureMixin, compute_sim3_ij  # noqa: F401
 
 log = logging.getLogger(__name__)
@@ -113,6 +113,16 @@ def camera_poses_from_chunks(all_camera_extrinsics: Sequence, sim3_list: Sequenc
     return poses
 
 
+def frame_intrinsics(all_camera_intrinsics: Sequence, num_imgs: int) -> np.ndarray:
+    """(N,3,3) intrinsics per frame from per-chunk ``(range, (F,3,3))`` entries (a frame in two
+    chunks takes the later chunk's)."""
+    first = np.asarray(all_camera_intrinsics[0][1])
+    K = np.full((int(num_imgs), 3, 3), np.nan, dtype=np.result_type(first.dtype, np.float32))
+    for rng, Ks in all_camera_intrinsics:
+        K[int(rng[0]):int(rng[1])] = np.asarray(Ks)
+    return K
+
+
 def save_camera_poses(all_camera_extrinsics: Sequence, all_camera_intrinsics: Sequence, sim3_list: Sequence,
                       output_path: str | os.PathLike, num_imgs: int) -> Path:
     """Write ``camera_poses.txt`` (12 numbers per frame, camera-to-world ``[R | t]``, chunk 0's
@@ -123,14 +133,8 @@ def save_camera_poses(all_camera_extrinsics: Sequence, all_camera_intrinsics: Se
         raise RuntimeError(f"{len(missing)} frames have no pose (first: {missing[0]})")
     out = Path(output_path)
     out.mkdir(parents=True, exist_ok=True)
-    text = "\n".join(" ".join(repr(float(x)) for x in p[:3].reshape(-1)) for p in poses) + "\n"
-    path = atomic_write_text(out / "camera_poses.txt", text)
-    by_frame = {}
-    for rng, K in all_camera_intrinsics:
-        K = np.asarray(K)
-        for i, f in enumerate(range(int(rng[0]), int(rng[1]))):
-            by_frame[f] = f"{K[i, 0, 0]} {K[i, 1, 1]} {K[i, 0, 2]} {K[i, 1, 2]}"
-    atomic_write_text(out / "intrinsic.txt", "\n".join(by_frame[i] for i in sorted(by_frame)) + "\n")
+    path = write_poses(out / "camera_poses.txt", poses, fmt="kitti")
+    write_intrinsics(out / "intrinsic.txt", frame_intrinsics(all_camera_intrinsics, num_imgs))
     return path
 
 
@@ -306,6 +310,10 @@ class SwiftVGGT(SwiftLoopClosureMixin):
         if self.aligned_sim3_list is None:
             raise RuntimeError("run() first")
         return camera_poses_from_chunks(self.camera_extrinsics, self.aligned_sim3_list, len(self.image_paths))
+
+    def frame_intrinsics(self) -> np.ndarray:
+        """(N,3,3) intrinsics per frame, pixels (the depth-aligned reference intrinsics)."""
+        return frame_intrinsics(self.camera_intrinsics, len(self.image_paths))
 
     def chunk_windows(self) -> list[tuple[int, int]]:
         return [(int(a), int(b)) for a, b in self.chunk_list]

@@ -61,10 +61,12 @@ import numpy as np
 from chunk_adapters.align.irls import IRLS_DEFAULTS, conf_threshold_rule, irls_config_from_host
 from chunk_adapters.align.posegraph import Sim3LoopOptimizer
 from chunk_adapters.core.chunking import DEFAULT_CHUNK_SIZE, DEFAULT_OVERLAP, chunk_windows
+from chunk_adapters.core.overlap import Overlap
 from chunk_adapters.core.prediction import ChunkPrediction, finite_ratio
 from chunk_adapters.core.sim3 import Sim3, accumulate_sim3_transforms, sim3_from_poses
-from chunk_adapters.io.atomic import atomic_save_npy, atomic_write_text
+from chunk_adapters.io.atomic import atomic_save_npy
 from chunk_adapters.io.chunk_io import chunk_path, load_chunk_file
+from chunk_adapters.io.pose_io import write_intrinsics, write_poses
 from chunk_adapters.reference_hosts.vggt_long_loop_closure import LoopClosureMixin
 
 log = logging.getLogger(__name__)
@@ -298,18 +300,17 @@ class VGGT_Long(LoopClosureMixin):  # noqa: N801 - the host's class name
 
     def _align_pair(self, chunk_idx: int) -> tuple:
         """The host's alignment of chunk ``chunk_idx + 1`` into chunk ``chunk_idx`` (point maps, IRLS)."""
-        chunk_data1 = self._load_chunk(chunk_idx)
-        chunk_data2 = self._load_chunk(chunk_idx + 1)
-        point_map1 = chunk_data1["world_points"][-self.overlap:]
-        point_map2 = chunk_data2["world_points"][: self.overlap]
-        conf1 = chunk_data1["world_points_conf"][-self.overlap:]
-        conf2 = chunk_data2["world_points_conf"][: self.overlap]
-        conf_threshold = conf_threshold_rule(conf1, conf2)
+        ov = Overlap.between(self._chunk(chunk_idx), self._chunk(chunk_idx + 1), self.overlap, conf_threshold_rule)
         # Looked up in this module's globals at call time, as the host does.
-        s, R, t = globals()["weighted_align_point_maps"](point_map1, conf1, point_map2, conf2,
-                                                         conf_threshold=conf_threshold, config=self.config)
+        s, R, t = globals()["weighted_align_point_maps"](ov.points_a, ov.conf_a, ov.points_b, ov.conf_b, ov.mask,
+                                                         conf_threshold=ov.conf_threshold, config=self.config)
         Sim3.from_tuple((s, R, t))  # raises on a non-finite or non-positive result
         return s, R, t
+
+    def _chunk(self, chunk_idx: int) -> ChunkPrediction:
+        """Chunk ``chunk_idx`` as a :class:`ChunkPrediction` (not validated: the host aligns what it saved)."""
+        return ChunkPrediction.from_vggt_long(self._load_chunk(chunk_idx), range(*self.chunk_indices[chunk_idx]),
+                                              validate=False)
 
     def _load_chunk(self, chunk_idx: int):
         """Chunk ``chunk_idx``'s dict: ``temp_storage['chunk_{i}']`` in 'cpu_memory' mode, else its file."""
@@ -366,25 +367,30 @@ class VGGT_Long(LoopClosureMixin):  # noqa: N801 - the host's class name
             poses[rng_[0]:rng_[1]] = S.apply_to_poses(c2w)
         return poses
 
+    def frame_intrinsics(self) -> np.ndarray | None:
+        """(N,3,3) intrinsics per frame in pixels of the point maps (a frame in two chunks takes
+        the later chunk's), or None when the model gives none."""
+        if not self.all_camera_intrinsics or self.all_camera_intrinsics[0][1] is None:
+            return None
+        first = np.asarray(self.all_camera_intrinsics[0][1])
+        K = np.full((len(self.img_list), 3, 3), np.nan, dtype=np.result_type(first.dtype, np.float32))
+        for rng_, Ks in self.all_camera_intrinsics:
+            if Ks is not None:
+                K[rng_[0]:rng_[1]] = np.asarray(Ks)
+        return K
+
     def save_camera_poses(self) -> Path:
+        """``camera_poses.txt`` (a 4x4 camera-to-world a line, 16 numbers) and ``intrinsic.txt``
+        (``fx fy cx cy`` a line), as the host writes them."""
         poses = self.camera_poses()
         if not np.all(np.isfinite(poses)):
             missing = np.where(~np.isfinite(poses).all(axis=(1, 2)))[0]
             raise RuntimeError(f"{len(missing)} frames have no finite pose (first: frame {missing[0]}); the model "
                                f"returned NaN/inf camera poses for them, or a chunk was not processed")
-        text = "\n".join(" ".join(repr(float(x)) for x in p.reshape(-1)) for p in poses) + "\n"
-        path = atomic_write_text(os.path.join(self.output_dir, "camera_poses.txt"), text)
-        intr_lines = []
-        for rng_, K in self.all_camera_intrinsics:
-            if K is None:
-                continue
-            for i, _ in enumerate(range(*rng_)):
-                k = np.asarray(K)[i]
-                intr_lines.append((rng_[0] + i, f"{k[0, 0]} {k[1, 1]} {k[0, 2]} {k[1, 2]}"))
-        if intr_lines:
-            by_frame = dict(intr_lines)
-            atomic_write_text(os.path.join(self.output_dir, "intrinsic.txt"),
-                              "\n".join(by_frame[i] for i in sorted(by_frame)) + "\n")
+        path = write_poses(os.path.join(self.output_dir, "camera_poses.txt"), poses, fmt="vggt_long")
+        K = self.frame_intrinsics()
+        if K is not None:
+            write_intrinsics(os.path.join(self.output_dir, "intrinsic.txt"), K)
         return path
 
     def close(self) -> None:

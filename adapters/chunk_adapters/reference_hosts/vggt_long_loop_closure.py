@@ -36,6 +36,7 @@ import numpy as np
 from chunk_adapters.align.irls import conf_threshold_rule
 from chunk_adapters.align.loop_closure import (compute_sim3_ab, loop_chunk_filename, process_loop_list,
                                                read_loop_closures, remove_duplicates)
+from chunk_adapters.core.overlap import Overlap
 from chunk_adapters.core.prediction import ChunkPrediction
 from chunk_adapters.core.sim3 import Sim3
 from chunk_adapters.io.atomic import atomic_save_npy
@@ -113,14 +114,10 @@ class LoopClosureMixin:
 
     def _align_loop_part(self, chunk_idx: int, chunk_range: Any, loop: dict, first: bool) -> tuple:
         """The loop chunk's part that shows ``chunk_range`` aligned into chunk ``chunk_idx``."""
-        n = int(chunk_range[1]) - int(chunk_range[0])
-        sl = slice(None, n) if first else slice(-n, None)
-        point_map_loop, conf_loop = loop["world_points"][sl], loop["world_points_conf"][sl]
-        r0 = int(chunk_range[0]) - int(self.chunk_indices[chunk_idx][0])
-        data = self._load_chunk(chunk_idx)
-        point_map, conf = data["world_points"][r0:r0 + n], data["world_points_conf"][r0:r0 + n]
-        s, R, t = self._aligner()(point_map, conf, point_map_loop, conf_loop,
-                                  conf_threshold=conf_threshold_rule(conf, conf_loop), config=self.config)
+        loop_chunk = ChunkPrediction.from_vggt_long(loop, validate=False)
+        ov = Overlap.with_loop_chunk(self._chunk(chunk_idx), chunk_range, loop_chunk, first, conf_threshold_rule)
+        s, R, t = self._aligner()(ov.points_a, ov.conf_a, ov.points_b, ov.conf_b, ov.mask,
+                                  conf_threshold=ov.conf_threshold, config=self.config)
         Sim3.from_tuple((s, R, t))  # raises on a non-finite or non-positive result
         return s, R, t
 
