@@ -1,42 +1,17 @@
-"""A minimal in-tree SwiftVGGT-style loop, with the host's names, call order and data.
+"""A minimal in-tree SwiftVGGT-style loop with the host's names, call order and data.
 
-Written from SwiftVGGT's documented behaviour (``swiftvggt.py``, class ``SwiftVGGT``), so
-that the adapter that patches the real host is exercised here against the same seams:
+``SwiftVGGT(args, device, dtype)`` loads the model and images and chunks them
+(``get_idx_list``); ``run()``: ``run_loop_detection`` (patch tokens of all frames once, the
+loop items), ``run_temporal_chunks`` -> ``run_single_temporal_chunk(...)`` per chunk (world-to-
+camera ``extrinsic``, depth aligned to the first chunk's intrinsics, points unprojected, the
+overlap mask, module-level :func:`umeyama_sim3` appended to ``sim3_list`` before the chunk's
+dict reaches ``temporal_chunk_list``), loop-centric chunks and ``get_sim3_for_loops``, the loop
+optimiser, :func:`accumulate_sim3_transforms`, :func:`save_camera_poses`.
 
-* ``SwiftVGGT(args, device, dtype)``: ``load_model``, ``load_images`` (all frames into
-  ``self.vgg_input``, (N,3,H,W)), ``get_idx_list(chunk_size, overlap_size)`` ->
-  ``self.num_chunks, self.chunk_list`` (``[[start, end], ...]``); the lists
-  ``camera_extrinsics``, ``camera_intrinsics``, ``temporal_chunk_list``, ``sim3_list``,
-  ``loop_prediction_list``, ``loop_sim3_list``;
-* ``run()``: ``run_loop_detection(args)`` computes the patch tokens of *all* frames once
-  (in batches of 64) and returns ``(patch_tokens, loop_results)``;
-  ``run_temporal_chunks(patch_tokens)`` calls, per chunk,
-  ``run_single_temporal_chunk(patch_tokens_chunk, images_chunk, chunk_idx, start_idx, end_idx)``;
-  then ``self.loop_optimizer.optimize(self.sim3_list, self.loop_sim3_list)``,
-  :func:`accumulate_sim3_transforms` and :func:`save_camera_poses` (module globals);
-* ``run_single_temporal_chunk`` runs the model, keeps ``extrinsic`` as world-to-camera
-  (F,3,4), aligns every frame's depth to the *first chunk's* first intrinsics
-  (:func:`align_intrinsics_and_depth`), unprojects points from depth
-  (:func:`unproject_depth_map_to_point_map`), and for chunk k > 0 builds the overlap mask
-  (:func:`overlap_mask`: depths agree within ``depth_diff_threshold`` and both depth
-  confidences exceed ``conf_threshold`` times their frame's mean; retried 0.05 looser when
-  fewer than 20 000 pixels pass), fits the module-level :func:`umeyama_sim3` ``(cur, prev)``
-  -- no IRLS -- and appends ``(s, R, t)`` to ``self.sim3_list`` *before* appending
-  ``((start, end), {'extrinsic', 'intrinsic', 'depth_map', 'depth_conf', 'points_3d'})``
-  to ``self.temporal_chunk_list`` and ``(chunk range, extrinsic)`` to ``camera_extrinsics``.
-
-Loop closure as in the host (:mod:`chunk_adapters.reference_hosts.swiftvggt_loop_closure`): the loop items
-come from the model's ``loop_pairs()`` or ``args.loop_list`` (there is no DINO descriptor
-to compute with a simulated model), the optimiser is our Sim(3) pose graph
-(:mod:`chunk_adapters.align.posegraph`).
-
-Differences, on purpose: no descriptor-based loop detection and no point-cloud export; the model is
-pluggable (see :class:`~chunk_adapters.sim.simulated_swift.SimulatedSwiftModel` for the protocol: ``load_images``,
-``patch_tokens``, ``infer_temporal_chunk``), given as an object or a zero-argument factory;
-``run()`` runs under ``torch.no_grad()`` when torch is installed, as the host's does;
-``camera_poses.txt`` is written rigid (SwiftVGGT writes ``(S @ c2w)[:3]`` with the chunk
-scale left in the rotation block) in its 12-number KITTI layout; the accumulated transforms
-are kept as ``self.aligned_sim3_list`` (the host keeps them in a local variable).
+On purpose unlike the host: loop items come from the model's ``loop_pairs()`` or
+``args.loop_list`` (no descriptors); the model is pluggable (protocol:
+:class:`~chunk_adapters.sim.simulated_swift.SimulatedSwiftModel`); ``camera_poses.txt`` is
+written rigid; the accumulated transforms are kept as ``aligned_sim3_list``.
 """
 
 from __future__ import annotations

@@ -1,51 +1,18 @@
-"""A minimal in-tree VGGT-Long-style loop, with the host's names, call order and files.
+"""A minimal in-tree VGGT-Long-style loop with the host's names, call order and files.
 
-It is written from VGGT-Long's documented behaviour, so that the adapter that patches
-the real ``VGGT_Long`` is exercised here against the same seams:
+``run()`` -> ``process_long_sequence()``: per chunk ``process_single_chunk(range, chunk_idx)``
+(``self.model.infer_chunk(paths)``, saved as ``_tmp_results_unaligned/chunk_{i}.npy`` with the
+host's keys, camera-to-world ``extrinsic``); ``del self.model``; each pair aligned by the
+module-global :func:`weighted_align_point_maps` on the last/first ``overlap`` frames with the
+host's threshold rule and appended to ``self.sim3_list``; loop closure when ``loop_enable``
+(:mod:`chunk_adapters.reference_hosts.vggt_long_loop_closure`); the loop optimiser;
+``accumulate_sim3_transforms``; ``save_camera_poses()``.  It reproduces VGGT-Long's own
+``camera_poses.txt`` (tests/test_host_reference.py).
 
-* ``run()`` lists images and calls ``process_long_sequence()``;
-* chunking: step = chunk_size - overlap, chunk i = [i*step, min(i*step+chunk_size, N));
-* ``process_single_chunk(range_1, chunk_idx)`` calls ``self.model.infer_chunk(paths)``,
-  saves ``<save_dir>/_tmp_results_unaligned/chunk_{i}.npy`` (VGGT-Long's dict keys,
-  camera-to-world ``extrinsic``) and appends ``(range, extrinsic)`` to ``all_camera_poses``;
-* after all chunks: the model is deleted, each adjacent pair is aligned on the last/first
-  ``overlap`` frames by the module-level :func:`weighted_align_point_maps` with
-  ``conf_threshold = 0.1 * min(median(conf1), median(conf2))`` and the result is appended
-  to ``self.sim3_list``; the fit is the host's (:mod:`chunk_adapters.align.irls`: spread-ratio
-  scale, Huber IRLS, ``align_method`` 'numba' (float32, default) or 'numpy', ``using_sim3``),
-  and reproduces VGGT-Long's own ``camera_poses.txt`` (tests/test_host_reference.py);
-* ``accumulate_sim3_transforms`` chains them to chunk 0 and ``save_camera_poses()`` writes
-  ``camera_poses.txt`` (one camera-to-world 4x4 per line, 16 numbers).
-
-Loop closure (``loop_enable``), in the host's order and names (see
-:mod:`chunk_adapters.reference_hosts.vggt_long_loop_closure`): ``get_loop_pairs()`` fills ``loop_list`` with
-frame pairs (from the model's ``loop_pairs()``, ``config['Loop']['loop_list']`` or a
-``loop_closures.txt``); ``process_loop_list`` + ``remove_duplicates`` turn them into chunk
-ranges of ``loop_chunk_size`` frames; each loop chunk is inferred from the frames of both
-ranges (``process_single_chunk(range_1, range_2=range_2, is_loop=True)``, saved as
-``_tmp_results_loop/loop_{a0}_{a1}_{b0}_{b1}.npy``) *before* the sequential chunks; after the
-sequential pairs its first part is aligned to chunk a and its last part to chunk b with
-``weighted_align_point_maps``, ``compute_sim3_ab`` gives the edge (a into b) for
-``loop_sim3_list``, and ``self.loop_optimizer.optimize(self.sim3_list, self.loop_sim3_list)``
-(our Sim(3) pose graph, :mod:`chunk_adapters.align.posegraph`) runs before accumulation.
-
-Differences, on purpose: the model may be
-given as an object or a zero-argument factory (called in ``run()``, as the host loads its
-model late); and when ``model`` is None and a chunk file already exists in
-``result_unaligned_dir`` it is reused instead of inferred, which is how ``vggt-align
-realign`` re-runs alignment on a cached run without touching the cached files.  Poses are
-written rigid, as the reference host's ``camera_poses.txt`` is (rotation blocks of det 1).
-
-Faults, as the host handles them (the default): a model output with the wrong shapes
-raises at once; one with NaN/inf points or poses is saved with a warning (the host saves
-whatever the model returns, so the remaining chunks are still inferred and cached); a
-pair whose alignment fails (no usable pixel: 'No matching point pairs were found!', a
-chunk file lost since it was written) raises, naming the pair.  With
-``align_fallback=True`` (``vggt-align realign`` sets it) such a pair is aligned on the
-overlap frames' camera poses instead (:func:`~chunk_adapters.core.sim3.sim3_from_poses`, from the
-poses the loop keeps in memory), a warning is logged and the pair is recorded in
-``align_fallbacks``; the run completes with one finite pose per frame whenever every
-chunk's own poses are finite.
+On purpose unlike the host: the model may be a zero-argument factory; with ``model=None`` the
+cached chunk files are reused (how realign runs); ``align_fallback=True`` aligns a pair whose
+point maps cannot be aligned on its overlap frames' camera poses instead of raising
+(``align_fallbacks`` lists them).  docs/hosts.md and docs/reliability.md have the details.
 """
 
 from __future__ import annotations

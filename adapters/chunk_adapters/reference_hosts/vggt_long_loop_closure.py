@@ -1,26 +1,9 @@
-"""Loop closure of the in-tree VGGT-Long loop (a mixin of
-:class:`chunk_adapters.reference_hosts.vggt_long.VGGT_Long`), with the host's names and order:
-
-1. ``get_loop_pairs()`` (in ``run()``, before ``process_long_sequence``): ``self.loop_list``
-   of frame pairs ``(i, j)``, i the later frame, from the model's ``loop_pairs()`` (the
-   simulator's, :class:`~chunk_adapters.sim.loop_model.LoopSimulatedModel`), else
-   ``config['Loop']['loop_list']``, else the ``loop_closures.txt`` named by
-   ``config['Loop']['loop_file']`` or found in the output folder;
-2. loop chunks (before the sequential chunks): ``process_loop_list(chunk_indices,
-   loop_list, half_window=loop_chunk_size / 2)``, ``remove_duplicates``, and per item
-   ``process_single_chunk(range_1, range_2=range_2, is_loop=True)``: the model sees the
-   frames of both ranges; the dict is saved as ``_tmp_results_loop/loop_{a0}_{a1}_{b0}_{b1}.npy``
-   (reused without a model, as realign does) and kept in ``loop_predict_list``;
-3. after the sequential pairs, per loop chunk: its first ``len(range_1)`` frames aligned to
-   chunk a's frames ``range_1``, its last ``len(range_2)`` frames to chunk b's ``range_2``,
-   both with the module-global ``weighted_align_point_maps`` and the host's threshold rule;
-   ``compute_sim3_ab`` (a into b) -> ``loop_sim3_list.append((a, b, (s, R, t)))``;
-4. ``self.loop_optimizer.optimize(self.sim3_list, self.loop_sim3_list)`` (in
-   ``process_long_sequence``), then accumulation.
-
-A loop chunk whose alignment fails raises (naming it), as the host does; with
-``align_fallback`` (realign) it is dropped with a warning instead (from both lists, so
-their positions stay paired), and so is a loop pair whose cached loop chunk file is missing.
+"""Loop closure of the in-tree VGGT-Long loop, with the host's names and order: ``get_loop_pairs``
+(frame pairs), loop chunks inferred from both places' frames before the sequential chunks
+(``_tmp_results_loop/loop_{a0}_{a1}_{b0}_{b1}.npy``), each aligned to both chunks with the
+module-global ``weighted_align_point_maps`` and combined by ``compute_sim3_ab`` (a into b) into
+``loop_sim3_list``.  With ``align_fallback`` (realign) a loop chunk that cannot be aligned or
+read is dropped with a warning instead of raising.
 """
 
 from __future__ import annotations
