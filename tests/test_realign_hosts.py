@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from chunk_adapters.align.swift import extri_intri_to_pose_encoding, pose_encoding_to_extri_intri
+from chunk_adapters.core.pose_encoding import extri_intri_to_pose_encoding, pose_encoding_to_extri_intri
 from chunk_adapters.io.chunk_run import scan_chunk_run
 from chunk_adapters.io.pose_io import read_poses
 from chunk_adapters.reference_hosts.swift_cache import CachedSwiftModel

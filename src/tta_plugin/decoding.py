@@ -1,21 +1,9 @@
-"""Differentiable decoding of a model's output into what the TTA losses need.
+"""Differentiable decoding of a model's output into what the TTA losses need (:class:`DecodedOutputs`).
 
-VGGT's forward returns a dict of batched tensors (B batch, S frames, H x W pixels):
-
-- ``pose_enc`` (B,S,9), encoding 'absT_quaR_FoV': ``[:3]`` the translation T of the
-  world-to-camera extrinsic [R|T], ``[3:7]`` the rotation R as a quaternion (x, y, z, w),
-  scalar last, ``[7]`` the vertical and ``[8]`` the horizontal field of view in radians.
-  The world frame is the chunk's first camera (OpenCV axes: x right, y down, z forward).
-- ``depth`` (B,S,H,W,1): depth along the camera z axis; ``depth_conf`` (B,S,H,W).
-- ``world_points`` (B,S,H,W,3) in the world frame; ``world_points_conf`` (B,S,H,W).
-
-There is no 'extrinsic' key: extrinsics and intrinsics must be decoded from
-``pose_enc``.  :func:`decode_vggt_outputs` does that with differentiable torch ops.  A
-model with another output format plugs in through an *output adapter*: any callable
-``adapter(outputs, image_hw) -> DecodedOutputs``.
-
-Pixel convention: pixel (row i, column j) covers [j, j+1) x [i, i+1); its centre is at
-(j + 0.5, i + 0.5).  VGGT's principal point (W/2, H/2) is then exactly the image centre.
+VGGT's ``pose_enc`` is decoded by the shared :mod:`chunk_adapters.core.pose_encoding`, with
+TTA's gradient-safety rules around it (FoV clamp, quaternion norm bound); other output
+formats plug in as ``adapter(outputs, image_hw) -> DecodedOutputs``.  Shapes, frames and the
+pixel convention (centres at j + 0.5): docs/tta.md, "Decoding".
 """
 
 from __future__ import annotations
@@ -26,9 +14,12 @@ from typing import Any, Callable, Mapping
 
 import torch
 
+from chunk_adapters.core import pose_encoding
+
 __all__ = [
     "FOV_MIN",
     "FOV_MAX",
+    "QUAT_MIN_SQ_NORM",
     "DecodedOutputs",
     "OutputAdapter",
     "quat_to_mat",
@@ -98,55 +89,20 @@ OutputAdapter = Callable[[Any, tuple[int, int]], DecodedOutputs]
 
 
 # ----------------------------------------------------------------------------- rotations
-def quat_to_mat(quat: torch.Tensor, eps: float = 1e-12) -> torch.Tensor:
-    """Rotation matrices from quaternions (x, y, z, w), scalar last, as VGGT.
+#: Lower bound of a quaternion's squared norm in :func:`quat_to_mat`: a zero quaternion
+#: (an untrained camera head can output one) gives the identity, not NaN.
+QUAT_MIN_SQ_NORM = 1e-12
 
-    The quaternion need not be unit length: the formula divides by its squared norm, so
-    any non-zero quaternion gives an exact rotation (and gradients stay defined).
 
-    :param quat: (..., 4).
-    :return: (..., 3, 3).
-    """
-    x, y, z, w = torch.unbind(quat, dim=-1)
-    two_s = 2.0 / (quat * quat).sum(-1).clamp_min(eps)
-    m = torch.stack(
-        (
-            1 - two_s * (y * y + z * z), two_s * (x * y - z * w), two_s * (x * z + y * w),
-            two_s * (x * y + z * w), 1 - two_s * (x * x + z * z), two_s * (y * z - x * w),
-            two_s * (x * z - y * w), two_s * (y * z + x * w), 1 - two_s * (x * x + y * y),
-        ),
-        dim=-1,
-    )
-    return m.reshape(quat.shape[:-1] + (3, 3))
+def quat_to_mat(quat: torch.Tensor, eps: float = QUAT_MIN_SQ_NORM) -> torch.Tensor:
+    """Rotation matrices (..., 3, 3) from quaternions (..., 4), (x, y, z, w), scalar last, as VGGT;
+    differentiable.  A quaternion need not be unit length; its squared norm is bounded below by ``eps``."""
+    return pose_encoding.quat_to_mat(quat, min_sq_norm=eps)
 
 
 def mat_to_quat(mat: torch.Tensor) -> torch.Tensor:
-    """Quaternions (x, y, z, w), w >= 0, from rotation matrices (..., 3, 3) (not for autograd)."""
-    m = mat.to(torch.float64)
-    m00, m11, m22 = m[..., 0, 0], m[..., 1, 1], m[..., 2, 2]
-    # Four candidate solutions (Shepperd); take the best conditioned one per matrix.
-    qw = torch.sqrt(torch.clamp(1 + m00 + m11 + m22, min=0)) / 2
-    qx = torch.sqrt(torch.clamp(1 + m00 - m11 - m22, min=0)) / 2
-    qy = torch.sqrt(torch.clamp(1 - m00 + m11 - m22, min=0)) / 2
-    qz = torch.sqrt(torch.clamp(1 - m00 - m11 + m22, min=0)) / 2
-    cands = torch.stack(
-        (
-            torch.stack((m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0], m[..., 1, 0] - m[..., 0, 1],
-                         4 * qw * qw), -1) / (4 * qw).clamp_min(1e-12)[..., None],
-            torch.stack((4 * qx * qx, m[..., 0, 1] + m[..., 1, 0], m[..., 0, 2] + m[..., 2, 0],
-                         m[..., 2, 1] - m[..., 1, 2]), -1) / (4 * qx).clamp_min(1e-12)[..., None],
-            torch.stack((m[..., 0, 1] + m[..., 1, 0], 4 * qy * qy, m[..., 1, 2] + m[..., 2, 1],
-                         m[..., 0, 2] - m[..., 2, 0]), -1) / (4 * qy).clamp_min(1e-12)[..., None],
-            torch.stack((m[..., 0, 2] + m[..., 2, 0], m[..., 1, 2] + m[..., 2, 1], 4 * qz * qz,
-                         m[..., 1, 0] - m[..., 0, 1]), -1) / (4 * qz).clamp_min(1e-12)[..., None],
-        ),
-        dim=-2,
-    )
-    best = torch.stack((qw, qx, qy, qz), -1).argmax(-1)
-    q = torch.gather(cands, -2, best[..., None, None].expand(best.shape + (1, 4))).squeeze(-2)
-    q = q / q.norm(dim=-1, keepdim=True)
-    q = torch.where(q[..., 3:4] < 0, -q, q)
-    return q.to(mat.dtype)
+    """Quaternions (..., 4), (x, y, z, w) with w >= 0, from rotation matrices (..., 3, 3)."""
+    return pose_encoding.mat_to_quat(mat)
 
 
 def to_homogeneous(extri: torch.Tensor) -> torch.Tensor:
@@ -167,32 +123,21 @@ def invert_rigid(T: torch.Tensor) -> torch.Tensor:
 # ---------------------------------------------------------------------- pose encoding
 def pose_encoding_to_extri_intri(pose_enc: torch.Tensor, image_hw: tuple[int, int]
                                  ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Decode VGGT's 'absT_quaR_FoV' encoding, differentiably.
+    """Decode VGGT's 'absT_quaR_FoV' encoding differentiably, FoV clamped first.
 
     :param pose_enc: (..., 9) = T (3), quaternion xyzw (4), fov_h, fov_w (radians).
     :param image_hw: (H, W) of the maps the intrinsics refer to.
     :return: world-to-camera extrinsics (..., 3, 4) and intrinsics (..., 3, 3) with
-        fy = (H/2) / tan(fov_h/2), fx = (W/2) / tan(fov_w/2), principal point (W/2, H/2);
-        each FoV is first clamped to [:data:`FOV_MIN`, :data:`FOV_MAX`] (a NaN stays NaN).
+        fy = (H/2) / tan(fov_h/2), fx = (W/2) / tan(fov_w/2), principal point (W/2, H/2)
+        (:func:`chunk_adapters.core.pose_encoding.pose_encoding_to_extri_intri`); each FoV
+        is first clamped to [:data:`FOV_MIN`, :data:`FOV_MAX`] (a NaN stays NaN).
     """
-    H, W = image_hw
-    T = pose_enc[..., :3]
-    R = quat_to_mat(pose_enc[..., 3:7])
     # VGGT's FoV activation is a ReLU: a FoV of exactly 0 (common in an untrained or
     # drifting model) gives an infinite focal length, and tan's infinite derivative there
     # turns every zero upstream gradient into NaN.  Clamping *before* tan keeps the focal
     # length finite and gives a zero (finite) gradient outside the range.
-    fov_h = pose_enc[..., 7].clamp(FOV_MIN, FOV_MAX)
-    fov_w = pose_enc[..., 8].clamp(FOV_MIN, FOV_MAX)
-    fy = (H / 2.0) / torch.tan(fov_h / 2.0)
-    fx = (W / 2.0) / torch.tan(fov_w / 2.0)
-    zeros = torch.zeros_like(fx)
-    ones = torch.ones_like(fx)
-    K = torch.stack((fx, zeros, zeros + W / 2.0,
-                     zeros, fy, zeros + H / 2.0,
-                     zeros, zeros, ones), dim=-1).reshape(fx.shape + (3, 3))
-    extri = torch.cat((R, T[..., None]), dim=-1)
-    return extri, K
+    safe = torch.cat((pose_enc[..., :7], pose_enc[..., 7:9].clamp(FOV_MIN, FOV_MAX)), dim=-1)
+    return pose_encoding.pose_encoding_to_extri_intri(safe, image_hw, min_sq_norm=QUAT_MIN_SQ_NORM)
 
 
 def extri_intri_to_pose_encoding(extri: torch.Tensor, intri: torch.Tensor, image_hw: tuple[int, int]
@@ -203,13 +148,7 @@ def extri_intri_to_pose_encoding(extri: torch.Tensor, intri: torch.Tensor, image
     :param intri: (..., 3, 3).
     :return: (..., 9).
     """
-    H, W = image_hw
-    R = extri[..., :3, :3]
-    T = extri[..., :3, 3]
-    quat = mat_to_quat(R)
-    fov_h = 2 * torch.atan((H / 2.0) / intri[..., 1, 1])
-    fov_w = 2 * torch.atan((W / 2.0) / intri[..., 0, 0])
-    return torch.cat((T, quat, fov_h[..., None], fov_w[..., None]), dim=-1)
+    return pose_encoding.extri_intri_to_pose_encoding(extri, intri, image_hw)
 
 
 # --------------------------------------------------------------------------- adapters

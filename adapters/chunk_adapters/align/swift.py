@@ -16,7 +16,7 @@ import numpy as np
 from chunk_adapters.core.sim3 import Sim3, umeyama
 
 __all__ = ["align_intrinsics_and_depth", "unproject_depth_map_to_point_map", "overlap_mask", "umeyama_sim3",
-           "apply_sim3_direct", "to_numpy", "extri_intri_to_pose_encoding", "pose_encoding_to_extri_intri"]
+           "apply_sim3_direct", "to_numpy"]
 
 
 def align_intrinsics_and_depth(Ks: np.ndarray, K_ref: np.ndarray, depths: np.ndarray):
@@ -102,69 +102,3 @@ def to_numpy(x: Any) -> np.ndarray:
     if hasattr(x, "detach"):  # a torch tensor
         return x.detach().cpu().float().numpy()
     return np.asarray(x)
-
-
-# --------------------------------------------------------------------------- VGGT's pose encoding
-def _mat_to_quat(R: np.ndarray) -> np.ndarray:
-    """(..., 3, 3) rotations -> (..., 4) unit quaternions, scalar last (x, y, z, w), w >= 0."""
-    R = np.asarray(R, dtype=np.float64)
-    m00, m11, m22 = R[..., 0, 0], R[..., 1, 1], R[..., 2, 2]
-    # Shepperd: candidates from each diagonal combination, the best-conditioned one kept
-    q = np.stack([
-        np.stack([1 + m00 - m11 - m22, R[..., 0, 1] + R[..., 1, 0], R[..., 0, 2] + R[..., 2, 0],
-                  R[..., 2, 1] - R[..., 1, 2]], -1),
-        np.stack([R[..., 0, 1] + R[..., 1, 0], 1 - m00 + m11 - m22, R[..., 1, 2] + R[..., 2, 1],
-                  R[..., 0, 2] - R[..., 2, 0]], -1),
-        np.stack([R[..., 0, 2] + R[..., 2, 0], R[..., 1, 2] + R[..., 2, 1], 1 - m00 - m11 + m22,
-                  R[..., 1, 0] - R[..., 0, 1]], -1),
-        np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1],
-                  1 + m00 + m11 + m22], -1),
-    ], -2)                                                                 # (..., 4 candidates, 4)
-    best = np.argmax(np.stack([m00 - m11 - m22, -m00 + m11 - m22, -m00 - m11 + m22, m00 + m11 + m22], -1), -1)
-    out = np.take_along_axis(q, best[..., None, None], axis=-2)[..., 0, :]
-    out = out / np.linalg.norm(out, axis=-1, keepdims=True)
-    return np.where(out[..., 3:] < 0, -out, out)
-
-
-def _quat_to_mat(q: np.ndarray) -> np.ndarray:
-    """(..., 4) quaternions (x, y, z, w; any norm) -> (..., 3, 3) rotations."""
-    q = np.asarray(q, dtype=np.float64)
-    x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    two_s = 2.0 / (q * q).sum(-1)
-    return np.stack([
-        1 - two_s * (y * y + z * z), two_s * (x * y - z * w), two_s * (x * z + y * w),
-        two_s * (x * y + z * w), 1 - two_s * (x * x + z * z), two_s * (y * z - x * w),
-        two_s * (x * z - y * w), two_s * (y * z + x * w), 1 - two_s * (x * x + y * y),
-    ], -1).reshape(q.shape[:-1] + (3, 3))
-
-
-def extri_intri_to_pose_encoding(extrinsics: np.ndarray, intrinsics: np.ndarray,
-                                 image_hw: tuple[int, int]) -> np.ndarray:
-    """VGGT's ``absT_quaR_FoV`` encoding, numpy: (..., 9) = [t (3), quaternion xyzw (4), fov_h, fov_w].
-
-    :param extrinsics: (..., 3, 4) world-to-camera ``[R | t]``.
-    :param intrinsics: (..., 3, 3); only the focal lengths enter (``fov = 2 atan(size / 2 / f)``).
-    :param image_hw: (H, W) in pixels.
-    """
-    E = np.asarray(extrinsics, dtype=np.float64)
-    K = np.asarray(intrinsics, dtype=np.float64)
-    H, W = image_hw
-    fov_h = 2.0 * np.arctan((H / 2.0) / K[..., 1, 1])
-    fov_w = 2.0 * np.arctan((W / 2.0) / K[..., 0, 0])
-    return np.concatenate([E[..., :3, 3], _mat_to_quat(E[..., :3, :3]), fov_h[..., None], fov_w[..., None]], -1)
-
-
-def pose_encoding_to_extri_intri(pose_encoding: np.ndarray, image_hw: tuple[int, int]):
-    """VGGT's decoding, numpy: ``(extrinsics (..., 3, 4) world-to-camera, intrinsics (..., 3, 3))``;
-    the principal point is the image centre ``(W / 2, H / 2)`` and ``f = size / 2 / tan(fov / 2)``."""
-    enc = np.asarray(pose_encoding, dtype=np.float64)
-    H, W = image_hw
-    R = _quat_to_mat(enc[..., 3:7])
-    E = np.concatenate([R, enc[..., :3, None]], -1)
-    K = np.zeros(enc.shape[:-1] + (3, 3))
-    K[..., 0, 0] = (W / 2.0) / np.tan(enc[..., 8] / 2.0)
-    K[..., 1, 1] = (H / 2.0) / np.tan(enc[..., 7] / 2.0)
-    K[..., 0, 2] = W / 2.0
-    K[..., 1, 2] = H / 2.0
-    K[..., 2, 2] = 1.0
-    return E, K

@@ -1,19 +1,9 @@
 """SwiftVGGT's model outputs formed from cached chunk files, for re-running its loop on a cache.
 
-A cached run (``chunk_{i}.npy``, VGGT-Long's layout: ``depth`` (F,H,W), ``depth_conf`` (F,H,W),
-camera-to-world ``extrinsic`` (F,4,4), ``intrinsic`` (F,3,3), optional ``images`` (F,3,H,W))
-holds what SwiftVGGT's heads predicted, up to its pose head's encoding.  SwiftVGGT decodes
-``pose_enc`` with VGGT's ``pose_encoding_to_extri_intri``, so the model outputs are formed as:
-
-* ``depth`` and ``depth_conf``: the chunk file's, float32;
-* ``pose_enc``: VGGT's ``extri_intri_to_pose_encoding`` of the chunk's world-to-camera
-  extrinsics (the inverse of the stored camera-to-world) and its intrinsics at the point
-  maps' size (H, W); then decoded as the host does (:func:`pose_encoding_to_extri_intri`):
-  the principal point becomes the image centre, the focal lengths survive, float32.
-
-:class:`CachedSwiftModel` serves them through the in-tree SwiftVGGT's model protocol
-(``load_images``, ``patch_tokens``, ``infer_temporal_chunk``; see
-:class:`~chunk_adapters.reference_hosts.swiftvggt.SwiftVGGT`).
+``depth``/``depth_conf`` come from the chunk file; ``pose_enc`` is VGGT's encoding
+(:mod:`chunk_adapters.core.pose_encoding`) of the stored poses, decoded as SwiftVGGT decodes
+it.  :class:`CachedSwiftModel` serves them through the in-tree SwiftVGGT's model protocol
+(docs/hosts.md, realign on a SwiftVGGT cache).
 """
 
 from __future__ import annotations
@@ -24,7 +14,8 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from chunk_adapters.align.swift import extri_intri_to_pose_encoding, pose_encoding_to_extri_intri, to_numpy
+from chunk_adapters.align.swift import to_numpy
+from chunk_adapters.core.pose_encoding import extri_intri_to_pose_encoding, pose_encoding_to_extri_intri
 from chunk_adapters.io.chunk_io import chunk_path, load_chunk_file
 
 __all__ = ["swift_outputs_from_chunk", "CachedSwiftModel"]
