@@ -17,6 +17,9 @@ rank  room                                            what it is
 6     ``vggt_align``                                  the user tools (realign, eval, plots, CLI)
 ====  ==============================================  ==========================================
 
+A plugin room (``tta_plugin``) imports from ``chunk_adapters`` only the contract
+(``chunk_adapters.core.*``) and the package face (``chunk_adapters``).
+
 Every import is read from the source with :mod:`ast`, including imports inside functions.
 """
 
@@ -153,6 +156,23 @@ def test_no_import_from_a_lower_layer_to_a_higher_one(module):
     assert not bad, f"{module} (room {name}, layer {rank}) imports " + ", ".join(bad)
 
 
+#: What a plugin room may import from chunk_adapters: the contract and the package face.
+PLUGIN_ROOMS = ("tta_plugin",)
+
+
+def chunk_adapters_imports_beyond_the_contract(module: str) -> list[str]:
+    """The chunk_adapters modules ``module`` imports other than ``chunk_adapters.core.*``
+    and the package ``chunk_adapters`` itself."""
+    return sorted(t for t in GRAPH[module] if t.split(".")[0] == "chunk_adapters" and t != "chunk_adapters"
+                  and not t.startswith("chunk_adapters.core"))
+
+
+@pytest.mark.parametrize("module", sorted(m for m in MODULES if room(m)[0] in PLUGIN_ROOMS))
+def test_plugins_import_only_the_contract_and_the_package_face(module):
+    bad = chunk_adapters_imports_beyond_the_contract(module)
+    assert not bad, f"{module} imports {', '.join(bad)}; a plugin may import chunk_adapters.core.* and chunk_adapters"
+
+
 def test_the_checker_sees_a_violation_and_a_cycle():
     """The checks above can fail: a synthetic upward import and a synthetic cycle."""
     saved = {k: set(v) for k, v in GRAPH.items()}
@@ -160,6 +180,9 @@ def test_the_checker_sees_a_violation_and_a_cycle():
         GRAPH["chunk_adapters.core.sim3"].add("vggt_align.realign")
         with pytest.raises(AssertionError, match="vggt_align.realign"):
             test_no_import_from_a_lower_layer_to_a_higher_one("chunk_adapters.core.sim3")
+        GRAPH["tta_plugin.plugin"].add("chunk_adapters.hosts.base")
+        with pytest.raises(AssertionError, match="chunk_adapters.hosts.base"):
+            test_plugins_import_only_the_contract_and_the_package_face("tta_plugin.plugin")
         GRAPH["chunk_adapters.core.chunking"].add("chunk_adapters.core.sim3")
         GRAPH["chunk_adapters.core.sim3"].add("chunk_adapters.core.chunking")
         assert _cycle() is not None

@@ -11,7 +11,8 @@ from tta_fixtures import CHUNK, RES, FakePipeline, FakeVGGTLongModel, random_mod
 
 import tta_plugin
 from chunk_adapters.core.guards import make_plugin_manager
-from tta_plugin.plugin import TTAPlugin, find_model
+from chunk_adapters.hosts.base import resolve_torch_model
+from tta_plugin.plugin import TTAPlugin
 from tta_plugin.testing.synthetic import write_images
 
 pytestmark = pytest.mark.usefixtures("torch_one_thread")
@@ -21,10 +22,13 @@ LR = 3e-3
 
 
 def run_chunks(pm, pipeline, n_chunks: int, images_of, model=None) -> None:
+    """Fire the hook as the host adapters do: ``model`` defaults to the module behind
+    ``pipeline.model``, found at each call."""
     for k in range(n_chunks):
         idx = list(range(k * CHUNK, (k + 1) * CHUNK))
+        hook_model = model if model is not None else resolve_torch_model(getattr(pipeline, "model", None))
         pm.hook.pre_chunk_inference(pipeline=pipeline, chunk_index=k, frame_indices=idx, images=images_of(k),
-                                    model=model)
+                                    model=hook_model)
 
 
 def tensor_chunk(k: int) -> torch.Tensor:
@@ -75,15 +79,24 @@ def test_host_tensor_is_not_modified_and_is_reduced_when_kept():
     assert plugin.stats[1].steps == 3 and plugin.stats[1].image_hw == (14, 28)
 
 
-def test_model_lookup_order():
+def test_the_hook_model_is_adapted_and_an_explicit_model_wins():
     a, b, c = random_model(1), random_model(2), random_model(3)
-    assert find_model(FakePipeline(FakeVGGTLongModel(a)), c) is a      # pipeline.model.model
-    assert find_model(FakePipeline(b), c) is b                          # pipeline.model
-    assert find_model(FakePipeline(None), c) is c                        # the hook's argument
-    assert find_model(FakePipeline(object()), None) is None
+    # the adapters' lookup, whose result the hook passes: pipeline.model.model, then pipeline.model
+    assert resolve_torch_model(FakePipeline(FakeVGGTLongModel(a)).model) is a
+    assert resolve_torch_model(FakePipeline(b).model) is b
+    assert resolve_torch_model(FakePipeline(object()).model) is None
+    plugin = TTAPlugin(resolution=RES, source="current", steps=1)
+    plugin.pre_chunk_inference(pipeline=FakePipeline(FakeVGGTLongModel(a)), chunk_index=0, frame_indices=range(CHUNK),
+                               images=tensor_chunk(0), model=c)
+    assert plugin.stats[0].steps == 1 and plugin.adapter.model is c       # the hook's model, not pipeline.model's
+    explicit = TTAPlugin(model=b, resolution=RES, source="current", steps=1)
+    explicit.pre_chunk_inference(pipeline=None, chunk_index=0, frame_indices=range(CHUNK), images=tensor_chunk(0),
+                                 model=c)
+    assert explicit.stats[0].steps == 1 and explicit.adapter.model is b   # TTAPlugin(model=...) wins
     plugin = TTAPlugin(resolution=RES)
     plugin.pre_chunk_inference(pipeline=FakePipeline(None), chunk_index=0, frame_indices=[0], images=[], model=None)
-    assert plugin.stats[0].skip_reason == "no model found"
+    plugin.pre_chunk_inference(pipeline=FakePipeline(a), chunk_index=1, frame_indices=[0], images=[], model=object())
+    assert [s.skip_reason for s in plugin.stats] == ["no model found", "no model found"]
 
 
 def test_model_loaded_late_and_deleted_by_the_host_is_not_kept_alive():

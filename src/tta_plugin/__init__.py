@@ -22,7 +22,7 @@ from .config import TTAConfig
 from .decoding import DecodedOutputs, decode_vggt_outputs, matrix_output_adapter
 from .losses import LossTerms, compute_losses
 from .params import NormParameters, select_norm_parameters
-from .plugin import TTAPlugin, find_model, host_resolution, install
+from .plugin import TTAPlugin, host_resolution, install
 
 __all__ = [
     "TTAConfig",
@@ -30,7 +30,6 @@ __all__ = [
     "TestTimeAdapter",
     "ChunkStats",
     "install",
-    "find_model",
     "host_resolution",
     "DecodedOutputs",
     "decode_vggt_outputs",

@@ -1,15 +1,8 @@
-"""The ``pre_chunk_inference`` hook implementation and ``install`` / ``uninstall``.
+"""The ``pre_chunk_inference`` hook implementation (:class:`TTAPlugin`) and :func:`install`.
 
-Protocol (``config.source``):
-
-- 'previous' (default, the paper's): before chunk k is inferred, the model is adapted on
-  the frames of chunk k-1, which the plugin kept from the previous hook call.  Chunk 0
-  is inferred with the original model.
-- 'current': before chunk k is inferred, the model is adapted on chunk k's own frames.
-
-The plugin never raises into the host: every failure becomes a ``skip_reason`` in
-``stats`` and a logged warning.  Loop-closure inferences do not call the hook, so they
-see the model as the last sequential adaptation left it.
+The plugin adapts the torch model the host adapter passes to the hook (or the one given to
+it), under the 'previous' (paper) or 'current' protocol, and never raises into the host:
+a failure becomes a ``skip_reason`` in ``stats``.  docs/tta.md describes the protocol.
 """
 
 from __future__ import annotations
@@ -23,7 +16,6 @@ import torch
 from torch import nn
 
 from chunk_adapters.core.hookspecs import hookimpl
-from chunk_adapters.hosts.base import resolve_torch_model
 
 from .adapter import ChunkStats, ModelForward, TestTimeAdapter
 from .config import TTAConfig
@@ -32,18 +24,7 @@ from .frames import prepare_frames
 
 log = logging.getLogger(__name__)
 
-__all__ = ["TTAPlugin", "install", "find_model", "host_resolution"]
-
-
-def find_model(pipeline: Any, hook_model: Any = None) -> nn.Module | None:
-    """The torch model to adapt: the module behind the host's ``pipeline.model``
-    (VGGT-Long's adapter object holds the torch VGGT as ``.model``; SwiftVGGT's
-    ``pipeline.model`` is the module itself), found as the adapters find it
-    (:func:`chunk_adapters.hosts.base.resolve_torch_model`), else the hook's ``model``."""
-    found = resolve_torch_model(getattr(pipeline, "model", None))
-    if isinstance(found, nn.Module):
-        return found
-    return hook_model if isinstance(hook_model, nn.Module) else None
+__all__ = ["TTAPlugin", "install", "host_resolution"]
 
 
 def host_resolution(pipeline: Any) -> int | None:
@@ -72,8 +53,9 @@ class TTAPlugin:
     """Test-time adaptation as a ``vggt_align`` plugin.
 
     :param config: :class:`TTAConfig`; keyword ``overrides`` replace its fields.
-    :param model: the torch model to adapt; None looks it up at every hook call (see
-        :func:`find_model`), so a model the host loads inside ``run()`` is found.
+    :param model: the torch model to adapt; None adapts the ``model`` each hook call passes
+        (the host adapter finds it at that call, so a model the host loads inside ``run()``
+        is found), held through a weak reference.
     :param output_adapter: decoder for a non-VGGT output format.
     :param forward: ``forward(model, images (1,S,3,H,W)) -> outputs`` for a model that is
         not called as ``model(images)``.
@@ -119,10 +101,12 @@ class TTAPlugin:
         self._adapters.append(ad)
         return ad
 
-    def resolve_model(self, pipeline: Any, hook_model: Any = None) -> nn.Module | None:
+    def resolve_model(self, hook_model: Any = None) -> nn.Module | None:
+        """The model to adapt: the one given to the plugin, else the hook's ``model`` when it
+        is an ``nn.Module``, else None."""
         if self.model is not None:
             return self.model
-        return find_model(pipeline, hook_model)
+        return hook_model if isinstance(hook_model, nn.Module) else None
 
     # ------------------------------------------------------------------ hook
     @hookimpl
@@ -146,7 +130,7 @@ class TTAPlugin:
         indices = [int(i) for i in frame_indices] if frame_indices is not None else []
         if self._held is not None and chunk_index <= self._held.chunk_index:
             self._held = None  # a new run (or a re-run) of the host
-        model = self.resolve_model(pipeline, hook_model)
+        model = self.resolve_model(hook_model)
         try:
             if model is None:
                 self.stats.append(ChunkStats(chunk=chunk_index, skip_reason="no model found"))
@@ -193,7 +177,7 @@ class TTAPlugin:
     def uninstall(self) -> None:
         """Detach from the host (if installed) and restore the model(s) bit-exactly."""
         if self.pipeline is not None:
-            from chunk_adapters.hosts.registry import detach
+            from chunk_adapters import detach
             try:
                 detach(self.pipeline, self)
             finally:
@@ -217,8 +201,7 @@ def install(pipeline: Any, model: nn.Module | None = None, *, config: TTAConfig 
             **config_fields: Any) -> TTAPlugin:
     """Attach test-time adaptation to a host pipeline (VGGT-Long / SwiftVGGT, real or in-tree).
 
-    :param model: the torch model; None finds it at hook time (``pipeline.model.model``,
-        then ``pipeline.model``, then the model the adapter passes).
+    :param model: the torch model; None adapts the model the host adapter passes to the hook.
     :param config_fields: :class:`TTAConfig` fields, e.g. ``steps=3, lr=1e-4``.
     :return: the plugin; ``plugin.uninstall()`` detaches it and restores the model.
 
@@ -226,7 +209,7 @@ def install(pipeline: Any, model: nn.Module | None = None, *, config: TTAConfig 
         TypeError: when ``pipeline`` is not a supported host, or a field name is unknown.
         ValueError: for an invalid config value.
     """
-    from chunk_adapters.hosts.registry import attach
+    from chunk_adapters import attach
 
     plugin = TTAPlugin(config, model=model, output_adapter=output_adapter, forward=forward, **config_fields)
     attach(pipeline, plugin)
