@@ -1,16 +1,16 @@
-"""The guards of the hook contract: plugin managers, entry-point loading, guarded hook
-calls and the validators of hook answers.
+"""The guards of the hook contract: plugin managers, guarded entry-point loading, guarded
+hook calls and the validators of hook answers.
 
-Every adapter calls hooks through :func:`call_guarded`, each plugin inside its own guard,
-so a plugin that raises or answers nonsense never stops the host.  An :class:`Attachment`
-is what a pipeline carries while plugins are attached (see
-:mod:`chunk_adapters.hosts.registry`).
+Every adapter calls hooks through :func:`call_guarded`, each plugin inside its own guard, so
+a plugin that raises or answers nonsense never stops the host; docs/reliability.md.
 """
 
 from __future__ import annotations
 
+import importlib.metadata
 import logging
 import math
+import os
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
@@ -26,6 +26,9 @@ log = logging.getLogger(__name__)
 __all__ = [
     "make_plugin_manager",
     "load_entry_point_plugins",
+    "register_entry_point_plugins",
+    "entry_points_enabled",
+    "NO_ENTRY_POINTS_ENV",
     "Attachment",
     "HookStats",
     "call_guarded",
@@ -42,13 +45,67 @@ def make_plugin_manager() -> pluggy.PluginManager:
     return pm
 
 
-def load_entry_point_plugins(pm: pluggy.PluginManager, name: str | None = None) -> int:
-    """Register plugins published under the ``vggt_align.plugins`` entry-point group.
+#: Set to 1 (or true/yes/on) to stop ``attach()`` from loading entry-point plugins.
+NO_ENTRY_POINTS_ENV = "VGGT_ALIGN_NO_ENTRY_POINTS"
+_TRUE, _FALSE = ("1", "true", "yes", "on"), ("", "0", "false", "no", "off")
 
-    :param name: only load the entry point of that name.
-    :return: the number of plugins loaded.
+
+def entry_points_enabled(requested: bool | None = None) -> bool:
+    """Whether entry-point plugins are loaded: ``requested`` when it is True or False, else
+    not when the environment variable :data:`NO_ENTRY_POINTS_ENV` is set to a true value.
+
+    Raises:
+        ValueError: the variable holds something else than 1/0, true/false, yes/no, on/off.
     """
-    return pm.load_setuptools_entrypoints(ENTRY_POINT_GROUP, name=name)
+    if requested is not None:
+        if not isinstance(requested, bool):
+            raise TypeError(f"entry_points must be True, False or None, got {requested!r}")
+        return requested
+    raw = os.environ.get(NO_ENTRY_POINTS_ENV, "")
+    value = raw.strip().lower()
+    if value in _TRUE:
+        return False
+    if value in _FALSE:
+        return True
+    raise ValueError(f"{NO_ENTRY_POINTS_ENV}={raw!r}: expected 1/0, true/false, yes/no or on/off")
+
+
+def register_entry_point_plugins(pm: pluggy.PluginManager, name: str | None = None) -> dict[str, Any]:
+    """Register the plugins published under the ``vggt_align.plugins`` entry-point group,
+    each inside its own guard.
+
+    An entry point may name a module, an instance or a class (registered as a fresh
+    instance, so each plugin manager gets its own).  One whose import, instantiation or
+    registration fails is logged as a warning naming the entry point and the error, and
+    the others are still registered.  A name already registered (or blocked) is skipped.
+
+    :param name: only the entry point of that name.
+    :return: entry-point name -> the registered plugin object, in load order.
+    """
+    loaded: dict[str, Any] = {}
+    for ep in importlib.metadata.entry_points(group=ENTRY_POINT_GROUP):
+        if (name is not None and ep.name != name) or pm.get_plugin(ep.name) is not None or pm.is_blocked(ep.name):
+            continue
+        try:
+            obj = ep.load()
+            if isinstance(obj, type):
+                obj = obj()
+            pm.register(obj, name=ep.name)
+        except Exception as exc:  # noqa: BLE001 - a third-party plugin must never stop the install
+            if pm.get_plugin(ep.name) is not None:   # pluggy keeps what it registered before the failure
+                pm.unregister(name=ep.name)
+            dist = getattr(ep, "dist", None)
+            origin = f" (distribution {dist.name} {dist.version})" if dist is not None else ""
+            log.warning("entry point %r = %r of group %s%s not loaded (%s: %s); the other plugins are installed",
+                        ep.name, ep.value, ENTRY_POINT_GROUP, origin, type(exc).__name__, exc)
+            continue
+        loaded[ep.name] = obj
+    return loaded
+
+
+def load_entry_point_plugins(pm: pluggy.PluginManager, name: str | None = None) -> int:
+    """:func:`register_entry_point_plugins`; the number of plugins registered."""
+    return len(register_entry_point_plugins(pm, name=name))
 
 
 @dataclass
@@ -234,7 +291,9 @@ def valid_sim3_list(expected_len: int) -> Callable[[Any], bool]:
 
 @dataclass
 class Attachment:
-    """What a pipeline carries while plugins are attached: manager, adapter, stats."""
+    """What a pipeline carries while plugins are attached: manager, adapter, stats, the
+    plugins attached explicitly (``plugins``) and those loaded from entry points
+    (``entry_point_plugins``: entry-point name -> plugin object)."""
 
     pipeline: Any
     pm: pluggy.PluginManager
@@ -242,6 +301,7 @@ class Attachment:
     adapter: Any = None
     host: str = ""
     plugins: list = field(default_factory=list)
+    entry_point_plugins: dict = field(default_factory=dict)
 
     def guarded(self, hook: str, index: int | None, validate: Callable[[Any], bool] | None = None,
                 **kwargs: Any) -> Any:

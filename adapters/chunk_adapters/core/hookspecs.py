@@ -1,16 +1,11 @@
-"""Hook specifications: what the host side calls, and what plugins may answer.
+"""Hook specifications: what the host side calls, and what plugins may answer with ``@hookimpl``.
 
-The host side (the adapters in this package) defines and calls these hooks; plugins
-(``sgia_plugin``, ``tta_plugin``, or a third party's) only implement them with
-``@hookimpl``.  Plugins are also discovered through the ``vggt_align.plugins``
-entry-point group, see :mod:`chunk_adapters.hosts.registry`.
-
-Frames: every transform passed to or returned from a hook maps chunk b (the later
-chunk, ``pair_index + 1``) into chunk a's frame (``pair_index``): ``x_a = s R x_b + t``.
-
-Guards: the adapters call every hook through :func:`chunk_adapters.hosts.registry.call_guarded`,
-each plugin on its own, so a plugin that raises or answers nonsense never stops the host
-or another plugin; see docs/reliability.md.
+Plugins are attached explicitly or published under the ``vggt_align.plugins`` entry-point
+group, which the first ``attach()`` on a pipeline loads
+(:func:`chunk_adapters.core.guards.register_entry_point_plugins`).  Every transform passed to
+or returned from a hook maps chunk b (``pair_index + 1``) into chunk a's frame:
+``x_a = s R x_b + t``.  The adapters call each hook through
+:func:`chunk_adapters.core.guards.call_guarded`, each plugin in its own guard (docs/reliability.md).
 """
 
 from __future__ import annotations

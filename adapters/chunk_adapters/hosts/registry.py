@@ -1,13 +1,9 @@
 """Which host adapter a pipeline gets, and the per-pipeline attachments.
 
-A pipeline (a host object) gets one :class:`pluggy.PluginManager` and one host adapter
-the first time a plugin is attached to it; both go away when the last plugin detaches,
-leaving the host object exactly as it was.  Nothing is stored on the host object
-itself: the registry is keyed by the object's identity.
-
-The built-in adapters (VGGT-Long, SwiftVGGT) are imported here and listed first; a third
-party adds its own with :func:`register_adapter_factory`.  The adapter modules import
-nothing from this module, so there is no import cycle.
+The first plugin attached to a pipeline creates its plugin manager, installs the host adapter
+and loads the ``vggt_align.plugins`` entry-point plugins; the last detach removes them all and
+leaves the host object as it was.  Nothing is stored on the host object (the registry is keyed
+by its identity).  Third-party host adapters join through :func:`register_adapter_factory`.
 """
 
 from __future__ import annotations
@@ -16,7 +12,8 @@ import logging
 import types
 from typing import Any, Callable
 
-from chunk_adapters.core.guards import Attachment, HookStats, make_plugin_manager
+from chunk_adapters.core.guards import (Attachment, HookStats, entry_points_enabled, make_plugin_manager,
+                                        register_entry_point_plugins)
 from chunk_adapters.hosts import swiftvggt, vggt_long
 
 log = logging.getLogger(__name__)
@@ -76,25 +73,35 @@ class AlreadyInstalledError(RuntimeError):
     """A second plugin of the same class was attached to one pipeline."""
 
 
-def attach(pipeline: Any, plugin: Any, name: str | None = None) -> Attachment:
+def attach(pipeline: Any, plugin: Any, name: str | None = None, entry_points: bool | None = None) -> Attachment:
     """Register ``plugin`` for ``pipeline``, installing the host adapter on first use.
 
+    The first attach also registers the ``vggt_align.plugins`` entry-point plugins, each in
+    its own guard (a broken one is a warning, never a failed install), listed in
+    ``Attachment.entry_point_plugins``; plugins attached explicitly are asked before them.
     Attaching the same plugin object twice is a no-op (never double-applied).  A second,
     different object of the same class is refused (two SGIA or two TTA plugins on one
     pipeline would both act), unless the class sets ``allow_multiple = True``.
+
+    :param entry_points: load the entry-point plugins on the first attach; None: unless the
+        environment sets ``VGGT_ALIGN_NO_ENTRY_POINTS=1``.  Ignored on later attaches.
 
     Raises:
         TypeError: when ``pipeline`` is not a supported host (the message names the
             missing attribute).
         AlreadyInstalledError: another plugin of the same class is attached already.
+        ValueError: ``VGGT_ALIGN_NO_ENTRY_POINTS`` holds an unreadable value.
     """
     att = get_attachment(pipeline)
     if att is None:
+        load = entry_points_enabled(entry_points)
         host, factory = select_adapter(pipeline)
         att = Attachment(pipeline=pipeline, pm=make_plugin_manager(), stats=HookStats(), host=host)
         att.adapter = factory(pipeline, att)
         att.adapter.install()
         _ATTACHMENTS[id(pipeline)] = att
+        if load:
+            att.entry_point_plugins = register_entry_point_plugins(att.pm)
     if any(p is plugin for p in att.plugins):
         return att
     if not getattr(plugin, "allow_multiple", False):
@@ -124,6 +131,10 @@ def detach(pipeline: Any, plugin: Any) -> None:
     if att.pm.is_registered(plugin):
         att.pm.unregister(plugin)
     if not att.plugins:
+        for loaded in att.entry_point_plugins.values():
+            if att.pm.is_registered(loaded):
+                att.pm.unregister(loaded)
+        att.entry_point_plugins = {}
         try:
             att.adapter.uninstall()
         finally:
