@@ -1,14 +1,8 @@
 """Overlap IRLS speed: the vectorised ``weighted_align_point_maps`` against VGGT-Long's numpy and
-numba procedures, written as straightforward reference code (``irls_reference.py``: per-frame
-masking and concatenation, centred copies and a fresh weighted fit per iteration; the numba
-column uses ``@njit`` kernels as the host does, and is left out when numba is not installed).
+numba procedures written as straightforward reference code (``irls_reference.py``); docs/benchmarks.md.
 
-All run on the same overlap (default 30 frames at 294x518: 4.6 M correspondences), in a
-shuffled order per repeat; the whole call is timed (correspondences included); numba's
-compilation is done before timing, as the host warms it up.  Prints medians, spread and the
-speed-ups of each vectorised path over its host procedure, and how far the results agree.
-
-    python benchmarks/bench_irls.py [--frames 30 --height 294 --width 518 --repeats 5 --json F]
+    python benchmarks/bench_irls.py [--frames 30 --height 294 --width 518 --repeats 5 --out DIR]
+    python benchmarks/bench_irls.py --quick --out /tmp/q      # seconds: a 2x24x40 overlap, one repeat
 """
 
 from __future__ import annotations
@@ -17,16 +11,18 @@ import argparse
 import random
 import statistics
 import time
-from pathlib import Path
 
 import irls_reference as ref
 import numpy as np
+from cli_options import parse_run_args, write_json
 from scipy.spatial.transform import Rotation
 
 from chunk_adapters.align.irls import conf_threshold_rule, weighted_align_point_maps
 from chunk_adapters.core.sim3 import Sim3
-from chunk_adapters.io.atomic import atomic_write_json
 from chunk_adapters.reference_hosts.vggt_long import default_config
+
+#: --quick: the same procedures on a 2-frame 24x40 overlap, one repeat
+QUICK = {"frames": 2, "height": 24, "width": 40, "repeats": 1}
 
 
 def make_overlap(frames, h, w, seed=0):
@@ -61,8 +57,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--width", type=int, default=518)
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--json", type=Path, default=Path(__file__).parent / "results" / "irls.json")
-    args = ap.parse_args(argv)
+    args, out_dir = parse_run_args(ap, argv, QUICK)
     pa, c1, pb, c2, true = make_overlap(args.frames, args.height, args.width, args.seed)
     thr = conf_threshold_rule(c1, c2)
     n_corr = int(((c1 > thr) & (c2 > thr)).sum())
@@ -83,6 +78,7 @@ def main(argv=None) -> dict:
             times[name].append(time.perf_counter() - t0)
     med = {k: statistics.median(v) for k, v in times.items()}
     res = {
+        "quick": bool(args.quick),
         "correspondences": n_corr, "shape": [args.frames, args.height, args.width], "repeats": args.repeats,
         "numba_installed": ref.HAVE_NUMBA,
         "median_s": med, "min_s": {k: min(v) for k, v in times.items()}, "max_s": {k: max(v) for k, v in times.items()},
@@ -105,8 +101,7 @@ def main(argv=None) -> dict:
               f"(scales agree to {res['agreement_numba']:.1e})")
     else:
         print("  numba not installed: no host numba column")
-    atomic_write_json(args.json, res)
-    print(f"  json: {args.json}")
+    print(f"  json: {write_json(out_dir, 'irls.json', res)}")
     return res
 
 

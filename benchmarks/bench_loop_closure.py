@@ -1,32 +1,11 @@
-"""Loop closure with SGIA on KITTI 00, 05 and 07, both in-tree loops, several seeds.
+"""Loop closure with SGIA on KITTI 00, 05 and 07, both in-tree loops, several seeds (docs/benchmarks.md).
 
-For every (host, sequence, seed) the simulated model (``SimConfig`` at small point maps,
-12 x 40 pixels) predicts each chunk once (a cache shared by all variants), and these
-variants run on the same predictions:
+Every variant (host, host + loop closure, SGIA with the host's or its own loop edges, the
+global solve, an injected false loop) runs on the same simulated predictions; ATE over seeds
+and the loop-closure time per edge.  Writes ``loop_closure.json`` and ``loop_closure.md``.
 
-* ``host``            the host's sequential alignment only;
-* ``host+LC``         plus its loop closure (loop chunks, loop edges, our Sim(3) pose graph);
-* ``SGIA``            SGIA's pairwise rule (``mode='sequential'``), no loop closure;
-* ``SGIA+LC host``    SGIA on the sequential pairs, the host's own loop edges;
-* ``SGIA+LC SGIA``    SGIA on the pairs and on the loop edges (g_a / g_b, the gate);
-* ``global+LC``       the global solve with the loop edges as measurements;
-* ``host+LC false`` / ``SGIA+LC false``: the same with one injected false loop (two places
-  at least 150 m apart predicted as one, :class:`chunk_adapters.sim.loop_model.LoopSimulatedModel`).
-
-Loop pairs come from the ground truth (:func:`chunk_adapters.sim.loop_model.loop_pairs_from_trajectory`:
-within 5 m, at least 100 frames apart, same heading within 30 deg, NMS 25 frames).  The
-simulator's error model is its default (``SimConfig``): a per-chunk scale bias of
-N(4 %, 1 %) across each chunk (about +2 % per overlap step, the same sign every step), a
-yaw bend of N(0, 0.2 deg) per chunk, 1 % depth noise, 2 % outliers.
-
-ATE is the RMSE after a Sim(3) Umeyama alignment to the ground truth (metres), averaged
-over the seeds, with the standard deviation over the seeds.  The timing columns are per loop
-edge: the host's loop alignment (two alignments and the composition), SGIA's
-``post_loop_alignment`` and the pose graph (divided by the number of edges), medians over
-the runs, on this machine's CPU.
-
-Run (about 8 minutes on one core):  ``python benchmarks/bench_loop_closure.py``
-Writes ``benchmarks/results/loop_closure.json`` and ``benchmarks/results/loop_closure.md``.
+    python benchmarks/bench_loop_closure.py [--out DIR]        # about 8 minutes on one core
+    python benchmarks/bench_loop_closure.py --quick --out /tmp/q   # 07, seed 0, five variants
 """
 
 from __future__ import annotations
@@ -41,18 +20,17 @@ import time
 from pathlib import Path
 
 import numpy as np
+from cli_options import parse_run_args, write_json, write_text
+from kitti_data import trajectory
 
 import sgia_plugin
 from chunk_adapters.reference_hosts.swiftvggt import SwiftVGGT
 from chunk_adapters.reference_hosts.vggt_long import VGGT_Long, default_config
 from chunk_adapters.sim.loop_model import LoopSimulatedModel, far_pair, loop_pairs_from_trajectory
-from chunk_adapters.sim.model import SimConfig, SimulatedModel, load_trajectory
+from chunk_adapters.sim.model import SimConfig, SimulatedModel
 from chunk_adapters.sim.simulated_swift import SimulatedSwiftModel
 from vggt_align import evaluation
 
-ROOT = Path(__file__).resolve().parents[1]
-RESULTS = ROOT / "benchmarks" / "results"
-KITTI = ROOT.parent / "shared" / "data" / "kitti_odometry_gt"
 CHUNK, OVERLAP = 60, 30
 
 VARIANTS = {                         # name -> (loop closure, SGIA options or None, false loop)
@@ -66,6 +44,9 @@ VARIANTS = {                         # name -> (loop closure, SGIA options or No
     "SGIA+LC false loop": (True, {"mode": "sequential"}, True),
 }
 TABLE = ["host", "host+LC", "SGIA", "SGIA+LC host edges", "SGIA+LC SGIA edges", "global+LC"]
+#: --quick: KITTI 07 (the loop at its end), seed 0, both hosts, the loop-closure variants
+QUICK = {"seqs": ["07"], "seeds": [0],
+         "variants": ["host+LC", "host+LC false loop", "SGIA+LC SGIA edges", "SGIA+LC false loop", "global+LC"]}
 
 log = logging.getLogger("bench_loop_closure")
 
@@ -91,15 +72,6 @@ class CachedModel:
         from chunk_adapters.sim.model import frame_number
 
         return self.predict_chunk([frame_number(p) for p in image_paths])
-
-
-def trajectory(seq: str) -> np.ndarray:
-    path = KITTI / f"{seq}.txt"
-    if path.is_file():
-        return load_trajectory(path)
-    if seq == "07":
-        return load_trajectory()
-    raise FileNotFoundError(f"KITTI {seq} ground truth not found at {path}")
 
 
 def _timed(obj, name, sink: list):
@@ -155,16 +127,14 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     ap.add_argument("--hosts", nargs="+", default=["vggt-long", "swiftvggt"], choices=["vggt-long", "swiftvggt"])
     ap.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
-    ap.add_argument("--out", type=Path, default=RESULTS)
     ap.add_argument("--resummarise", type=Path, default=None, help="only rebuild the tables from a JSON file")
-    args = ap.parse_args(argv)
+    args, out_dir = parse_run_args(ap, argv, QUICK)
     if args.resummarise is not None:
         data = json.loads(args.resummarise.read_text())
         data["summary"] = summarise(data["rows"])
         args.seeds = sorted({r["seed"] for r in data["rows"]})
-        args.out.mkdir(parents=True, exist_ok=True)
-        (args.out / "loop_closure.json").write_text(json.dumps(data, indent=1, default=float))
-        (args.out / "loop_closure.md").write_text(markdown(data["summary"], args))
+        write_json(out_dir, "loop_closure.json", data, indent=1, default=float)
+        write_text(out_dir, "loop_closure.md", markdown(data["summary"], args))
         print(markdown(data["summary"], args))
         return 0
     logging.basicConfig(level=logging.ERROR)
@@ -192,12 +162,11 @@ def main(argv=None) -> int:
                           f"({rec['wall_s']:.1f} s, {rec['loop_edges_kept']} edges)", flush=True)
     summary = summarise(rows)
     out = {"command": "python benchmarks/bench_loop_closure.py " + " ".join(argv or sys.argv[1:]),
-           "sim": {**sim.__dict__}, "chunk_size": CHUNK, "overlap": OVERLAP, "rows": rows, "summary": summary,
-           "total_s": time.perf_counter() - t_all}
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "loop_closure.json").write_text(json.dumps(out, indent=1, default=float))
+           "quick": bool(args.quick), "sim": {**sim.__dict__}, "chunk_size": CHUNK, "overlap": OVERLAP, "rows": rows,
+           "summary": summary, "total_s": time.perf_counter() - t_all}
+    write_json(out_dir, "loop_closure.json", out, indent=1, default=float)
     md = markdown(summary, args)
-    (args.out / "loop_closure.md").write_text(md)
+    write_text(out_dir, "loop_closure.md", md)
     print(md)
     return 0
 

@@ -1,27 +1,15 @@
 """SGIA accuracy: ATE and per-chunk scale drift on real KITTI trajectories (simulated model).
 
-For each sequence, the in-tree VGGT-Long-style loop runs once over the simulated model's
-chunk predictions with SGIA installed (default configuration) and a recorder that keeps
-the host's IRLS transform of every pair.  From that one run:
+One in-tree VGGT-Long run per sequence with SGIA and a recorder of the host's transforms;
+IRLS only, IRLS + SGIA and SGIA's variants come from that run (docs/benchmarks.md).
 
-* IRLS only: the trajectory assembled from the recorded host transforms,
-* IRLS + SGIA: the pipeline's own output,
-* variants (SGIA with other options) by calling the plugin's hook on the cached chunks
-  with the recorded host transforms (the host's alignment does not depend on SGIA).
-
-Some chunks are occluded (a truck across the road, ``--occlusion``, 10 % by default), so
-the benchmark contains chunks where SGIA cannot help and must fall back.  Metrics: ATE
-RMSE after Sim(3) Umeyama alignment (metres) and the standard deviation of the per-chunk
-scale ratio (the paper's drift measure), from :mod:`vggt_align.evaluation`.
-
-    python benchmarks/bench_sgia_accuracy.py [--sequences 00 05] [--max-frames N] \
-        [--json benchmarks/results/sgia_accuracy.json]
+    python benchmarks/bench_sgia_accuracy.py [--sequences 00 05] [--max-frames N] [--out DIR]
+    python benchmarks/bench_sgia_accuracy.py --quick --out /tmp/q   # seconds: 300 frames of 07
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import os
 import sys
@@ -30,6 +18,8 @@ import time
 from pathlib import Path
 
 import numpy as np
+from cli_options import parse_run_args, write_json
+from kitti_data import KITTI, trajectory, trajectory_path
 
 import sgia_plugin
 from chunk_adapters.core.hookspecs import hookimpl
@@ -38,13 +28,13 @@ from chunk_adapters.core.sim3 import Sim3, accumulate
 from chunk_adapters.hosts.registry import attach, detach
 from chunk_adapters.io.chunk_io import ChunkStore
 from chunk_adapters.reference_hosts.vggt_long import VGGT_Long, default_config
-from chunk_adapters.sim.model import SimConfig, SimulatedModel, load_trajectory, occlusion_windows
+from chunk_adapters.sim.model import SimConfig, SimulatedModel, occlusion_windows
 from sgia_plugin import SGIAConfig, SGIAPlugin
 from vggt_align import evaluation
 
-ROOT = Path(__file__).resolve().parents[1]
-KITTI = ROOT.parent / "shared" / "data" / "kitti_odometry_gt"
 log = logging.getLogger("bench_sgia_accuracy")
+#: --quick: the first 300 frames of KITTI 07 (the package ships it)
+QUICK = {"sequences": ["07"], "max_frames": 300}
 
 VARIANTS = {
     "SGIA, camera pivot": {"pivot": "overlap_cameras"},
@@ -107,7 +97,7 @@ def row(name: str, gt: np.ndarray, poses: np.ndarray, windows, plugin=None, seco
 
 def run_sequence(seq: str, max_frames: int | None, chunk: int, overlap: int, occlusion: float, seed: int,
                  workdir: Path) -> dict:
-    gt = load_trajectory(KITTI / f"{seq}.txt", max_frames=max_frames)
+    gt = trajectory(seq, max_frames=max_frames)
     # the simulator's own helper picks the occluded chunk windows (as `vggt-align simulate` does)
     occluded = occlusion_windows(len(gt), chunk, overlap, occlusion, seed=seed) if occlusion > 0 else ()
     sim = SimConfig(seed=seed, occluded_frames=occluded)
@@ -172,10 +162,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--overlap", type=int, default=30)
     ap.add_argument("--occlusion", type=float, default=0.1, help="fraction of chunks with the ground hidden")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--json", default=str(ROOT / "benchmarks" / "results" / "sgia_accuracy.json"))
-    args = ap.parse_args(argv)
+    args, out_dir = parse_run_args(ap, argv, QUICK)
     logging.basicConfig(level=logging.WARNING)
-    missing = [s for s in args.sequences if not (KITTI / f"{s}.txt").is_file()]
+    missing = [s for s in args.sequences if trajectory_path(s) is None]
     if missing:
         print(f"KITTI ground truth missing for {missing} (expected in {KITTI})", file=sys.stderr)
         return 2
@@ -183,16 +172,14 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory(prefix="sgia_acc_") as tmp:
         seqs = [run_sequence(s, args.max_frames, args.chunk_size, args.overlap, args.occlusion, args.seed, Path(tmp))
                 for s in args.sequences]
-    report = {"benchmark": "sgia_accuracy", "simulator": "chunk_adapters.sim.model.SimulatedModel (defaults)",
+    report = {"benchmark": "sgia_accuracy", "quick": bool(args.quick),
+              "simulator": "chunk_adapters.sim.model.SimulatedModel (defaults)",
               "sgia_config": SGIAConfig(camera_height=1.65).to_dict(), "variants": VARIANTS,
               "machine": {"cpus": os.cpu_count(),
                           "load_average": list(os.getloadavg()) if hasattr(os, "getloadavg") else None},
               "seconds": time.perf_counter() - t0, "sequences": seqs}
     print_report(report)
-    out = Path(args.json)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(report, indent=2))
-    print(f"\nwrote {out}")
+    print(f"\nwrote {write_json(out_dir, 'sgia_accuracy.json', report)}")
     return 0
 
 

@@ -1,31 +1,11 @@
 """SGIA global scale solve vs the pairwise rule vs an oracle, on every KITTI trajectory.
 
-For each sequence and seed the simulated model writes VGGT-Long chunk files
-(``simulate_chunks``: per-chunk unknown scale, a scale bias across each chunk, 10 % of the
-chunks with the ground hidden by a truck), then ``realign`` runs the in-tree VGGT-Long loop
-on them with SGIA in ``mode = "global"`` (the real hook path: ``post_irls_alignment`` answers
-each pair with the pairwise rule, ``post_sequential_alignment`` replaces every pair with the
-global solution).  A recorder plugin keeps the host's own transform of every pair and each
-chunk's camera poses; the SGIA plugin keeps the invariants.  From that one run:
+One realign per sequence and seed with SGIA in global mode and a recorder; the pairwise
+rule, the oracle, the online solve and a corrupted invariant are replayed on its records
+(docs/benchmarks.md).  Writes ``sgia_global.json`` and two PNGs.
 
-* IRLS only: the host's transforms,
-* sequential: the pairwise rule's answers (what ``post_irls_alignment`` handed back),
-* global: realign's output,
-* oracle: each pair's scale replaced by the simulator's ``true_scale_k / true_scale_{k+1}``
-  (pair k maps chunk k+1 into chunk k; scales are chunk units per metre) with the same
-  rotation and pivot-preserving translation as SGIA,
-* online (fixed-lag window L, lag D) from ``solve_fixed_lag`` on the same inputs,
-* one chunk's ground height corrupted by 2x: the plugin's hooks replayed on the recorded
-  host transforms and invariants (no chunk data needed), sequential with the default
-  host-deviation gate, sequential without it, global.
-
-The trajectory of a set of pair transforms is assembled exactly as the host does (checked
-against realign's poses).  Metrics: ATE RMSE after Sim(3) Umeyama, per-chunk scale ratios.
-Timing: the global solve (ms) vs the host's IRLS alignment (the module-global
-``weighted_align_point_maps`` timed in place).
-
-    python benchmarks/bench_sgia_global.py [--sequences 00 03 04 05 07] [--seeds 0 1 2] \
-        [--long-seeds 0] [--height 42 --width 136] [--json benchmarks/results/sgia_global.json]
+    python benchmarks/bench_sgia_global.py [--sequences 00 03 04 05 07] [--seeds 0 1 2] [--out DIR]
+    python benchmarks/bench_sgia_global.py --quick --out /tmp/q   # seconds: 300 frames of 07, seed 0
 """
 
 from __future__ import annotations
@@ -42,6 +22,8 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
+from cli_options import parse_run_args, write_json
+from kitti_data import KITTI, trajectory, trajectory_path
 
 import chunk_adapters.reference_hosts.vggt_long as vggt_long_loop
 from chunk_adapters.core.hookspecs import hookimpl
@@ -56,10 +38,9 @@ from sgia_plugin.solve.pairwise import inject_scale
 from vggt_align import evaluation
 from vggt_align.realign import realign
 
-ROOT = Path(__file__).resolve().parents[1]
-KITTI = ROOT.parent / "shared" / "data" / "kitti_odometry_gt"
-RESULTS = ROOT / "benchmarks" / "results"
 log = logging.getLogger("bench_sgia_global")
+#: --quick: the first 300 frames of KITTI 07, seed 0, two timing repeats
+QUICK = {"sequences": ["07"], "seeds": [0], "max_frames": 300, "timing_repeats": 2}
 
 CHUNK, OVERLAP = 60, 30
 ONLINE_GRID = [(5, 0), (10, 0), (20, 0), (40, 0), (20, 1), (20, 3), (20, 10)]
@@ -184,14 +165,15 @@ def pick_corrupted_chunk(invariants: dict, n: int) -> int | None:
 
 
 def run_one(seq: str, seed: int, args, tmp: Path) -> dict:
-    gt_path = KITTI / f"{seq}.txt"
-    gt = load_trajectory(gt_path)
+    gt_path = trajectory_path(seq)
+    gt = load_trajectory(gt_path, max_frames=args.max_frames)
     n_frames = len(gt)
     occluded = occlusion_windows(n_frames, CHUNK, OVERLAP, args.occlusion, seed=seed) if args.occlusion > 0 else ()
     sim = SimConfig(height=args.height, width=args.width, seed=seed, occluded_frames=occluded)
     chunk_dir = tmp / f"{seq}_{seed}" / "chunks"
     t0 = time.perf_counter()
-    info = simulate_chunks(chunk_dir, gt_path, chunk_size=CHUNK, overlap=OVERLAP, config=sim)
+    info = simulate_chunks(chunk_dir, gt_path, chunk_size=CHUNK, overlap=OVERLAP, config=sim,
+                           max_frames=args.max_frames)
     sim_s = time.perf_counter() - t0
     windows = [tuple(w) for w in info["windows"]]
     n = len(windows)
@@ -320,16 +302,16 @@ def plot(seq, seed, M, corrupted, args) -> None:
     except ImportError:  # pragma: no cover
         return
     try:
-        RESULTS.mkdir(parents=True, exist_ok=True)
+        args.out_dir.mkdir(parents=True, exist_ok=True)
         plot_scale_ratios({"IRLS only": M["irls"]["scale_ratios"], "SGIA sequential": M["sequential"]["scale_ratios"],
                            "SGIA global": M["global"]["scale_ratios"], "oracle (true scales)": M["oracle"]["scale_ratios"]},
-                          RESULTS / f"sgia_global_scale_ratios_{seq}.png",
+                          args.out_dir / f"sgia_global_scale_ratios_{seq}.png",
                           title=f"KITTI {seq} (simulated, seed {seed}): per-chunk scale ratio")
         if corrupted is not None:
             plot_scale_ratios({"sequential (default gate)": corrupted["sequential"]["scale_ratios_displacement"],
                                "sequential (no gate)": corrupted["sequential_no_gate"]["scale_ratios_displacement"],
                                "global": corrupted["global"]["scale_ratios_displacement"]},
-                              RESULTS / f"sgia_global_corrupted_{seq}.png", band=0.10,
+                              args.out_dir / f"sgia_global_corrupted_{seq}.png", band=0.10,
                               title=f"KITTI {seq}: chunk {corrupted['chunk']}'s ground height x2 "
                                     f"(scale ratio by displacement)")
     except Exception as exc:  # noqa: BLE001 - a plot must not lose the numbers
@@ -435,16 +417,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--occlusion", type=float, default=0.1, help="fraction of chunks with the ground hidden")
     ap.add_argument("--timing-repeats", type=int, default=20)
     ap.add_argument("--plot-sequence", default="07")
-    ap.add_argument("--json", default=str(RESULTS / "sgia_global.json"))
-    args = ap.parse_args(argv)
+    ap.add_argument("--max-frames", type=int, default=None, help="first N frames of each sequence only")
+    args, out_dir = parse_run_args(ap, argv, QUICK)
+    args.out_dir = out_dir
     logging.basicConfig(level=logging.ERROR)
-    missing = [s for s in args.sequences if not (KITTI / f"{s}.txt").is_file()]
+    missing = [s for s in args.sequences if trajectory_path(s) is None]
     if missing:
         print(f"KITTI ground truth missing for {missing} (expected in {KITTI}); running the others", file=sys.stderr)
     seqs = [s for s in args.sequences if s not in missing]
     if not seqs:
         return 2
-    args.long = [s for s in seqs if len(load_trajectory(KITTI / f"{s}.txt")) > args.long_frames]
+    args.long = [s for s in seqs if len(trajectory(s, args.max_frames)) > args.long_frames]
     t0 = time.perf_counter()
     rows = []
     with tempfile.TemporaryDirectory(prefix="sgia_global_") as tmp:
@@ -453,6 +436,7 @@ def main(argv: list[str] | None = None) -> int:
                 rows.append(run_one(seq, seed, args, Path(tmp)))
     report = {
         "benchmark": "sgia_global",
+        "quick": bool(args.quick),
         "command": "python benchmarks/bench_sgia_global.py " + " ".join(argv if argv is not None else sys.argv[1:]),
         "simulator": {"height": args.height, "width": args.width, "chunk_size": CHUNK, "overlap": OVERLAP,
                       "occlusion": args.occlusion, "other": "SimConfig defaults"},
@@ -467,10 +451,8 @@ def main(argv: list[str] | None = None) -> int:
     }
     report["summary"] = summarise(rows)
     print_report(report)
-    out = Path(args.json)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(report, indent=1, default=lambda o: None if isinstance(o, float) and not math.isfinite(o)
-                              else str(o)))
+    out = write_json(args.out_dir, "sgia_global.json", report, indent=1,
+                     default=lambda o: None if isinstance(o, float) and not math.isfinite(o) else str(o))
     print(f"\nwrote {out} ({report['seconds']:.0f} s)")
     return 0
 

@@ -1,15 +1,15 @@
 """SGIA speed: invariant extraction for one 60-frame 294x518 chunk, ours vs a straightforward reference.
 
-Both extract g and w from the same synthetic chunk (ground plane, facades, sky, Gaussian
-noise, outliers), measured side by side in one run (interleaved repeats, medians).
+Both extract g and w from the same synthetic chunk, side by side (interleaved repeats,
+medians); the reference is ``sgia_reference.py`` (docs/benchmarks.md).
 
-    python benchmarks/bench_sgia_speed.py [--repeats 15] [--json benchmarks/results/sgia_speed.json]
+    python benchmarks/bench_sgia_speed.py [--repeats 15] [--out DIR]
+    python benchmarks/bench_sgia_speed.py --quick --out /tmp/q   # seconds: a 6x60x104 chunk, 2 repeats
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import sys
@@ -23,12 +23,15 @@ sys.path.insert(0, str(ROOT / "tests"))           # the synthetic scene helper
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import sgia_scenes as scenes  # noqa: E402
-from bench_sgia_reference import reference_invariants  # noqa: E402
+from cli_options import parse_run_args, write_json  # noqa: E402
+from sgia_reference import reference_invariants  # noqa: E402
 
 from sgia_plugin import SGIAConfig, estimate_invariants  # noqa: E402
 
 UNIT_SCALE = 0.37          # chunk units per metre (an arbitrary VGGT-like scale)
 HALF_WIDTH = 5.0           # road half width, metres
+#: --quick: the same variants on a 6-frame 60x104 chunk, two timed runs of ours, one of the reference
+QUICK = {"frames": 6, "height": 60, "width": 104, "repeats": 2, "ref_repeats": 1}
 
 
 def make_chunk(F: int = 60, H: int = 294, W: int = 518, seed: int = 0):
@@ -46,8 +49,11 @@ def _time(fn, n: int) -> list[float]:
     return out
 
 
-def run(repeats: int = 15, ref_repeats: int = 5, full_scoring: bool = False) -> dict:
-    chunk = make_chunk()
+def run(repeats: int = 15, ref_repeats: int = 5, full_scoring: bool = False, frames: int = 60, height: int = 294,
+        width: int = 518) -> dict:
+    """Time our invariant extraction (default and 500-hypothesis configs) against the reference
+    on one synthetic chunk of ``frames`` x ``height`` x ``width``; milliseconds per chunk."""
+    chunk = make_chunk(frames, height, width)
     wp, conf, poses = chunk.world_points, chunk.conf, chunk.cam_to_world
     variants = {
         "ours (default: 256 hypotheses, preemptive scoring)": SGIAConfig(),
@@ -133,14 +139,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--ref-repeats", type=int, default=5, help="timed runs of the reference")
     ap.add_argument("--full-scoring", action="store_true",
                     help="also time ours with every hypothesis scored on all candidates")
-    ap.add_argument("--json", default=str(ROOT / "benchmarks" / "results" / "sgia_speed.json"))
-    args = ap.parse_args(argv)
-    report = run(args.repeats, args.ref_repeats, args.full_scoring)
+    ap.add_argument("--frames", type=int, default=60)
+    ap.add_argument("--height", type=int, default=294)
+    ap.add_argument("--width", type=int, default=518)
+    args, out_dir = parse_run_args(ap, argv, QUICK)
+    report = run(args.repeats, args.ref_repeats, args.full_scoring, args.frames, args.height, args.width)
+    report["quick"] = bool(args.quick)
     print_table(report)
-    out = Path(args.json)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(report, indent=2))
-    print(f"wrote {out}")
+    print(f"wrote {write_json(out_dir, 'sgia_speed.json', report)}")
     return 0
 
 

@@ -1,30 +1,10 @@
-"""Benchmark: what test-time adaptation costs per chunk, in time and in memory.
+"""Benchmark: what test-time adaptation costs per chunk, in time and in memory (docs/benchmarks.md).
 
-Measured side by side on the same model, device and frames (a rendered drive):
+Inference of a whole chunk against one ``TestTimeAdapter.adapt`` call, on the same model,
+device and rendered frames; medians of alternating repeats, peak memory above the start.
 
-- inference: one no-grad forward pass of a whole chunk (``--chunk-frames`` frames at
-  ``--infer-width``; VGGT-Long: 60 frames at 518 px);
-- adaptation: one ``TestTimeAdapter.adapt`` call (3 Adam steps on 3 frames at
-  ``--tta-width``; the paper: 336 px), including frame preparation and the extra no-grad
-  forward that records the loss after adaptation; also without that forward.
-
-Time: medians over ``--repeats`` alternating repeats, reported as the ratio adaptation /
-inference.  Memory: the peak above the state before the call (model weights excluded):
-on CPU from the torch profiler's allocation timeline, on CUDA from
-``torch.cuda.max_memory_allocated`` (also reported including the weights).  On CUDA,
-adaptation uses autocast and gradient checkpointing (the config's 'auto'), inference runs
-under autocast as VGGT-Long does, and the VRAM saving of adapting 3 frames at 336 px
-instead of inferring at 518 px is reported.
-
-Usage::
-
-    python benchmarks/bench_tta.py                       # CPU, tiny model
-    python benchmarks/bench_tta.py --device cuda         # 336 px autocast vs 518 px
-    python benchmarks/bench_tta.py --json out.json --repeats 9
-
-The tiny model is a stand-in: its weights are a few MB, so every memory number here is
-activations; with VGGT-1B (about 5 GB of weights) the saving *including* weights is
-smaller than the activation-only saving.
+    python benchmarks/bench_tta.py [--device cuda] [--repeats 9] [--out DIR]
+    python benchmarks/bench_tta.py --quick --out /tmp/q      # seconds: 6 frames at 56 px, one repeat
 """
 
 from __future__ import annotations
@@ -32,21 +12,21 @@ from __future__ import annotations
 import argparse
 import contextlib
 import itertools
-import json
 import logging
 import os
 import platform
 import statistics
 import sys
 import time
-from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
 import torch
 import torch.nn.functional as F
+from cli_options import parse_run_args, write_json
 
 from tta_plugin.adapter import TestTimeAdapter
+from tta_plugin.checkpointing import use_checkpointing
 from tta_plugin.config import TTAConfig
 from tta_plugin.frames import target_size
 from tta_plugin.testing.synthetic import render_sequence
@@ -61,7 +41,8 @@ MODEL_SIZES = {
     "large": dict(embed_dim=1024, depth=24, num_heads=16),
 }
 KITTI_HW = (376, 1241)   # aspect ratio of the frames (KITTI odometry)
-DEFAULT_JSON = Path(__file__).resolve().parent / "results" / "tta.json"
+#: --quick: the same cases on a 6-frame chunk at 56 px, adapted at 28 px, one repeat, no warm-up, one thread
+QUICK = {"chunk_frames": 6, "infer_width": 56, "tta_width": 28, "repeats": 1, "warmup": 0, "threads": 1}
 
 
 # ------------------------------------------------------------------------------ inputs
@@ -198,8 +179,9 @@ def measure_case(name: str, model: torch.nn.Module, device: torch.device, chunk_
         "tta_frames": cfg.n_frames,
         "tta_hw": list(st.image_hw or ()),
         "steps": cfg.steps,
-        "autocast": adapter._use_autocast(device),
-        "checkpointing": adapter._use_checkpointing(device),
+        "autocast": st.autocast is not None,
+        "autocast_dtype": st.autocast,
+        "checkpointing": use_checkpointing(cfg.gradient_checkpointing, device),
         "inference_s_median": med_inf,
         "adapt_s_median": med_tta,
         "adapt_no_after_forward_s_median": med_lean,
@@ -257,8 +239,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--warmup", type=int, default=1)
     ap.add_argument("--threads", type=int, default=None, help="torch intra-op threads (CPU)")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--json", default=str(DEFAULT_JSON), help=f"output path (default {DEFAULT_JSON})")
-    args = ap.parse_args(argv)
+    args, out_dir = parse_run_args(ap, argv, QUICK)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
 
     if args.device == "cuda" and not torch.cuda.is_available():
@@ -290,16 +271,13 @@ def main(argv: list[str] | None = None) -> int:
         "model_params": sum(p.numel() for p in model.parameters()),
         "norm_params": sum(p.numel() for p in TestTimeAdapter(model, config).norm.params),
         "repeats": args.repeats,
+        "quick": bool(args.quick),
         "config": config.to_dict(),
         "time": time.strftime("%Y-%m-%dT%H:%M:%S"),
     }
     print_table(results, meta)
-    out = Path(args.json)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_suffix(out.suffix + ".tmp")
-    tmp.write_text(json.dumps({"meta": meta, "results": results}, indent=2, default=_json_default))
-    os.replace(tmp, out)
-    print(f"wrote {out}")
+    path = write_json(out_dir, "tta.json", {"meta": meta, "results": results}, default=_json_default)
+    print(f"wrote {path}")
     return 0
 
 

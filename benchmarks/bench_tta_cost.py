@@ -1,70 +1,38 @@
-"""Benchmark: TTA's share of a chunk at real sizes, against the paper's "about 3 %".
+"""Benchmark: TTA's share of a chunk at real sizes, against the paper's "about 3 %" (docs/tta.md, Cost).
 
-The workloads (KITTI's 1241 x 376 frames):
+Inference of a 60-frame chunk at 518 x 154 against one ``TestTimeAdapter.adapt`` call (3 frames
+at 336 x 98, 3 steps, the divergence guard's forward): measured on the VGGT-architecture test
+model, a FLOP model and a per-component projection at VGGT-1B's size.  Writes ``tta_cost.json``.
 
-- inference: one no-grad forward of a 60-frame chunk at 518 x 154 (VGGT's 518 px crop:
-  37 x 11 patches, 412 tokens per frame, 24 720 tokens in the global attention);
-- adaptation: one ``TestTimeAdapter.adapt`` call at the paper's protocol: 3 frames at
-  336 x 98 (24 x 7 patches), 3 Adam steps (forward + backward), plus the divergence
-  guard's no-grad forward (``revert_on_divergence``, default on; ``measure_after`` is off by
-  default and adds nothing).
-
-Three numbers per workload:
-
-1. *measured* on this CPU with the VGGT-architecture test model at two widths (``--widths``,
-   2 alternating-attention pairs): both workloads at their real geometry, directly (the
-   60-frame inference takes about 25 s at width 64 on 2 cores, so 64 is the largest width
-   whose run stays within a few minutes here; it is timed once, TTA ``--repeats`` times);
-2. *analytic* forward FLOPs of the architecture (exact counts of its matmuls, attention
-   products and convolutions) for the test model and for VGGT-1B (:func:`vggt_1b_config`);
-3. *FLOP model* at VGGT-1B's size: TTA / inference = k x (FLOPs of one 3-frame forward at
-   336 px) / (FLOPs of the 60-frame forward at 518 px), with k the forward-equivalents of
-   one adapt call: measured on the larger test width (adapt seconds / 3-frame forward
-   seconds), and the bound k = 2 x steps + 1 for frozen weights (a backward pass then
-   computes activation gradients only, about one forward; plus the guard forward);
-4. *projected* seconds at VGGT-1B's size, per component: the measured seconds per FLOP of
-   the aggregator (patch ViT, frame/global blocks, camera head) and of the dense heads,
-   each timed on its own in a no-grad forward of that workload, times that component's
-   FLOPs at VGGT-1B's size; the adaptation is the projected 3-frame forward times the
-   measured ratio (adapt call / one 3-frame forward) of the test model, which carries the
-   backward passes, the guard forward, the losses and the optimiser along (the losses do
-   not grow with width, so this over-projects TTA a little).  At the test widths the
-   dense heads hold 85 % of the FLOPs; at VGGT-1B's size the aggregator dominates, hence
-   the per-component projection.  The small problems of the 3-frame TTA forward run at a
-   much lower FLOP rate on this CPU than the 60-frame inference, so this row is a
-   pessimistic bound for TTA; the FLOP model assumes the same rate for both.
-
-Usage::
-
-    python benchmarks/bench_tta_cost.py                  # ~2 min CPU
-    python benchmarks/bench_tta_cost.py --device cuda    # also measure on CUDA (needs a GPU)
-
-Writes ``benchmarks/results/tta_cost.json``.
+    python benchmarks/bench_tta_cost.py [--device cuda] [--out DIR]   # ~4 min CPU
+    python benchmarks/bench_tta_cost.py --quick --out /tmp/q          # seconds: 6 frames at 112 x 28
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import platform
 import statistics
 import time
-from pathlib import Path
 from typing import Any
 
 import torch
+from cli_options import parse_run_args, write_json
 
 from tta_plugin.adapter import TestTimeAdapter
 from tta_plugin.config import TTAConfig
 from tta_plugin.testing.vggt_arch import VGGTArch, VGGTArchConfig, count_parameters, small_config, vggt_1b_config
 
 log = logging.getLogger("bench_tta_cost")
-ROOT = Path(__file__).resolve().parents[1]
 
 PAPER_SHARE = 0.03           # the paper: TTA adds about 3 % to a chunk's time
 INFER = dict(frames=60, hw=(154, 518))
 TTA = dict(frames=3, hw=(98, 336), steps=3)
+#: --quick: both workloads at toy geometry (6 frames at 112 x 28; 3 frames at 56 x 14), widths 16 and 32,
+#: one repeat, one thread; the analytic VGGT-1B FLOPs stay at the real workloads
+QUICK = {"infer": dict(frames=6, hw=(28, 112)), "tta": dict(frames=3, hw=(14, 56), steps=3),
+         "widths": [16, 32], "repeats": 1, "threads": 1}
 
 
 # ------------------------------------------------------------------------ analytic FLOPs
@@ -153,15 +121,17 @@ def project(cfg: VGGTArchConfig, real: VGGTArchConfig, secs: dict[str, float], f
 
 
 def measure(cfg: VGGTArchConfig, device: torch.device, repeats: int, dtype: torch.dtype = torch.float32,
-            autocast: bool = False) -> dict[str, Any]:
+            autocast: bool = False, infer: dict = INFER, tta: dict = TTA) -> dict[str, Any]:
+    """Seconds of the ``infer`` forward and of the ``tta`` adaptation on the test model ``cfg``
+    (medians of ``repeats``), by component, and their projection to VGGT-1B's size."""
     torch.manual_seed(0)
     model = VGGTArch(cfg).to(device=device, dtype=dtype).eval()
-    x_inf = _frames(INFER["frames"], INFER["hw"]).to(device=device, dtype=dtype)
-    x_tta = _frames(TTA["frames"] + 2, (TTA["hw"][0], TTA["hw"][1]), 1).to(device)
+    x_inf = _frames(infer["frames"], infer["hw"]).to(device=device, dtype=dtype)
+    x_tta = _frames(tta["frames"] + 2, (tta["hw"][0], tta["hw"][1]), 1).to(device)
     ac = dict(device_type=device.type, dtype=torch.bfloat16, enabled=autocast)
-    ad = TestTimeAdapter(model, TTAConfig(resolution=TTA["hw"][1], n_frames=TTA["frames"], steps=TTA["steps"],
+    ad = TestTimeAdapter(model, TTAConfig(resolution=tta["hw"][1], n_frames=tta["frames"], steps=tta["steps"],
                                           mixed_precision=autocast, gradient_checkpointing=device.type == "cuda"))
-    ad_lean = TestTimeAdapter(model, TTAConfig(resolution=TTA["hw"][1], n_frames=TTA["frames"], steps=TTA["steps"],
+    ad_lean = TestTimeAdapter(model, TTAConfig(resolution=tta["hw"][1], n_frames=tta["frames"], steps=tta["steps"],
                                                mixed_precision=autocast, revert_on_divergence=False,
                                                gradient_checkpointing=device.type == "cuda"))
     # inference: the 60-frame forward, timed by component (aggregator, then the heads); it
@@ -185,13 +155,13 @@ def measure(cfg: VGGTArchConfig, device: torch.device, repeats: int, dtype: torc
         t4 = time.perf_counter()
         if r:
             t_tta.append(t2 - t1), t_lean.append(t3 - t2), t_fwd3.append(t4 - t3)
-        assert st.steps == TTA["steps"] and st2.steps == TTA["steps"] and st.image_hw == TTA["hw"], st.to_dict()
+        assert st.steps == tta["steps"] and st2.steps == tta["steps"] and st.image_hw == tta["hw"], st.to_dict()
         ad.reset(), ad_lean.reset()
     med = statistics.median
     comp_tta = component_seconds(model, x_tta[1:4], repeats, device, autocast)
     real = vggt_1b_config()
-    proj_inf = project(cfg, real, comp_inf, INFER["frames"], INFER["hw"])
-    proj_fwd3 = project(cfg, real, comp_tta, TTA["frames"], TTA["hw"])
+    proj_inf = project(cfg, real, comp_inf, infer["frames"], infer["hw"])
+    proj_fwd3 = project(cfg, real, comp_tta, tta["frames"], tta["hw"])
     return {"width": cfg.embed_dim, "components_inference_s": comp_inf, "components_tta_forward_s": comp_tta,
             "projected_inference_s": proj_inf, "projected_tta_forward_s": proj_fwd3,
             "projected_tta_s": proj_fwd3 * med(t_tta) / med(t_fwd3),
@@ -199,19 +169,21 @@ def measure(cfg: VGGTArchConfig, device: torch.device, repeats: int, dtype: torc
             "tta_s": med(t_tta), "tta_without_guard_s": med(t_lean), "tta_forward_s": med(t_fwd3),
             "ratio": med(t_tta) / med(t_inf), "ratio_without_guard": med(t_lean) / med(t_inf),
             "tta_over_forward": med(t_tta) / med(t_fwd3), "repeats": repeats, "inference_repeats": 1,
-            "flops_inference": forward_flops(cfg, INFER["frames"], INFER["hw"])["total"],
-            "flops_tta_forward": forward_flops(cfg, TTA["frames"], TTA["hw"])["total"]}
+            "flops_inference": forward_flops(cfg, infer["frames"], infer["hw"])["total"],
+            "flops_tta_forward": forward_flops(cfg, tta["frames"], tta["hw"])["total"]}
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--widths", type=int, nargs=2, default=[32, 64])
     ap.add_argument("--depth", type=int, default=2)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--json", default=str(ROOT / "benchmarks" / "results" / "tta_cost.json"))
-    args = ap.parse_args()
+    ap.set_defaults(infer=INFER, tta=TTA)
+    args, out_dir = parse_run_args(ap, argv, QUICK, quick_help="seconds: the same measurements at toy geometry "
+                                   "(6 frames at 112 x 28), widths 16 and 32")
+    infer, tta = args.infer, args.tta
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     logging.getLogger("tta_plugin").setLevel(logging.WARNING)
     torch.set_num_threads(args.threads)
@@ -222,7 +194,8 @@ def main() -> None:
     rows = []
     for width in args.widths:
         cfg = small_config(width, args.depth, max(2, width // 32))
-        m = measure(cfg, device, args.repeats, autocast=device.type == "cuda")   # VGGT-Long: bf16 autocast on GPU
+        m = measure(cfg, device, args.repeats, autocast=device.type == "cuda",   # VGGT-Long: bf16 autocast on GPU
+                    infer=infer, tta=tta)
         m["projected_ratio"] = m["projected_tta_s"] / m["projected_inference_s"]
         m["projected_share"] = m["projected_tta_s"] / (m["projected_tta_s"] + m["projected_inference_s"])
         m["projected_share_without_guard"] = m["projected_tta_without_guard_s"] / (
@@ -240,7 +213,7 @@ def main() -> None:
                  "ratio_measured_multiplier": k_meas * flop_ratio, "ratio_bound": k_bound * flop_ratio}
     record: dict[str, Any] = {
         "command": "python benchmarks/bench_tta_cost.py", "device": str(device), "platform": platform.platform(),
-        "torch": torch.__version__, "threads": args.threads, "inference": INFER, "tta": TTA,
+        "torch": torch.__version__, "threads": args.threads, "quick": bool(args.quick), "inference": infer, "tta": tta,
         "paper_share": PAPER_SHARE, "rows": rows, "flop_model": flop_rows,
         "vggt_1b_flops": {"inference": real_inf, "tta_forward": real_tta, "tta_forward_over_inference": flop_ratio},
         "note": "measured rows: the test model (2 AA pairs) at the real workload geometry; projected: measured "
@@ -248,8 +221,8 @@ def main() -> None:
                 "VGGT-1B's FLOPs of those components; TTA = projected 3-frame forward x the measured "
                 "(adapt / 3-frame forward) ratio.",
     }
-    print(f"workloads: inference {INFER['frames']} frames at {INFER['hw'][1]}x{INFER['hw'][0]}; "
-          f"TTA {TTA['frames']} frames at {TTA['hw'][1]}x{TTA['hw'][0]}, {TTA['steps']} steps + guard forward "
+    print(f"workloads: inference {infer['frames']} frames at {infer['hw'][1]}x{infer['hw'][0]}; "
+          f"TTA {tta['frames']} frames at {tta['hw'][1]}x{tta['hw'][0]}, {tta['steps']} steps + guard forward "
           f"({device}, {args.threads} threads, medians of {args.repeats})")
     hdr = f"{'model':<22}{'infer s':>10}{'TTA s':>9}{'TTA/infer':>11}{'share':>8}{'no guard':>10}{'paper':>7}"
     print(hdr)
@@ -268,10 +241,9 @@ def main() -> None:
     print(f"VGGT-1B forward FLOPs: inference {real_inf['total']:.3g} (global attention "
           f"{real_inf['global_attn'] / real_inf['total']:.0%}), TTA forward {real_tta['total']:.3g}: "
           f"{flop_ratio:.4f} of inference per forward")
-    Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.json).write_text(json.dumps(record, indent=1))
-    print(f"wrote {args.json}")
+    print(f"wrote {write_json(out_dir, 'tta_cost.json', record, indent=1)}")
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

@@ -1,34 +1,17 @@
-"""Benchmark: does TTA help the VGGT-architecture model under a domain shift?
+"""Benchmark: does TTA help the VGGT-architecture model under a domain shift? (docs/tta.md)
 
-The measure is *not* the loss TTA minimises: depth AbsRel and per-chunk relative pose
-error against the rendered truth.
+The measure is not the loss TTA minimises: depth AbsRel and per-chunk relative pose error
+against the rendered truth, with and without TTA, under brightness, blur and texture shifts.
+Writes ``tta_domain_shift.json``.
 
-1. ``--train``: the small :class:`~tta_plugin.testing.vggt_arch.VGGTArch` (293 k
-   parameters; FoV outputs started at 1 rad, past VGGT's ReLU dead zone) is trained
-   briefly, with supervision (depth, pose encoding, points), on
-   clips of the *clean* rendered drive (scene seed 0, 28 x 56 px), and written as float16
-   to ``src/tta_plugin/testing/weights/vggt_arch_small.pt`` (package data).
-2. Evaluation: drives that start at other places along the street (one per ``--seeds``
-   entry), under three shifts: ``brightness`` (contrast 0.6, brightness +0.25), ``blur``
-   (Gaussian, sigma 1.2 px) and ``texture`` (other textures: scene seed 100 + seed).
-   Chunks of ``--chunk`` frames overlapping by 2, the plugin's 'previous' protocol: before
-   chunk k the model adapts on 3 frames of chunk k-1 (3 Adam steps), then chunk k is
-   inferred (no grad).  Per chunk: depth AbsRel (raw, and median-scaled per frame), and
-   the relative pose error between consecutive frames: translation (m) and rotation
-   (deg).  Means over chunks 1.. (chunk 0 is never adapted), then medians over seeds.
-
-Usage::
-
-    python benchmarks/bench_tta_domain_shift.py --train        # train + evaluate (~6 min CPU)
-    python benchmarks/bench_tta_domain_shift.py                # evaluate the shipped weights
-
-Writes ``benchmarks/results/tta_domain_shift.json``.
+    python benchmarks/bench_tta_domain_shift.py --train        # train the shipped weights + evaluate (~6 min CPU)
+    python benchmarks/bench_tta_domain_shift.py [--out DIR]    # evaluate the shipped weights
+    python benchmarks/bench_tta_domain_shift.py --quick --out /tmp/q   # seconds: one seed, two shifts, one lr
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import math
 import platform
@@ -40,6 +23,7 @@ from typing import Any
 import numpy as np
 import torch
 import torch.nn.functional as F
+from cli_options import parse_run_args, write_json
 
 from tta_plugin.adapter import TestTimeAdapter
 from tta_plugin.config import TTAConfig
@@ -53,6 +37,8 @@ log = logging.getLogger("bench_tta_domain_shift")
 ROOT = Path(__file__).resolve().parents[1]
 WEIGHTS = ROOT / "src" / "tta_plugin" / "testing" / TRAINED_WEIGHTS
 HW = (28, 56)
+#: --quick: one seed, no shift and brightness, one learning rate, 14 frames (chunks 0 and 1)
+QUICK = {"seeds": [1], "shifts": ["none", "brightness"], "lrs": [1e-3], "frames": 14}
 
 
 def gaussian_blur(images: np.ndarray, sigma: float = 1.2) -> np.ndarray:
@@ -160,7 +146,7 @@ def run_sequence(seq: Any, chunk: int, overlap: int, lr: float | None) -> dict[s
     return out
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--train", action="store_true", help="(re)train and write the shipped weights first")
     ap.add_argument("--train-steps", type=int, default=1500)
@@ -170,12 +156,13 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=38)
     ap.add_argument("--chunk", type=int, default=8)
     ap.add_argument("--threads", type=int, default=1)
-    ap.add_argument("--json", default=str(ROOT / "benchmarks" / "results" / "tta_domain_shift.json"))
-    args = ap.parse_args()
+    args, out_dir = parse_run_args(ap, argv, QUICK, quick_help=f"seconds: {QUICK} (not with --train)")
+    if args.quick and args.train:
+        ap.error("--quick --train: training rewrites the shipped weights; train with a full run")
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     logging.getLogger("tta_plugin").setLevel(logging.WARNING)
     torch.set_num_threads(args.threads)
-    record: dict[str, Any] = {"platform": platform.platform(), "torch": torch.__version__,
+    record: dict[str, Any] = {"platform": platform.platform(), "torch": torch.__version__, "quick": bool(args.quick),
                               "command": "python benchmarks/bench_tta_domain_shift.py" + (" --train" if args.train else "")}
     if args.train:
         record["training"] = train(args.train_steps)
@@ -211,10 +198,9 @@ def main() -> None:
               f"{r['rpe_r_deg_ratio']:>7.3f}{r['better_seeds_abs_rel']:>5}/{len(args.seeds)}")
     print("medians over seeds; ratio = median over seeds of (with TTA / without); AbsRel* = median-scaled per frame;"
           " better = seeds whose AbsRel fell")
-    Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.json).write_text(json.dumps(record, indent=1))
-    print(f"wrote {args.json}")
+    print(f"wrote {write_json(out_dir, 'tta_domain_shift.json', record, indent=1)}")
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

@@ -1,29 +1,16 @@
 """Benchmark: TTA on the VGGT-architecture model through both in-tree loops and both host
-mimics, in every precision, at a random seed and at the shipped trained weights.
+mimics, in every precision, at a random seed and at the shipped trained weights (docs/tta.md).
 
-Per run (14 frames, chunks of 6 overlapping by 2: chunks 1 and 2 are adapted, paper
-defaults except where noted): the steps of each adapted chunk, the loss before the first
-step, the number of changed parameters (all of them must belong to normalisation
-modules, by module type), whether ``uninstall()`` restored the model bit-exactly, and the
-median seconds of an adaptation against one chunk's host inference.
+Per run: the steps of each adapted chunk, the loss before, the changed parameters (all must
+be normalisation parameters), a bit-exact restore, and the seconds.  Writes ``tta_hosts.json``.
 
-Hosts: ``vggt_long`` (in-tree ``VGGT_Long`` with ``TorchChunkModel``: no_grad + bf16
-autocast at 56 px), ``swiftvggt`` (in-tree ``SwiftVGGT`` with ``TorchSwiftModel``, the
-model held in the run's dtype), and the mimics of the real hosts in
-``tests/host_mimics.py`` (``mimic_vggt_long``, ``mimic_swiftvggt``; their own predictions
-are simulated, TTA adapts our model on their images).
-
-Usage::
-
-    python benchmarks/bench_tta_hosts.py        # ~1 min CPU
-
-Writes ``benchmarks/results/tta_hosts.json``.
+    python benchmarks/bench_tta_hosts.py [--out DIR]          # ~1 min CPU, 24 runs
+    python benchmarks/bench_tta_hosts.py --quick --out /tmp/q # seconds: trained weights, float32 and bfloat16
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import platform
 import statistics
@@ -35,6 +22,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from cli_options import parse_run_args, write_json
 
 import tta_plugin
 from chunk_adapters.reference_hosts.swiftvggt import SwiftVGGT
@@ -53,6 +41,10 @@ import host_mimics as hm  # noqa: E402
 log = logging.getLogger("bench_tta_hosts")
 DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}
 N, CHUNK, OVERLAP = 14, 6, 2
+HOSTS = ("vggt_long", "swiftvggt", "mimic_vggt_long", "mimic_swiftvggt")
+WEIGHTS = ("random", "trained")
+#: --quick: every host, the trained weights, float32 and bfloat16 (8 runs)
+QUICK = {"weights": ["trained"], "dtypes": ["float32", "bfloat16"]}
 
 
 def make_model(weights: str, dtype: torch.dtype) -> torch.nn.Module:
@@ -129,20 +121,22 @@ def run(host: str, weights: str, dtype: str, images: np.ndarray, work: Path) -> 
     return row
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--threads", type=int, default=1)
-    ap.add_argument("--json", default=str(ROOT / "benchmarks" / "results" / "tta_hosts.json"))
-    args = ap.parse_args()
+    ap.add_argument("--hosts", nargs="+", default=list(HOSTS), choices=HOSTS)
+    ap.add_argument("--weights", nargs="+", default=list(WEIGHTS), choices=WEIGHTS)
+    ap.add_argument("--dtypes", nargs="+", default=list(DTYPES), choices=list(DTYPES))
+    args, out_dir = parse_run_args(ap, argv, QUICK)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     logging.getLogger("tta_plugin").setLevel(logging.ERROR)
     torch.set_num_threads(args.threads)
     images = render_sequence(N, hw=(28, 56), seed=0).images
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
-        for host in ("vggt_long", "swiftvggt", "mimic_vggt_long", "mimic_swiftvggt"):
-            for weights in ("random", "trained"):
-                for dtype in DTYPES:
+        for host in args.hosts:
+            for weights in args.weights:
+                for dtype in args.dtypes:
                     rows.append(run(host, weights, dtype, images, Path(tmp)))
     hdr = (f"{'host':<17}{'weights':<9}{'dtype':<10}{'steps':<8}{'loss before':<16}{'changed':>9}{'norm only':>10}"
            f"{'restored':>9}{'TTA s':>7}{'infer s':>8}")
@@ -159,12 +153,13 @@ def main() -> None:
     ok = all(r["steps"] == [3, 3] and r["all_changed_are_norm"] and r["changed"] > 0 and r["restored_bit_exact"]
              for r in rows)
     record = {"command": "python benchmarks/bench_tta_hosts.py", "platform": platform.platform(),
-              "torch": torch.__version__, "threads": args.threads, "rows": rows, "all_ok": ok}
-    Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.json).write_text(json.dumps(record, indent=1))
+              "torch": torch.__version__, "threads": args.threads, "quick": bool(args.quick), "rows": rows,
+              "all_ok": ok}
+    path = write_json(out_dir, "tta_hosts.json", record, indent=1)
     print(f"all runs: 3 steps per adapted chunk, only norm parameters changed, restored bit-exactly: {ok}")
-    print(f"wrote {args.json}")
+    print(f"wrote {path}")
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

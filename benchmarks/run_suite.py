@@ -1,27 +1,14 @@
 """The benchmark suite: SGIA against the hosts' own alignment, on real KITTI trajectories.
 
-One command, JSON + a markdown table (also printed)::
+Both in-tree loops align the same simulated chunks with the host's alignment alone and with
+SGIA's variants, on KITTI sequences and robustness cases (docs/benchmarks.md)::
 
-    python benchmarks/run_suite.py            # full suite, about 10 minutes on 2 cores
-    python benchmarks/run_suite.py --quick    # 1-2 minutes: a subset, one seed
-    python benchmarks/run_suite.py --tiny     # seconds: what the test runs
+    python benchmarks/run_suite.py            # full suite, about 13 minutes on 2 cores
+    python benchmarks/run_suite.py --quick    # about 4 minutes: a subset, one seed
+    python benchmarks/run_suite.py --tiny     # seconds, what CI runs: 200 frames of 07
 
-Per KITTI odometry sequence in ``../shared/data/kitti_odometry_gt`` (a missing one is
-skipped with a message), the simulated VGGT (``chunk_adapters.sim.model``) predicts the
-chunks of the sequence once per seed; both loops then align exactly those chunks, with the
-host's alignment alone and with SGIA (ground only, ground + width, adaptive blending):
-
-* the VGGT-Long-style loop through ``vggt_align.realign.realign`` (IRLS),
-* the SwiftVGGT-style loop (``chunk_adapters.reference_hosts.swiftvggt``, Umeyama) with
-  ``sgia_plugin.install``.
-
-Robustness cases on one sequence (see ``suite_cases.py``): the ground occluded in 30 % of
-the chunks, slopes, stops.  Reported: ATE RMSE (Sim(3)-aligned), the per-chunk scale-ratio
-sigma, the host aligner's and SGIA's milliseconds, frames per second of the alignment.
-Seeds are fixed; where a sequence runs several seeds the tables give mean ± sd.
-
-Outputs (atomic): ``--out``/suite.json (every run, the aggregates, the settings) and
-``--out``/suite.md (the tables; the README includes them).  docs/benchmarks.md explains it.
+Writes ``--out``/suite.json and suite.md (atomic) and two PNGs; a quick or tiny run never
+writes into benchmarks/results/.
 """
 
 from __future__ import annotations
@@ -52,6 +39,7 @@ if str(HERE) not in sys.path:
     sys.path.insert(0, str(HERE))
 
 import numpy as np  # noqa: E402
+from cli_options import output_dir  # noqa: E402
 from suite_cases import CASES, build_case  # noqa: E402
 from suite_report import aggregate, format_markdown  # noqa: E402
 from suite_runners import LOOPS, METHODS, run_swiftvggt, run_vggt_long, swiftvggt_status  # noqa: E402
@@ -385,10 +373,11 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     g = ap.add_mutually_exclusive_group()
-    g.add_argument("--quick", action="store_true", help="a 1-2 minute subset (sequences 04, 07; one seed)")
-    g.add_argument("--tiny", action="store_true", help="seconds: 200 frames of 07, one seed (the test)")
-    ap.add_argument("--out", type=Path, default=DEFAULT_OUT, help="folder for suite.json and suite.md "
-                    "(default: benchmarks/results)")
+    g.add_argument("--quick", action="store_true", help="about 4 minutes: sequences 04, 07, robustness on 400 "
+                   "frames of 07, one seed")
+    g.add_argument("--tiny", action="store_true", help="seconds, what CI runs: 200 frames of 07, one seed")
+    ap.add_argument("--out", type=Path, default=None, help="folder for suite.json and suite.md (default: "
+                    "benchmarks/results; --quick and --tiny: out/benchmarks-quick, never benchmarks/results)")
     ap.add_argument("--gt-dir", type=Path, default=DEFAULT_GT_DIR,
                     help="folder with KITTI odometry pose files NN.txt (default: ../shared/data/kitti_odometry_gt)")
     ap.add_argument("--sequences", nargs="+", help="only these sequences (e.g. 07 04)")
@@ -400,6 +389,7 @@ def main(argv: list[str] | None = None) -> int:
                     help="copy the generated table into README.md between its results markers")
     ap.add_argument("-v", "--verbose", action="store_true")
     args = ap.parse_args(argv)
+    args.out = output_dir(ap, args, quick=args.quick or args.tiny, flag="--tiny" if args.tiny else "--quick")
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     quiet = {} if args.verbose else {name: logging.getLogger(name) for name in ("chunk_adapters", "sgia_plugin")}
     saved = {name: (lg.level, lg.getEffectiveLevel()) for name, lg in quiet.items()}

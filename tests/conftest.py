@@ -37,6 +37,24 @@ def kitti07_gt() -> np.ndarray:
     return load_trajectory()
 
 
+@pytest.fixture(scope="session")
+def quick_benchmark(tmp_path_factory):
+    """``quick_benchmark(name) -> bench_quick.QuickRun``: the benchmark's CI tier run once per
+    session as a subprocess into a fresh folder (tests/bench_quick.py), shared by the tests."""
+    from bench_quick import BENCH, run_quick
+
+    runs = {}
+
+    def run(name: str):
+        if name not in runs:
+            out = tmp_path_factory.mktemp(Path(name).stem) / "out"
+            runs[name] = run_quick(BENCH / name, out)
+        return runs[name]
+
+    run.runs = runs
+    return run
+
+
 @pytest.fixture(scope="module")
 def torch_one_thread():
     """Run a module's torch work on one thread (restored after): with both cores busy the

@@ -21,10 +21,12 @@ import suite_runners  # noqa: E402
 
 
 @pytest.fixture(scope="module")
-def tiny(tmp_path_factory):
-    """One tiny suite run (07, first 200 frames, one seed, 28x91 px), files and JSON."""
-    out = tmp_path_factory.mktemp("suite")
-    assert run_suite.main(["--tiny", "--out", str(out)]) == 0
+def tiny(quick_benchmark):
+    """One tiny suite run (07, first 200 frames, one seed, 28x91 px), files and JSON: the CI
+    tier's ``run_suite.py --tiny --out DIR``, shared with tests/test_benchmarks_quick.py."""
+    run = quick_benchmark("run_suite.py")
+    assert run.returncode == 0, run.output[-4000:]
+    out = run.out
     return out, json.loads((out / "suite.json").read_text())
 
 

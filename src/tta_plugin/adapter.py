@@ -34,7 +34,7 @@ from typing import Any, Callable
 import torch
 from torch import nn
 
-from .checkpointing import gradient_checkpointing
+from .checkpointing import gradient_checkpointing, use_checkpointing
 from .config import TTAConfig
 from .decoding import OutputAdapter, decode_vggt_outputs
 from .frames import PreparedFrames, prepare_frames
@@ -158,10 +158,6 @@ class TestTimeAdapter:
             return p.device
         return torch.device("cpu")
 
-    def _use_checkpointing(self, device: torch.device) -> bool:
-        gc = self.config.gradient_checkpointing
-        return device.type == "cuda" if gc == "auto" else bool(gc)
-
     def model_dtype(self, model: nn.Module | None = None) -> torch.dtype:
         """The dtype inputs are cast to: that of the model's first floating-point parameter."""
         return model_dtype(model if model is not None else self.model)
@@ -273,7 +269,7 @@ class TestTimeAdapter:
         self._last_good = start = self.norm.snapshot()
         self._health_before = None
         with frozen_except(model, self.norm.params), \
-                gradient_checkpointing(model, self._use_checkpointing(device)):
+                gradient_checkpointing(model, use_checkpointing(self.config.gradient_checkpointing, device)):
             for n, width in self.ladder():
                 try:
                     frames = prepare_frames(images, n, width, cfg.frame_selection, cfg.frame_stride, device,

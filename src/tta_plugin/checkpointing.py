@@ -17,7 +17,7 @@ import torch
 from torch import nn
 from torch.utils.checkpoint import checkpoint
 
-__all__ = ["gradient_checkpointing", "checkpointable_blocks"]
+__all__ = ["gradient_checkpointing", "checkpointable_blocks", "use_checkpointing"]
 
 _MISSING = object()
 
@@ -46,6 +46,12 @@ def _wrap(module: nn.Module) -> Any:
 
     module.forward = forward  # type: ignore[method-assign]
     return previous
+
+
+def use_checkpointing(setting: bool | str, device: torch.device) -> bool:
+    """Whether the blocks are checkpointed (``TTAConfig.gradient_checkpointing``): ``'auto'``
+    means on CUDA only."""
+    return device.type == "cuda" if setting == "auto" else bool(setting)
 
 
 @contextlib.contextmanager
