@@ -1,25 +1,9 @@
-"""The adaptation loop: T optimiser steps on the normalisation parameters of a model.
+"""The adaptation loop (:class:`TestTimeAdapter`): T optimiser steps on a model's normalisation parameters.
 
-``TestTimeAdapter.adapt(images)`` selects and resizes the frames, runs the model, decodes
-its outputs, computes the self-supervised loss and takes ``config.steps`` optimiser steps
-on the normalisation layers' affine parameters only.  It never raises: any failure is
-recorded in the chunk's :class:`ChunkStats` (``skip_reason``) and the parameters are put
-back to their last good values, because the host may have spent hours on earlier chunks.
-
-Guards:
-- NaN/inf in the loss, the gradients or the updated parameters: the step is skipped and
-  the last good parameters are restored; the remaining steps are still tried.
-- Divergence (``revert_on_divergence``, with ``measure_after``): when the forward after
-  the steps has a non-finite loss, fewer finite depth/point/pose outputs or less than half
-  the valid photometric projections of the chunk's first forward, or a median |depth| or
-  |world point| changed by more than ``MAX_SCALE_CHANGE`` (10x), the parameters go back
-  to their values before the chunk and the optimiser state is reset.  (The losses mask
-  non-finite predictions, so a too-large step can lower the loss while the model stops
-  predicting anything usable for the next chunk.)
-- Out of memory: retried with fewer frames (down to ``oom_min_frames``), then at the
-  lower widths of ``oom_resolutions``; if every rung fails the chunk is skipped.
-On CUDA, the forward pass runs under ``torch.autocast`` (bfloat16 where supported, else
-float16 with a gradient scaler) and the model's blocks are gradient-checkpointed.
+``adapt(images)`` prepares the frames, runs the model, decodes its outputs, computes the
+self-supervised loss and steps.  It never raises: a failure becomes the chunk's
+``skip_reason`` and the last good parameters stay.  The guards (non-finite steps, the
+divergence check, the out-of-memory ladder) and the precisions: docs/tta.md.
 """
 
 from __future__ import annotations

@@ -1,11 +1,8 @@
 """Gradient checkpointing of a model's transformer blocks, patched in for one block of code.
 
-Every element of an ``nn.ModuleList`` whose attribute name contains 'block' (VGGT:
-``aggregator.frame_blocks``, ``aggregator.global_blocks``, the DINOv2 ``blocks`` of its
-patch embedding) gets an instance-level ``forward`` that recomputes its activations in
-the backward pass (``torch.utils.checkpoint``, non-reentrant).  Lists nested inside an
-already wrapped block are left alone.  The patch is removed on exit, leaving the
-modules exactly as they were.
+Every element of an ``nn.ModuleList`` named ``*block*`` gets an instance-level ``forward``
+that recomputes its activations in the backward pass (non-reentrant); the patch is removed
+on exit, leaving the modules exactly as they were.
 """
 
 from __future__ import annotations

@@ -1,10 +1,6 @@
-"""SwiftVGGT's alignment numerics: depth alignment to reference intrinsics, unprojection,
-the overlap mask and the Umeyama Sim(3) it fits on the overlap.
-
-Shared by the in-tree SwiftVGGT-style loop (:mod:`chunk_adapters.reference_hosts.swiftvggt`) and the
-real-host adapter (:mod:`chunk_adapters.hosts.swiftvggt`), which builds the same overlap
-for the ``post_irls_alignment`` hook.  Frames: extrinsics are world-to-camera (SwiftVGGT's
-convention); points are in the chunk's frame, in chunk units.
+"""SwiftVGGT's alignment numerics: depth alignment to reference intrinsics, unprojection, the
+overlap mask and the Umeyama Sim(3) on the overlap, for the in-tree loop and the real-host
+adapter alike.  Extrinsics are world-to-camera (SwiftVGGT's); points in the chunk's frame.
 """
 
 from __future__ import annotations
