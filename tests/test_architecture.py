@@ -18,6 +18,9 @@ rank  room                                            what it is
 6     ``vggt_align``                                  the user tools (realign, eval, plots, CLI)
 ====  ==============================================  ==========================================
 
+A plugin room (``tta_plugin``) imports from ``chunk_adapters`` only the contract
+(``chunk_adapters.core.*``) and the package face (``chunk_adapters``).
+
 Every import is read from the source with :mod:`ast`, including imports inside functions.
 
 The plugins see the host side only through its contract: ``sgia_plugin`` and ``tta_plugin``
@@ -183,6 +186,9 @@ def test_the_checker_sees_a_violation_and_a_cycle():
         GRAPH["chunk_adapters.core.sim3"].add("vggt_align.realign")
         with pytest.raises(AssertionError, match="vggt_align.realign"):
             test_no_import_from_a_lower_layer_to_a_higher_one("chunk_adapters.core.sim3")
+        GRAPH["tta_plugin.plugin"].add("chunk_adapters.hosts.base")
+        with pytest.raises(AssertionError, match="chunk_adapters.hosts.base"):
+            test_plugins_import_only_the_contract("tta_plugin.plugin")
         GRAPH["chunk_adapters.core.chunking"].add("chunk_adapters.core.sim3")
         GRAPH["chunk_adapters.core.sim3"].add("chunk_adapters.core.chunking")
         assert _cycle() is not None

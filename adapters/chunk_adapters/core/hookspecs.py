@@ -1,8 +1,10 @@
-"""Hook specifications: what the host side calls, and what plugins may answer.
+"""Hook specifications: what the host side calls, and what plugins may answer with ``@hookimpl``.
 
 The host side (the adapters in this package) defines and calls these hooks; plugins
 (``sgia_plugin``, ``tta_plugin``, or a third party's) only implement them with
-``@hookimpl``, and may leave out any argument they do not use.
+``@hookimpl``, and may leave out any argument they do not use.  Plugins are attached
+explicitly or published under the ``vggt_align.plugins`` entry-point group, which the first
+``attach()`` on a pipeline loads (:func:`chunk_adapters.core.guards.register_entry_point_plugins`).
 
 Frames: every transform passed to or returned from a hook maps chunk b (the later
 chunk, ``pair_index + 1``) into chunk a's frame (``pair_index``): ``x_a = s R x_b + t``.
