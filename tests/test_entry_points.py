@@ -149,9 +149,9 @@ def test_installed_entry_point_plugins_run_and_broken_ones_only_warn(tmp_path, k
     p.run()
     assert counter.CHUNKS == [0, 1, 2, 3, 4]
     assert [i for i, _ in recorder.pairs] == [0, 1, 2, 3] and mine.pairs == [0, 1, 2, 3]
-    records = att.adapter.pair_records
-    assert [s for _, s in recorder.pairs] == [r["s_host"] for r in records]
-    assert not any(r["replaced"] for r in records)                  # no plugin answered: the host's own, kept
+    records = att.ledger.pair_list()
+    assert [s for _, s in recorder.pairs] == [r.host.s for r in records]
+    assert all(r.source.value == "host" for r in records)           # no plugin answered: the host's own, kept
     poses = p.camera_poses()
     assert poses.shape == (N_FRAMES, 4, 4) and np.isfinite(poses).all()
     detach(p, mine)
@@ -166,10 +166,10 @@ def test_plugins_attached_explicitly_answer_first(tmp_path, kitti07_gt, counter)
     att = attach(p, mine)
     recorder = att.entry_point_plugins["pair_recorder"]
     p.run()
-    records = list(att.adapter.pair_records)
+    records = att.ledger.pair_list()
     detach(p, mine)
     assert mine.pairs == [0, 1, 2, 3] and recorder.pairs == []      # firstresult: the explicit plugin answered
-    assert [r["s_final"] for r in records] == [1.5] * 4
+    assert [r.final.s for r in records] == [1.5] * 4 and {r.answered_by for r in records} == {"Mine"}
     assert counter.CHUNKS == [0, 1, 2, 3, 4]                        # a plain hook reaches every plugin
 
 
