@@ -50,9 +50,10 @@ from chunk_adapters.hosts.registry import get_attachment
 from chunk_adapters.sim.model import SimConfig, load_trajectory, occlusion_windows
 from chunk_adapters.sim.run import simulate_chunks
 from sgia_plugin import SGIAConfig, SGIAPlugin
-from sgia_plugin.solve.chain import GlobalSettings, settings_from_config, solve_chain
+from sgia_plugin.solve.chain import solve_chain
 from sgia_plugin.solve.online import solve_fixed_lag
 from sgia_plugin.solve.pairwise import inject_scale
+from sgia_plugin.solve.settings import GlobalSettings, settings_from_config
 from vggt_align import evaluation
 from vggt_align.realign import realign
 

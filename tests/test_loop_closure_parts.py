@@ -18,8 +18,9 @@ from chunk_adapters.core.sim3 import Sim3, accumulate
 from chunk_adapters.sim.loop_model import LoopSimulatedModel, far_pair, loop_pairs_from_trajectory
 from chunk_adapters.sim.model import SimConfig, SimulatedModel
 from sgia_plugin import SGIAConfig
-from sgia_plugin.solve.chain import GlobalSettings, solve_chain
+from sgia_plugin.solve.chain import solve_chain
 from sgia_plugin.solve.loop_gate import gate_loop
+from sgia_plugin.solve.settings import GlobalSettings
 from sgia_plugin.solve.with_loops import solve_with_loops
 
 

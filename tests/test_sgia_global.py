@@ -12,8 +12,10 @@ import math
 import numpy as np
 import pytest
 
-from sgia_plugin.solve.chain import GlobalSettings, solve_chain, solve_global_scales, tridiagonal_inverse_bands
+from sgia_plugin.solve.banded import tridiagonal_inverse_bands
+from sgia_plugin.solve.chain import solve_chain, solve_global_scales
 from sgia_plugin.solve.online import FixedLagSolver, solve_fixed_lag
+from sgia_plugin.solve.settings import GlobalSettings
 
 
 def make_chain(n=120, seed=0, bias=0.02, sigma_host=0.005, sigma_inv=0.01, missing=0.1, c=math.log(0.08)):

@@ -20,7 +20,8 @@ from chunk_adapters.sim.model import SimConfig, SimulatedModel, load_trajectory
 from chunk_adapters.sim.run import simulate_chunks
 from chunk_adapters.sim.simulated_swift import SimulatedSwiftModel
 from sgia_plugin import SGIAConfig, SGIAPlugin
-from sgia_plugin.solve.chain import GlobalSettings, solve_chain
+from sgia_plugin.solve.chain import solve_chain
+from sgia_plugin.solve.settings import GlobalSettings
 from vggt_align import evaluation
 from vggt_align.realign import realign
 

@@ -22,9 +22,11 @@ from sgia_plugin.config import KITTI_CAMERA_HEIGHT_M, SGIAConfig
 from sgia_plugin.geometry.invariants import Invariants, estimate_invariants
 from sgia_plugin.geometry.plane import PlaneFit, fit_ground_plane
 from sgia_plugin.plugin import SGIAPlugin, install
-from sgia_plugin.solve.chain import GlobalSettings, GlobalSolution, solve_global_scales
+from sgia_plugin.solve.chain import solve_global_scales
 from sgia_plugin.solve.online import FixedLagSolver, OnlineSolution, solve_fixed_lag
 from sgia_plugin.solve.pairwise import ScaleDecision, bridge_scale, decide_scale, fuse_scale, inject_scale, scale_poses
+from sgia_plugin.solve.settings import GlobalSettings
+from sgia_plugin.solve.solution import GlobalSolution
 from sgia_plugin.solve.with_loops import LoopFit, solve_with_loops
 
 __all__ = [

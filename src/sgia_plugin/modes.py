@@ -23,10 +23,11 @@ from chunk_adapters.core.loop_edges import REJECT_LOOP, chain_between
 from chunk_adapters.core.prediction import Overlap
 from chunk_adapters.core.sim3 import Sim3
 from sgia_plugin.geometry.invariants import Invariants
-from sgia_plugin.solve.chain import settings_from_config, solve_chain
+from sgia_plugin.solve.chain import solve_chain
 from sgia_plugin.solve.loop_gate import gate_loop, loop_pivot
 from sgia_plugin.solve.online import FixedLagSolver
 from sgia_plugin.solve.pairwise import decide_scale, inject_scale
+from sgia_plugin.solve.settings import settings_from_config
 from sgia_plugin.solve.with_loops import solve_with_loops
 
 log = logging.getLogger("sgia_plugin.plugin")

@@ -41,9 +41,9 @@ from sgia_plugin.config import SGIAConfig
 from sgia_plugin.geometry.invariants import Invariants, estimate_invariants
 from sgia_plugin.modes import ModeHooks
 from sgia_plugin.modes import num_or_none as _num
-from sgia_plugin.solve.chain import GlobalSolution
 from sgia_plugin.solve.online import FixedLagSolver
 from sgia_plugin.solve.pairwise import ScaleDecision, bridge_scale, decide_scale, inject_scale, scale_poses
+from sgia_plugin.solve.solution import GlobalSolution
 
 log = logging.getLogger(__name__)
 

@@ -16,7 +16,10 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from sgia_plugin.solve.chain import GlobalSettings, GlobalSolution, _log_inputs, solve_chain
+from sgia_plugin.solve.chain import solve_chain
+from sgia_plugin.solve.inputs import log_inputs
+from sgia_plugin.solve.settings import GlobalSettings
+from sgia_plugin.solve.solution import GlobalSolution
 
 __all__ = ["OnlineSolution", "FixedLagSolver", "solve_fixed_lag"]
 
@@ -190,7 +193,7 @@ def solve_fixed_lag(host_scales: Sequence[float], invariants: Any, confidences: 
     """
     g = np.array(invariants, dtype=np.float64)
     n = int(g.shape[0])
-    lh, lg, cf = _log_inputs(host_scales, g, confidences, n)
+    lh, lg, cf = log_inputs(host_scales, g, confidences, n)
     solver = FixedLagSolver(lg[0], cf[0], window=window, lag=lag, settings=settings)
     for k in range(n - 1):
         solver.push(lh[k], lg[k + 1], cf[k + 1], final=(k == n - 2))
