@@ -53,7 +53,7 @@ from sgia_plugin import SGIAConfig, SGIAPlugin
 from sgia_plugin.solve.chain import solve_chain
 from sgia_plugin.solve.online import solve_fixed_lag
 from sgia_plugin.solve.pairwise import inject_scale
-from sgia_plugin.solve.settings import GlobalSettings, settings_from_config
+from sgia_plugin.solve.settings import GlobalSettings
 from vggt_align import evaluation
 from vggt_align.realign import realign
 
@@ -228,7 +228,7 @@ def run_one(seq: str, seed: int, args, tmp: Path) -> dict:
     g = np.array([invs[k].g if invs[k].ok else np.nan for k in range(n)])
     cg = np.array([invs[k].conf_g if invs[k].ok else 0.0 for k in range(n)])
     s_host = np.array([T.s for T in host])
-    settings = settings_from_config(plugin.config)
+    settings = plugin.config.solve
     online = []
     for L, D in ONLINE_GRID:
         on = solve_fixed_lag(s_host, g, cg, window=L, lag=D, settings=settings)

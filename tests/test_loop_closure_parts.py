@@ -156,15 +156,16 @@ def test_a_false_loop_is_down_weighted_not_obeyed():
         solve_with_loops(h, g, c, [50], [1], [0.0], GlobalSettings())
 
 
-def test_global_settings_defaults_come_from_sgia_config():
+def test_sgia_config_solve_is_the_global_settings():
     cfg = SGIAConfig()
     st = GlobalSettings()
+    assert cfg.solve == st
     for knob in ("loss", "bias_prior", "iterations", "host_sigma0", "invariant_sigma0", "loop_sigma0"):
-        assert getattr(st, knob) == getattr(cfg, "global_" + knob)
+        assert getattr(st, knob) == getattr(cfg.solve, knob)
     with pytest.raises(ValueError, match=r"GlobalSettings\.loop_sigma0=0\.0: must be > 0"):
         GlobalSettings(loop_sigma0=0.0)
-    with pytest.raises(ValueError, match=r"SGIAConfig\.global_loop_sigma0=-1: must be > 0"):
-        SGIAConfig(global_loop_sigma0=-1)
+    with pytest.raises(ValueError, match=r"GlobalSettings\.loop_sigma0=-1: must be > 0"):
+        SGIAConfig(solve={"loop_sigma0": -1})
     with pytest.raises(ValueError, match=r"SGIAConfig\.loop_max_rotation_deg"):
         SGIAConfig(loop_max_rotation_deg=0)
 

@@ -39,3 +39,38 @@ def test_from_mapping_and_with():
         SGIAConfig.from_mapping(alpah=0.5)
     d = c.to_dict()
     assert d["alpha"] == 0.5 and d["camera_down"] == [0.0, 1.0, 0.0]
+
+
+def test_solve_settings_nest_as_one_field():
+    import json
+
+    from sgia_plugin import GlobalSettings
+
+    assert SGIAConfig().solve == GlobalSettings()
+    c = SGIAConfig.from_mapping({"solve": {"loss": "huber", "iterations": 7}})
+    assert isinstance(c.solve, GlobalSettings) and (c.solve.loss, c.solve.iterations) == ("huber", 7)
+    assert c.solve.bias_prior == GlobalSettings().bias_prior                  # the others keep their defaults
+    assert SGIAConfig(solve=GlobalSettings(loss="l2")).solve.loss == "l2"
+    # with_: a mapping changes those fields of the current settings, a GlobalSettings replaces them
+    d = c.with_(solve={"bias_prior": 0.05}).solve
+    assert (d.loss, d.iterations, d.bias_prior) == ("huber", 7, 0.05)
+    assert c.with_(solve=GlobalSettings(iterations=3)).solve == GlobalSettings(iterations=3)
+    # to_dict is JSON-friendly and round-trips
+    data = json.loads(json.dumps(c.to_dict()))
+    assert data["solve"]["loss"] == "huber" and SGIAConfig.from_mapping(data) == c
+
+
+def test_solve_settings_errors_name_the_field():
+    with pytest.raises(TypeError, match=r"SGIAConfig\.solve: unknown field\(s\) \['bogus'\]"):
+        SGIAConfig.from_mapping(solve={"bogus": 1})
+    with pytest.raises(TypeError, match=r"SGIAConfig\.solve: unknown field\(s\) \['bogus'\]"):
+        SGIAConfig().with_(solve={"bogus": 1})
+    with pytest.raises(TypeError, match=r"SGIAConfig\.solve=3: must be a GlobalSettings or a mapping"):
+        SGIAConfig(solve=3)
+    with pytest.raises(ValueError, match=r"GlobalSettings\.iterations=0: must be an integer >= 1"):
+        SGIAConfig(solve={"iterations": 0})
+    # the flat names are not fields: the error names them and the key to use
+    with pytest.raises(TypeError, match=r"unknown field\(s\) \['global_loss'\].*solve=\{'loss': \.\.\.\}"):
+        SGIAConfig.from_mapping(global_loss="huber")
+    with pytest.raises(TypeError, match=r"unknown field\(s\) \['global_iterations'\]"):
+        SGIAConfig().with_(global_iterations=5)

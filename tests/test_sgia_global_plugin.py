@@ -303,10 +303,29 @@ def test_online_mode_hook_level_and_its_fallback(caplog):
 
 def test_config_validates_the_new_fields():
     assert SGIAConfig().mode in ("sequential", "global")
-    for bad in ({"mode": "batch"}, {"global_loss": "tukey"}, {"online_window": 1}, {"global_bias_prior": 0.0},
-                {"global_iterations": 0}, {"global_robust_k": -1.0}, {"global_sigma_prior_obs": -1.0}):
+    for bad in ({"mode": "batch"}, {"solve": {"loss": "tukey"}}, {"online_window": 1}, {"solve": {"bias_prior": 0.0}},
+                {"solve": {"iterations": 0}}, {"solve": {"robust_k": -1.0}}, {"solve": {"sigma_prior_obs": -1.0}}):
         with pytest.raises(ValueError):
             SGIAConfig(**bad)
+
+
+def test_install_takes_the_solve_settings(tmp_path):
+    gt = load_trajectory(max_frames=60)
+    model = SimulatedModel(gt, SimConfig(height=16, width=52))
+    p = VGGT_Long(None, tmp_path / "run", default_config(CHUNK, OVERLAP), model=model, img_list=model.image_paths())
+    plugin = sgia_plugin.install(p, solve={"loss": "huber", "iterations": 9})
+    try:
+        assert plugin.config.solve == GlobalSettings(loss="huber", iterations=9)
+    finally:
+        plugin.uninstall()
+    plugin = sgia_plugin.install(p, SGIAConfig(solve=GlobalSettings(loss="l2")), solve={"iterations": 9})
+    try:
+        assert plugin.config.solve == GlobalSettings(loss="l2", iterations=9)
+    finally:
+        plugin.uninstall()
+    with pytest.raises(TypeError, match=r"global_loss"):
+        sgia_plugin.install(p, global_loss="huber")
+    assert SGIAPlugin(solve=GlobalSettings(iterations=4)).config.solve.iterations == 4
 
 
 def test_only_global_mode_registers_the_second_hook(tmp_path):

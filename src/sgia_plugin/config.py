@@ -8,44 +8,16 @@ optional metric output.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any, Mapping
 
-import numpy as np
+from sgia_plugin.solve.settings import GlobalSettings
+from sgia_plugin.validation import field_checker, is_number, plain_scalars
 
-__all__ = ["SGIAConfig", "KITTI_CAMERA_HEIGHT_M", "GLOBAL_KNOBS", "check_global_fields", "global_default"]
+__all__ = ["SGIAConfig", "KITTI_CAMERA_HEIGHT_M"]
 
 #: Height of the KITTI odometry camera above the road, metres.
 KITTI_CAMERA_HEIGHT_M = 1.65
-
-
-def _finite(x: Any) -> bool:
-    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
-
-
-#: The knobs of the global solve, by their names in :class:`sgia_plugin.solve.chain.GlobalSettings`
-#: (``SGIAConfig`` prefixes each with ``global_``).  Their defaults and checks live here only.
-GLOBAL_KNOBS = ("loss", "robust_k", "estimate_bias", "bias_prior", "iterations", "min_sigma", "host_sigma0",
-                "invariant_sigma0", "sigma_prior_obs", "loop_sigma0")
-
-
-def check_global_fields(obj: Any, owner: str, prefix: str) -> None:
-    """Validate the global-solve knobs of ``obj`` (``SGIAConfig`` with ``prefix='global_'``,
-    ``GlobalSettings`` with ``prefix=''``); raise ``ValueError`` naming ``owner.field``."""
-    def check(ok: bool, knob: str, rule: str) -> None:
-        if not ok:
-            name = prefix + knob
-            raise ValueError(f"{owner}.{name}={getattr(obj, name)!r}: must be {rule}")
-
-    get = lambda knob: getattr(obj, prefix + knob)  # noqa: E731
-    check(get("loss") in ("cauchy", "huber", "l2"), "loss", "'cauchy', 'huber' or 'l2'")
-    check(get("robust_k") is None or (_finite(get("robust_k")) and get("robust_k") > 0), "robust_k", "None or > 0")
-    check(isinstance(get("estimate_bias"), bool), "estimate_bias", "True or False")
-    for knob in ("bias_prior", "min_sigma", "host_sigma0", "invariant_sigma0", "loop_sigma0"):
-        check(_finite(get(knob)) and get(knob) > 0, knob, "> 0")
-    check(isinstance(get("iterations"), int) and not isinstance(get("iterations"), bool) and get("iterations") >= 1,
-          "iterations", "an integer >= 1")
-    check(_finite(get("sigma_prior_obs")) and get("sigma_prior_obs") >= 0, "sigma_prior_obs", ">= 0")
 
 
 @dataclass(frozen=True)
@@ -145,24 +117,14 @@ class SGIAConfig:
             'online' (the same model over a fixed-lag window of the last ``online_window``
             chunks, decided as each pair arrives, for hosts that use every pair at once).
             See :mod:`sgia_plugin.solve.chain`.
-        global_loss: robust loss of the global solve: 'cauchy' (a Huber start, then Cauchy:
-            a wrong invariant gets a weight near 0), 'huber' or 'l2'.
-        global_robust_k: the loss's tuning constant in standard deviations (None: 1.345 for
-            Huber, 2.385 for Cauchy).
-        global_estimate_bias: estimate the host's per-step log-scale bias.
-        global_bias_prior: standard deviation of the zero-mean prior on that bias (log units).
-        global_iterations: most reweighting iterations.
-        global_min_sigma: floor of the estimated noise levels (log units).
-        global_host_sigma0, global_invariant_sigma0: starting noise levels of the host's
-            log pair scales and of the log invariants, re-estimated from the residuals (a
-            weak prior at these values keeps short chains sane).
-        global_sigma_prior_obs: weight of that prior, in redundant observations.
+        solve: the knobs of the global and online solves, a
+            :class:`~sgia_plugin.solve.settings.GlobalSettings` (robust loss, bias prior,
+            noise levels, iterations; its defaults are the benchmarked ones).  Given as a
+            ``GlobalSettings`` or a mapping of its fields (``solve={"loss": "huber"}``; in
+            ``with_`` a mapping changes only those fields of the current settings).
         global_use_width: add the road width as a second invariant (its own offset and noise
             level) to the global and online solves.
         online_window: chunks per window solve in ``mode = 'online'``.
-        global_loop_sigma0: starting noise level of a loop edge's log scale (its loop chunk
-            is aligned to both chunks, so it carries two alignment errors and no per-step
-            host bias); re-estimated like the others.
 
     Loop closure (``post_loop_alignment`` and the loop edges of ``post_sequential_alignment``)
         loop_edges: answer the hosts' loop edges (True); False leaves them to the host.
@@ -232,18 +194,9 @@ class SGIAConfig:
     max_host_deviation: float | None = 0.3
     # mode: the global solve (default, from benchmarks/bench_sgia_global.py) or the paper's pairwise rule
     mode: str = "global"
-    global_loss: str = "cauchy"
-    global_robust_k: float | None = None
-    global_estimate_bias: bool = True
-    global_bias_prior: float = 0.1
-    global_iterations: int = 60
-    global_min_sigma: float = 1e-5
-    global_host_sigma0: float = 0.01
-    global_invariant_sigma0: float = 0.01
-    global_sigma_prior_obs: float = 4.0
+    solve: GlobalSettings = field(default_factory=GlobalSettings)
     global_use_width: bool = False
     online_window: int = 20
-    global_loop_sigma0: float = 0.02
     # loop closure
     loop_edges: bool = True
     loop_gate: bool = True
@@ -255,20 +208,14 @@ class SGIAConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        for f in fields(self):  # numpy scalars (np.int64(10), np.float32(0.3), np.bool_) -> Python values
-            v = getattr(self, f.name)
-            if isinstance(v, np.generic):
-                object.__setattr__(self, f.name, v.item())
-
-        def check(ok: bool, name: str, rule: str) -> None:
-            if not ok:
-                raise ValueError(f"SGIAConfig.{name}={getattr(self, name)!r}: must be {rule}")
-
-        def finite(x: Any) -> bool:
-            return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
-
-        check(finite(self.rho) and 0.0 < self.rho <= 1.0, "rho", "in (0, 1]")
-        check(finite(self.tau) and 0.0 <= self.tau < 100.0, "tau", "in [0, 100)")
+        plain_scalars(self)
+        if isinstance(self.solve, Mapping):
+            object.__setattr__(self, "solve", GlobalSettings.from_mapping(self.solve, owner="SGIAConfig.solve"))
+        if not isinstance(self.solve, GlobalSettings):
+            raise TypeError(f"SGIAConfig.solve={self.solve!r}: must be a GlobalSettings or a mapping of its fields")
+        check = field_checker(self, "SGIAConfig")
+        check(is_number(self.rho) and 0.0 < self.rho <= 1.0, "rho", "in (0, 1]")
+        check(is_number(self.tau) and 0.0 <= self.tau < 100.0, "tau", "in [0, 100)")
         for name in ("candidate_budget", "ransac_iterations", "sample_run_length", "ransac_verify_top",
                      "min_candidates", "min_ground_points", "min_points_per_frame",
                      "min_width_points_per_frame", "local_hypotheses", "min_local_points", "local_score_points",
@@ -285,13 +232,13 @@ class SGIAConfig:
         check(self.ransac_score_points is None
               or (isinstance(self.ransac_score_points, int) and self.ransac_score_points >= 3),
               "ransac_score_points", "None or an integer >= 3")
-        check(finite(self.refit_shrink) and 0.0 < self.refit_shrink <= 1.0, "refit_shrink", "in (0, 1]")
-        check(finite(self.draw_factor) and self.draw_factor >= 1.0, "draw_factor", ">= 1")
-        check(finite(self.ransac_threshold_ratio) and self.ransac_threshold_ratio > 0, "ransac_threshold_ratio",
+        check(is_number(self.refit_shrink) and 0.0 < self.refit_shrink <= 1.0, "refit_shrink", "in (0, 1]")
+        check(is_number(self.draw_factor) and self.draw_factor >= 1.0, "draw_factor", ">= 1")
+        check(is_number(self.ransac_threshold_ratio) and self.ransac_threshold_ratio > 0, "ransac_threshold_ratio",
               "> 0")
-        check(finite(self.max_normal_angle_deg) and 0 < self.max_normal_angle_deg <= 90, "max_normal_angle_deg",
+        check(is_number(self.max_normal_angle_deg) and 0 < self.max_normal_angle_deg <= 90, "max_normal_angle_deg",
               "in (0, 90]")
-        check(finite(self.max_local_tilt_deg) and 0 < self.max_local_tilt_deg <= 90, "max_local_tilt_deg",
+        check(is_number(self.max_local_tilt_deg) and 0 < self.max_local_tilt_deg <= 90, "max_local_tilt_deg",
               "in (0, 90]")
         for name in ("use_width", "adaptive_alpha", "local_refine"):
             check(isinstance(getattr(self, name), bool), name, "True or False")
@@ -299,43 +246,42 @@ class SGIAConfig:
             down = tuple(float(x) for x in self.camera_down)
         except (TypeError, ValueError):
             down = ()
-        check(len(down) == 3 and all(finite(x) for x in down) and math.hypot(*down) > 0, "camera_down",
+        check(len(down) == 3 and all(is_number(x) for x in down) and math.hypot(*down) > 0, "camera_down",
               "a non-zero 3-vector of numbers")
         object.__setattr__(self, "camera_down", tuple(float(x) for x in down))
         for name in ("min_inlier_ratio", "min_frame_ratio", "min_confidence"):
-            check(finite(getattr(self, name)) and 0.0 <= getattr(self, name) <= 1.0, name, "in [0, 1]")
-        check(finite(self.full_inlier_ratio) and 0.0 < self.full_inlier_ratio <= 1.0, "full_inlier_ratio",
+            check(is_number(getattr(self, name)) and 0.0 <= getattr(self, name) <= 1.0, name, "in [0, 1]")
+        check(is_number(self.full_inlier_ratio) and 0.0 < self.full_inlier_ratio <= 1.0, "full_inlier_ratio",
               "in (0, 1]")
         for name in ("max_height_spread", "max_width_spread", "precision_scale", "max_height_mismatch",
                      "local_sample_band"):
-            check(finite(getattr(self, name)) and getattr(self, name) > 0, name, "> 0")
-        check(finite(self.width_percentile) and 0.0 <= self.width_percentile < 50.0, "width_percentile",
+            check(is_number(getattr(self, name)) and getattr(self, name) > 0, name, "> 0")
+        check(is_number(self.width_percentile) and 0.0 <= self.width_percentile < 50.0, "width_percentile",
               "in [0, 50)")
-        check(self.width_ratio_tolerance is None or (finite(self.width_ratio_tolerance)
+        check(self.width_ratio_tolerance is None or (is_number(self.width_ratio_tolerance)
                                                      and self.width_ratio_tolerance > 0),
               "width_ratio_tolerance", "None or > 0")
         for name in ("lambda_g", "lambda_w"):
-            check(finite(getattr(self, name)) and getattr(self, name) >= 0, name, ">= 0")
+            check(is_number(getattr(self, name)) and getattr(self, name) >= 0, name, ">= 0")
         check(self.lambda_g > 0, "lambda_g", "> 0 (the ground ratio is the primary invariant)")
-        check(finite(self.alpha) and 0.0 <= self.alpha <= 1.0, "alpha", "in [0, 1]")
-        check(finite(self.min_alpha) and 0.0 <= self.min_alpha <= 1.0, "min_alpha", "in [0, 1]")
-        check(finite(self.max_alpha) and self.min_alpha <= self.max_alpha <= 1.0, "max_alpha",
+        check(is_number(self.alpha) and 0.0 <= self.alpha <= 1.0, "alpha", "in [0, 1]")
+        check(is_number(self.min_alpha) and 0.0 <= self.min_alpha <= 1.0, "min_alpha", "in [0, 1]")
+        check(is_number(self.max_alpha) and self.min_alpha <= self.max_alpha <= 1.0, "max_alpha",
               "in [min_alpha, 1]")
         check(self.pivot in ("overlap_points", "overlap_cameras"), "pivot", "'overlap_points' or 'overlap_cameras'")
-        check(self.max_host_deviation is None or (finite(self.max_host_deviation) and self.max_host_deviation > 0),
+        check(self.max_host_deviation is None or (is_number(self.max_host_deviation) and self.max_host_deviation > 0),
               "max_host_deviation", "None or > 0")
         check(self.mode in ("sequential", "global", "online"), "mode", "'sequential', 'global' or 'online'")
-        check_global_fields(self, "SGIAConfig", "global_")
         check(isinstance(self.global_use_width, bool), "global_use_width", "True or False")
         for name in ("loop_edges", "loop_gate"):
             check(isinstance(getattr(self, name), bool), name, "True or False")
-        check(finite(self.loop_max_rotation_deg) and 0 < self.loop_max_rotation_deg <= 180, "loop_max_rotation_deg",
+        check(is_number(self.loop_max_rotation_deg) and 0 < self.loop_max_rotation_deg <= 180, "loop_max_rotation_deg",
               "in (0, 180]")
-        check(finite(self.loop_max_translation_ratio) and self.loop_max_translation_ratio > 0,
+        check(is_number(self.loop_max_translation_ratio) and self.loop_max_translation_ratio > 0,
               "loop_max_translation_ratio", "> 0")
         check(isinstance(self.online_window, int) and not isinstance(self.online_window, bool)
               and self.online_window >= 2, "online_window", "an integer >= 2")
-        check(self.camera_height is None or (finite(self.camera_height) and self.camera_height > 0),
+        check(self.camera_height is None or (is_number(self.camera_height) and self.camera_height > 0),
               "camera_height", "None or a positive height in metres")
         check(isinstance(self.seed, int) and not isinstance(self.seed, bool) and self.seed >= 0, "seed",
               "an integer >= 0")
@@ -343,27 +289,38 @@ class SGIAConfig:
     # ------------------------------------------------------------------ helpers
     @classmethod
     def from_mapping(cls, values: Mapping[str, Any] | None = None, **overrides: Any) -> "SGIAConfig":
-        """Build from a mapping and keyword overrides; unknown names raise ``TypeError``."""
+        """Build from a mapping and keyword overrides; unknown names raise ``TypeError`` naming them."""
         merged = dict(values or {})
         merged.update(overrides)
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(merged) - known)
-        if unknown:
-            raise TypeError(f"SGIAConfig: unknown field(s) {unknown}; known fields are {sorted(known)}")
+        _check_names(merged)
         return cls(**merged)
 
     def with_(self, **overrides: Any) -> "SGIAConfig":
-        """A copy with some fields changed (validated)."""
+        """A copy with some fields changed (validated); ``solve`` as a mapping changes those
+        fields of the current :class:`GlobalSettings`, as a ``GlobalSettings`` replaces it."""
+        _check_names(overrides)
+        if isinstance(overrides.get("solve"), Mapping):
+            overrides["solve"] = GlobalSettings.from_mapping({**asdict(self.solve), **overrides["solve"]},
+                                                             owner="SGIAConfig.solve")
         return replace(self, **overrides)
 
     def to_dict(self) -> dict[str, Any]:
+        """JSON-ready: ``camera_down`` a list, ``solve`` a dict of its fields."""
         d = asdict(self)
         d["camera_down"] = list(self.camera_down)
         return d
 
 
-def global_default(knob: str) -> Any:
-    """The default of global-solve knob ``knob`` (:data:`GLOBAL_KNOBS`): ``SGIAConfig``'s."""
-    if knob not in GLOBAL_KNOBS:
-        raise KeyError(f"unknown global-solve knob {knob!r}; known: {GLOBAL_KNOBS}")
-    return {f.name: f.default for f in fields(SGIAConfig)}["global_" + knob]
+def _check_names(names: Mapping[str, Any]) -> None:
+    """``TypeError`` naming the keys of ``names`` that are not :class:`SGIAConfig` fields."""
+    known = sorted(f.name for f in fields(SGIAConfig))
+    unknown = sorted(set(names) - set(known))
+    if not unknown:
+        return
+    solve_knobs = {f.name for f in fields(GlobalSettings)}
+    moved = [name for name in unknown if name.startswith("global_") and name[len("global_"):] in solve_knobs]
+    hint = ""
+    if moved:
+        hint = ("; the global solve's knobs are fields of SGIAConfig.solve: solve={"
+                + ", ".join(f"{name[len('global_'):]!r}: ..." for name in moved) + "}")
+    raise TypeError(f"SGIAConfig: unknown field(s) {unknown}; known fields are {known}{hint}")

@@ -27,7 +27,6 @@ from sgia_plugin.solve.chain import solve_chain
 from sgia_plugin.solve.loop_gate import gate_loop, loop_pivot
 from sgia_plugin.solve.online import FixedLagSolver
 from sgia_plugin.solve.pairwise import decide_scale, inject_scale
-from sgia_plugin.solve.settings import settings_from_config
 from sgia_plugin.solve.with_loops import solve_with_loops
 
 log = logging.getLogger("sgia_plugin.plugin")
@@ -73,7 +72,7 @@ class ModeHooks:
             if pair_index == 0:
                 row0, conf0 = self._invariant_row(inv_a)
                 self._online = FixedLagSolver(row0, conf0, window=self.config.online_window, lag=0,
-                                              settings=settings_from_config(self.config))
+                                              settings=self.config.solve)
             solver = self._online
             if solver is None or len(solver.lh) != pair_index:
                 raise RuntimeError(f"pairs out of order (solver has {0 if solver is None else len(solver.lh)} "
@@ -191,7 +190,7 @@ class ModeHooks:
         s_host = np.array([T.s for T in host], dtype=np.float64)
         if not (np.all(np.isfinite(s_host)) and np.all(s_host > 0)):
             raise ValueError("non-finite or non-positive host scale")
-        settings = settings_from_config(self.config)
+        settings = self.config.solve
         loops = [e for e in loop_edges if self.config.loop_edges]
         fit = None
         if loops:

@@ -1,14 +1,14 @@
-"""Knobs of the global scale solve (:class:`GlobalSettings`) and the robust losses' tuning constants."""
+"""Knobs of the global scale solve (:class:`GlobalSettings`, ``SGIAConfig.solve``) and the losses' constants."""
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
-from typing import Any
+from dataclasses import dataclass, fields
+from typing import Any, Mapping
 
-from sgia_plugin.config import check_global_fields, global_default
+from sgia_plugin.validation import field_checker, is_number, plain_scalars
 
-__all__ = ["GlobalSettings", "DEFAULT_K", "LOSSES", "settings_from_config"]
+__all__ = ["GlobalSettings", "DEFAULT_K", "LOSSES"]
 
 #: Robust losses of the solve.
 LOSSES = ("cauchy", "huber", "l2")
@@ -18,47 +18,59 @@ DEFAULT_K = {"huber": 1.345, "cauchy": 2.385, "l2": math.inf}
 
 @dataclass(frozen=True)
 class GlobalSettings:
-    """Knobs of the solve: :class:`sgia_plugin.SGIAConfig`'s fields ``global_<name>``, with
-    their defaults and checks (one home: :mod:`sgia_plugin.config`).
+    """Knobs of the global, loop and online scale solves (``SGIAConfig.solve``), validated on
+    construction.  Noise levels and the bias prior are in log units.
 
-    loss: 'huber', 'cauchy' (Huber start, then Cauchy) or 'l2' (no reweighting).
-    robust_k: tuning constant in standard deviations (None: 1.345 Huber, 2.385 Cauchy).
+    loss: 'cauchy' (a Huber start, then Cauchy: a wrong invariant gets a weight near 0),
+        'huber' or 'l2' (no reweighting).
+    robust_k: the loss's tuning constant in standard deviations (None: 1.345 Huber, 2.385 Cauchy).
     estimate_bias: estimate the host's per-step log-scale bias b (else b = 0).
-    bias_prior: standard deviation of a zero-mean prior on b (log units).
-    iterations: most IRLS iterations (both phases together).
-    min_sigma: floor of every estimated noise level (log units).
-    host_sigma0, invariant_sigma0, loop_sigma0: starting noise levels (log units) of the
-        host's pair scales, the invariants and the loop edges, and the centres of weak priors
-        on them.
+    bias_prior: standard deviation of the zero-mean prior on b.
+    iterations: most reweighting iterations (both phases together).
+    min_sigma: floor of every estimated noise level.
+    host_sigma0, invariant_sigma0, loop_sigma0: starting noise levels of the host's log pair
+        scales, the log invariants and the loop edges' log scales (a loop chunk is aligned to
+        both chunks: two alignment errors, no per-step bias), re-estimated from the
+        residuals; also the centres of weak priors on them.
     sigma_prior_obs: weight of those priors, in redundant observations.
-    tol: convergence on the unknowns (log units); internal, not an ``SGIAConfig`` field.
+    tol: convergence on the unknowns.
     """
 
-    loss: str = global_default("loss")
-    robust_k: float | None = global_default("robust_k")
-    estimate_bias: bool = global_default("estimate_bias")
-    bias_prior: float = global_default("bias_prior")
-    iterations: int = global_default("iterations")
-    min_sigma: float = global_default("min_sigma")
-    host_sigma0: float = global_default("host_sigma0")
-    invariant_sigma0: float = global_default("invariant_sigma0")
-    loop_sigma0: float = global_default("loop_sigma0")
-    sigma_prior_obs: float = global_default("sigma_prior_obs")
+    loss: str = "cauchy"
+    robust_k: float | None = None
+    estimate_bias: bool = True
+    bias_prior: float = 0.1
+    iterations: int = 60
+    min_sigma: float = 1e-5
+    host_sigma0: float = 0.01
+    invariant_sigma0: float = 0.01
+    loop_sigma0: float = 0.02
+    sigma_prior_obs: float = 4.0
     tol: float = 1e-9
 
     def __post_init__(self) -> None:
-        check_global_fields(self, "GlobalSettings", "")
-        if not (isinstance(self.tol, (int, float)) and math.isfinite(self.tol) and self.tol > 0):
-            raise ValueError(f"GlobalSettings.tol={self.tol!r}: must be a finite number > 0")
+        plain_scalars(self)
+        check = field_checker(self, "GlobalSettings")
+        check(self.loss in LOSSES, "loss", "'cauchy', 'huber' or 'l2'")
+        check(self.robust_k is None or (is_number(self.robust_k) and self.robust_k > 0), "robust_k", "None or > 0")
+        check(isinstance(self.estimate_bias, bool), "estimate_bias", "True or False")
+        for name in ("bias_prior", "min_sigma", "host_sigma0", "invariant_sigma0", "loop_sigma0"):
+            check(is_number(getattr(self, name)) and getattr(self, name) > 0, name, "> 0")
+        check(isinstance(self.iterations, int) and not isinstance(self.iterations, bool) and self.iterations >= 1,
+              "iterations", "an integer >= 1")
+        check(is_number(self.sigma_prior_obs) and self.sigma_prior_obs >= 0, "sigma_prior_obs", ">= 0")
+        check(is_number(self.tol) and self.tol > 0, "tol", "a finite number > 0")
+
+    @classmethod
+    def from_mapping(cls, values: Mapping[str, Any], owner: str = "GlobalSettings") -> "GlobalSettings":
+        """Build from a mapping of field names; unknown names raise ``TypeError`` naming them (and ``owner``)."""
+        known = sorted(f.name for f in fields(cls))
+        unknown = sorted(set(values) - set(known))
+        if unknown:
+            raise TypeError(f"{owner}: unknown field(s) {unknown}; known fields are {known}")
+        return cls(**values)
 
     @property
     def k(self) -> float:
         """The final loss's tuning constant (standard deviations)."""
         return float(self.robust_k) if self.robust_k is not None else DEFAULT_K[self.loss]
-
-
-def settings_from_config(config: Any) -> GlobalSettings:
-    """:class:`GlobalSettings` from an :class:`~sgia_plugin.SGIAConfig`'s ``global_*`` fields."""
-    from sgia_plugin.config import GLOBAL_KNOBS
-
-    return GlobalSettings(**{knob: getattr(config, "global_" + knob) for knob in GLOBAL_KNOBS})

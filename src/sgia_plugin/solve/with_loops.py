@@ -133,7 +133,8 @@ class _LoopProblem:
                                  self.inv_k, self.inv_j, t0, what="global solution with loops")
         loops = slice(fit.residuals.size - nl, None)
         return sol, LoopFit(residuals=fit.residuals[loops], weights=result.weights[loops],
-                            leverage=fit.leverages()[loops], sigma_loop=result.sigmas[-1], log_scales=y[self.la] - y[self.lb])
+                            leverage=fit.leverages()[loops], sigma_loop=result.sigmas[-1],
+                            log_scales=y[self.la] - y[self.lb])
 
 
 def _loop_inputs(loop_a: Sequence[int], loop_b: Sequence[int], log_loop: Sequence[float], n: int, h: np.ndarray
