@@ -207,7 +207,7 @@ def run_one(seq: str, seed: int, args, tmp: Path) -> dict:
     plugin = rec.sgia
     assert plugin is not None and plugin.global_solution is not None, "SGIA global solve did not run"
     host = [rec.host[i] for i in range(n - 1)]
-    pivots = dict(plugin._pivots)
+    pivots = dict(plugin.run_state.pivots)
     invs = {k: plugin.chunk_invariants[k] for k in range(n)}
     # the pairwise rule's answer of each pair, which global mode records (s_pairwise) but does not return
     by_pair = {int(r["pair"]): r for r in plugin.diagnostics}

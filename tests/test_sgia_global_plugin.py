@@ -263,15 +263,15 @@ def test_global_solve_falls_back_to_the_host_transforms(break_it, caplog, monkey
     if break_it == "no_host":
         host_alignments = None
     elif break_it == "missing_pair":
-        del plugin._pivots[3]                                   # and no chunk_store to read it from
+        del plugin.run_state.pivots[3]                          # and no chunk_store to read it from
     elif break_it == "nan_host":
-        plugin._pivots[1] = np.array([np.nan, 0.0, 0.0])       # a pivot that cannot be injected
+        plugin.run_state.pivots[1] = np.array([np.nan, 0.0, 0.0])  # a pivot that cannot be injected
     elif break_it == "solver":
-        import sgia_plugin.modes as modes_mod
+        import sgia_plugin.global_mode as global_mode
 
         def boom(*a, **k):
             raise np.linalg.LinAlgError("not positive definite")
-        monkeypatch.setattr(modes_mod, "solve_chain", boom)
+        monkeypatch.setattr(global_mode, "solve_chain", boom)
     with caplog.at_level(logging.WARNING, logger="sgia_plugin"):
         res = plugin.post_sequential_alignment(pipeline=None, alignments=seq, host_alignments=host_alignments,
                                                chunk_store=None, loop_edges=[])

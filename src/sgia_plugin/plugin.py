@@ -1,28 +1,11 @@
-"""The SGIA pluggy plugin: ``post_irls_alignment``, ``post_sequential_alignment``,
-per-chunk caching, diagnostics, install().
+"""The SGIA pluggy plugin (:class:`SGIAPlugin`) and :func:`install`.
 
-Modes (``SGIAConfig.mode``):
-
-* ``sequential``: the paper's pairwise rule, decided in ``post_irls_alignment``.
-* ``global``: ``post_irls_alignment`` writes no answer (it measures the chunks' invariants
-  and the pair's pivot while the chunks are at hand, and records what the pairwise rule
-  would say); ``post_sequential_alignment`` solves every chunk's scale at once from the
-  host's own transforms (``host_alignments``, handed over by the hook), the invariants
-  (read from ``chunk_store`` for any chunk not seen yet) and the loop edges, if any
-  (:mod:`sgia_plugin.solve.chain`, :mod:`sgia_plugin.solve.with_loops`), and returns every
-  pair (and loop edge) with the solved scale, the host's rotation and the
-  pivot-preserving translation.  When the solve fails the host keeps its own transforms.
-* ``online``: ``post_irls_alignment`` answers each pair from a fixed-lag window solve
-  over the last ``online_window`` chunks (for hosts that use a pair as soon as it is
-  aligned); ``post_sequential_alignment`` changes nothing.
-
-Loop edges (``post_loop_alignment``, all modes, ``loop_edges=True``): the scale g_a / g_b
-(sequential), the committed chain's (online), or left to the global solve (global); then
-the gate against the chain (:mod:`sgia_plugin.solve.loop_gate`).
-
-The plugin never raises into the host: any failure returns None (the host's transform,
-or the per-pair result, is kept) and is logged and recorded in
-:attr:`SGIAPlugin.diagnostics` / :attr:`SGIAPlugin.global_diagnostics`.
+The hooks: ``post_irls_alignment`` (every mode: the pairwise rule, or only measurements in
+global mode), ``post_loop_alignment`` and, registered in global mode only,
+``post_sequential_alignment``; the per-mode work is delegated to
+:mod:`sgia_plugin.global_mode`, :mod:`sgia_plugin.online_mode` and
+:mod:`sgia_plugin.loop_answers`.  Never raises into the host: a failure keeps the host's
+transform and is logged and recorded.  Modes and diagnostics: docs/sgia.md.
 """
 
 from __future__ import annotations
@@ -39,11 +22,15 @@ from chunk_adapters.core.hookspecs import hookimpl
 from chunk_adapters.core.sim3 import Sim3
 from sgia_plugin.config import SGIAConfig
 from sgia_plugin.geometry.invariants import Invariants, estimate_invariants
-from sgia_plugin.modes import ModeHooks
-from sgia_plugin.modes import num_or_none as _num
-from sgia_plugin.solve.online import FixedLagSolver
+from sgia_plugin.global_mode import GlobalMode
+from sgia_plugin.loop_answers import LoopEdgeAnswerer
+from sgia_plugin.online_mode import OnlineMode
+from sgia_plugin.pivots import pair_pivot
+from sgia_plugin.run_state import RunState
+from sgia_plugin.solve.loop_gate import loop_pivot
 from sgia_plugin.solve.pairwise import ScaleDecision, bridge_scale, decide_scale, inject_scale, scale_poses
 from sgia_plugin.solve.solution import GlobalSolution
+from sgia_plugin.solve.solution import num_or_none as _num
 
 log = logging.getLogger(__name__)
 
@@ -60,8 +47,13 @@ def _fingerprint(chunk: Any) -> Hashable:
     return (tuple(int(v) for v in idx.reshape(-1)), tuple(wp.shape), str(wp.dtype), crc)
 
 
-class SGIAPlugin(ModeHooks):
+class SGIAPlugin:
     """Scale anchoring from scene invariants, as a ``vggt_align`` plugin.
+
+    The hook methods delegate: :class:`~sgia_plugin.global_mode.GlobalMode` (the global
+    solve), :class:`~sgia_plugin.online_mode.OnlineMode` (the fixed-lag solve of a run),
+    :class:`~sgia_plugin.loop_answers.LoopEdgeAnswerer` (loop edges); what a run measured
+    is in :attr:`run_state`.
 
     Attributes:
         config: the :class:`SGIAConfig`.
@@ -70,12 +62,15 @@ class SGIAPlugin(ModeHooks):
             conf_w_a, conf_w_b, ratio_g, ratio_w, weight_g, weight_w, note, ms,
             metric_scale (all JSON-friendly; None where undefined).
         chunk_invariants: chunk index -> :class:`Invariants`.
-        global_solution: the last :class:`~sgia_plugin.solve.chain.GlobalSolution`
+        run_state: the :class:`~sgia_plugin.run_state.RunState` of the current run (pivots,
+            the scales handed back).
+        global_solution: the last :class:`~sgia_plugin.solve.solution.GlobalSolution`
             (``mode = 'global'``), None before the solve or when it fell back.
         global_diagnostics: JSON-ready ``{"mode", "status", "summary", "chunks"}`` of the
             last global (or online) solve: per chunk the solved scale, its standard error,
             the residuals of both sources, the final weight of its invariant; the estimated
             bias and noise levels in ``summary``.  None before a solve.
+        loop_diagnostics: one dict per loop edge of this run.
     """
 
     def __init__(self, config: SGIAConfig | None = None, **overrides: Any) -> None:
@@ -85,15 +80,9 @@ class SGIAPlugin(ModeHooks):
         self.chunk_invariants: dict[int, Invariants] = {}
         self._cache: dict[Hashable, Invariants] = {}
         self._pipeline: Any = None
-        self._run_scales: dict[int, float] = {}     # pair -> scale handed back, this run (pair 0 starts one)
-        # global / online modes: the pairs' and loop edges' pivots (measured on the chunks), this run
-        self._pivots: dict[int, np.ndarray] = {}
-        self._loop_pivots: dict[int, np.ndarray] = {}
-        self.loop_diagnostics: list[dict[str, Any]] = []
-        self._online: FixedLagSolver | None = None
-        self._online_failed = False
-        self.global_solution: GlobalSolution | None = None
-        self.global_diagnostics: dict[str, Any] | None = None
+        self._global = GlobalMode(self.config)
+        self._loops = LoopEdgeAnswerer(self.config)
+        self._new_run()
         if self.config.mode == "global":
             # the second hook is implemented by this instance only in global mode: pluggy
             # finds hook implementations by attribute, so a marked function on the instance
@@ -137,14 +126,11 @@ class SGIAPlugin(ModeHooks):
         self._new_run()
 
     def _new_run(self) -> None:
-        self._run_scales.clear()
-        self._pivots.clear()
-        self._loop_pivots.clear()
-        self.loop_diagnostics = []
-        self._online = None
-        self._online_failed = False
-        self.global_solution = None
-        self.global_diagnostics = None
+        self.run_state = RunState()
+        self.loop_diagnostics: list[dict[str, Any]] = []
+        self._online = OnlineMode(self.config) if self.config.mode == "online" else None
+        self.global_solution: GlobalSolution | None = None
+        self.global_diagnostics: dict[str, Any] | None = None
 
     # ------------------------------------------------------------------ invariants
     def invariants_for(self, chunk: Any, index: int) -> Invariants:
@@ -164,62 +150,60 @@ class SGIAPlugin(ModeHooks):
         self.chunk_invariants[int(index)] = inv
         return inv
 
-    # ------------------------------------------------------------------ hook
+    def _chunk_invariants(self, k: int, chunk_store: Any) -> Invariants | None:
+        """Chunk k's invariants: measured by a hook this run, else read from ``chunk_store``."""
+        inv = self.chunk_invariants.get(k)
+        if inv is None and chunk_store is not None:
+            inv = self.invariants_for(chunk_store.get(k), k)
+        return inv
+
+    # ------------------------------------------------------------------ hooks
     @hookimpl
     def post_irls_alignment(self, pipeline: Any, pair_index: int, alignment: Any, chunk_a: Any, chunk_b: Any,
                             overlap: Any) -> Sim3 | None:
-        """Replace the host's overlap scale by the invariant ratio (see :mod:`sgia_plugin.solve.pairwise`)."""
+        """Replace the host's overlap scale by the invariant ratio (see :mod:`sgia_plugin.solve.pairwise`);
+        global mode only measures and records (the solve answers later), online mode answers
+        from the window solve."""
         t0 = time.perf_counter()
-        record: dict[str, Any] = {"pair": int(pair_index), "s_host": None, "s_sgia": None, "s_final": None,
-                                  "alpha": 0.0, "source": "fallback:error", "reason": None}
+        i = int(pair_index)
+        record: dict[str, Any] = {"pair": i, "s_host": None, "s_sgia": None, "s_final": None, "alpha": 0.0,
+                                  "source": "fallback:error", "reason": None}
         result: Sim3 | None = None
         try:
             host = alignment if isinstance(alignment, Sim3) else Sim3.from_tuple(alignment)
             record["s_host"] = record["s_final"] = float(host.s)
             if pair_index == 0:
                 self._new_run()
-            c2 = None
-            if self.config.mode != "sequential":         # what the global / online solve needs
-                try:
-                    c2 = self._pivot(chunk_b, overlap)
-                    if np.all(np.isfinite(c2)):
-                        self._pivots[int(pair_index)] = c2
-                except Exception as exc:  # noqa: BLE001 - the global solve will fall back
-                    log.warning("SGIA pair %d: no pivot for the global solve (%s)", pair_index, exc)
+            c2 = self._measure_pivot(i, chunk_b, overlap) if self.config.mode != "sequential" else None
             inv_a = self.invariants_for(chunk_a, pair_index)
             inv_b = self.invariants_for(chunk_b, pair_index + 1)
             decision = decide_scale(host, inv_a, inv_b, self.config)
             if decision.fallback and not inv_a.ok and inv_b.ok and self.config.max_bridge_chunks > 0:
                 decision = self._bridge(host, inv_b, pair_index) or decision
-            self._fill(record, decision, inv_a, inv_b)
+            _fill_pair_record(record, decision, inv_a, inv_b)
             if self.config.mode == "global":
                 # no answer: the global solve writes every pair; the pairwise rule is recorded only
                 record.update(s_pairwise=record["s_final"], s_final=float(host.s))
-                self._run_scales[int(pair_index)] = float(decision.s_final or host.s)
+                self.run_state.scales[i] = float(decision.s_final or host.s)
             elif not decision.fallback:
-                c2 = self._pivot(chunk_b, overlap) if c2 is None else c2
-                if not np.all(np.isfinite(c2)):
-                    raise ValueError("non-finite overlap centroid")
-                result = inject_scale(host, decision.s_final, c2)
-                if not result.is_finite():
-                    raise ValueError("non-finite corrected transform")
+                result = self._inject(host, decision.s_final, chunk_b, overlap, c2)
             else:
                 log.info("SGIA pair %d: keeping the host transform (%s)", pair_index, decision.reason)
             if self.config.mode == "online":
-                result = self._online_pair(host, int(pair_index), inv_a, inv_b, record, result)
+                result, solved = self._online.answer(host, i, inv_a, inv_b, self.run_state.pivots.get(i), record,
+                                                     result)
+                if solved is not None:
+                    self.global_diagnostics = solved
         except Exception as exc:  # noqa: BLE001 - never raise into the host
             log.warning("SGIA pair %s failed (%s: %s); keeping the host's transform", pair_index,
                         type(exc).__name__, exc)
             result = None
-            record["source"] = f"fallback:error: {type(exc).__name__}: {exc}"
+            record.update(source=f"fallback:error: {type(exc).__name__}: {exc}", s_sgia=None, alpha=0.0,
+                          s_final=record["s_host"])
             record["reason"] = record["source"].split(":", 1)[1]
-            record["s_sgia"] = None
-            record["alpha"] = 0.0
-            record["s_final"] = record["s_host"]
         record["ms"] = (time.perf_counter() - t0) * 1e3
-        if self.config.mode != "global" or int(pair_index) not in self._run_scales:
-            self._run_scales[int(pair_index)] = (float(result.s) if result is not None
-                                                 else float(record["s_host"] or 0.0))
+        if self.config.mode != "global" or i not in self.run_state.scales:
+            self.run_state.scales[i] = float(result.s) if result is not None else float(record["s_host"] or 0.0)
         self.diagnostics.append(record)
         try:
             record["metric_scale"] = self.metric_scale()
@@ -227,35 +211,121 @@ class SGIAPlugin(ModeHooks):
             record["metric_scale"] = None
         return result
 
+    def _measure_pivot(self, i: int, chunk_b: Any, overlap: Any) -> np.ndarray | None:
+        """Pair i's pivot for the global / online solve, kept in :attr:`run_state` when finite
+        (None, with a warning, when it cannot be measured: the solve falls back later)."""
+        try:
+            c2 = pair_pivot(chunk_b, overlap, self.config.pivot)
+        except Exception as exc:  # noqa: BLE001 - the global solve will fall back
+            log.warning("SGIA pair %d: no pivot for the global solve (%s)", i, exc)
+            return None
+        if np.all(np.isfinite(c2)):
+            self.run_state.pivots[i] = c2
+        return c2
+
+    def _inject(self, host: Sim3, s: float, chunk_b: Any, overlap: Any, c2: np.ndarray | None) -> Sim3:
+        """The host's transform with scale ``s`` and its pivot kept in place."""
+        c2 = pair_pivot(chunk_b, overlap, self.config.pivot) if c2 is None else c2
+        if not np.all(np.isfinite(c2)):
+            raise ValueError("non-finite overlap centroid")
+        result = inject_scale(host, s, c2)
+        if not result.is_finite():
+            raise ValueError("non-finite corrected transform")
+        return result
+
+    def post_sequential_alignment(self, pipeline: Any, alignments: Any, host_alignments: Any = None,
+                                  chunk_store: Any = None, loop_edges: Any = ()) -> list[Sim3] | None:
+        """``mode = 'global'``: every pair's scale (and every loop edge's) from one robust solve.
+
+        Starts from ``host_alignments`` (the host's own transforms, handed over by the hook;
+        ``alignments`` are not used: in global mode this plugin wrote no per-pair answer);
+        invariants and pivots measured in ``post_irls_alignment`` / ``post_loop_alignment``,
+        or read from ``chunk_store`` for a chunk or pair those hooks did not see.  Returns
+        None (the host keeps its transforms, with a warning) when anything is missing or fails.
+
+        Registered as a hook implementation only when the plugin is built with
+        ``mode = 'global'`` (see ``__init__``): in the other modes SGIA leaves the hook to
+        other plugins.  A direct call in another mode returns None.
+        """
+        if self.config.mode != "global":
+            return None
+        t0 = time.perf_counter()
+        try:
+            if host_alignments is None:
+                raise ValueError("the host's own transforms (host_alignments) were not handed over")
+            answer = self._global.solve(list(host_alignments), self.run_state,
+                                        lambda k: self._chunk_invariants(k, chunk_store), chunk_store,
+                                        list(loop_edges or ()))
+            result = None
+            if answer is not None:
+                self.global_solution, self.global_diagnostics = answer.solution, answer.diagnostics
+                self.loop_diagnostics = answer.loop_records
+                answer.annotate(self.diagnostics)
+                result = answer.transforms
+            ms = (time.perf_counter() - t0) * 1e3
+            if self.global_diagnostics is not None:
+                self.global_diagnostics["hook_ms"] = ms
+            log.info("SGIA global solve: %d pairs, %d loop edges, bias %.4g, %.1f ms", len(host_alignments),
+                     len(loop_edges or ()), self.global_solution.bias if self.global_solution is not None
+                     else float("nan"), ms)
+            return result
+        except Exception as exc:  # noqa: BLE001 - never raise into the host
+            log.warning("SGIA global solve failed (%s: %s); keeping the host's transforms", type(exc).__name__, exc)
+            self.global_solution = None
+            self.global_diagnostics = {"mode": "global", "status": f"fallback: {type(exc).__name__}: {exc}",
+                                       "summary": None, "chunks": None,
+                                       "hook_ms": (time.perf_counter() - t0) * 1e3}
+            return None
+
+    @hookimpl
+    def post_loop_alignment(self, pipeline: Any, loop_index: int, chunk_a_index: int, chunk_b_index: int,
+                            alignment: Any, chunk_a: Any, chunk_b: Any, loop_chunk: Any, overlap_a: Any,
+                            overlap_b: Any, sequential: Any) -> Any:
+        """A loop edge (b into a): SGIA's scale, then the gate against the chain (see
+        :mod:`sgia_plugin.loop_answers`); a rejected edge is answered ``REJECT_LOOP`` (dropped).
+        Global mode only measures here (the solve answers)."""
+        if not self.config.loop_edges:
+            return None
+        t0 = time.perf_counter()
+        a, b = int(chunk_a_index), int(chunk_b_index)
+        rec: dict[str, Any] = {"loop": int(loop_index), "a": a, "b": b, "s_host": None, "s_sgia": None,
+                               "s_final": None, "source": "fallback:error", "reason": None}
+        result: Any = None
+        try:
+            host = alignment if isinstance(alignment, Sim3) else Sim3.from_tuple(alignment)
+            rec["s_host"] = rec["s_final"] = float(host.s)
+            pivot = loop_pivot(overlap_b, chunk_b, self.config.pivot)
+            if not np.all(np.isfinite(pivot)):
+                raise ValueError("non-finite loop pivot")
+            self.run_state.loop_pivots[int(loop_index)] = pivot
+            inv_a = self.chunk_invariants.get(a) or self.invariants_for(chunk_a, a)
+            inv_b = self.chunk_invariants.get(b) or self.invariants_for(chunk_b, b)
+            rec.update(g_a=_num(inv_a.g), g_b=_num(inv_b.g))
+            if self.config.mode == "global":
+                rec.update(source="global (answered by post_sequential_alignment)")
+            else:
+                result = self._loops.answer(host, a, b, pivot, inv_a, inv_b, sequential, rec)
+        except Exception as exc:  # noqa: BLE001 - never raise into the host
+            log.warning("SGIA loop edge %s failed (%s: %s); keeping the host's transform", loop_index,
+                        type(exc).__name__, exc)
+            result = None
+            rec.update(source=f"fallback:error: {type(exc).__name__}: {exc}", s_final=rec["s_host"])
+        rec["ms"] = (time.perf_counter() - t0) * 1e3
+        self.loop_diagnostics.append(rec)
+        return result
+
     def _bridge(self, host: Sim3, inv_b: Invariants, pair_index: int) -> ScaleDecision | None:
         """Bridge decision for pair ``pair_index`` whose chunk a has no ground (see
         :func:`sgia_plugin.solve.pairwise.bridge_scale`), anchored on the nearest earlier chunk
         of this run that has one, at most ``max_bridge_chunks`` chunks back."""
         for k in range(pair_index - 1, max(pair_index - 1 - self.config.max_bridge_chunks, -1), -1):
-            if any(j not in self._run_scales for j in range(k, pair_index)):
+            if any(j not in self.run_state.scales for j in range(k, pair_index)):
                 return None
             inv_k = self.chunk_invariants.get(k)
             if inv_k is not None and inv_k.ok:
-                between = math.prod(self._run_scales[j] for j in range(k, pair_index))
+                between = math.prod(self.run_state.scales[j] for j in range(k, pair_index))
                 return bridge_scale(host, inv_k.g, inv_b, between, k, pair_index, self.config)
         return None
-
-    def _pivot(self, chunk_b: Any, overlap: Any) -> np.ndarray:
-        """(3,) the point of chunk b whose image the corrected transform keeps (``config.pivot``)."""
-        if self.config.pivot == "overlap_cameras":
-            n = int(getattr(overlap, "num_frames", 0) or np.asarray(overlap.points_b).shape[0])
-            return np.asarray(chunk_b.cam_to_world, dtype=np.float64)[:max(n, 1), :3, 3].mean(axis=0)
-        return np.asarray(overlap.centroid_b(), dtype=np.float64)
-
-    @staticmethod
-    def _fill(record: dict[str, Any], d: ScaleDecision, inv_a: Invariants, inv_b: Invariants) -> None:
-        record.update(
-            s_sgia=_num(d.s_sgia), s_final=_num(d.s_final), alpha=float(d.alpha), source=d.source, reason=d.reason,
-            g_a=_num(inv_a.g), g_b=_num(inv_b.g), w_a=_num(inv_a.w), w_b=_num(inv_b.w),
-            conf_g_a=_num(inv_a.conf_g), conf_g_b=_num(inv_b.conf_g), conf_w_a=_num(inv_a.conf_w),
-            conf_w_b=_num(inv_b.conf_w), ratio_g=_num(d.ratio_g), ratio_w=_num(d.ratio_w),
-            weight_g=float(d.weight_g), weight_w=float(d.weight_w), note=d.note,
-        )
 
     # ------------------------------------------------------------------ metric output
     def metric_scale(self) -> float | None:
@@ -322,6 +392,17 @@ class SGIAPlugin(ModeHooks):
 
     def __repr__(self) -> str:
         return f"SGIAPlugin(pairs={len(self.diagnostics)}, chunks={len(self.chunk_invariants)})"
+
+
+def _fill_pair_record(record: dict[str, Any], d: ScaleDecision, inv_a: Invariants, inv_b: Invariants) -> None:
+    """The pairwise rule's decision and both chunks' invariants, JSON-ready, into ``record``."""
+    record.update(
+        s_sgia=_num(d.s_sgia), s_final=_num(d.s_final), alpha=float(d.alpha), source=d.source, reason=d.reason,
+        g_a=_num(inv_a.g), g_b=_num(inv_b.g), w_a=_num(inv_a.w), w_b=_num(inv_b.w),
+        conf_g_a=_num(inv_a.conf_g), conf_g_b=_num(inv_b.conf_g), conf_w_a=_num(inv_a.conf_w),
+        conf_w_b=_num(inv_b.conf_w), ratio_g=_num(d.ratio_g), ratio_w=_num(d.ratio_w),
+        weight_g=float(d.weight_g), weight_w=float(d.weight_w), note=d.note,
+    )
 
 
 def install(pipeline: Any, config: SGIAConfig | None = None, **overrides: Any) -> SGIAPlugin:

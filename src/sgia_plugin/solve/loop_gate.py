@@ -1,20 +1,9 @@
-"""SGIA on loop-closure edges: the pivot, the gate against the chain, the edge's answer.
+"""SGIA on loop-closure edges (chunk b into chunk a): the edge's pivot and the gate against the chain.
 
-A loop edge maps chunk b into chunk a (the hooks' convention).  SGIA keeps its rotation,
-replaces its scale (``g_a / g_b`` in the pairwise mode; the solved ``exp(y_a - y_b)`` in
-the global mode; the committed chain's in the online mode) and moves its translation so
-that the pivot (a point of chunk b that the loop chunk saw) lands where the host's edge
-put it, as for sequential pairs.
-
-Then the gate: once the scales are anchored, the chain between a and b is trustworthy
-enough to catch a false loop (a place mistaken for another).  An edge whose rotation
-differs from the chain's by more than ``loop_max_rotation_deg``, or that moves the pivot
-away from where the chain puts it by more than ``loop_max_translation_ratio`` of the path
-length between the two chunks (plus a chunk step at each end and twice the pivot's depth,
-see :func:`chain_path_length`), is answered ``REJECT_LOOP``: the adapter drops it before the
-host's pose graph runs (that graph has no weights; an edge it keeps always pulls).  The
-host's chain (before SGIA) cannot do this check: its scale drift makes the true loops
-disagree with it too.
+:func:`gate_loop` compares a corrected edge with the SGIA-fixed chain between a and b: a
+rotation beyond ``loop_max_rotation_deg``, or a pivot moved by more than
+``loop_max_translation_ratio`` of the path length (:func:`chain_path_length`, chunk units),
+fails it.  Why and how: docs/sgia.md, "Loop edges".
 """
 
 from __future__ import annotations

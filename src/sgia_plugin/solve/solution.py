@@ -11,7 +11,7 @@ import numpy as np
 
 from sgia_plugin.solve.robust_irls import IRLSResult
 
-__all__ = ["GlobalSolution", "solution_from_irls"]
+__all__ = ["GlobalSolution", "solution_from_irls", "num_or_none"]
 
 
 @dataclass(frozen=True)
@@ -74,33 +74,35 @@ class GlobalSolution:
         n = self.n_chunks
         for k in range(n):
             rec: dict[str, Any] = {
-                "chunk": k, "log_scale": _f(self.log_scales[k]), "scale": _f(math.exp(self.log_scales[k])),
-                "log_scale_se": _f(self.log_scale_se[k]),
-                "host_residual_in": _f(self.host_residuals[k - 1]) if k > 0 else None,
-                "host_weight_in": _f(self.host_weights[k - 1]) if k > 0 else None,
+                "chunk": k, "log_scale": num_or_none(self.log_scales[k]),
+                "scale": num_or_none(math.exp(self.log_scales[k])),
+                "log_scale_se": num_or_none(self.log_scale_se[k]),
+                "host_residual_in": num_or_none(self.host_residuals[k - 1]) if k > 0 else None,
+                "host_weight_in": num_or_none(self.host_weights[k - 1]) if k > 0 else None,
             }
             for j, name in enumerate(kinds[: self.invariant_residuals.shape[1]]):
-                rec[f"{name}_residual"] = _f(self.invariant_residuals[k, j])
-                rec[f"{name}_weight"] = _f(self.invariant_weights[k, j]) if np.isfinite(
+                rec[f"{name}_residual"] = num_or_none(self.invariant_residuals[k, j])
+                rec[f"{name}_weight"] = num_or_none(self.invariant_weights[k, j]) if np.isfinite(
                     self.invariant_residuals[k, j]) else None
-                rec[f"{name}_leverage"] = _f(self.invariant_leverage[k, j]) if np.isfinite(
+                rec[f"{name}_leverage"] = num_or_none(self.invariant_leverage[k, j]) if np.isfinite(
                     self.invariant_residuals[k, j]) else None
             out.append(rec)
         return out
 
     def summary(self, kinds: Sequence[str] = ("ground",)) -> dict[str, Any]:
         """Solve-level diagnostics (JSON-ready)."""
-        return {"status": self.status, "bias": _f(self.bias), "bias_se": _f(self.bias_se),
-                "sigma_host": _f(self.sigma_host),
-                "sigma_invariant": {name: _f(v) for name, v in zip(kinds, self.sigma_invariant)},
-                "offsets": {name: _f(v) for name, v in zip(kinds, self.offsets)},
-                "iterations": int(self.iterations), "converged": bool(self.converged), "ms": _f(self.ms),
+        return {"status": self.status, "bias": num_or_none(self.bias), "bias_se": num_or_none(self.bias_se),
+                "sigma_host": num_or_none(self.sigma_host),
+                "sigma_invariant": {name: num_or_none(v) for name, v in zip(kinds, self.sigma_invariant)},
+                "offsets": {name: num_or_none(v) for name, v in zip(kinds, self.offsets)},
+                "iterations": int(self.iterations), "converged": bool(self.converged), "ms": num_or_none(self.ms),
                 "n_chunks": self.n_chunks,
                 "n_invariants": int(np.isfinite(self.invariant_residuals).sum()),
                 "n_downweighted": int((np.isfinite(self.invariant_residuals) & (self.invariant_weights < 0.5)).sum())}
 
 
-def _f(v: Any) -> float | None:
+def num_or_none(v: Any) -> float | None:
+    """``float(v)`` when finite, else None (JSON-friendly diagnostics)."""
     if v is None:
         return None
     v = float(v)
