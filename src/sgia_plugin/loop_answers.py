@@ -93,10 +93,13 @@ def global_loop_answers(loops: Sequence[Any], fit: LoopFit | None, pairs: Sequen
         if pivot is None:
             pivot = np.asarray(chunk_store.get(e.chunk_b).cam_to_world)[:, :3, 3].mean(axis=0)
         fixed = e.host if exact else inject_scale(e.host, math.exp(float(fit.log_scales[l])), pivot)
-        verdict = _gate(fixed, pairs, e.chunk_a, e.chunk_b, pivot, config, rec) if config.loop_gate and not exact \
-            else None
-        if w < 0.5 or (verdict is not None and not verdict.ok):
-            answers.append(_reject(rec, f"scale overruled by the solve (weight {w:.3f})" if w < 0.5 else verdict.reason))
+        verdict = None
+        if config.loop_gate and not exact:
+            verdict = _gate(fixed, pairs, e.chunk_a, e.chunk_b, pivot, config, rec)
+        if w < 0.5:
+            answers.append(_reject(rec, f"scale overruled by the solve (weight {w:.3f})"))
+        elif verdict is not None and not verdict.ok:
+            answers.append(_reject(rec, verdict.reason))
         else:
             rec.update(source="global", reason=None, s_final=fixed.s)
             answers.append(fixed)
