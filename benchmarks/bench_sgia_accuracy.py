@@ -30,6 +30,7 @@ from chunk_adapters.io.chunk_io import ChunkStore
 from chunk_adapters.reference_hosts.vggt_long import VGGT_Long, default_config
 from chunk_adapters.sim.model import SimConfig, SimulatedModel, occlusion_windows
 from sgia_plugin import SGIAConfig, SGIAPlugin
+from sgia_plugin.status import Decision
 from vggt_align import evaluation
 
 log = logging.getLogger("bench_sgia_accuracy")
@@ -80,14 +81,14 @@ def replay(store: ChunkStore, host: dict[int, Sim3], ov: int, config: SGIAConfig
     for i in range(len(host)):
         a, b = store.get(i), store.get(i + 1)
         res = plugin.post_irls_alignment(pipeline=None, pair_index=i, alignment=host[i], chunk_a=a, chunk_b=b,
-                                         overlap=overlap_of(a, b, ov))
+                                         overlap=overlap_of(a, b, ov), record=None)
         out.append(host[i] if res is None else res)
     return out, plugin
 
 
 def row(name: str, gt: np.ndarray, poses: np.ndarray, windows, plugin=None, seconds=None) -> dict:
     ev = evaluation.evaluate_trajectory(gt, poses, chunk_ranges=windows)
-    fallbacks = [] if plugin is None else [d for d in plugin.diagnostics if str(d["source"]).startswith("fallback")]
+    fallbacks = [] if plugin is None else [d for d in plugin.diagnostics if Decision(d["source"]).kept_host]
     return {"method": name, "ate_rmse": ev["ate_rmse"], "scale_ratio_std": ev["scale_ratio_std"],
             "rpe_trans_pct": ev["rpe_trans_pct"], "alignment_scale": ev["alignment_scale"],
             "fallback_pairs": len(fallbacks),

@@ -32,9 +32,11 @@ from chunk_adapters.hosts.registry import get_attachment
 from chunk_adapters.sim.model import SimConfig, load_trajectory, occlusion_windows
 from chunk_adapters.sim.run import simulate_chunks
 from sgia_plugin import SGIAConfig, SGIAPlugin
-from sgia_plugin.solve.chain import GlobalSettings, settings_from_config, solve_chain
+from sgia_plugin.solve.chain import solve_chain
 from sgia_plugin.solve.online import solve_fixed_lag
 from sgia_plugin.solve.pairwise import inject_scale
+from sgia_plugin.solve.settings import GlobalSettings
+from sgia_plugin.status import Decision
 from vggt_align import evaluation
 from vggt_align.realign import realign
 
@@ -132,10 +134,10 @@ def replay(host: list[Sim3], pivots: dict, invariants: dict, config: SGIAConfig,
     per_pair = []
     for i, T in enumerate(host):
         r = plugin.post_irls_alignment(pipeline=None, pair_index=i, alignment=T, chunk_a=None, chunk_b=None,
-                                       overlap=PivotOverlap(pivots[i]))
+                                       overlap=PivotOverlap(pivots[i]), record=None)
         per_pair.append(T if r is None else r)
     glob = plugin.post_sequential_alignment(pipeline=None, alignments=per_pair, host_alignments=list(host),
-                                            loop_edges=[], chunk_store=None)
+                                            loop_edges=[], chunk_store=None, ledger=None)
     return per_pair, glob, plugin
 
 
@@ -188,7 +190,7 @@ def run_one(seq: str, seed: int, args, tmp: Path) -> dict:
     plugin = rec.sgia
     assert plugin is not None and plugin.global_solution is not None, "SGIA global solve did not run"
     host = [rec.host[i] for i in range(n - 1)]
-    pivots = dict(plugin._pivots)
+    pivots = dict(plugin.run_state.pivots)
     invs = {k: plugin.chunk_invariants[k] for k in range(n)}
     # the pairwise rule's answer of each pair, which global mode records (s_pairwise) but does not return
     by_pair = {int(r["pair"]): r for r in plugin.diagnostics}
@@ -209,7 +211,7 @@ def run_one(seq: str, seed: int, args, tmp: Path) -> dict:
     g = np.array([invs[k].g if invs[k].ok else np.nan for k in range(n)])
     cg = np.array([invs[k].conf_g if invs[k].ok else 0.0 for k in range(n)])
     s_host = np.array([T.s for T in host])
-    settings = settings_from_config(plugin.config)
+    settings = plugin.config.solve
     online = []
     for L, D in ONLINE_GRID:
         on = solve_fixed_lag(s_host, g, cg, window=L, lag=D, settings=settings)
@@ -271,7 +273,7 @@ def run_one(seq: str, seed: int, args, tmp: Path) -> dict:
         "max_ratio_dev_displacement": {k: M[k]["max_ratio_dev_displacement"] for k in M},
         "global_le_sequential": bool(M["global"]["ate_rmse"] <= M["sequential"]["ate_rmse"]),
         "gap_closed": closed,
-        "sequential_fallback_pairs": sum(1 for d in plugin.diagnostics if str(d["source"]).startswith("fallback")),
+        "sequential_fallback_pairs": sum(1 for d in plugin.diagnostics if Decision(d["source"]).kept_host),
         "bias": sol.bias, "bias_se": sol.bias_se, "sigma_host": sol.sigma_host,
         "sigma_invariant": float(sol.sigma_invariant[0]),
         "n_invariants": int(np.isfinite(g).sum()),

@@ -89,9 +89,9 @@ def timed_global(module_name: str, attr: str):
 def _sgia_summary(pairs: list[dict]) -> dict:
     sources: dict[str, int] = {}
     sgia = [p.get("sgia") or {} for p in pairs]
-    for p, s in zip(pairs, sgia):
-        src = str(s.get("source", "host")) if p["source"] != "host" or s else "host"
-        key = "fallback" if src.startswith("fallback") else src
+    for s in sgia:
+        src = str(s.get("source", "host"))
+        key = "fallback" if src in ("fallback", "error") else src
         sources[key] = sources.get(key, 0) + 1
     ms = [float(s["ms"]) for s in sgia if s.get("ms") is not None]
     used = sum(v for k, v in sources.items() if k not in ("host", "fallback"))

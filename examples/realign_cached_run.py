@@ -82,7 +82,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
                           host=args.host, **options)
             row = {"method": label, "host": res.host, "overlap": res.overlap, "seconds": res.seconds,
                    "metric_scale": res.metric_scale,
-                   "fallback_pairs": sum(1 for p in res.pairs if str(p.get("source", "")).startswith("fallback")),
+                   "fallback_pairs": res.n_sgia_fallbacks,
                    "camera_poses": str(res.out_dir / "camera_poses.txt")}
             if gt is not None:
                 ev = evaluate_trajectory(gt[: len(res.poses)], res.poses, chunk_ranges=res.chunk_windows)

@@ -124,12 +124,13 @@ def test_all_nan_chunk_realign_completes_on_camera_poses(nan_run, clean_run, tmp
 
 def test_all_nan_chunk_realign_with_sgia_reports_the_skipped_pairs(nan_run, tmp_path):
     """With SGIA the NaN chunk cannot be read for the hook (100 % NaN): both of its pairs keep
-    the host's (fallback) transform, counted in hook_stats and marked in the pair records."""
+    the host's (fallback) transform, counted in hook_stats and marked in the pair records; the
+    global solve cannot read that chunk either, so it keeps the host's transforms (counted once)."""
     chunk_dir, _ = nan_run
     res = realign(chunk_dir, tmp_path / "sgia", overlap=OVERLAP, sgia=True)
     assert_one_finite_pose_per_frame(res.poses)
-    assert res.stats["fallbacks"] == {"post_irls_alignment": 2}
-    assert [e["index"] for e in res.stats["events"]] == [1, 2]
+    assert res.stats["fallbacks"] == {"post_irls_alignment": 2, "post_sequential_alignment": 1}
+    assert [e["index"] for e in res.stats["events"]] == [1, 2, None]
     assert all("world_points: 100.0% of values are NaN/inf" in e["reason"] for e in res.stats["events"])
     by_pair = {p["pair"]: p for p in res.pairs}
     for k in (1, 2):
@@ -220,7 +221,7 @@ def test_chunk_file_deleted_during_realign_completes_and_reports(clean_run, tmp_
     assert all("chunk file not found" in e["reason"] for e in res.stats["events"])
     diag = json.loads((tmp_path / "out" / "diagnostics.json").read_text())
     assert [f["pair"] for f in diag["host_fallbacks"]] == [1, 2]
-    assert diag["hook_stats"]["fallbacks"] == {"post_irls_alignment": 2}
+    assert diag["hook_stats"]["fallbacks"] == {"post_irls_alignment": 2, "post_sequential_alignment": 1}
 
 
 # ----------------------------------------------------------------------------- raising plugin

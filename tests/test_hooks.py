@@ -163,7 +163,7 @@ def test_entry_point_plugins_are_loaded(tmp_path, monkeypatch):
     pm = make_plugin_manager()
     assert load_entry_point_plugins(pm) >= 1
     assert pm.hook.post_irls_alignment(pipeline=None, pair_index=0, alignment=None, chunk_a=None, chunk_b=None,
-                                       overlap=None) == "third"
+                                       overlap=None, record=None) == "third"
     sys.modules.pop("thirdparty_mod", None)
 
 

@@ -88,9 +88,9 @@ def test_sgia_loop_edges_keep_sgia_at_or_below_sgia_alone(runs):
     ate_hostedges, _, _ = runs("sgia_lc_hostedges")
     assert ate_lc <= ate_sgia, (ate_sgia, ate_lc)
     recs = plugin.loop_diagnostics
-    assert recs and all(r["source"] in ("sgia", "rejected") for r in recs)
+    assert recs and all(r["source"] in ("ground", "ground+width", "rejected") for r in recs)
     for r in recs:
-        if r["source"] == "sgia":                            # the invariant ratio, b into a (ground + width)
+        if r["source"] != "rejected":                        # the invariant ratio, b into a (ground + width)
             assert r["s_final"] == r["s_sgia"] and r["s_final"] == pytest.approx(r["g_a"] / r["g_b"], rel=0.03)
     assert ate_hostedges > 0 and np.isfinite(ate_hostedges)
 
@@ -186,7 +186,7 @@ def test_swiftvggt_loop_seams_and_sgia_on_both_modes(tmp_path, kitti07_gt):
     ate_host, p, _ = out["host"]
     assert len(p.loop_sim3_list) >= 1
     ate_sgia, _, plugin = out["sgia"]
-    assert all(r["source"] in ("sgia", "rejected") for r in plugin.loop_diagnostics)
+    assert all(r["source"] in ("ground", "ground+width", "rejected") for r in plugin.loop_diagnostics)
     ate_glob, p_glob, plugin_g = out["global"]
     assert len(plugin_g.global_diagnostics["loops"]) == len(p_glob.loop_sim3_list)
     assert ate_sgia < ate_host and ate_glob < ate_host
@@ -207,9 +207,9 @@ def test_mimics_optimise_with_sgia_loop_edges(tmp_path, kitti07_gt, caplog):
     recs = plugin.loop_diagnostics
     assert len(loops_in) == 2 and len(recs) == 2
     for (a, b, srt), r in zip(loops_in, recs):
-        if r["source"] == "sgia":                            # the optimiser got SGIA's scale (a into b: inverted)
+        if r["source"] != "rejected":                        # the optimiser got SGIA's scale (a into b: inverted)
             assert srt[0] == pytest.approx(1.0 / r["s_final"], rel=1e-9)
-    assert any(r["source"] == "sgia" for r in recs)
+    assert any(r["source"] in ("ground", "ground+width") for r in recs)
 
 
 # --------------------------------------------------------------------------- realign --loops
@@ -253,7 +253,7 @@ def test_online_mode_answers_a_loop_edge_with_the_committed_chain(tmp_path, kitt
     ate, p, plugin = run_vggt_long(tmp_path / "online", kitti07_gt[::2], loops=True,
                                    plugin=lambda q: sgia_plugin.install(q, mode="online", online_window=8))
     recs = plugin.loop_diagnostics
-    assert recs and all(r["source"] in ("online (committed chain)", "rejected") for r in recs)
+    assert recs and all(r["source"] in ("committed chain", "rejected") for r in recs)
     kept = [r for r in recs if r["source"] != "rejected"]
     scales = [r["s_final"] for r in plugin.diagnostics]                        # the committed pair scales
     for r in kept:                                        # b into a: the product of the pair scales from a to b

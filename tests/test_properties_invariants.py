@@ -235,7 +235,7 @@ def test_sgia_hook_never_raises_and_answers_a_valid_sim3_or_falls_back_with_a_re
     host = T.inverse()                      # any valid host transform
     plugin = sgia.SGIAPlugin(mode="sequential", seed=seed)
     result = plugin.post_irls_alignment(pipeline=None, pair_index=0, alignment=host, chunk_a=chunk_a,
-                                        chunk_b=chunk_b, overlap=overlap)
+                                        chunk_b=chunk_b, overlap=overlap, record=None)
     rec = plugin.diagnostics[-1]
     event("answered" if result is not None else "fallback")
     json.dumps(rec, allow_nan=False)
@@ -262,6 +262,6 @@ def test_sgia_hook_replaces_the_scale_on_clean_pairs(start, seed):
     truth = a["sim_meta"]["scale"] / b["sim_meta"]["scale"]
     plugin = sgia.SGIAPlugin(mode="sequential", seed=seed, max_host_deviation=None)
     result = plugin.post_irls_alignment(pipeline=None, pair_index=0, alignment=Sim3(truth), chunk_a=chunk_a,
-                                        chunk_b=chunk_b, overlap=overlap)
+                                        chunk_b=chunk_b, overlap=overlap, record=None)
     assert result is not None, plugin.diagnostics[-1]
     assert result.s / truth == pytest.approx(1.0, abs=0.05)

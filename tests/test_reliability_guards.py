@@ -195,9 +195,10 @@ def test_adapter_preparation_errors_are_guarded_and_counted(pipeline, monkeypatc
 
 
 def test_sgia_internal_failure_keeps_the_host_and_is_reported_everywhere(cache, tmp_path, monkeypatch, capsys):
-    """SGIA's invariant extraction raising (a bug, an odd input): SGIA's own guard returns
-    None, so the host's transform is kept; the pair records say 'fallback:error: ...', the
-    CLI prints 'SGIA fell back on 4 pairs' and the poses equal the host's."""
+    """SGIA's invariant extraction raising (a bug, an odd input): SGIA records the error and
+    re-raises it, the hook's guard keeps the host's transform and counts it (4 pairs and the
+    global solve); the pair records say why, the CLI prints 'SGIA fell back on 4 pairs' and
+    'hooks 5', and the poses equal the host's."""
     import sgia_plugin.plugin as plugin_mod
 
     def broken(*a, **k):
@@ -208,9 +209,13 @@ def test_sgia_internal_failure_keeps_the_host_and_is_reported_everywhere(cache, 
     out = tmp_path / "sgia"
     assert main(["-q", "realign", str(cache), "--overlap", str(OVERLAP), "--out", str(out), "--sgia"]) == 0
     stdout = capsys.readouterr().out
-    assert "SGIA fell back on 4 pairs" in stdout and "fallbacks: hooks 0" in stdout
+    assert "SGIA fell back on 4 pairs" in stdout and "fallbacks: hooks 5" in stdout
     diag = json.loads((out / "diagnostics.json").read_text())
-    assert all(p["sgia"]["source"] == "fallback:error: FloatingPointError: injected" for p in diag["pairs"])
+    assert all(p["sgia"]["source"] == "error" and p["sgia"]["reason"] == "FloatingPointError: injected"
+               for p in diag["pairs"])
+    assert all(p["source"] == "fallback" and [e["reason"] for e in p["events"]] == ["FloatingPointError: injected"]
+               for p in diag["pairs"])
+    assert diag["hook_stats"]["fallbacks"] == {"post_irls_alignment": 4, "post_sequential_alignment": 1}
     assert all(p["s_final"] == p["s_host"] for p in diag["pairs"])
     assert np.array_equal(np.loadtxt(out / "camera_poses.txt").reshape(-1, 4, 4), host.poses)
 
@@ -222,8 +227,8 @@ def test_realign_logs_every_kind_of_fallback_at_the_end(cache, tmp_path, monkeyp
     with caplog.at_level(logging.WARNING, logger="vggt_align.realign"):
         res = realign(cache, tmp_path / "o", overlap=OVERLAP, sgia=True, plugins=[Broken()],
                       sgia_options={"mode": "sequential"})
-    assert res.n_sgia_fallbacks == 4 and res.n_hook_fallbacks == 9   # SGIA answered None: Broken asked, raised
+    assert res.n_sgia_fallbacks == 4 and res.n_hook_fallbacks == 13  # SGIA raised, then Broken asked, raised
     text = [r.getMessage() for r in caplog.records if r.name == "vggt_align.realign"][-1]
-    assert text.startswith("realign: 9 hook fallbacks (post_irls_alignment: 4 calls, 4 fallbacks; "
+    assert text.startswith("realign: 13 hook fallbacks (post_irls_alignment: 4 calls, 8 fallbacks; "
                            "pre_chunk_inference: 5 calls, 5 fallbacks); host alignment fell back on 0 of 4 pairs; "
                            "SGIA kept the host's scale on 4 pairs")

@@ -13,6 +13,8 @@ import pytest
 from conftest import run_in_tree_vggt_long
 
 import sgia_plugin
+from chunk_adapters.core.guards import call_guarded, make_plugin_manager
+from chunk_adapters.core.records import Ledger
 from chunk_adapters.core.sim3 import Sim3
 from chunk_adapters.reference_hosts.swiftvggt import SwiftVGGT
 from chunk_adapters.reference_hosts.vggt_long import VGGT_Long, default_config
@@ -20,7 +22,8 @@ from chunk_adapters.sim.model import SimConfig, SimulatedModel, load_trajectory
 from chunk_adapters.sim.run import simulate_chunks
 from chunk_adapters.sim.simulated_swift import SimulatedSwiftModel
 from sgia_plugin import SGIAConfig, SGIAPlugin
-from sgia_plugin.solve.chain import GlobalSettings, solve_chain
+from sgia_plugin.solve.chain import solve_chain
+from sgia_plugin.solve.settings import GlobalSettings
 from vggt_align import evaluation
 from vggt_align.realign import realign
 
@@ -172,7 +175,8 @@ def test_realign_carries_the_global_fields(tmp_path, kitti07_gt):
                    sgia_options={"mode": "global"})
     assert np.all(np.isfinite(glob.poses)) and not np.allclose(glob.poses, seq.poses)
     diag = json.loads((tmp_path / "glob" / "diagnostics.json").read_text())
-    assert all("s_global" in r and r["s_final"] == pytest.approx(r["s_global"]) for r in diag["pairs"])
+    assert all("s_global" in r["sgia"] and r["s_final"] == pytest.approx(r["sgia"]["s_global"]) for r in diag["pairs"])
+    assert all(r["source"] == "solve" and r["answered_by"] == "sgia" for r in diag["pairs"])
     assert glob.metric_scale is not None
 
 
@@ -198,7 +202,7 @@ def _fed_plugin(n_pairs=6, mode="global", **kw):
     out = []
     for i, T in enumerate(host):
         r = plugin.post_irls_alignment(pipeline=None, pair_index=i, alignment=T, chunk_a=None, chunk_b=None,
-                                       overlap=FakeOverlap([0.0, 0.0, 5.0]))
+                                       overlap=FakeOverlap([0.0, 0.0, 5.0]), record=None)
         out.append(T if r is None else r)
     return plugin, host, out
 
@@ -215,7 +219,7 @@ def test_hook_level_global_solve_uses_the_host_transforms():
     # what the host holds now does not matter: the hook hands over its own transforms
     other = [Sim3(2.0 * T.s, T.R, T.t) for T in host]
     res = plugin.post_sequential_alignment(pipeline=None, alignments=other, host_alignments=host, chunk_store=None,
-                                           loop_edges=[])
+                                           loop_edges=[], ledger=None)
     assert isinstance(res, list) and len(res) == len(host)
     for T, R, s in zip(host, res, plugin.global_solution.pair_scales):
         assert R.s == pytest.approx(s)
@@ -225,13 +229,16 @@ def test_hook_level_global_solve_uses_the_host_transforms():
         np.testing.assert_allclose(R.apply(c2[None])[0], T.apply(c2[None])[0], atol=1e-12)
     # deterministic: the same call again gives bit-identical transforms
     res2 = plugin.post_sequential_alignment(pipeline=None, alignments=seq, host_alignments=host, chunk_store=None,
-                                            loop_edges=[])
+                                            loop_edges=[], ledger=None)
     assert all(a.s == b.s and np.array_equal(a.t, b.t) for a, b in zip(res, res2))
 
 
 def test_global_solve_reads_what_it_lacks_from_the_chunk_store(runs):
     """A plugin that saw no post_irls_alignment call reads invariants and pivots from
     chunk_store and gets the run's solution."""
+    from chunk_adapters.align.irls import conf_threshold_rule
+    from chunk_adapters.core.overlap import Overlap
+    from chunk_adapters.hosts.base import PairStore
     from chunk_adapters.io.chunk_io import ChunkStore
 
     _, _, p_irls, _ = runs("irls")
@@ -239,8 +246,9 @@ def test_global_solve_reads_what_it_lacks_from_the_chunk_store(runs):
     acc = [Sim3()] + [Sim3.from_tuple(x) for x in p_irls.sim3_list]      # accumulated by the host
     host = [acc[i].inverse().compose(acc[i + 1]) for i in range(len(acc) - 1)]
     fresh = SGIAPlugin(mode="global", camera_height=1.65)
-    res = fresh.post_sequential_alignment(None, None, host, ChunkStore(p_irls.result_unaligned_dir,
-                                                                       p_irls.chunk_indices), [])
+    store = PairStore(ChunkStore(p_irls.result_unaligned_dir, p_irls.chunk_indices),   # what the adapter hands over
+                      lambda a, b: Overlap.between(a, b, p_irls.overlap, conf_threshold_rule))
+    res = fresh.post_sequential_alignment(None, None, host, store, [], ledger=None)
     assert res is not None and fresh.global_solution.status == "global"
     np.testing.assert_allclose([T.s for T in res], seen.global_solution.pair_scales, rtol=1e-9)
 
@@ -250,7 +258,7 @@ def test_no_invariant_at_all_returns_the_host_transforms_exactly():
     from sgia_plugin.geometry.invariants import Invariants
     plugin.chunk_invariants = {k: Invariants(reason="no plane") for k in range(len(host) + 1)}
     res = plugin.post_sequential_alignment(pipeline=None, alignments=seq, host_alignments=host, chunk_store=None,
-                                           loop_edges=[])
+                                           loop_edges=[], ledger=None)
     assert plugin.global_solution.status == "host chain (no invariant)"
     assert all(a is b for a, b in zip(res, host))
 
@@ -262,27 +270,35 @@ def test_global_solve_falls_back_to_the_host_transforms(break_it, caplog, monkey
     if break_it == "no_host":
         host_alignments = None
     elif break_it == "missing_pair":
-        del plugin._pivots[3]                                   # and no chunk_store to read it from
+        del plugin.run_state.pivots[3]                          # and no chunk_store to read it from
     elif break_it == "nan_host":
-        plugin._pivots[1] = np.array([np.nan, 0.0, 0.0])       # a pivot that cannot be injected
+        plugin.run_state.pivots[1] = np.array([np.nan, 0.0, 0.0])  # a pivot that cannot be injected
     elif break_it == "solver":
-        import sgia_plugin.modes as modes_mod
+        import sgia_plugin.global_mode as global_mode
 
         def boom(*a, **k):
             raise np.linalg.LinAlgError("not positive definite")
-        monkeypatch.setattr(modes_mod, "solve_chain", boom)
-    with caplog.at_level(logging.WARNING, logger="sgia_plugin"):
-        res = plugin.post_sequential_alignment(pipeline=None, alignments=seq, host_alignments=host_alignments,
-                                               chunk_store=None, loop_edges=[])
-    assert res is None
-    assert plugin.global_solution is None and plugin.global_diagnostics["status"].startswith("fallback")
-    assert any("keeping the host's transforms" in r.message for r in caplog.records)
+        monkeypatch.setattr(global_mode, "solve_chain", boom)
+    with pytest.raises(Exception) as exc:                     # recorded, then re-raised for the hook's guard
+        plugin.post_sequential_alignment(pipeline=None, alignments=seq, host_alignments=host_alignments,
+                                         chunk_store=None, loop_edges=[], ledger=None)
+    gd = plugin.global_diagnostics
+    assert plugin.global_solution is None and gd["status"] == "error"
+    assert gd["reason"] == f"{type(exc.value).__name__}: {exc.value}" and gd["chunks"] is None
+    # through the guard: the host's transforms are kept, the failure is counted on the run
+    pm, ledger = make_plugin_manager(), Ledger()
+    pm.register(plugin, name="sgia")
+    with caplog.at_level(logging.WARNING):
+        res = call_guarded(pm, ledger, "post_sequential_alignment", None, pipeline=None, alignments=seq,
+                           host_alignments=host_alignments, chunk_store=None, loop_edges=[], ledger=ledger)
+    assert res is None and ledger.fallbacks == {"post_sequential_alignment": 1}
+    assert any("keeping the host's result" in r.message for r in caplog.records)
 
 
 def test_sequential_mode_does_not_answer_the_second_hook():
     plugin, _, seq = _fed_plugin(mode="sequential")
     assert plugin.post_sequential_alignment(pipeline=None, alignments=seq, host_alignments=seq,
-                                            chunk_store=None, loop_edges=[]) is None
+                                            chunk_store=None, loop_edges=[], ledger=None) is None
     assert plugin.global_diagnostics is None
 
 
@@ -291,21 +307,40 @@ def test_online_mode_hook_level_and_its_fallback(caplog):
     assert all(r["source"] == "online" for r in plugin.diagnostics)
     assert all(np.isfinite(T.s) and T.s > 0 for T in out)
     assert plugin.post_sequential_alignment(pipeline=None, alignments=out, host_alignments=host,
-                                            chunk_store=None, loop_edges=[]) is None
+                                            chunk_store=None, loop_edges=[], ledger=None) is None
     # a pair out of order: the online solve stops, the per-pair rule answers, nothing raises
     with caplog.at_level(logging.WARNING, logger="sgia_plugin"):
         r = plugin.post_irls_alignment(pipeline=None, pair_index=3, alignment=host[3], chunk_a=None, chunk_b=None,
-                                       overlap=FakeOverlap([0.0, 0.0, 5.0]))
+                                       overlap=FakeOverlap([0.0, 0.0, 5.0]), record=None)
     assert r is None or r.is_finite()
-    assert plugin.global_diagnostics["status"].startswith("fallback")
+    assert plugin.global_diagnostics["status"] == "error" and "pairs out of order" in plugin.global_diagnostics["reason"]
 
 
 def test_config_validates_the_new_fields():
     assert SGIAConfig().mode in ("sequential", "global")
-    for bad in ({"mode": "batch"}, {"global_loss": "tukey"}, {"online_window": 1}, {"global_bias_prior": 0.0},
-                {"global_iterations": 0}, {"global_robust_k": -1.0}, {"global_sigma_prior_obs": -1.0}):
+    for bad in ({"mode": "batch"}, {"solve": {"loss": "tukey"}}, {"online_window": 1}, {"solve": {"bias_prior": 0.0}},
+                {"solve": {"iterations": 0}}, {"solve": {"robust_k": -1.0}}, {"solve": {"sigma_prior_obs": -1.0}}):
         with pytest.raises(ValueError):
             SGIAConfig(**bad)
+
+
+def test_install_takes_the_solve_settings(tmp_path):
+    gt = load_trajectory(max_frames=60)
+    model = SimulatedModel(gt, SimConfig(height=16, width=52))
+    p = VGGT_Long(None, tmp_path / "run", default_config(CHUNK, OVERLAP), model=model, img_list=model.image_paths())
+    plugin = sgia_plugin.install(p, solve={"loss": "huber", "iterations": 9})
+    try:
+        assert plugin.config.solve == GlobalSettings(loss="huber", iterations=9)
+    finally:
+        plugin.uninstall()
+    plugin = sgia_plugin.install(p, SGIAConfig(solve=GlobalSettings(loss="l2")), solve={"iterations": 9})
+    try:
+        assert plugin.config.solve == GlobalSettings(loss="l2", iterations=9)
+    finally:
+        plugin.uninstall()
+    with pytest.raises(TypeError, match=r"global_loss"):
+        sgia_plugin.install(p, global_loss="huber")
+    assert SGIAPlugin(solve=GlobalSettings(iterations=4)).config.solve.iterations == 4
 
 
 def test_only_global_mode_registers_the_second_hook(tmp_path):

@@ -13,7 +13,8 @@ import sgia_scenes as sc
 
 import sgia_plugin
 import sgia_plugin.plugin as plugin_mod
-from chunk_adapters.core.guards import make_plugin_manager
+from chunk_adapters.core.guards import call_guarded, make_plugin_manager, valid_sim3
+from chunk_adapters.core.records import Ledger
 from chunk_adapters.core.sim3 import Sim3
 from chunk_adapters.hosts.registry import get_attachment
 from sgia_plugin import SGIAPlugin
@@ -40,7 +41,7 @@ def run_pairs(plugin, chunks, hosts, overlaps):
     outs = []
     for i, H in enumerate(hosts):
         outs.append(plugin.post_irls_alignment(pipeline=None, pair_index=i, alignment=H, chunk_a=chunks[i],
-                                               chunk_b=chunks[i + 1], overlap=overlaps[i]))
+                                               chunk_b=chunks[i + 1], overlap=overlaps[i], record=None))
     return outs
 
 
@@ -118,7 +119,7 @@ def test_metric_scale_when_chunk_0_has_no_ground(chain):
     blind = sc.make_chunk(sc.trajectory(12, pitch_deg=60.0), 64, 128, unit_scale=scales[0])
     plugin = SGIAPlugin(mode="sequential", camera_height=1.65)
     run_pairs(plugin, [blind] + chunks[1:], host_alignments(truths), overlaps)
-    assert plugin.diagnostics[0]["source"].startswith("fallback:chunk a")
+    assert plugin.diagnostics[0]["source"] == "fallback" and plugin.diagnostics[0]["reason"].startswith("chunk a")
     # chunk 1's height, carried to chunk 0 through the host's scale of pair 0
     expected = 1.65 / (plugin.chunk_invariants[1].g * plugin.diagnostics[0]["s_final"])
     assert plugin.metric_scale() == pytest.approx(expected, rel=1e-12)
@@ -135,10 +136,10 @@ def test_no_ground_keeps_the_host_transform_and_records_why(chain, scene, caplog
     plugin = SGIAPlugin(mode="sequential")
     with caplog.at_level(logging.INFO, logger="sgia_plugin"):
         out = plugin.post_irls_alignment(pipeline=None, pair_index=0, alignment=H, chunk_a=chunks[0], chunk_b=bad,
-                                         overlap=overlaps[0])
+                                         overlap=overlaps[0], record=None)
     assert out is None                                  # None: the host's transform is kept
     rec = plugin.diagnostics[0]
-    assert rec["source"].startswith("fallback:chunk b: ") and rec["reason"] == rec["source"][len("fallback:"):]
+    assert rec["source"] == "fallback" and rec["reason"].startswith("chunk b: ")
     assert rec["s_final"] == rec["s_host"] == H.s and rec["s_sgia"] is None and rec["alpha"] == 0.0
     assert "keeping the host transform" in caplog.text
 
@@ -158,12 +159,14 @@ def test_damaged_chunks_never_raise_or_give_nan(chain, damage):
     bad = type(b)(world_points=pts, conf=conf, cam_to_world=b.cam_to_world, frame_indices=b.frame_indices)
     plugin = SGIAPlugin(mode="sequential")
     out = plugin.post_irls_alignment(pipeline=None, pair_index=0, alignment=host_alignments(truths)[0],
-                                     chunk_a=chunks[0], chunk_b=bad, overlap=overlaps[0])
-    assert out is None and plugin.diagnostics[0]["source"].startswith("fallback:")
+                                     chunk_a=chunks[0], chunk_b=bad, overlap=overlaps[0], record=None)
+    assert out is None and plugin.diagnostics[0]["source"] == "fallback" and plugin.diagnostics[0]["reason"]
     json.dumps(plugin.diagnostics, allow_nan=False)
 
 
-def test_an_internal_error_degrades_to_the_host_result(chain, monkeypatch, caplog):
+def test_an_internal_error_is_recorded_and_reaches_the_guard(chain, monkeypatch, caplog):
+    """SGIA records its failure (source 'error' and the reason) and re-raises it: the hook's
+    guard keeps the host's transform and counts the fallback on the pair's record."""
     chunks, truths, overlaps, _, _ = chain
 
     def boom(*args, **kwargs):
@@ -171,11 +174,22 @@ def test_an_internal_error_degrades_to_the_host_result(chain, monkeypatch, caplo
 
     monkeypatch.setattr(plugin_mod, "decide_scale", boom)
     plugin = SGIAPlugin(mode="sequential")
-    with caplog.at_level(logging.WARNING, logger="sgia_plugin"):
-        out = plugin.post_irls_alignment(pipeline=None, pair_index=3, alignment=host_alignments(truths)[0],
-                                         chunk_a=chunks[0], chunk_b=chunks[1], overlap=overlaps[0])
-    assert out is None
-    assert plugin.diagnostics[0]["source"] == "fallback:error: RuntimeError: synthetic failure"
+    with pytest.raises(RuntimeError, match="synthetic failure"):
+        plugin.post_irls_alignment(pipeline=None, pair_index=3, alignment=host_alignments(truths)[0],
+                                   chunk_a=chunks[0], chunk_b=chunks[1], overlap=overlaps[0], record=None)
+    assert plugin.diagnostics[0]["source"] == "error"
+    assert plugin.diagnostics[0]["reason"] == "RuntimeError: synthetic failure"
+    assert plugin.diagnostics[0]["s_final"] == plugin.diagnostics[0]["s_host"]
+    pm, ledger = make_plugin_manager(), Ledger()
+    pm.register(plugin, name="sgia")
+    with caplog.at_level(logging.WARNING):
+        out = call_guarded(pm, ledger, "post_irls_alignment", 3, validate=valid_sim3, pipeline=None, pair_index=3,
+                           alignment=host_alignments(truths)[0], chunk_a=chunks[0], chunk_b=chunks[1],
+                           overlap=overlaps[0], record=ledger.pair(3))
+    assert out is None and ledger.fallbacks == {"post_irls_alignment": 1}
+    rec = ledger.pair(3)
+    assert rec.source.value == "fallback" and rec.events[0].reason == "RuntimeError: synthetic failure"
+    assert rec.details["sgia"]["source"] == "error"
     assert "synthetic failure" in caplog.text
 
 
@@ -192,7 +206,7 @@ def test_hook_through_pluggy(chain):
     pm = make_plugin_manager()
     pm.register(SGIAPlugin(mode="sequential"), name="sgia")
     out = pm.hook.post_irls_alignment(pipeline=None, pair_index=0, alignment=host_alignments(truths)[0],
-                                      chunk_a=chunks[0], chunk_b=chunks[1], overlap=overlaps[0])
+                                      chunk_a=chunks[0], chunk_b=chunks[1], overlap=overlaps[0], record=None)
     assert isinstance(out, Sim3) and math.isfinite(out.s)
 
 
@@ -248,7 +262,8 @@ def test_a_chunk_without_ground_is_bridged_not_accumulated(chain):
     plugin = SGIAPlugin(mode="sequential", use_width=False)
     outs = run_pairs(plugin, seq, hosts, overlaps)
     src = [r["source"] for r in plugin.diagnostics]
-    assert src[0] == "ground" and src[1].startswith("fallback:chunk b") and src[2] == "bridge"
+    assert src[0] == "ground" and src[1] == "fallback" and src[2] == "bridge"
+    assert plugin.diagnostics[1]["reason"].startswith("chunk b")
     assert outs[1] is None and "anchored on chunk 1" in plugin.diagnostics[2]["note"]
     s = [o.s if o is not None else h.s for o, h in zip(outs, hosts)]
     g = {k: plugin.chunk_invariants[k].g for k in (0, 3, 4, 5)}
@@ -257,4 +272,4 @@ def test_a_chunk_without_ground_is_bridged_not_accumulated(chain):
     # disabled: the host's error on the blind chunk carries on
     plain = SGIAPlugin(mode="sequential", use_width=False, max_bridge_chunks=0)
     run_pairs(plain, seq, hosts, overlaps)
-    assert plain.diagnostics[2]["source"].startswith("fallback:chunk a")
+    assert plain.diagnostics[2]["source"] == "fallback" and plain.diagnostics[2]["reason"].startswith("chunk a")

@@ -9,7 +9,8 @@ from scipy.spatial.transform import Rotation
 
 from chunk_adapters.core.sim3 import Sim3
 from sgia_plugin import Invariants, SGIAConfig, decide_scale, estimate_invariants, fuse_scale, inject_scale
-from sgia_plugin.solve.pairwise import blend_alpha, scale_poses
+from sgia_plugin.solve.pairwise import blend_alpha
+from sgia_plugin.status import Decision
 
 
 def inv(g, w=None, conf_g=1.0, conf_w=1.0, reason=None, width_reason=None):
@@ -72,18 +73,11 @@ def test_fallbacks_keep_the_host_scale_and_say_why():
     d = decide_scale(H, inv(None, reason="no plane"), inv(1.0), SGIAConfig())
     assert d.fallback and d.s_final == 1.1 and d.s_sgia is None and d.reason == "chunk a: no plane"
     d = decide_scale(H, inv(1.0), inv(None, reason="too few candidates"), SGIAConfig())
-    assert d.source == "fallback:chunk b: too few candidates"
+    assert d.source is Decision.FALLBACK and d.reason == "chunk b: too few candidates"
     d = decide_scale(H, inv(1.0), inv(0.5), SGIAConfig(use_width=False))   # 2.0 vs host 1.1
     assert d.fallback and d.reason == "disagrees with the host"
     d = decide_scale(H, inv(1.0), inv(0.5), SGIAConfig(use_width=False, max_host_deviation=None))
     assert not d.fallback and d.s_final == 2.0
-
-
-def test_scale_poses_scales_translations_only():
-    T = np.tile(np.eye(4), (3, 1, 1))
-    T[:, :3, 3] = [[1, 2, 3], [4, 5, 6], [7, 8, 9]]
-    out = scale_poses(T, 2.0)
-    assert np.array_equal(out[:, :3, :3], T[:, :3, :3]) and np.array_equal(out[:, :3, 3], 2 * T[:, :3, 3])
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])

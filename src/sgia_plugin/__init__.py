@@ -22,16 +22,19 @@ from sgia_plugin.config import KITTI_CAMERA_HEIGHT_M, SGIAConfig
 from sgia_plugin.geometry.invariants import Invariants, estimate_invariants
 from sgia_plugin.geometry.plane import PlaneFit, fit_ground_plane
 from sgia_plugin.plugin import SGIAPlugin, install
-from sgia_plugin.solve.chain import GlobalSettings, GlobalSolution, solve_global_scales
+from sgia_plugin.solve.chain import solve_global_scales
 from sgia_plugin.solve.online import FixedLagSolver, OnlineSolution, solve_fixed_lag
-from sgia_plugin.solve.pairwise import ScaleDecision, bridge_scale, decide_scale, fuse_scale, inject_scale, scale_poses
+from sgia_plugin.solve.pairwise import ScaleDecision, bridge_scale, decide_scale, fuse_scale, inject_scale
+from sgia_plugin.solve.settings import GlobalSettings
+from sgia_plugin.solve.solution import GlobalSolution
 from sgia_plugin.solve.with_loops import LoopFit, solve_with_loops
+from sgia_plugin.status import Decision, SolveStatus
 
 __all__ = [
     "SGIAConfig", "KITTI_CAMERA_HEIGHT_M",
     "Invariants", "estimate_invariants",
     "PlaneFit", "fit_ground_plane",
-    "ScaleDecision", "decide_scale", "bridge_scale", "fuse_scale", "inject_scale", "scale_poses",
+    "ScaleDecision", "decide_scale", "bridge_scale", "fuse_scale", "inject_scale", "Decision", "SolveStatus",
     "SGIAPlugin", "install",
     "GlobalSettings", "GlobalSolution", "OnlineSolution", "FixedLagSolver", "solve_global_scales", "solve_fixed_lag",
     "LoopFit", "solve_with_loops",

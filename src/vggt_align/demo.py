@@ -57,7 +57,7 @@ def run_demo(out_dir: str | os.PathLike = "demo_out", gt_path: str | os.PathLike
         ev = evaluation.evaluate_trajectory(gt, res.poses, chunk_ranges=windows)
         rows.append({"method": label, "ate_rmse": ev["ate_rmse"], "scale_ratio_std": ev["scale_ratio_std"],
                      "seconds": res.seconds, "fallbacks": int(sum(res.stats["fallbacks"].values())),
-                     "sgia_fallback_pairs": sum(1 for p in res.pairs if str(p.get("source", "")).startswith("fallback")),
+                     "sgia_fallback_pairs": res.n_sgia_fallbacks,
                      "metric_scale": res.metric_scale, "out_dir": str(sub)})
         estimates[label] = res.poses
         ratios[label] = ev["scale_ratios"]

@@ -108,10 +108,10 @@ class RealignResult:
 
     @property
     def n_sgia_fallbacks(self) -> int:
-        """Pairs where SGIA kept the host's scale because it had no answer (in global mode a
-        pair without its own invariant is usually bridged by the solve, which changes its scale)."""
+        """Pairs where SGIA kept the host's scale: no usable invariant, or SGIA failed (in global
+        mode a pair without its own invariant is usually bridged by the solve, which changes its scale)."""
         return sum(1 for p in self.pairs if p.get("sgia") is not None and p["s_final"] == p["s_host"]
-                   and str(p["sgia"].get("source", "")).startswith("fallback"))
+                   and p["sgia"].get("source") in ("fallback", "error"))
 
 
 def _check_out_dir(chunk_dir: Path, out_dir: Path) -> None:

@@ -25,6 +25,8 @@ __all__ = ["Source", "Event", "PairRecord", "Ledger"]
 class Source(str, Enum):
     """Where a record's final transform comes from."""
 
+    __str__ = str.__str__            # str() and f-strings give the value
+
     HOST = "host"                #: no plugin answered: the host's own transform
     PLUGIN = "plugin"            #: a per-pair / per-edge hook answer (post_irls_alignment, post_loop_alignment)
     SOLVE = "solve"              #: the answer of post_sequential_alignment (a joint solve)

@@ -16,12 +16,16 @@ __all__ = ["Trajectory", "PoseFrame", "Unit"]
 class PoseFrame(str, Enum):
     """What a pose maps: camera coordinates to the world (``c2w``) or the world to the camera (``w2c``)."""
 
+    __str__ = str.__str__            # str() and f-strings give the value
+
     C2W = "c2w"
     W2C = "w2c"
 
 
 class Unit(str, Enum):
     """The unit of the translations: a chunk's own arbitrary unit, or metres."""
+
+    __str__ = str.__str__            # str() and f-strings give the value
 
     CHUNK = "chunk units"
     METRES = "m"

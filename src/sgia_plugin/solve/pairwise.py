@@ -19,9 +19,9 @@ import numpy as np
 from chunk_adapters.core.sim3 import Sim3
 from sgia_plugin.config import SGIAConfig
 from sgia_plugin.geometry.invariants import Invariants
+from sgia_plugin.status import Decision
 
-__all__ = ["ScaleDecision", "fuse_scale", "blend_alpha", "inject_scale", "decide_scale", "bridge_scale",
-           "scale_poses"]
+__all__ = ["ScaleDecision", "fuse_scale", "blend_alpha", "inject_scale", "decide_scale", "bridge_scale"]
 
 
 @dataclass(frozen=True)
@@ -32,7 +32,8 @@ class ScaleDecision:
         s_sgia: fused invariant ratio, or None when falling back.
         alpha: blend weight of s_sgia (0 on fallback).
         s_final: the scale of the transform handed back (s_host on fallback).
-        source: 'ground', 'ground+width', 'bridge' or 'fallback:<reason>'.
+        source: :class:`~sgia_plugin.status.Decision` GROUND, GROUND_WIDTH, BRIDGE or FALLBACK.
+        reason: why it fell back (None otherwise).
         ratio_g, ratio_w: g_a/g_b and w_a/w_b (None when unavailable).
         weight_g, weight_w: normalised fusion weights (sum 1 when fused).
         note: extra information (e.g. why the width was not fused).
@@ -41,7 +42,8 @@ class ScaleDecision:
     s_sgia: float | None
     alpha: float
     s_final: float
-    source: str
+    source: Decision
+    reason: str | None = None
     ratio_g: float | None = None
     ratio_w: float | None = None
     weight_g: float = 0.0
@@ -50,15 +52,11 @@ class ScaleDecision:
 
     @property
     def fallback(self) -> bool:
-        return self.source.startswith("fallback:")
-
-    @property
-    def reason(self) -> str | None:
-        return self.source.split(":", 1)[1] if self.fallback else None
+        return self.source is Decision.FALLBACK
 
 
 def fuse_scale(inv_a: Invariants, inv_b: Invariants, config: SGIAConfig
-               ) -> tuple[float, str, float | None, float | None, float, float, str | None]:
+               ) -> tuple[float, Decision, float | None, float | None, float, float, str | None]:
     """Fused invariant ratio for a pair whose ground heights are both usable.
 
     ``s_sgia = (W_g g_a/g_b + W_w w_a/w_b) / (W_g + W_w)`` with
@@ -71,23 +69,23 @@ def fuse_scale(inv_a: Invariants, inv_b: Invariants, config: SGIAConfig
     """
     r_g = inv_a.g / inv_b.g
     if not config.use_width:
-        return r_g, "ground", r_g, None, 1.0, 0.0, "width disabled"
+        return r_g, Decision.GROUND, r_g, None, 1.0, 0.0, "width disabled"
     if not (inv_a.width_ok and inv_b.width_ok):
         why = inv_a.width_reason if not inv_a.width_ok else inv_b.width_reason
         side = "a" if not inv_a.width_ok else "b"
-        return r_g, "ground", r_g, None, 1.0, 0.0, f"width of chunk {side}: {why}"
+        return r_g, Decision.GROUND, r_g, None, 1.0, 0.0, f"width of chunk {side}: {why}"
     r_w = inv_a.w / inv_b.w
     if not (math.isfinite(r_w) and r_w > 0):
-        return r_g, "ground", r_g, None, 1.0, 0.0, "non-finite width ratio"
+        return r_g, Decision.GROUND, r_g, None, 1.0, 0.0, "non-finite width ratio"
     if config.width_ratio_tolerance is not None and abs(math.log(r_w / r_g)) > math.log1p(
             config.width_ratio_tolerance):
-        return r_g, "ground", r_g, r_w, 1.0, 0.0, f"width ratio {r_w:.4g} disagrees with ground ratio {r_g:.4g}"
+        return r_g, Decision.GROUND, r_g, r_w, 1.0, 0.0, f"width ratio {r_w:.4g} disagrees with ground ratio {r_g:.4g}"
     wg = config.lambda_g * min(inv_a.conf_g, inv_b.conf_g)
     ww = config.lambda_w * min(inv_a.conf_w, inv_b.conf_w)
     if not (wg + ww > 0):
-        return r_g, "ground", r_g, r_w, 1.0, 0.0, "zero fusion weights"
+        return r_g, Decision.GROUND, r_g, r_w, 1.0, 0.0, "zero fusion weights"
     s = (wg * r_g + ww * r_w) / (wg + ww)
-    return s, "ground+width", r_g, r_w, wg / (wg + ww), ww / (wg + ww), None
+    return s, Decision.GROUND_WIDTH, r_g, r_w, wg / (wg + ww), ww / (wg + ww), None
 
 
 def blend_alpha(inv_a: Invariants, inv_b: Invariants, config: SGIAConfig) -> float:
@@ -112,7 +110,8 @@ def inject_scale(alignment: Sim3, s: float, centroid_b: np.ndarray) -> Sim3:
 
 
 def _fallback(alignment: Sim3, reason: str, **kw) -> ScaleDecision:
-    return ScaleDecision(s_sgia=None, alpha=0.0, s_final=float(alignment.s), source=f"fallback:{reason}", **kw)
+    return ScaleDecision(s_sgia=None, alpha=0.0, s_final=float(alignment.s), source=Decision.FALLBACK, reason=reason,
+                         **kw)
 
 
 def decide_scale(alignment: Sim3, inv_a: Invariants, inv_b: Invariants, config: SGIAConfig
@@ -159,17 +158,6 @@ def bridge_scale(alignment: Sim3, g_anchor: float, inv_b: Invariants, scale_betw
         config.min_alpha + (config.max_alpha - config.min_alpha) * float(np.clip(inv_b.conf_g, 0.0, 1.0)))
     s_final = s_bridge if alpha == 1.0 else alpha * s_bridge + (1.0 - alpha) * s_host
     chunks = f"{anchor + 1}" if anchor + 1 == pair_index else f"{anchor + 1}..{pair_index}"
-    return ScaleDecision(s_sgia=float(s_bridge), alpha=alpha, s_final=float(s_final), source="bridge",
+    return ScaleDecision(s_sgia=float(s_bridge), alpha=alpha, s_final=float(s_final), source=Decision.BRIDGE,
                          ratio_g=float(g_anchor / inv_b.g), weight_g=1.0,
                          note=f"anchored on chunk {anchor}'s ground over chunk(s) {chunks} without one")
-
-
-def scale_poses(cam_to_world: np.ndarray, factor: float) -> np.ndarray:
-    """Camera-to-world poses (...,4,4) with their translations multiplied by ``factor``.
-
-    Use with :meth:`sgia_plugin.SGIAPlugin.metric_scale` to express a trajectory in
-    chunk 0's frame in metres; rotations are unchanged.
-    """
-    out = np.array(cam_to_world, dtype=np.float64, copy=True)
-    out[..., :3, 3] *= float(factor)
-    return out
