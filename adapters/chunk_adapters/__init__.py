@@ -21,11 +21,12 @@ from chunk_adapters.core.hookspecs import ENTRY_POINT_GROUP, PROJECT_NAME, hooki
 from chunk_adapters.core.overlap import Overlap
 from chunk_adapters.core.prediction import ChunkPrediction, ChunkValidationError
 from chunk_adapters.core.sim3 import Sim3, accumulate, umeyama
+from chunk_adapters.hosts.backbones import UnsupportedBackboneError, backbone_of
 from chunk_adapters.hosts.registry import attach, detach, get_attachment
 
 __all__ = [
     "ENTRY_POINT_GROUP", "PROJECT_NAME", "hookimpl", "hookspec",
-    "attach", "detach", "get_attachment", "load_entry_point_plugins", "make_plugin_manager",
+    "attach", "detach", "get_attachment", "backbone_of", "UnsupportedBackboneError", "load_entry_point_plugins", "make_plugin_manager",
     "ChunkPrediction", "ChunkValidationError", "Overlap",
     "Sim3", "accumulate", "umeyama",
 ]

@@ -173,6 +173,16 @@ class SGIAConfig:
         loop_max_translation_ratio: largest distance between the pivot mapped by the loop
             edge and by the chain, as a fraction of the path length between the two chunks.
 
+    SE(3) runs (the host's fit has unit scale: VGGT-Long ``using_sim3: False`` as for MapAnything,
+    DA3-Streaming ``align_method: 'se3'``; the adapter says so in ``PairRecord.host_fit``)
+        se3_runs: 'correct' (default): each pair's scale is the invariant ratio g_a / g_b, the
+            host's unit scale is no measurement (no joint solve with it, no host-agreement
+            guard); a pair without invariants keeps scale 1.  This removes a metric model's
+            per-chunk scale error (and puts a non-metric model's chunks at one scale).
+            'report': SGIA measures and records the same scales but leaves the host's SE(3)
+            transforms (``s_final`` = 1; with ``camera_height`` each chunk's metric scale error
+            g_k / camera_height - 1 is in the diagnostics).
+
     Metric option
         camera_height: the camera's real height above the ground in metres (KITTI: 1.65);
             with it the plugin exposes ``metric_scale()``.  None: no metric output.
@@ -249,6 +259,8 @@ class SGIAConfig:
     loop_gate: bool = True
     loop_max_rotation_deg: float = 10.0
     loop_max_translation_ratio: float = 0.05
+    # SE(3) runs
+    se3_runs: str = "correct"
     # metric
     camera_height: float | None = None
     # determinism
@@ -325,6 +337,7 @@ class SGIAConfig:
         check(self.max_host_deviation is None or (finite(self.max_host_deviation) and self.max_host_deviation > 0),
               "max_host_deviation", "None or > 0")
         check(self.mode in ("sequential", "global", "online"), "mode", "'sequential', 'global' or 'online'")
+        check(self.se3_runs in ("correct", "report"), "se3_runs", "'correct' or 'report'")
         check_global_fields(self, "SGIAConfig", "global_")
         check(isinstance(self.global_use_width, bool), "global_use_width", "True or False")
         for name in ("loop_edges", "loop_gate"):

@@ -129,6 +129,10 @@ class ModeHooks:
         """
         if self.config.mode != "global":
             return None
+        if ledger is not None and any(getattr(r, "host_fit", None) == "se3" for r in ledger.pair_list()):
+            log.info("SGIA: SE(3) run (the host's scales are 1, not measured): the pairs keep the invariant "
+                     "ratios of post_irls_alignment; no joint solve")
+            return None
         t0 = time.perf_counter()
         try:
             if host_alignments is None:

@@ -180,13 +180,16 @@ class SGIAPlugin(ModeHooks):
         if pair_record is not None:
             pair_record.details[self.plugin_key] = record
         result: Sim3 | None = None
+        se3 = _se3_run(pair_record)
+        mode = "sequential" if se3 else self.config.mode   # an SE(3) run has no host scale to fuse
+        cfg = self.config.with_(max_host_deviation=None) if se3 else self.config
         try:
             host = alignment if isinstance(alignment, Sim3) else Sim3.from_tuple(alignment)
             record["s_host"] = record["s_final"] = float(host.s)
             if pair_index == 0:
                 self._new_run()
             c2 = None
-            if self.config.mode != "sequential":         # what the global / online solve needs
+            if mode != "sequential":         # what the global / online solve needs
                 try:
                     c2 = self._pivot(chunk_b, overlap)
                     if np.all(np.isfinite(c2)):
@@ -195,11 +198,16 @@ class SGIAPlugin(ModeHooks):
                     log.warning("SGIA pair %d: no pivot for the global solve (%s)", pair_index, exc)
             inv_a = self.invariants_for(chunk_a, pair_index)
             inv_b = self.invariants_for(chunk_b, pair_index + 1)
-            decision = decide_scale(host, inv_a, inv_b, self.config)
+            decision = decide_scale(host, inv_a, inv_b, cfg)
             if decision.fallback and not inv_a.ok and inv_b.ok and self.config.max_bridge_chunks > 0:
                 decision = self._bridge(host, inv_b, pair_index) or decision
             self._fill(record, decision, inv_a, inv_b)
-            if self.config.mode == "global":
+            if se3:
+                record["se3_run"] = self.config.se3_runs
+                self._record_metric_errors(record, inv_a, inv_b)
+            if se3 and self.config.se3_runs == "report":
+                record.update(s_reported=record["s_final"], s_final=float(host.s))
+            elif mode == "global":
                 # no answer: the global solve writes every pair; the pairwise rule is recorded only
                 record.update(s_pairwise=record["s_final"], s_final=float(host.s))
                 self._run_scales[int(pair_index)] = float(decision.s_final or host.s)
@@ -212,7 +220,7 @@ class SGIAPlugin(ModeHooks):
                     raise ValueError("non-finite corrected transform")
             else:
                 log.info("SGIA pair %d: keeping the host transform (%s)", pair_index, decision.reason)
-            if self.config.mode == "online":
+            if mode == "online":
                 result = self._online_pair(host, int(pair_index), inv_a, inv_b, record, result)
         except Exception as exc:  # noqa: BLE001 - never raise into the host
             log.warning("SGIA pair %s failed (%s: %s); keeping the host's transform", pair_index,
@@ -224,7 +232,7 @@ class SGIAPlugin(ModeHooks):
             record["alpha"] = 0.0
             record["s_final"] = record["s_host"]
         record["ms"] = (time.perf_counter() - t0) * 1e3
-        if self.config.mode != "global" or int(pair_index) not in self._run_scales:
+        if mode != "global" or int(pair_index) not in self._run_scales:
             self._run_scales[int(pair_index)] = (float(result.s) if result is not None
                                                  else float(record["s_host"] or 0.0))
         self.diagnostics.append(record)
@@ -233,6 +241,14 @@ class SGIAPlugin(ModeHooks):
         except Exception:  # noqa: BLE001
             record["metric_scale"] = None
         return result
+
+    def _record_metric_errors(self, record: dict[str, Any], inv_a: Invariants, inv_b: Invariants) -> None:
+        """With ``camera_height``: each chunk's scale error ``g / camera_height - 1`` (a metric
+        model's chunks should show their camera at the real height)."""
+        h = self.config.camera_height
+        if h is not None:
+            record["metric_error_a"] = _num(inv_a.g / h - 1.0) if inv_a.ok else None
+            record["metric_error_b"] = _num(inv_b.g / h - 1.0) if inv_b.ok else None
 
     def _bridge(self, host: Sim3, inv_b: Invariants, pair_index: int) -> ScaleDecision | None:
         """Bridge decision for pair ``pair_index`` whose chunk a has no ground (see
@@ -329,6 +345,11 @@ class SGIAPlugin(ModeHooks):
 
     def __repr__(self) -> str:
         return f"SGIAPlugin(pairs={len(self.diagnostics)}, chunks={len(self.chunk_invariants)})"
+
+
+def _se3_run(record: Any) -> bool:
+    """Whether the host's pair fit has unit scale (its adapter set ``record.host_fit = 'se3'``)."""
+    return getattr(record, "host_fit", None) == "se3"
 
 
 def install(pipeline: Any, config: SGIAConfig | None = None, **overrides: Any) -> SGIAPlugin:

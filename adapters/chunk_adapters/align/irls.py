@@ -274,17 +274,21 @@ def robust_weighted_estimate_sim3(src: np.ndarray, tgt: np.ndarray, init_weights
                                   delta: float = IRLS_DEFAULTS["delta"], max_iters: int = IRLS_DEFAULTS["max_iters"],
                                   tol: float = IRLS_DEFAULTS["tol"], using_sim3: bool = IRLS_DEFAULTS["using_sim3"],
                                   align_method: str = IRLS_DEFAULTS["align_method"],
-                                  scale_rule: str = IRLS_DEFAULTS["scale_rule"]):
+                                  scale_rule: str = IRLS_DEFAULTS["scale_rule"], iterate_sim3: bool | None = None):
     """The host's Huber IRLS (see the module docstring for the exact rule): ``tgt ~ s R src + t``.
 
     :param src: (N,3) chunk b's points.  :param tgt: (N,3) chunk a's points.
     :param init_weights: (N,) prior weights (the host's ``sqrt(conf1 * conf2)``).
     :param delta: Huber threshold in ``tgt``'s units.
+    :param using_sim3: the first fit with scale (True) or rigid.
+    :param iterate_sim3: the reweighted fits with scale or rigid; None: as ``using_sim3``.
+        DA3-Streaming's numpy path for ``scale+se3`` starts rigid and iterates with scale.
     :return: ``(s, R, t)`` as float64 (``float``, (3,3), (3,)).
     """
     dtype = ALIGN_METHODS[align_method]
     M, w0 = _prepare(src, tgt, init_weights, dtype)
     s, R, t = M.fit(w0, using_sim3, scale_rule)
+    iterate_sim3 = using_sim3 if iterate_sim3 is None else iterate_sim3
     prev_error = float("inf")
     for _ in range(int(max_iters)):
         r = M.residuals(s, R, t)
@@ -293,7 +297,7 @@ def robust_weighted_estimate_sim3(src: np.ndarray, tgt: np.ndarray, init_weights
         np.divide(float(delta), r, out=huber, where=big, casting="unsafe")   # min(1, delta / r)
         combined = w0 * huber
         combined /= combined.sum() + dtype(1e-12)
-        s_new, R_new, t_new = M.fit(combined, using_sim3, scale_rule)
+        s_new, R_new, t_new = M.fit(combined, iterate_sim3, scale_rule)
         change = abs(s_new - s) + float(np.linalg.norm(t_new - t))
         angle = _rotation_angle(R_new, R)
         r64 = r.astype(np.float64, copy=False)

@@ -22,6 +22,7 @@ __all__ = [
     "ChunkPrediction",
     "finite_ratio",
     "finite_points",
+    "is_absent",
 ]
 
 
@@ -41,6 +42,20 @@ def finite_points(points: np.ndarray) -> np.ndarray:
     p = np.asarray(points)
     with np.errstate(invalid="ignore", over="ignore"):  # inf + -inf, huge + huge: not finite, no warning
         return np.isfinite(p[..., 0] + p[..., 1] + p[..., 2])
+
+
+def is_absent(value: Any) -> bool:
+    """True for a chunk-dict entry that holds nothing: None, or the 0-d object array
+    ``np.squeeze(None)`` that VGGT-Long stores as ``depth`` when its backbone (Pi3) has none."""
+    if value is None:
+        return True
+    return isinstance(value, np.ndarray) and value.dtype == object and value.shape == () and value.item() is None
+
+
+def _optional(data: Mapping[str, Any], key: str) -> np.ndarray | None:
+    """``data[key]`` as an array, or None where the entry is missing or :func:`is_absent`."""
+    value = data.get(key)
+    return None if is_absent(value) else np.asarray(value)
 
 
 def _as_float_array(name: str, value: Any) -> np.ndarray:
@@ -206,9 +221,12 @@ class ChunkPrediction:
     @classmethod
     def from_vggt_long(cls, data: Mapping[str, Any], frame_indices: Sequence[int] | None = None,
                        validate: bool = True) -> "ChunkPrediction":
-        """From a VGGT-Long chunk dict (``chunk_{i}.npy``).
+        """From a VGGT-Long chunk dict (``chunk_{i}.npy``), whatever its backbone.
 
-        VGGT-Long keeps ``extrinsic`` as camera-to-world (F,4,4).  A (F,3,4) ``extrinsic``
+        VGGT-Long keeps ``extrinsic`` as camera-to-world (F,4,4).  Entries a backbone does not
+        give are None or, for ``depth``, VGGT-Long's ``np.squeeze(None)`` (a 0-d object
+        array): both are read as absent (Pi3: ``intrinsic``, ``depth``, ``depth_conf``;
+        MapAnything: ``depth_conf``).  MapAnything's (F,H,W,1) ``mask`` loses its last axis.  A (F,3,4) ``extrinsic``
         is read as VGGT's raw world-to-camera output and inverted.  A mapping whose
         ``validated`` attribute is True (a chunk realign's scan has checked already) is not
         validated again: it raises its recorded ``unusable`` reason, if any.
@@ -226,21 +244,22 @@ class ChunkPrediction:
             ext = np.linalg.inv(w2c)
         F = pts.shape[0] if pts.ndim >= 1 else 0
         idx = np.arange(F) if frame_indices is None else np.asarray(frame_indices, dtype=np.int64)
-        depth = data.get("depth")
-        if depth is not None:
-            depth = np.asarray(depth)
-            if depth.ndim == 4 and depth.shape[-1] == 1:
-                depth = depth[..., 0]
+        depth = _optional(data, "depth")
+        if depth is not None and depth.ndim == 4 and depth.shape[-1] == 1:
+            depth = depth[..., 0]
+        mask = _optional(data, "mask")
+        if mask is not None and mask.ndim == 4 and mask.shape[-1] == 1:
+            mask = mask[..., 0]             # MapAnything's (F,H,W,1) validity mask
         chunk = cls(
             world_points=pts,
             conf=conf,
             cam_to_world=ext,
             frame_indices=idx,
-            intrinsics=None if data.get("intrinsic") is None else np.asarray(data["intrinsic"]),
+            intrinsics=_optional(data, "intrinsic"),
             depth=depth,
-            depth_conf=None if data.get("depth_conf") is None else np.asarray(data["depth_conf"]),
-            images=None if data.get("images") is None else np.asarray(data["images"]),
-            mask=None if data.get("mask") is None else np.asarray(data["mask"]),
+            depth_conf=_optional(data, "depth_conf"),
+            images=_optional(data, "images"),
+            mask=mask,
         )
         if validate and getattr(data, "validated", False):
             if getattr(data, "unusable", None):

@@ -62,6 +62,9 @@ class PairRecord:
         host_method: how the host aligned it ('irls', 'umeyama', 'camera poses', ...), set by
             whoever knows (a reference host's runner).
         host_note: why the host aligned it otherwise, or None.
+        host_fit: what the host's fit estimates, set by the host adapter: 'sim3' (its scale is
+            a measurement), 'se3' (unit scale, not measured) or 'scale+se3' (DA3-Streaming:
+            the scale measured from depth first, then a rigid fit); None when unknown.
         answer: the hook answer applied (None: none), and ``answered_by`` the plugin's name.
         final: the transform the host stores in the end.
         source: :class:`Source` of ``final``.
@@ -77,6 +80,7 @@ class PairRecord:
     host: Sim3 | None = None
     host_method: str | None = None
     host_note: str | None = None
+    host_fit: str | None = None
     answer: Sim3 | None = None
     answered_by: str | None = None
     final: Sim3 | None = None
@@ -122,7 +126,7 @@ class PairRecord:
             d.update(a=self.chunk_a, b=self.chunk_b)
         d.update(s_host=_scale(self.host), s_answer=_scale(self.answer), s_final=_scale(self.final),
                  source=self.source.value, answered_by=self.answered_by, reasons=list(self.reasons),
-                 host_method=self.host_method, host_note=self.host_note,
+                 host_method=self.host_method, host_note=self.host_note, host_fit=self.host_fit,
                  events=[e.to_dict() for e in self.events])
         for key, value in self.details.items():
             d[key] = dict(value)

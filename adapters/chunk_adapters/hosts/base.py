@@ -116,6 +116,11 @@ class PairHookAdapter:
     def make_overlap(self, chunk_a: ChunkPrediction, chunk_b: ChunkPrediction) -> Overlap:  # pragma: no cover
         raise NotImplementedError
 
+    def host_fit(self) -> str | None:
+        """What the host's pair fit estimates ('sim3', 'se3', 'scale+se3'; see
+        :attr:`~chunk_adapters.core.records.PairRecord.host_fit`), or None when unknown."""
+        return None
+
     # --------------------------------------------------------------- shared
     def pair_store(self) -> PairStore:
         """The run's chunks and overlaps for ``post_sequential_alignment``."""
@@ -144,6 +149,7 @@ class PairHookAdapter:
         or when the plugin fails; otherwise the plugin's transform as an ``(s, R, t)`` tuple.
         """
         record = self.ledger.pair(pair_index)
+        record.host_fit = self.host_fit()
         try:
             host = Sim3.from_tuple(item)
         except Exception as exc:  # noqa: BLE001 - the host's own value is kept as is

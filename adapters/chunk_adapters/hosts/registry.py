@@ -5,7 +5,7 @@ the first time a plugin is attached to it; both go away when the last plugin det
 leaving the host object exactly as it was.  Nothing is stored on the host object
 itself: the registry is keyed by the object's identity.
 
-The built-in adapters (VGGT-Long, SwiftVGGT) are imported here and listed first; a third
+The built-in adapters (DA3-Streaming, VGGT-Long, SwiftVGGT) are imported here and listed first; a third
 party adds its own with :func:`register_adapter_factory`.  The adapter modules import
 nothing from this module, so there is no import cycle.
 """
@@ -18,7 +18,7 @@ from typing import Any, Callable
 
 from chunk_adapters.core.guards import Attachment, make_plugin_manager
 from chunk_adapters.core.records import Ledger
-from chunk_adapters.hosts import swiftvggt, vggt_long
+from chunk_adapters.hosts import da3_streaming, swiftvggt, vggt_long
 
 log = logging.getLogger(__name__)
 
@@ -131,5 +131,5 @@ def detach(pipeline: Any, plugin: Any) -> None:
             _ATTACHMENTS.pop(id(pipeline), None)
 
 
-for _host in (vggt_long, swiftvggt):
+for _host in (da3_streaming, vggt_long, swiftvggt):  # DA3-Streaming first: it also looks like VGGT-Long
     register_adapter_factory(_host.HOST_NAME, _host.ADAPTER, _host.missing_attribute)

@@ -333,6 +333,10 @@ class SwiftVGGTAdapter(PairHookAdapter):
         if chunk_idx == self.num_chunks() - 1:
             self.finish_sequential()
 
+    def host_fit(self) -> str:
+        """SwiftVGGT always fits a Sim(3) (``umeyama_sim3``)."""
+        return "sim3"
+
     def make_overlap(self, chunk_a: ChunkPrediction, chunk_b: ChunkPrediction) -> Overlap:
         return swiftvggt_overlap(chunk_a, chunk_b, self.pipeline.args)
 

@@ -19,6 +19,7 @@ from chunk_adapters.core.guards import Attachment
 from chunk_adapters.core.overlap import Overlap
 from chunk_adapters.core.prediction import ChunkPrediction
 from chunk_adapters.hosts.base import ABSENT as _ABSENT
+from chunk_adapters.hosts.backbones import vggt_long_backbone
 from chunk_adapters.hosts.base import PairHookAdapter, resolve_torch_model
 from chunk_adapters.io.chunk_io import ChunkStore, MemoryChunkStore
 
@@ -82,6 +83,18 @@ class VGGTLongAdapter(PairHookAdapter):
         self._finished = False
         self._deferred = False
         self._loops_done = False
+        #: 'vggt', 'pi3' or 'mapanything' (``config['Weights']['model']``); an unknown one is refused here
+        self.backbone = vggt_long_backbone(pipeline)
+
+    def host_fit(self) -> str:
+        """'sim3', or 'se3' with ``config['Model']['using_sim3']`` False (MapAnything's setting) or
+        the later layout's ``align_method: 'se3'``."""
+        model = (getattr(self.pipeline, "config", None) or {}).get("Model", {})
+        if not isinstance(model, dict):
+            return "sim3"
+        if model.get("align_method") in ("sim3", "se3"):
+            return str(model["align_method"])
+        return "sim3" if bool(model.get("using_sim3", True)) else "se3"
 
     # -------------------------------------------------------------- install
     def install(self) -> None:

@@ -35,7 +35,7 @@ from typing import Any, Iterator
 import numpy as np
 
 from chunk_adapters.core.chunking import chunk_windows
-from chunk_adapters.core.prediction import ChunkPrediction, ChunkValidationError
+from chunk_adapters.core.prediction import ChunkPrediction, ChunkValidationError, is_absent
 from chunk_adapters.io.chunk_io import ChunkFileError, list_chunk_files, load_chunk_file
 
 log = logging.getLogger(__name__)
@@ -343,7 +343,7 @@ def scan_chunk_run(folder: str | os.PathLike, overlap: int | None = None,
             per_pair.append(None if images is None or prev_images is None else _image_overlaps(prev_images, images))
         prev_images = images
         reader.small[i] = {"extrinsic": d["extrinsic"], "intrinsic": d.get("intrinsic"), "_keys": tuple(d),
-                           "_set": tuple(k for k, v in d.items() if v is not None), "_unusable": unusable}
+                           "_set": tuple(k for k, v in d.items() if not is_absent(v)), "_unusable": unusable}
         if reader.keep:
             reader.full[i] = d
         del d, chunk
