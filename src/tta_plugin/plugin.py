@@ -212,6 +212,31 @@ class TTAPlugin:
                 "skips": reasons}
 
 
+#: backbones TTA refuses at install, and why
+_UNSUPPORTED_BACKBONES = {
+    "mapanything": "VGGT-Long's MapAnything backbone (Weights.model 'Mapanything'): the mapanything package is not "
+                   "on PyPI, so its model cannot be built or tested here and no decoder of its outputs is included",
+    "da3": "DA3-Streaming's DepthAnything3 model: no decoder of its outputs is included (its weights cannot be "
+           "fetched to test one)",
+}
+
+
+def _backbone_output_adapter(pipeline: Any, output_adapter: OutputAdapter | None) -> OutputAdapter | None:
+    """The decoder for the host's backbone (Pi3: :func:`tta_plugin.pi3_decoding.decode_pi3_outputs`),
+    ``output_adapter`` when given; a backbone TTA does not support is refused by name."""
+    from chunk_adapters import UnsupportedBackboneError, backbone_of
+
+    backbone = backbone_of(pipeline)
+    if backbone in _UNSUPPORTED_BACKBONES:
+        raise UnsupportedBackboneError(f"tta_plugin does not support {_UNSUPPORTED_BACKBONES[backbone]}; "
+                                       f"sgia_plugin supports this host")
+    if output_adapter is None and backbone == "pi3":
+        from tta_plugin.pi3_decoding import decode_pi3_outputs
+
+        return decode_pi3_outputs
+    return output_adapter
+
+
 def install(pipeline: Any, model: nn.Module | None = None, *, config: TTAConfig | None = None,
             output_adapter: OutputAdapter | None = None, forward: ModelForward | None = None,
             **config_fields: Any) -> TTAPlugin:
@@ -223,11 +248,14 @@ def install(pipeline: Any, model: nn.Module | None = None, *, config: TTAConfig 
     :return: the plugin; ``plugin.uninstall()`` detaches it and restores the model.
 
     Raises:
-        TypeError: when ``pipeline`` is not a supported host, or a field name is unknown.
+        TypeError: when ``pipeline`` is not a supported host, or a field name is unknown;
+            ``UnsupportedBackboneError`` (a TypeError) naming a backbone TTA does not support
+            (MapAnything, DA3-Streaming's DepthAnything3).  Pi3 gets its own decoder.
         ValueError: for an invalid config value.
     """
     from chunk_adapters.hosts.registry import attach
 
+    output_adapter = _backbone_output_adapter(pipeline, output_adapter)
     plugin = TTAPlugin(config, model=model, output_adapter=output_adapter, forward=forward, **config_fields)
     attach(pipeline, plugin)
     plugin.pipeline = pipeline

@@ -74,9 +74,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--occlusion-ratio", type=_unit_float, default=0.0,
                    help="fraction of chunks whose ground is hidden by a near obstacle")
     p.add_argument("--noiseless", action="store_true", help="turn every error source off except the chunk scale")
+    p.add_argument("--format", choices=("vggt", "pi3", "mapanything", "da3"), default="vggt",
+                   help="the cache layout: VGGT-Long with VGGT (default), Pi3 or MapAnything (metric: scale 1 with "
+                   "3 %% per-chunk error), or DA3-Streaming's pickled Prediction")
 
-    p = sub.add_parser("realign", help="re-run a host's alignment on cached VGGT-Long chunk files, no model needed",
-                       description="Re-run VGGT-Long's (default) or SwiftVGGT's alignment on cached chunk files "
+    p = sub.add_parser("realign", help="re-run a host's alignment on cached chunk files, no model needed",
+                       description="Re-run VGGT-Long's (default), SwiftVGGT's or DA3-Streaming's alignment on cached "
+                       "chunk files "
                        "(chunk_0.npy, ...; chunk size from chunk_0, overlap from the cached images), with or without "
                        "SGIA. Writes camera_poses.txt (the host's layout), poses_kitti.txt, intrinsic.txt and "
                        "diagnostics.json to --out; never writes into CHUNK_DIR.")
@@ -86,8 +90,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "must match them; it is used as given only where the images cannot tell)")
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--host", choices=HOSTS, default="vggt-long",
-                   help="whose alignment rule to run: VGGT-Long's IRLS on point maps (default) or SwiftVGGT's "
-                   "masked Umeyama on depth (its model outputs formed from the chunk files)")
+                   help="whose alignment rule to run: VGGT-Long's IRLS on point maps (default; any of its backbones' "
+                   "caches: VGGT, Pi3, MapAnything), SwiftVGGT's masked Umeyama on depth (its model outputs formed "
+                   "from the chunk files) or DA3-Streaming's (its pickled Prediction files)")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--sgia", dest="sgia", action="store_true", help="anchor scale with SGIA")
     g.add_argument("--no-sgia", dest="sgia", action="store_false", help="host alignment only (default)")
@@ -97,8 +102,9 @@ def build_parser() -> argparse.ArgumentParser:
     s3.add_argument("--using-sim3", dest="using_sim3", action="store_true", help="Sim(3) alignment (default)")
     s3.add_argument("--se3", dest="using_sim3", action="store_false", help="SE(3) alignment (using_sim3 False)")
     p.set_defaults(using_sim3=True)
-    g.add_argument("--align-method", choices=("numba", "numpy"), default=None,
-                   help="VGGT-Long's align_method (the same mathematics; default numba)")
+    g.add_argument("--align-method", choices=("numba", "numpy", "sim3", "se3", "scale+se3"), default=None,
+                   help="VGGT-Long: numba|numpy (the same mathematics; default numba); DA3-Streaming: "
+                   "sim3|se3|scale+se3 (default sim3; scale+se3: a scale from the overlap depths, then a rigid fit)")
     g.add_argument("--irls-delta", type=_positive_float, default=None, help="Huber threshold, chunk units (0.1)")
     g.add_argument("--irls-iters", type=_positive_int, default=None, help="IRLS iterations (max_iters, 5)")
     g.add_argument("--loops", type=Path, default=None, metavar="FILE",
@@ -106,6 +112,13 @@ def build_parser() -> argparse.ArgumentParser:
                         "(loop_{a0}_{a1}_{b0}_{b1}.npy) come from --loop-dir")
     g.add_argument("--loop-dir", type=Path, default=None,
                    help="cached loop chunks (default: _tmp_results_loop beside the chunk folder, else inside it)")
+    g = p.add_argument_group("DA3-Streaming options (config['Model']; also --align-method, --se3, --irls-*)")
+    g.add_argument("--align-lib", choices=("numba", "numpy", "torch", "triton"), default=None,
+                   help="DA3-Streaming's align_lib (default triton; torch and triton run numba's float32 rule here, "
+                   "on the CPU)")
+    g.add_argument("--scale-compute-method", choices=("auto", "ransac", "weighted"), default=None,
+                   help="the depth scale of scale+se3 (default auto; ransac and auto need scikit-learn); --seed "
+                   "seeds RANSAC's subsample")
     g = p.add_argument_group("SwiftVGGT options (its args)")
     g.add_argument("--depth-diff-threshold", type=_positive_float, default=None,
                    help="largest depth disagreement of an overlap pixel, chunk units (0.2)")
@@ -172,8 +185,9 @@ def cmd_simulate(args) -> int:
     cfg = replace(cfg, **kw)
     if args.noiseless:
         cfg = cfg.noiseless()
-    info = simulate_chunks(args.out, args.gt, args.chunk_size, args.overlap, cfg, max_frames=args.max_frames)
-    print(f"wrote {len(info['windows'])} chunks ({info['n_frames']} frames) to {args.out}")
+    info = simulate_chunks(args.out, args.gt, args.chunk_size, args.overlap, cfg, max_frames=args.max_frames,
+                           fmt=args.format)
+    print(f"wrote {len(info['windows'])} chunks ({info['n_frames']} frames, {args.format} layout) to {args.out}")
     return 0
 
 
@@ -183,7 +197,8 @@ def cmd_realign(args) -> int:
 
     if args.sgia_mode and not args.sgia:
         raise ValueError("--sgia-mode needs --sgia")
-    options = HostOptions(using_sim3=args.using_sim3, align_method=args.align_method, irls_delta=args.irls_delta,
+    options = HostOptions(using_sim3=args.using_sim3, align_method=args.align_method, align_lib=args.align_lib,
+                          scale_compute_method=args.scale_compute_method, irls_delta=args.irls_delta,
                           irls_max_iters=args.irls_iters, depth_diff_threshold=args.depth_diff_threshold,
                           conf_threshold=args.conf_threshold,
                           loops=None if args.loops is None else str(args.loops),

@@ -47,7 +47,7 @@ from chunk_adapters.core.trajectory import Trajectory
 from chunk_adapters.io.atomic import atomic_write_json
 from chunk_adapters.io.chunk_run import DEFAULT_CACHE_BYTES, ChunkRun, scan_chunk_run
 from chunk_adapters.io.pose_io import write_intrinsics, write_poses
-from vggt_align.realign_hosts import HOSTS, HostOptions, HostRun, PluginSession, ProgressPlugin, run_host
+from vggt_align.realign_hosts import HOSTS, HostOptions, HostRun, PluginSession, ProgressPlugin, chunk_loader, run_host
 
 log = logging.getLogger(__name__)
 
@@ -168,7 +168,8 @@ def realign(chunk_dir: str | os.PathLike, out_dir: str | os.PathLike, overlap: i
     :param camera_height: known camera height in metres: output in metres (needs ``sgia``).
     :param plugins: more ``vggt_align`` plugin objects to attach for the run (registered
         before SGIA; pluggy asks the last registered first, so SGIA answers first).
-    :param host: 'vggt-long' (default) or 'swiftvggt': whose alignment rule to run.
+    :param host: 'vggt-long' (default), 'swiftvggt' or 'da3-streaming' (its pickled
+        ``Prediction`` chunk files): whose alignment rule to run.
     :param host_options: :class:`HostOptions` (or its fields as a dict).
     :param max_cache_bytes: keep the chunk dicts in memory (each file read once) when the
         files total at most this; above it each file is read twice (scan, then its pairs).
@@ -184,7 +185,8 @@ def realign(chunk_dir: str | os.PathLike, out_dir: str | os.PathLike, overlap: i
     if se3:
         options = HostOptions(**{**options.to_dict(), "using_sim3": False})
     options.check(host)
-    run = scan_chunk_run(chunk_dir, None if overlap is None else int(overlap), max_cache_bytes=max_cache_bytes)
+    run = scan_chunk_run(chunk_dir, None if overlap is None else int(overlap), max_cache_bytes=max_cache_bytes,
+                         loader=chunk_loader(host))
     _check_out_dir(chunk_dir, out_dir)
     sgia_kwargs = None
     if sgia:
@@ -202,7 +204,7 @@ def realign(chunk_dir: str | os.PathLike, out_dir: str | os.PathLike, overlap: i
     # out_dir only ever gets realign's files (taken from the pipeline, not from those files)
     work_dir = Path(tempfile.mkdtemp(prefix=".realign-", dir=out_dir))
     try:
-        host_run = run_host(host, run, work_dir, options, session)
+        host_run = run_host(host, run, work_dir, options, session, seed=seed)
         return _write_outputs(run, out_dir, host, options, session, host_run, camera_height, t0)
     finally:
         shutil.rmtree(work_dir, ignore_errors=True)

@@ -10,6 +10,9 @@ one host (loop closure, say), means adding or extending one runner in :data:`RUN
   ``align_method``, ``IRLS``), no model, chunks served from the scan through VGGT-Long's
   ``temp_files_location: cpu_memory`` layout (``temp_storage['chunk_<i>']``); pairs whose
   point maps cannot be aligned fall back to the overlap frames' camera poses.
+* ``da3-streaming``: the in-tree ``DA3_Streaming`` loop with DA3-Streaming's ``align_method``,
+  ``align_lib``, ``scale_compute_method`` and ``IRLS``, each chunk's stored ``Prediction``
+  served from the scan (the cache read without the ``depth_anything_3`` package).
 * ``swiftvggt``: the in-tree ``SwiftVGGT`` loop with SwiftVGGT's ``depth_diff_threshold``
   and ``conf_threshold``, its model outputs formed from the chunk files
   (:class:`~chunk_adapters.reference_hosts.swift_cache.CachedSwiftModel`, reading the scan's storage).
@@ -36,11 +39,18 @@ from chunk_adapters.io.chunk_run import ChunkRun
 
 log = logging.getLogger(__name__)
 
-__all__ = ["HOSTS", "HostOptions", "HostRun", "PluginSession", "ProgressPlugin", "RUNNERS", "run_host"]
+__all__ = ["HOSTS", "HostOptions", "HostRun", "PluginSession", "ProgressPlugin", "RUNNERS", "run_host", "chunk_loader"]
 
-HOSTS = ("vggt-long", "swiftvggt")
-_VGGT_LONG_KEYS = ("align_method", "irls_delta", "irls_max_iters", "loops", "loop_dir")
-_SWIFT_KEYS = ("depth_diff_threshold", "conf_threshold")
+HOSTS = ("vggt-long", "swiftvggt", "da3-streaming")
+_OWNER = {"vggt-long": "VGGT-Long", "swiftvggt": "SwiftVGGT", "da3-streaming": "DA3-Streaming"}
+#: the options each host has (the others are refused by name)
+_HOST_KEYS = {
+    "vggt-long": ("align_method", "irls_delta", "irls_max_iters", "loops", "loop_dir"),
+    "swiftvggt": ("depth_diff_threshold", "conf_threshold"),
+    "da3-streaming": ("align_method", "align_lib", "scale_compute_method", "irls_delta", "irls_max_iters"),
+}
+_SWIFT_KEYS = _HOST_KEYS["swiftvggt"]
+_ALIGN_METHODS = {"vggt-long": ("numba", "numpy"), "da3-streaming": ("sim3", "se3", "scale+se3")}
 
 
 @dataclass(frozen=True)
@@ -49,7 +59,10 @@ class HostOptions:
 
     VGGT-Long (``config['Model']``): ``using_sim3`` (False: SE(3), unit scale),
     ``align_method`` ('numba' | 'numpy', the same mathematics), ``irls_delta`` (Huber
-    threshold, chunk units) and ``irls_max_iters``.  SwiftVGGT (its ``args``):
+    threshold, chunk units) and ``irls_max_iters``.  DA3-Streaming (``config['Model']``):
+    ``align_method`` ('sim3' | 'se3' | 'scale+se3'; ``using_sim3`` False means 'se3'),
+    ``align_lib`` ('numba' | 'numpy' | 'torch' | 'triton'), ``scale_compute_method``
+    ('auto' | 'ransac' | 'weighted', for scale+se3), ``irls_delta``, ``irls_max_iters``.  SwiftVGGT (its ``args``):
     ``depth_diff_threshold`` (chunk units) and ``conf_threshold`` (a factor of each frame's
     mean depth confidence).  VGGT-Long's loop closure: ``loops`` (a ``loop_closures.txt``
     of frame pairs) with the cached loop chunks in ``loop_dir`` (default: the
@@ -58,6 +71,8 @@ class HostOptions:
 
     using_sim3: bool = True
     align_method: str | None = None
+    align_lib: str | None = None
+    scale_compute_method: str | None = None
     irls_delta: float | None = None
     irls_max_iters: int | None = None
     depth_diff_threshold: float | None = None
@@ -74,14 +89,26 @@ class HostOptions:
                              "chunks in memory, so a cached run has none to read)")
         if self.loop_dir is not None and self.loops is None:
             raise ValueError("--loop-dir needs --loops (the frame pairs)")
-        other, owner = (_SWIFT_KEYS, "SwiftVGGT") if host == "vggt-long" else (_VGGT_LONG_KEYS, "VGGT-Long")
-        for key in other:
-            if getattr(self, key) is not None:
-                raise ValueError(f"--{key.replace('_', '-')} is a {owner} option; --host {host} has no such setting")
+        for other, keys in _HOST_KEYS.items():
+            for key in keys:
+                if key not in _HOST_KEYS[host] and getattr(self, key) is not None:
+                    raise ValueError(f"--{key.replace('_', '-')} is a {_OWNER[other]} option; --host {host} has no "
+                                     f"such setting")
         if host == "swiftvggt" and not self.using_sim3:
-            raise ValueError("--se3: SwiftVGGT always fits a Sim(3) (Umeyama with scale); --se3 is a VGGT-Long option")
-        if self.align_method is not None and self.align_method not in ("numba", "numpy"):
-            raise ValueError(f"--align-method {self.align_method!r}: supported are 'numba' and 'numpy'")
+            raise ValueError("--se3: SwiftVGGT always fits a Sim(3) (Umeyama with scale); --se3 is a VGGT-Long and "
+                             "DA3-Streaming option")
+        allowed = _ALIGN_METHODS.get(host, ())
+        if self.align_method is not None and self.align_method not in allowed:
+            raise ValueError(f"--align-method {self.align_method!r}: {_OWNER[host]}'s are "
+                             f"{', '.join(repr(a) for a in allowed)}")
+        if host == "da3-streaming" and not self.using_sim3 and self.align_method not in (None, "se3"):
+            raise ValueError(f"--se3 contradicts --align-method {self.align_method!r} (for DA3-Streaming --se3 is "
+                             f"--align-method se3)")
+        for key, values in (("align_lib", ("numba", "numpy", "torch", "triton")),
+                            ("scale_compute_method", ("auto", "ransac", "weighted"))):
+            v = getattr(self, key)
+            if v is not None and v not in values:
+                raise ValueError(f"--{key.replace('_', '-')} {v!r}: supported are {', '.join(map(repr, values))}")
         for key, ok, rule in (("irls_delta", lambda v: v > 0, "> 0"), ("irls_max_iters", lambda v: v >= 1, ">= 1"),
                               ("depth_diff_threshold", lambda v: v > 0, "> 0"),
                               ("conf_threshold", lambda v: v >= 0, ">= 0")):
@@ -259,17 +286,61 @@ def run_swiftvggt(run: ChunkRun, work_dir: Path, options: HostOptions, session: 
                    pose_layout="kitti")
 
 
+def run_da3_streaming(run: ChunkRun, work_dir: Path, options: HostOptions, session: PluginSession,
+                      seed: int = 0) -> HostRun:
+    """The in-tree DA3-Streaming loop on the scanned chunks: each chunk's stored ``Prediction``
+    (no model), unprojected and aligned by the host's rule."""
+    from chunk_adapters.align.da3 import default_config
+    from chunk_adapters.reference_hosts.da3_streaming import DA3_Streaming
+
+    model_keys: dict[str, Any] = {}
+    method = options.align_method or ("sim3" if options.using_sim3 else "se3")
+    model_keys["align_method"] = method
+    for key in ("align_lib", "scale_compute_method"):
+        if getattr(options, key) is not None:
+            model_keys[key] = getattr(options, key)
+    cfg = default_config(run.chunk_size, run.overlap, **model_keys)
+    if options.irls_delta is not None:
+        cfg["Model"]["IRLS"]["delta"] = float(options.irls_delta)
+    if options.irls_max_iters is not None:
+        cfg["Model"]["IRLS"]["max_iters"] = int(options.irls_max_iters)
+    pipeline = DA3_Streaming(None, work_dir, cfg, model=None, img_list=[f"{i:06d}.png" for i in range(run.n_frames)],
+                             unaligned_dir=run.folder, chunk_source=lambda i: run.storage[f"chunk_{i}"]["da3"],
+                             seed=seed)
+    with session.attached(pipeline):
+        pipeline.run()
+    for rec, info in zip(session.ledger.pair_list(), pipeline.scale_info):
+        rec.host_method = method if not info else f"{method} (depth scale {info['method']})"
+    return HostRun(trajectory=Trajectory(pipeline.camera_poses()), intrinsics=pipeline.frame_intrinsics(),
+                   pose_layout="vggt_long")
+
+
 #: host name -> runner(run, work_dir, options, session) -> HostRun
 RUNNERS: dict[str, Callable[[ChunkRun, Path, HostOptions, PluginSession], HostRun]] = {
     "vggt-long": run_vggt_long,
     "swiftvggt": run_swiftvggt,
+    "da3-streaming": run_da3_streaming,
 }
 
 
-def run_host(host: str, run: ChunkRun, work_dir: Path, options: HostOptions, session: PluginSession) -> HostRun:
-    """Run ``host``'s runner; ValueError for an unknown host."""
+def chunk_loader(host: str) -> Callable[[Path], dict] | None:
+    """How realign's scan reads ``host``'s chunk files (None: VGGT-Long's chunk dicts)."""
+    if host == "da3-streaming":
+        from chunk_adapters.align.da3 import load_da3_chunk_dict
+
+        return load_da3_chunk_dict
+    return None
+
+
+def run_host(host: str, run: ChunkRun, work_dir: Path, options: HostOptions, session: PluginSession,
+             seed: int = 0) -> HostRun:
+    """Run ``host``'s runner; ValueError for an unknown host.  ``seed``: DA3-Streaming's RANSAC
+    subsample (the host draws it from numpy's global generator; ``np.random.seed(seed)`` before
+    its run draws the same)."""
     try:
         runner = RUNNERS[host]
     except KeyError:
         raise ValueError(f"--host {host!r}: supported are {', '.join(RUNNERS)}") from None
+    if host == "da3-streaming":
+        return run_da3_streaming(run, work_dir, options, session, seed=seed)
     return runner(run, work_dir, options, session)

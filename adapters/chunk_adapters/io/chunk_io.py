@@ -39,11 +39,16 @@ def load_chunk_file(path: str | os.PathLike) -> dict:
     except (EOFError, ValueError, OSError, zipfile.BadZipFile) as exc:
         raise ChunkFileError(f"chunk file {path} is truncated or not a .npy file ({type(exc).__name__}: {exc})") from None
     except Exception as exc:  # unpickling errors of a cut file
+        if isinstance(exc, ModuleNotFoundError) and str(exc.name or "").startswith("depth_anything_3"):
+            raise ChunkFileError(f"chunk file {path} holds a DA3-Streaming Prediction (a pickled depth_anything_3 "
+                                 f"object), not a VGGT-Long chunk dict: use --host da3-streaming") from None
         raise ChunkFileError(f"chunk file {path} cannot be read ({type(exc).__name__}: {exc})") from None
     if isinstance(obj, np.ndarray) and obj.dtype == object and obj.shape == ():
         obj = obj.item()
     if not isinstance(obj, dict):
-        raise ChunkFileError(f"chunk file {path} does not hold a VGGT-Long chunk dict (got {type(obj).__name__})")
+        hint = ": use --host da3-streaming" if type(obj).__name__ == "Prediction" else ""
+        raise ChunkFileError(f"chunk file {path} does not hold a VGGT-Long chunk dict (got {type(obj).__name__})"
+                             f"{hint}")
     for key in ("world_points", "world_points_conf", "extrinsic"):
         if key not in obj:
             raise ChunkFileError(f"chunk file {path}: missing key '{key}'")

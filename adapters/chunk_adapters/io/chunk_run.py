@@ -30,7 +30,7 @@ from collections import OrderedDict
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, Callable, Iterator
 
 import numpy as np
 
@@ -119,9 +119,10 @@ class _Reader:
     """Reads chunk files, counting reads; keeps the small arrays of every chunk and, when
     ``keep``, the whole dicts; otherwise a 2-chunk cache of re-read dicts."""
 
-    def __init__(self, files: list[Path], keep: bool):
+    def __init__(self, files: list[Path], keep: bool, loader: Callable[[Path], dict] = load_chunk_file):
         self.files = files
         self.keep = keep
+        self.loader = loader
         self.reads = [0] * len(files)
         self.small: dict[int, dict] = {}
         self.full: dict[int, dict] = {}
@@ -134,7 +135,7 @@ class _Reader:
 
     def read(self, i: int) -> dict:
         self.reads[i] += 1
-        return load_chunk_file(self.files[i])
+        return self.loader(self.files[i])
 
     def full_dict(self, i: int) -> dict:
         if i in self.full:
@@ -303,9 +304,13 @@ def _check_same_run(path: Path, ref_path: Path, chunk: ChunkPrediction, ref: dic
 
 # --------------------------------------------------------------------------- the scan
 def scan_chunk_run(folder: str | os.PathLike, overlap: int | None = None,
-                   max_cache_bytes: int = DEFAULT_CACHE_BYTES) -> ChunkRun:
+                   max_cache_bytes: int = DEFAULT_CACHE_BYTES,
+                   loader: Callable[[Path], dict] | None = None) -> ChunkRun:
     """Read, check and describe a chunk folder; see the module docstring.
 
+    :param loader: ``loader(path) -> chunk dict`` in VGGT-Long's keys (default
+        :func:`~chunk_adapters.io.chunk_io.load_chunk_file`; another host's cache supplies its own,
+        e.g. DA3-Streaming's :func:`chunk_adapters.align.da3.load_da3_chunk_dict`).
     :param overlap: the overlap the user expects, in frames, or None to infer it.
     :param max_cache_bytes: keep the chunk dicts in memory when the files total at most
         this (0: keep only poses and intrinsics; pairs re-read their files).
@@ -316,7 +321,7 @@ def scan_chunk_run(folder: str | os.PathLike, overlap: int | None = None,
     folder = Path(folder)
     files = list_chunk_files(folder)
     total = sum(p.stat().st_size for p in files)
-    reader = _Reader(files, keep=total <= int(max_cache_bytes))
+    reader = _Reader(files, keep=total <= int(max_cache_bytes), loader=loader or load_chunk_file)
     counts: list[int] = []
     per_pair: list[set[int] | None] = []
     ref: dict | None = None

@@ -36,7 +36,7 @@ from chunk_adapters.io.atomic import atomic_write
 from chunk_adapters.io.chunk_io import ChunkFileError
 
 __all__ = ["Da3Prediction", "Da3Gaussians", "load_da3_chunk_file", "save_da3_chunk_file", "dumps_da3_prediction",
-           "DA3_MODULE", "is_da3_pickle_error"]
+           "DA3_MODULE"]
 
 #: The module of DA3's classes, as named inside its pickles.
 DA3_MODULE = "depth_anything_3.specs"
@@ -104,11 +104,6 @@ class _Da3Unpickler(pickle.Unpickler):
             return super().find_class(module, name)
         raise pickle.UnpicklingError(f"unexpected class {module}.{name} in a DA3-Streaming chunk file (a torch "
                                      f"tensor or another object: only numpy arrays are read)")
-
-
-def is_da3_pickle_error(exc: BaseException) -> bool:
-    """Whether ``exc`` (from ``np.load`` of a chunk file) says the file pickles DA3's ``Prediction``."""
-    return isinstance(exc, ModuleNotFoundError) and str(getattr(exc, "name", "") or "").startswith("depth_anything_3")
 
 
 def load_da3_chunk_file(path: str | os.PathLike) -> Da3Prediction:

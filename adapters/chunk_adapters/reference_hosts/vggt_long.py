@@ -247,6 +247,8 @@ class VGGT_Long(LoopClosureMixin):  # noqa: N801 - the host's class name
                 if isinstance(val, np.ndarray) and key != "sim_meta" and val.ndim >= 1 and val.shape[0] == 1 \
                         and len(chunk_image_paths) != 1:
                     predictions[key] = val[0]  # squeeze a batch axis, as the host does
+            if "depth" in predictions:
+                predictions["depth"] = np.squeeze(predictions["depth"])  # as the host: np.squeeze(None) for Pi3
             chunk = ChunkPrediction.from_vggt_long(predictions, range(start_idx, end_idx), validate=False)
             chunk.validate_structure()  # shapes and dtypes: a malformed output is a bug of the model adapter
             _warn_nonfinite(chunk, chunk_idx)  # NaN/inf values are saved, as the host saves them

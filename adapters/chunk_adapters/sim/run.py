@@ -1,4 +1,4 @@
-"""Write a simulated VGGT-Long run to disk: chunk files, ground truth and the simulator's truth."""
+"""Write a simulated run to disk: chunk files (in a backbone's layout), ground truth and the simulator's truth."""
 
 from __future__ import annotations
 
@@ -9,7 +9,9 @@ from pathlib import Path
 from chunk_adapters.core.chunking import DEFAULT_CHUNK_SIZE, DEFAULT_OVERLAP, chunk_windows
 from chunk_adapters.io.atomic import atomic_save_npy, atomic_write_json
 from chunk_adapters.io.chunk_io import chunk_path
+from chunk_adapters.io.da3_cache import save_da3_chunk_file
 from chunk_adapters.io.pose_io import write_poses
+from chunk_adapters.sim.formats import cached, sim_config_for
 from chunk_adapters.sim.model import SimConfig, SimulatedModel, load_trajectory
 
 log = logging.getLogger(__name__)
@@ -18,8 +20,14 @@ __all__ = ["simulate_chunks"]
 
 
 def simulate_chunks(out_dir: str | os.PathLike, gt_path: str | os.PathLike | None = None, chunk_size: int = DEFAULT_CHUNK_SIZE,
-                    overlap: int = DEFAULT_OVERLAP, config: SimConfig | None = None, max_frames: int | None = None) -> dict:
-    """Predict every chunk of a sequence with the simulated model and save VGGT-Long chunk files.
+                    overlap: int = DEFAULT_OVERLAP, config: SimConfig | None = None, max_frames: int | None = None,
+                    fmt: str = "vggt") -> dict:
+    """Predict every chunk of a sequence with the simulated model and save the host's chunk files.
+
+    ``fmt`` picks the layout (:mod:`chunk_adapters.sim.formats`): 'vggt' (VGGT-Long with VGGT),
+    'pi3' / 'mapanything' (VGGT-Long with those backbones; mapanything is simulated as a metric
+    model, :data:`~chunk_adapters.sim.formats.FORMAT_SIM_SETTINGS`) or 'da3' (DA3-Streaming's
+    pickled ``Prediction``).
 
     Writes ``chunk_{i}.npy`` for each chunk, ``gt_poses_kitti.txt`` (the ground truth used,
     camera-to-world, metres) and ``sim_truth.json`` (windows, true chunk scales and biases).
@@ -31,7 +39,7 @@ def simulate_chunks(out_dir: str | os.PathLike, gt_path: str | os.PathLike | Non
     :return: the contents of ``sim_truth.json``.
     :raises ValueError: a bad setting, or ``out_dir`` holds chunk files of a real run.
     """
-    config = (config or SimConfig()).validate()
+    config = sim_config_for(fmt, config).validate()
     gt = load_trajectory(gt_path, max_frames=max_frames)
     windows = chunk_windows(len(gt), chunk_size, overlap)
     model = SimulatedModel(gt, config)
@@ -49,12 +57,16 @@ def simulate_chunks(out_dir: str | os.PathLike, gt_path: str | os.PathLike | Non
     for i, (a, b) in enumerate(windows):
         d = model.predict_chunk(range(a, b))
         truth.append(d["sim_meta"])
-        atomic_save_npy(chunk_path(out, i), d)
+        data = cached(d, fmt)
+        if fmt == "da3":
+            save_da3_chunk_file(chunk_path(out, i), data)
+        else:
+            atomic_save_npy(chunk_path(out, i), data)
         if (i + 1) % 10 == 0 or i + 1 == len(windows):
             log.info("simulated chunk %d/%d", i + 1, len(windows))
     write_poses(out / "gt_poses_kitti.txt", gt, fmt="kitti")
     info = {"gt_path": str(gt_path) if gt_path else "kitti_07 (shipped)", "n_frames": len(gt),
-            "chunk_size": chunk_size, "overlap": overlap, "windows": windows, "chunks": truth,
+            "chunk_size": chunk_size, "overlap": overlap, "format": fmt, "windows": windows, "chunks": truth,
             "config": model.describe()}
     atomic_write_json(out / "sim_truth.json", info)
     return info
