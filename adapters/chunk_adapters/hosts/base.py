@@ -14,8 +14,8 @@ from chunk_adapters.core.sim3 import Sim3
 
 log = logging.getLogger(__name__)
 
-__all__ = ["PairHookAdapter", "PairStore", "ABSENT", "resolve_torch_model", "valid_loop_answer",
-           "valid_sequential_answer"]
+__all__ = ["PairHookAdapter", "PairStore", "HookedSim3List", "ABSENT", "resolve_torch_model", "restore_saved",
+           "valid_loop_answer", "valid_sequential_answer"]
 
 
 def _loop_problem(value: Any) -> str | None:
@@ -52,6 +52,35 @@ class _Absent:
 
 
 ABSENT = _Absent()  # marks an instance attribute that did not exist before install()
+
+
+def restore_saved(pipeline: Any, saved: dict[str, Any]) -> None:
+    """Put the instance attributes saved at install back (remove those that were :data:`ABSENT`)
+    and give a ``sim3_list`` left hooked (uninstall during a run) back as a plain list."""
+    for name, value in saved.items():
+        if value is ABSENT:
+            vars(pipeline).pop(name, None)
+        else:
+            setattr(pipeline, name, value)
+    if isinstance(getattr(pipeline, "sim3_list", None), HookedSim3List):
+        pipeline.sim3_list = list(pipeline.sim3_list)
+    saved.clear()
+
+
+class HookedSim3List(list):
+    """A host's ``sim3_list`` stand-in: each ``append`` of pair i's ``(s, R, t)`` goes through the
+    adapter's ``on_pair_aligned`` (``post_irls_alignment``) and then ``maybe_finish_sequential``."""
+
+    def __init__(self, adapter: Any, items=()):
+        super().__init__(items)
+        self._adapter = adapter
+
+    def append(self, item):  # noqa: D401 - list API
+        pair_index = len(self)
+        ad = self._adapter
+        super().append(ad.shielded("post_irls_alignment", pair_index, ad.on_pair_aligned, pair_index, item,
+                                   default=item))
+        ad.shielded("post_sequential_alignment", None, ad.maybe_finish_sequential, self)
 
 
 def resolve_torch_model(obj: Any, depth: int = 3) -> Any:
@@ -190,6 +219,21 @@ class PairHookAdapter:
         record = self.ledger.loop(loop_index, a, b)
         record.set_host(host)
         return record
+
+    def loop_overlaps(self, entry: Any, item: Any, loop_chunk: ChunkPrediction, threshold_rule: Any
+                      ) -> tuple[ChunkPrediction, ChunkPrediction, Overlap, Overlap]:
+        """Chunks a and b of the host's loop edge ``entry`` and what the host aligned of each to
+        the loop chunk (the first / last part), from the loop item ``(a, range_a, b, range_b)``.
+        Raises ValueError when the item was made for other chunks."""
+        a, b = int(entry[0]), int(entry[1])
+        if (int(item[0]), int(item[2])) != (a, b):
+            raise ValueError(f"the edge joins chunks {a}, {b} but its loop chunk was made for chunks "
+                             f"{item[0]}, {item[2]}")
+        store = self.chunk_store()
+        chunk_a, chunk_b = store.get(a), store.get(b)
+        ov_a = Overlap.with_loop_chunk(chunk_a, tuple(item[1]), loop_chunk, True, threshold_rule)
+        ov_b = Overlap.with_loop_chunk(chunk_b, tuple(item[3]), loop_chunk, False, threshold_rule)
+        return chunk_a, chunk_b, ov_a, ov_b
 
     def on_loop_aligned(self, loop_index: int, entry: Any, chunk_a: ChunkPrediction, chunk_b: ChunkPrediction,
                         loop_chunk: ChunkPrediction, overlap_a: Overlap, overlap_b: Overlap,

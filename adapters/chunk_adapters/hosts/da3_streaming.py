@@ -31,7 +31,7 @@ from chunk_adapters.align.irls import conf_threshold_rule
 from chunk_adapters.core.guards import Attachment
 from chunk_adapters.core.overlap import Overlap
 from chunk_adapters.hosts.base import ABSENT as _ABSENT
-from chunk_adapters.hosts.base import PairHookAdapter, resolve_torch_model
+from chunk_adapters.hosts.base import HookedSim3List, PairHookAdapter, resolve_torch_model, restore_saved
 from chunk_adapters.io.chunk_io import MemoryChunkStore, chunk_path
 from chunk_adapters.io.da3_cache import load_da3_chunk_file
 
@@ -53,21 +53,6 @@ def missing_da3_attribute(obj: Any) -> str | None:
         if not callable(getattr(obj, name)):
             return f"'{name}' is not callable"
     return None
-
-
-class _HookedSim3List(list):
-    """``sim3_list`` stand-in: each ``append`` goes through the adapter first."""
-
-    def __init__(self, adapter: "DA3StreamingAdapter", items=()):
-        super().__init__(items)
-        self._adapter = adapter
-
-    def append(self, item):  # noqa: D401 - list API
-        pair_index = len(self)
-        ad = self._adapter
-        super().append(ad.shielded("post_irls_alignment", pair_index, ad.on_pair_aligned, pair_index, item,
-                                   default=item))
-        ad.shielded("post_sequential_alignment", None, ad.maybe_finish_sequential, self)
 
 
 class DA3StreamingAdapter(PairHookAdapter):
@@ -112,7 +97,7 @@ class DA3StreamingAdapter(PairHookAdapter):
 
         def process_long_sequence(*args, **kwargs):
             original = p.sim3_list
-            hooked = _HookedSim3List(self, original)
+            hooked = HookedSim3List(self, original)
             p.sim3_list = hooked
             self._kept.clear()
             self._store = None
@@ -148,14 +133,7 @@ class DA3StreamingAdapter(PairHookAdapter):
         if not self._installed:
             return
         p = self.pipeline
-        for name, value in self._saved.items():
-            if value is _ABSENT:
-                vars(p).pop(name, None)
-            else:
-                setattr(p, name, value)
-        if isinstance(getattr(p, "sim3_list", None), _HookedSim3List):
-            p.sim3_list = list(p.sim3_list)
-        self._saved.clear()
+        restore_saved(p, self._saved)
         self._kept.clear()
         self._installed = False
 
@@ -231,18 +209,10 @@ class DA3StreamingAdapter(PairHookAdapter):
         self.loop_record(k, entry)
         if not self.att.pm.hook.post_loop_alignment.get_hookimpls():
             return entry
-        a, b = int(entry[0]), int(entry[1])
         try:
             item, predictions = loop_predict_list[k]
-            range_a, range_b = tuple(item[1]), tuple(item[3])
-            if (int(item[0]), int(item[2])) != (a, b):
-                raise ValueError(f"the edge joins chunks {a}, {b} but its loop chunk was made for chunks "
-                                 f"{item[0]}, {item[2]}")
-            loop_chunk = chunk_from_da3(predictions, list(range(*range_a)) + list(range(*range_b)))
-            store = self.chunk_store()
-            chunk_a, chunk_b = store.get(a), store.get(b)
-            ov_a = Overlap.with_loop_chunk(chunk_a, range_a, loop_chunk, True, conf_threshold_rule)
-            ov_b = Overlap.with_loop_chunk(chunk_b, range_b, loop_chunk, False, conf_threshold_rule)
+            loop_chunk = chunk_from_da3(predictions, list(range(*item[1])) + list(range(*item[3])))
+            chunk_a, chunk_b, ov_a, ov_b = self.loop_overlaps(entry, item, loop_chunk, conf_threshold_rule)
         except Exception as exc:  # noqa: BLE001 - a missing chunk must not stop the host
             log.warning("loop edge %d: chunk data unavailable (%s); keeping the host's transform", k, exc)
             self.ledger.record_fallback("post_loop_alignment", k, f"chunk data: {exc}")

@@ -18,9 +18,9 @@ from chunk_adapters.align.irls import conf_threshold_rule
 from chunk_adapters.core.guards import Attachment
 from chunk_adapters.core.overlap import Overlap
 from chunk_adapters.core.prediction import ChunkPrediction
-from chunk_adapters.hosts.base import ABSENT as _ABSENT
 from chunk_adapters.hosts.backbones import vggt_long_backbone
-from chunk_adapters.hosts.base import PairHookAdapter, resolve_torch_model
+from chunk_adapters.hosts.base import ABSENT as _ABSENT
+from chunk_adapters.hosts.base import HookedSim3List, PairHookAdapter, resolve_torch_model, restore_saved
 from chunk_adapters.io.chunk_io import ChunkStore, MemoryChunkStore
 
 log = logging.getLogger(__name__)
@@ -38,21 +38,6 @@ def missing_vggt_long_attribute(obj: Any) -> str | None:
     if not callable(getattr(obj, "process_single_chunk")):
         return "'process_single_chunk' is not callable"
     return None
-
-
-class _HookedSim3List(list):
-    """``sim3_list`` stand-in: each sequential ``append`` goes through the adapter first."""
-
-    def __init__(self, adapter: "VGGTLongAdapter", items=()):
-        super().__init__(items)
-        self._adapter = adapter
-
-    def append(self, item):  # noqa: D401 - list API
-        pair_index = len(self)
-        ad = self._adapter
-        super().append(ad.shielded("post_irls_alignment", pair_index, ad.on_pair_aligned, pair_index, item,
-                                   default=item))
-        ad.shielded("post_sequential_alignment", None, ad.maybe_finish_sequential, self)
 
 
 class _HookedLoopList(list):
@@ -122,7 +107,7 @@ class VGGTLongAdapter(PairHookAdapter):
 
         def process_long_sequence(*args, **kwargs):
             original_list = p.sim3_list
-            hooked = _HookedSim3List(self, original_list)
+            hooked = HookedSim3List(self, original_list)
             p.sim3_list = hooked
             original_loops = getattr(p, "loop_sim3_list", None)
             hooked_loops = None
@@ -159,13 +144,7 @@ class VGGTLongAdapter(PairHookAdapter):
         if not self._installed:
             return
         p = self.pipeline
-        for name, value in self._saved.items():
-            if value is _ABSENT:
-                vars(p).pop(name, None)
-            else:
-                setattr(p, name, value)
-        if isinstance(getattr(p, "sim3_list", None), _HookedSim3List):
-            p.sim3_list = list(p.sim3_list)
+        restore_saved(p, self._saved)
         if isinstance(getattr(p, "loop_sim3_list", None), _HookedLoopList):
             p.loop_sim3_list = list(p.loop_sim3_list)
         self._saved.clear()
@@ -224,21 +203,13 @@ class VGGTLongAdapter(PairHookAdapter):
         """One ``loop_sim3_list.append``: chunk data for ``post_loop_alignment``, then the hook."""
         p = self.pipeline
         self.loop_record(loop_index, entry)
-        a, b = int(entry[0]), int(entry[1])
         if not self.att.pm.hook.post_loop_alignment.get_hookimpls():
             return entry
         try:
             item, predictions = p.loop_predict_list[loop_index]
-            range_a, range_b = tuple(item[1]), tuple(item[3])
-            if (int(item[0]), int(item[2])) != (a, b):
-                raise ValueError(f"the edge joins chunks {a}, {b} but its loop chunk was made for chunks "
-                                 f"{item[0]}, {item[2]}")
-            frames = list(range(*range_a)) + list(range(*range_b))
+            frames = list(range(*item[1])) + list(range(*item[3]))
             loop_chunk = ChunkPrediction.from_vggt_long(predictions, frames, validate=False)
-            store = self.chunk_store()
-            chunk_a, chunk_b = store.get(a), store.get(b)
-            ov_a = Overlap.with_loop_chunk(chunk_a, range_a, loop_chunk, True, conf_threshold_rule)
-            ov_b = Overlap.with_loop_chunk(chunk_b, range_b, loop_chunk, False, conf_threshold_rule)
+            chunk_a, chunk_b, ov_a, ov_b = self.loop_overlaps(entry, item, loop_chunk, conf_threshold_rule)
         except Exception as exc:  # noqa: BLE001 - a missing chunk must not stop the host
             log.warning("loop edge %d: chunk data unavailable (%s); keeping the host's transform", loop_index, exc)
             self.ledger.record_fallback("post_loop_alignment", loop_index, f"chunk data: {exc}")
