@@ -181,19 +181,27 @@ class SGIAPlugin:
         if record is not None:
             record.details[self.plugin_key] = diag
         result: Sim3 | None = None
+        se3 = _se3_run(record)
+        mode = "sequential" if se3 else self.config.mode   # an SE(3) run has no host scale to fuse
         try:
             host = alignment if isinstance(alignment, Sim3) else Sim3.from_tuple(alignment)
             diag["s_host"] = diag["s_final"] = float(host.s)
             if pair_index == 0:
                 self._new_run()
-            c2 = self._measure_pivot(i, chunk_b, overlap) if self.config.mode != "sequential" else None
+            c2 = self._measure_pivot(i, chunk_b, overlap) if mode != "sequential" else None
             inv_a = self.invariants_for(chunk_a, pair_index)
             inv_b = self.invariants_for(chunk_b, pair_index + 1)
-            decision = decide_scale(host, inv_a, inv_b, self.config)
+            decision = decide_scale(host, inv_a, inv_b, self.config.with_(max_host_deviation=None) if se3
+                                    else self.config)
             if decision.fallback and not inv_a.ok and inv_b.ok and self.config.max_bridge_chunks > 0:
                 decision = self._bridge(host, inv_b, pair_index) or decision
             _fill_pair_record(diag, decision, inv_a, inv_b)
-            if self.config.mode == "global":
+            if se3:
+                diag["se3_run"] = self.config.se3_runs
+                self._record_metric_errors(diag, inv_a, inv_b)
+            if se3 and self.config.se3_runs == "report":
+                diag.update(s_reported=diag["s_final"], s_final=float(host.s))
+            elif mode == "global":
                 # no answer: the global solve writes every pair; the pairwise rule is recorded only
                 diag.update(s_pairwise=diag["s_final"], s_final=float(host.s))
                 self.run_state.scales[i] = float(decision.s_final or host.s)
@@ -203,7 +211,7 @@ class SGIAPlugin:
                 log.info("SGIA pair %d: keeping the host transform (%s)", pair_index, decision.reason)
                 if record is not None:
                     record.reasons.append(f"sgia: {decision.reason}")
-            if self.config.mode == "online":
+            if mode == "online":
                 result, solved = self._online.answer(host, i, inv_a, inv_b, self.run_state.pivots.get(i), diag,
                                                      result)
                 if solved is not None:
@@ -214,13 +222,21 @@ class SGIAPlugin:
             raise
         finally:
             diag["ms"] = (time.perf_counter() - t0) * 1e3
-            if self.config.mode != "global" or i not in self.run_state.scales:
+            if mode != "global" or i not in self.run_state.scales:
                 self.run_state.scales[i] = float(result.s) if result is not None else float(diag["s_host"] or 0.0)
             try:
                 diag["metric_scale"] = self.metric_scale()
             except Exception:  # noqa: BLE001 - a diagnostic only
                 diag["metric_scale"] = None
         return result
+
+    def _record_metric_errors(self, diag: dict[str, Any], inv_a: Invariants, inv_b: Invariants) -> None:
+        """With ``camera_height``: each chunk's scale error ``g / camera_height - 1`` (a metric
+        model's chunks should show their camera at the real height)."""
+        h = self.config.camera_height
+        if h is not None:
+            diag["metric_error_a"] = _num(inv_a.g / h - 1.0) if inv_a.ok else None
+            diag["metric_error_b"] = _num(inv_b.g / h - 1.0) if inv_b.ok else None
 
     def _measure_pivot(self, i: int, chunk_b: Any, overlap: Any) -> np.ndarray | None:
         """Pair i's pivot for the global / online solve, kept in :attr:`run_state` when finite
@@ -261,6 +277,10 @@ class SGIAPlugin:
         other plugins.  A direct call in another mode returns None.
         """
         if self.config.mode != "global":
+            return None
+        if ledger is not None and any(_se3_run(r) for r in ledger.pair_list()):
+            log.info("SGIA: SE(3) run (the host's scales are 1, not measured): the pairs keep the invariant "
+                     "ratios of post_irls_alignment; no joint solve")
             return None
         t0 = time.perf_counter()
         try:
@@ -417,6 +437,11 @@ def _fill_pair_record(record: dict[str, Any], d: ScaleDecision, inv_a: Invariant
         conf_w_b=_num(inv_b.conf_w), ratio_g=_num(d.ratio_g), ratio_w=_num(d.ratio_w),
         weight_g=float(d.weight_g), weight_w=float(d.weight_w), note=d.note,
     )
+
+
+def _se3_run(record: Any) -> bool:
+    """Whether the host's pair fit has unit scale (its adapter set ``record.host_fit = 'se3'``)."""
+    return getattr(record, "host_fit", None) == "se3"
 
 
 def install(pipeline: Any, config: SGIAConfig | None = None, **overrides: Any) -> SGIAPlugin:

@@ -3,7 +3,8 @@
 The first plugin attached to a pipeline creates its plugin manager, installs the host adapter
 and loads the ``vggt_align.plugins`` entry-point plugins; the last detach removes them all and
 leaves the host object as it was.  Nothing is stored on the host object (the registry is keyed
-by its identity).  Third-party host adapters join through :func:`register_adapter_factory`.
+by its identity).  The built-in adapters (DA3-Streaming, VGGT-Long, SwiftVGGT) are listed
+first; third-party host adapters join through :func:`register_adapter_factory`.
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ from typing import Any, Callable
 from chunk_adapters.core.guards import (Attachment, entry_points_enabled, make_plugin_manager,
                                         register_entry_point_plugins)
 from chunk_adapters.core.records import Ledger
-from chunk_adapters.hosts import swiftvggt, vggt_long
+from chunk_adapters.hosts import da3_streaming, swiftvggt, vggt_long
 
 log = logging.getLogger(__name__)
 
@@ -142,5 +143,5 @@ def detach(pipeline: Any, plugin: Any) -> None:
             _ATTACHMENTS.pop(id(pipeline), None)
 
 
-for _host in (vggt_long, swiftvggt):
+for _host in (da3_streaming, vggt_long, swiftvggt):  # DA3-Streaming first: it also looks like VGGT-Long
     register_adapter_factory(_host.HOST_NAME, _host.ADAPTER, _host.missing_attribute)
