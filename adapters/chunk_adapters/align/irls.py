@@ -19,14 +19,21 @@ copies or compiled kernels:
   otherwise it takes the new fit (at most ``max_iters`` iterations);
 * ``align_method: 'numba'`` (the host's default) runs the same procedure in float32, as the
   host's compiled path does: inputs, fits, residuals, weights and errors are float32, so the
-  stopping rule sees float32 changes, and the compiled vector sums (weights, means, spreads)
-  add element by element, as numba's do; the fitted scale is then the host's to the last bit
-  (``benchmarks/bench_irls.py`` compares against a numba build of the host's procedure);
-* ``'numpy'`` runs it in float64 from weighted moments about a fixed pivot (the initial
-  weighted means): one pass per fit, no centred copies.  The host's numpy path keeps float32
-  point maps in float32 (with numpy's pairwise sums, accurate to ~1e-8); the two agree to
-  7e-9 in scale at 4.6 M correspondences (``bench_irls.py``) and to 1e-6 of the trajectory
-  length on the reference chunks (tests/test_host_reference.py).
+  stopping rule sees float32 changes.  Up to :data:`EXACT_SUM_MAX` (65,536) correspondences
+  its vector sums add element by element, as numba's compiled ``np.sum`` does, and the fitted
+  scale is the host's to the last bit (``benchmarks/bench_irls.py``; the shared references'
+  overlaps have ~30k).  Above that, that rounding is not reproduced: the sums are taken in
+  blocks (BLAS sums inside a block of :data:`BLOCK` points, float64 across blocks), which is
+  the exact arithmetic's result; the host's own sequential float32 sum is off it by ~5e-5 in
+  scale at 2.4 M correspondences (``benchmarks/bench_realign_scale.py --fidelity`` measures
+  what that does to a trajectory);
+* ``'numpy'`` runs it in float64 (the host's numpy path), always in blocks.
+* Both go through :class:`_BlockedFits` above :data:`EXACT_SUM_MAX`: the points are stored
+  once about a fixed pivot and every IRLS iteration is *one* sweep over them (residuals,
+  Huber weights, Huber error and every weighted sum of the next fit, block by block in the
+  CPU cache) instead of a dozen passes over memory; the host's numpy path and ours agree to
+  1e-13 in scale at 2.4 M correspondences, and to 1e-6 of the trajectory length on the
+  reference chunks (tests/test_host_reference.py).
 
 The transform maps ``point_map2`` onto ``point_map1`` (chunk b into chunk a): ``x_a = s R x_b + t``,
 both in their chunk's units.  A difference from the host, on purpose: non-finite points are
@@ -88,40 +95,120 @@ def overlap_correspondences(point_map1: np.ndarray, conf1: np.ndarray, point_map
     valid = (c1 > conf_threshold) & (c2 > conf_threshold)
     if mask is not None:
         valid &= np.asarray(mask, dtype=bool)[:b].reshape(valid.shape)
-    valid &= finite_points(p1) & finite_points(p2)
-    if not valid.any():
+    # gather by flat index (one pass per array; boolean indexing of the (B,H,W,3) maps is ~10x slower)
+    idx = np.flatnonzero(valid)
+    pts1 = np.take(p1.reshape(-1, 3), idx, axis=0)
+    pts2 = np.take(p2.reshape(-1, 3), idx, axis=0)
+    ok = finite_points(pts1) & finite_points(pts2)
+    if not ok.all():
+        idx, pts1, pts2 = idx[ok], pts1[ok], pts2[ok]
+    if idx.size == 0:
         raise ValueError("No matching point pairs were found!")
-    return p1[valid], p2[valid], np.sqrt(c1[valid] * c2[valid])
+    return pts1, pts2, np.sqrt(np.take(c1.reshape(-1), idx) * np.take(c2.reshape(-1), idx))
 
 
 # --------------------------------------------------------------------------- the fits
-class _Moments:
-    """Weighted moments of fixed (N,3) point sets about a fixed pivot, for repeated fits.
+#: Up to this many correspondences the float32 path adds its vector sums element by element,
+#: exactly as the host's compiled path does (cheap at this size); above it, in blocks.
+EXACT_SUM_MAX = 1 << 16
+#: Points per block of one sweep (:class:`_BlockedFits`): the block's arrays stay in the CPU cache.
+BLOCK = 1 << 14
 
-    The points are stored once as (3,N) rows shifted by ``pivot_src`` / ``pivot_dst`` (so every
-    product below is one BLAS call over N), with their squared norms: a fit costs two
-    matrix-vector products and one 3xN by Nx3 product; the residuals one 3x3 by 3xN product.
+
+class _BlockedFits:
+    """The host's weighted fits and residuals in one sweep over the points per IRLS step.
+
+    The points are stored once, shifted by a fixed pivot (their initial weighted mean), as the
+    rows of one (9,N) array ``[x'; 1; y'; |x'|^2; |y'|^2]`` (src, a row of ones, dst and their
+    squared norms) in the working precision.  A sweep over blocks of :data:`BLOCK` points
+    computes, per block, the residuals of the current fit, the Huber weights, the Huber error
+    and the weighted sums a fit needs (one matrix-vector product for ``sum c [x';1;y';|x'|^2;
+    |y'|^2]`` and nine dot products for ``sum c y' x'^T``); each block's sums are BLAS sums in
+    the working precision, accumulated over blocks in float64.  So an IRLS iteration reads the
+    points once, instead of once per vector operation.  The fit from the sums is the host's
+    (weighted means, spread-ratio scale, SVD of the weighted cross-covariance with the
+    reflection fix): the same mathematics in the pivot's coordinates, where the one-pass
+    moments do not lose precision.
     """
 
-    def __init__(self, src: np.ndarray, dst: np.ndarray, w0: np.ndarray, dtype: type):
-        wn = w0 / w0.sum()
+    def __init__(self, src: np.ndarray, dst: np.ndarray, w0: np.ndarray, dtype: type, block: int = BLOCK):
         self.dtype = dtype
-        self.pivot_src = (wn @ src).astype(np.float64)
-        self.pivot_dst = (wn @ dst).astype(np.float64)
-        self.src = np.ascontiguousarray((src - self.pivot_src.astype(dtype)).T, dtype=dtype)   # (3,N)
-        self.dst = np.ascontiguousarray((dst - self.pivot_dst.astype(dtype)).T, dtype=dtype)   # (3,N)
-        self.ss = np.einsum("ij,ij->j", self.src, self.src)
-        self.dd = np.einsum("ij,ij->j", self.dst, self.dst)
+        self.block = int(block)
+        n = src.shape[0]
+        w = np.asarray(w0, dtype=dtype)
+        total = float(w.sum(dtype=np.float64))
+        self.pivot_src = (np.dot(w, src.astype(dtype, copy=False)) / total).astype(np.float64)  # (3,)
+        self.pivot_dst = (np.dot(w, dst.astype(dtype, copy=False)) / total).astype(np.float64)
+        F = np.empty((9, n), dtype=dtype)
+        np.subtract(src.T, self.pivot_src.astype(dtype)[:, None], out=F[0:3], casting="unsafe")
+        F[3] = 1
+        np.subtract(dst.T, self.pivot_dst.astype(dtype)[:, None], out=F[4:7], casting="unsafe")
+        for row, first in ((7, 0), (8, 4)):
+            np.multiply(F[first], F[first], out=F[row])
+            F[row] += F[first + 1] * F[first + 1]
+            F[row] += F[first + 2] * F[first + 2]
+        self.F = F
+        self.w0 = np.ascontiguousarray(w)
+        b = min(self.block, max(n, 1))
+        self._m = np.empty((3, b), dtype=dtype)
+        self._v = [np.empty(b, dtype=dtype) for _ in range(4)]
 
-    def fit(self, weights: np.ndarray, using_sim3: bool, scale_rule: str) -> tuple[float, np.ndarray, np.ndarray]:
-        """The host's weighted fit in pivot coordinates: ``(s, R, t)`` with ``dst' ~ s R src' + t``."""
-        total = weights.sum()
+    def _sums(self, c: np.ndarray, a: int, b: int, v: np.ndarray, H: np.ndarray) -> None:
+        """Add block [a, b)'s ``sum c [x';1;y';|x'|^2;|y'|^2]`` to ``v`` and ``sum c y' x'^T`` to ``H``."""
+        Fb = self.F[:, a:b]
+        v += Fb @ c
+        cy = self._m[:, :b - a]
+        np.multiply(Fb[4:7], c, out=cy)
+        for i in range(3):
+            for j in range(3):
+                H[i, j] += float(np.dot(cy[i], Fb[j]))
+
+    def sweep(self, fit: tuple | None, delta: float) -> tuple[np.ndarray, np.ndarray, float]:
+        """One pass: the sums ``(v (9,), H (3,3))`` under the weights ``w0 * huber(residual of
+        fit)`` (``w0`` alone when ``fit`` is None) and the Huber error ``sum w0 huber(r)`` of ``fit``."""
+        v = np.zeros(9)
+        H = np.zeros((3, 3))
+        err = 0.0
+        n = self.F.shape[1]
+        if fit is not None:
+            s, R, t = fit
+            A = np.empty((3, 4), dtype=self.dtype)
+            A[:, :3] = float(s) * np.asarray(R, dtype=np.float64)
+            A[:, 3] = np.asarray(t, dtype=np.float64)
+            d = self.dtype(delta)
+        for a in range(0, n, self.block):
+            b = min(a + self.block, n)
+            k = b - a
+            w0 = self.w0[a:b]
+            if fit is None:
+                self._sums(w0, a, b, v, H)
+                continue
+            m = self._m[:, :k]
+            r, mn, q, c = (x[:k] for x in self._v)
+            np.matmul(A, self.F[0:4, a:b], out=m)               # s R x' + t'
+            np.subtract(self.F[4:7, a:b], m, out=m)             # y' - (s R x' + t')
+            np.multiply(m, m, out=m)
+            np.add(m[0], m[1], out=r)
+            np.add(r, m[2], out=r)
+            np.sqrt(r, out=r)                                   # residual r
+            np.minimum(r, d, out=mn)
+            np.maximum(r, d, out=q)
+            np.multiply(w0, mn, out=c)
+            err += float(np.dot(c, r)) - 0.5 * float(np.dot(c, mn))   # w0 huber(r) = w0 min(r,d) (r - min(r,d)/2)
+            np.divide(d, q, out=q)                              # huber weight min(1, delta / r)
+            np.multiply(w0, q, out=c)
+            self._sums(c, a, b, v, H)
+        return v, H, err
+
+    @staticmethod
+    def fit_from(v: np.ndarray, H: np.ndarray, using_sim3: bool, scale_rule: str) -> tuple[float, np.ndarray, np.ndarray]:
+        """The host's fit from the sums of :meth:`sweep`, in pivot coordinates (float64)."""
+        total = v[3]
         if not total >= 1e-6:
             raise ValueError("Total weight too small for meaningful estimation")
-        wn = (weights / total).astype(self.dtype, copy=False)
-        mu_s = (self.src @ wn).astype(np.float64)
-        mu_d = (self.dst @ wn).astype(np.float64)
-        cov = ((self.dst * wn) @ self.src.T).astype(np.float64) - np.outer(mu_d, mu_s)   # sum w (y-mu)(x-mu)^T
+        mu_s = v[0:3] / total
+        mu_d = v[4:7] / total
+        cov = H / total - np.outer(mu_d, mu_s)                  # sum w (y-mu)(x-mu)^T / sum w
         U, D, Vt = np.linalg.svd(cov)
         sign = np.ones(3)
         if np.linalg.det(U @ Vt) < 0:  # the host's reflection fix: flip the weakest axis
@@ -130,23 +217,15 @@ class _Moments:
         if not using_sim3:
             s = 1.0
         else:
-            var_s = float(self.ss @ wn) - float(mu_s @ mu_s)
+            var_s = float(v[7]) / total - float(mu_s @ mu_s)
             if scale_rule == "spread":
-                var_d = float(self.dd @ wn) - float(mu_d @ mu_d)
+                var_d = float(v[8]) / total - float(mu_d @ mu_d)
                 s = float(np.sqrt(max(var_d, 0.0) / var_s)) if var_s > 0 else np.inf
             else:
                 s = float((D * sign).sum() / var_s) if var_s > 0 else np.inf
-        t = mu_d - s * (R @ mu_s)
-        if self.dtype is np.float32:  # the host's compiled path returns float32 fits
-            return float(np.float32(s)), R.astype(np.float32), t.astype(np.float32)
-        return s, R, t
-
-    def residuals(self, s: float, R: np.ndarray, t: np.ndarray) -> np.ndarray:
-        """(N,) |dst' - (s R src' + t)| in the working precision."""
-        A = (s * np.asarray(R, dtype=np.float64)).astype(self.dtype)
-        d = self.dst - A @ self.src
-        d -= np.asarray(t, dtype=self.dtype)[:, None]
-        return np.sqrt(np.einsum("ij,ij->j", d, d))
+        if not np.isfinite(s) or s <= 0:
+            raise ValueError(f"non-finite or non-positive scale {float(s)!r} (degenerate points)")
+        return s, R, mu_d - s * (R @ mu_s)
 
     def unpivot(self, s: float, R: np.ndarray, t: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
         """The fit in the original coordinates (float64)."""
@@ -231,6 +310,68 @@ class _Float32Fits:
         return float(s), np.asarray(R, dtype=np.float64), np.asarray(t, dtype=np.float64)
 
 
+class _ExactFloat32Engine:
+    """The IRLS steps on :class:`_Float32Fits` (the compiled path's exact sums, N <= EXACT_SUM_MAX)."""
+
+    def __init__(self, src: np.ndarray, dst: np.ndarray, w0: np.ndarray):
+        self.fits = _Float32Fits(src, dst)
+        self.w0 = w0
+
+    def first_fit(self, using_sim3: bool, scale_rule: str):
+        return self.fits.fit(self.w0, using_sim3, scale_rule)
+
+    def step(self, fit, delta: float, using_sim3: bool, scale_rule: str):
+        """(the next fit, the Huber error of ``fit``), as the host's loop computes them."""
+        r = self.fits.residuals(*fit)
+        big = r > delta
+        huber = np.ones_like(r)
+        np.divide(float(delta), r, out=huber, where=big, casting="unsafe")   # min(1, delta / r)
+        combined = self.w0 * huber
+        combined /= combined.sum() + np.float32(1e-12)
+        new = self.fits.fit(combined, using_sim3, scale_rule)
+        r64 = r.astype(np.float64, copy=False)
+        loss = np.where(big, delta * (r64 - 0.5 * delta), 0.5 * r64 * r64).astype(np.float32, copy=False)
+        return new, float((loss * self.w0).sum())
+
+    @staticmethod
+    def raw(fit):
+        s, R, t = fit
+        return float(s), np.asarray(R, dtype=np.float64), np.asarray(t, dtype=np.float64)
+
+
+class _BlockedEngine:
+    """The IRLS steps on :class:`_BlockedFits`: one sweep per step.  In float32 (``align_method``
+    'numba') the fits are rounded to float32 in the original coordinates, as the host's
+    compiled path returns them, and so is the Huber error its stopping rule compares."""
+
+    def __init__(self, src: np.ndarray, dst: np.ndarray, w0: np.ndarray, dtype: type):
+        self.fits = _BlockedFits(src, dst, w0, dtype)
+        self.f32 = dtype is np.float32
+
+    def _rounded(self, fit):
+        if not self.f32:
+            return fit
+        s, R, t = self.fits.unpivot(*fit)
+        s32, R32, t32 = float(np.float32(s)), R.astype(np.float32).astype(np.float64), t.astype(np.float32)
+        t_piv = t32.astype(np.float64) - self.fits.pivot_dst + s32 * (R32 @ self.fits.pivot_src)
+        return s32, R32, t_piv
+
+    def first_fit(self, using_sim3: bool, scale_rule: str):
+        v, H, _ = self.fits.sweep(None, 0.0)
+        return self._rounded(self.fits.fit_from(v, H, using_sim3, scale_rule))
+
+    def step(self, fit, delta: float, using_sim3: bool, scale_rule: str):
+        v, H, err = self.fits.sweep(fit, delta)
+        new = self._rounded(self.fits.fit_from(v, H, using_sim3, scale_rule))
+        return new, float(np.float32(err)) if self.f32 else err
+
+    def raw(self, fit):
+        s, R, t = self.fits.unpivot(*fit)
+        if self.f32:
+            return s, R, t.astype(np.float32).astype(np.float64)
+        return s, R, t
+
+
 def _prepare(src: np.ndarray, dst: np.ndarray, weights: np.ndarray, dtype: type):
     src = np.asarray(src)
     dst = np.asarray(dst)
@@ -242,9 +383,9 @@ def _prepare(src: np.ndarray, dst: np.ndarray, weights: np.ndarray, dtype: type)
     total = w0.sum()
     if not total >= 1e-6:
         raise ValueError("Total weight too small for meaningful estimation")
-    if dtype is np.float32:
-        return _Float32Fits(src, dst), w0
-    return _Moments(src.astype(dtype, copy=False), dst.astype(dtype, copy=False), w0, dtype), w0
+    if dtype is np.float32 and src.shape[0] <= EXACT_SUM_MAX:
+        return _ExactFloat32Engine(src, dst, w0)
+    return _BlockedEngine(src, dst, w0, dtype)
 
 
 def weighted_estimate_sim3(source_points: np.ndarray, target_points: np.ndarray, weights: np.ndarray,
@@ -255,15 +396,15 @@ def weighted_estimate_sim3(source_points: np.ndarray, target_points: np.ndarray,
     :return: ``(s, R (3,3), t (3,))``.
     :raises ValueError: when the total weight is below 1e-6 (the host's message).
     """
-    M, w0 = _prepare(source_points, target_points, weights, ALIGN_METHODS[align_method])
-    return M.unpivot(*M.fit(w0, True, scale_rule))
+    E = _prepare(source_points, target_points, weights, ALIGN_METHODS[align_method])
+    return E.raw(E.first_fit(True, scale_rule))
 
 
 def weighted_estimate_se3(source_points: np.ndarray, target_points: np.ndarray, weights: np.ndarray,
                           align_method: str = "numpy"):
     """The host's weighted rigid fit (``s = 1``); arguments as :func:`weighted_estimate_sim3`."""
-    M, w0 = _prepare(source_points, target_points, weights, ALIGN_METHODS[align_method])
-    return M.unpivot(*M.fit(w0, False, "spread"))
+    E = _prepare(source_points, target_points, weights, ALIGN_METHODS[align_method])
+    return E.raw(E.first_fit(False, "spread"))
 
 
 def _rotation_angle(R_new: np.ndarray, R: np.ndarray) -> float:
@@ -282,28 +423,20 @@ def robust_weighted_estimate_sim3(src: np.ndarray, tgt: np.ndarray, init_weights
     :param delta: Huber threshold in ``tgt``'s units.
     :return: ``(s, R, t)`` as float64 (``float``, (3,3), (3,)).
     """
-    dtype = ALIGN_METHODS[align_method]
-    M, w0 = _prepare(src, tgt, init_weights, dtype)
-    s, R, t = M.fit(w0, using_sim3, scale_rule)
+    E = _prepare(src, tgt, init_weights, ALIGN_METHODS[align_method])
+    fit = E.first_fit(using_sim3, scale_rule)
+    raw = E.raw(fit)
     prev_error = float("inf")
     for _ in range(int(max_iters)):
-        r = M.residuals(s, R, t)
-        big = r > delta
-        huber = np.ones_like(r)
-        np.divide(float(delta), r, out=huber, where=big, casting="unsafe")   # min(1, delta / r)
-        combined = w0 * huber
-        combined /= combined.sum() + dtype(1e-12)
-        s_new, R_new, t_new = M.fit(combined, using_sim3, scale_rule)
-        change = abs(s_new - s) + float(np.linalg.norm(t_new - t))
-        angle = _rotation_angle(R_new, R)
-        r64 = r.astype(np.float64, copy=False)
-        loss = np.where(big, delta * (r64 - 0.5 * delta), 0.5 * r64 * r64).astype(dtype, copy=False)   # Huber
-        error = float((loss * w0).sum())
+        new, error = E.step(fit, delta, using_sim3, scale_rule)
+        raw_new = E.raw(new)
+        change = abs(raw_new[0] - raw[0]) + float(np.linalg.norm(raw_new[2] - raw[2]))
+        angle = _rotation_angle(raw_new[1], raw[1])
         if (change < tol and angle < np.radians(0.1)) or abs(prev_error - error) < tol * prev_error:
             break
-        s, R, t = s_new, R_new, t_new
+        fit, raw = new, raw_new
         prev_error = error
-    return M.unpivot(s, R, t)
+    return raw
 
 
 def robust_sim3(src: np.ndarray, dst: np.ndarray, weights: np.ndarray, cfg: IRLSConfig = IRLSConfig()) -> Sim3:
