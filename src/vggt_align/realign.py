@@ -1,7 +1,7 @@
 """Re-run a host's alignment on cached chunk files, with or without SGIA, no model.
 
 The cached files (``chunk_0.npy, chunk_1.npy, ...`` in VGGT-Long's format) are only read,
-each exactly once when the folder fits the memory budget (``max_cache_bytes``; see
+each once: held in memory when the folder fits ``max_cache_bytes``, else streamed (see
 :mod:`chunk_adapters.io.chunk_run`).  The overlap is read from the cache (the cached input
 images repeat across neighbouring chunks); a given ``overlap`` is checked against it.  The
 host is VGGT-Long (its in-tree loop: confidence-weighted Huber IRLS) or SwiftVGGT (its
@@ -45,7 +45,7 @@ import numpy as np
 
 from chunk_adapters.core.trajectory import Trajectory
 from chunk_adapters.io.atomic import atomic_write_json
-from chunk_adapters.io.chunk_run import DEFAULT_CACHE_BYTES, ChunkRun, scan_chunk_run
+from chunk_adapters.io.chunk_run import DEFAULT_CACHE_BYTES, HOT_KEYS, SWIFT_HOT_KEYS, ChunkRun, scan_chunk_run
 from chunk_adapters.io.pose_io import write_intrinsics, write_poses
 from vggt_align.realign_hosts import HOSTS, HostOptions, HostRun, PluginSession, ProgressPlugin, run_host
 
@@ -170,8 +170,10 @@ def realign(chunk_dir: str | os.PathLike, out_dir: str | os.PathLike, overlap: i
         before SGIA; pluggy asks the last registered first, so SGIA answers first).
     :param host: 'vggt-long' (default) or 'swiftvggt': whose alignment rule to run.
     :param host_options: :class:`HostOptions` (or its fields as a dict).
-    :param max_cache_bytes: keep the chunk dicts in memory (each file read once) when the
-        files total at most this; above it each file is read twice (scan, then its pairs).
+    :param max_cache_bytes: keep the chunk dicts in memory when the files total at most this;
+        above it the run is streamed (three chunks in memory, the next one read ahead); either
+        way each file is read once (``max_cache_bytes=0``: the former scan-then-re-read mode,
+        each file read twice).
     :raises ChunkFileError: a missing, truncated, malformed or foreign chunk file (named).
     :raises ValueError: a bad argument, overlap or output folder (named, with the value).
     """
@@ -184,7 +186,8 @@ def realign(chunk_dir: str | os.PathLike, out_dir: str | os.PathLike, overlap: i
     if se3:
         options = HostOptions(**{**options.to_dict(), "using_sim3": False})
     options.check(host)
-    run = scan_chunk_run(chunk_dir, None if overlap is None else int(overlap), max_cache_bytes=max_cache_bytes)
+    run = scan_chunk_run(chunk_dir, None if overlap is None else int(overlap), max_cache_bytes=max_cache_bytes,
+                         hot_keys=SWIFT_HOT_KEYS if host == "swiftvggt" else HOT_KEYS)
     _check_out_dir(chunk_dir, out_dir)
     sgia_kwargs = None
     if sgia:
@@ -203,6 +206,7 @@ def realign(chunk_dir: str | os.PathLike, out_dir: str | os.PathLike, overlap: i
     work_dir = Path(tempfile.mkdtemp(prefix=".realign-", dir=out_dir))
     try:
         host_run = run_host(host, run, work_dir, options, session)
+        run.raise_deferred()   # a streamed chunk that failed its checks refuses the run, as the scan would have
         return _write_outputs(run, out_dir, host, options, session, host_run, camera_height, t0)
     finally:
         shutil.rmtree(work_dir, ignore_errors=True)

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import sys
 import time
 from collections import Counter
 from dataclasses import asdict, dataclass, field
@@ -26,6 +27,7 @@ from pathlib import Path
 from typing import Any, Callable, Iterator, Sequence
 
 import numpy as np
+from tqdm import tqdm
 
 from chunk_adapters.align.loop_closure import parse_loop_chunk_filename
 from chunk_adapters.core.hookspecs import hookimpl
@@ -112,22 +114,37 @@ class HostRun:
 
 
 class ProgressPlugin:
-    """Logs alignment progress every ``every`` pairs; a hook wrapper, so it sees every pair
-    whatever the other plugins answer, and never changes a result."""
+    """Alignment progress: on a terminal a tqdm bar on stderr (pairs done, rate, ETA), else a
+    log line every ``every`` pairs (no bar in logs).  A hook wrapper, so it sees every pair
+    whatever the other plugins answer, and never changes a result.
 
-    def __init__(self, total_pairs: int, every: int = 1):
+    :param bar: True / False to force the bar on or off; None shows it when stderr is a terminal.
+    """
+
+    def __init__(self, total_pairs: int, every: int = 1, bar: bool | None = None):
         self.total = total_pairs
         self.every = max(1, every)
         self.t0 = time.perf_counter()
+        show = sys.stderr.isatty() if bar is None else bool(bar)
+        self.bar = tqdm(total=total_pairs, unit="pair", desc="aligning", file=sys.stderr, dynamic_ncols=True,
+                        leave=False) if show else None
 
     @hookimpl(wrapper=True)
     def post_irls_alignment(self, pipeline, pair_index, alignment):
         result = yield
         done = pair_index + 1
-        if done % self.every == 0 or done == self.total:
+        if self.bar is not None:
+            self.bar.update(done - self.bar.n)
+        elif done % self.every == 0 or done == self.total:
             log.info("aligned pair %d/%d (s_host=%.4f, %.1f s)", done, self.total, alignment.s,
                      time.perf_counter() - self.t0)
         return result
+
+    def close(self) -> None:
+        """Close the bar (if any), leaving the terminal line clean."""
+        if self.bar is not None:
+            self.bar.close()
+            self.bar = None
 
 
 @dataclass
@@ -171,6 +188,7 @@ class PluginSession:
             for p in extra:
                 manager.detach(pipeline, p)
             manager.detach(pipeline, progress)
+            progress.close()
 
 
 # --------------------------------------------------------------------------- runners

@@ -47,6 +47,8 @@ host's and not the default.
 from __future__ import annotations
 
 import logging
+import weakref
+from collections import OrderedDict
 
 import numpy as np
 
@@ -64,9 +66,33 @@ __all__ = [
 ]
 
 
+#: The last medians taken of read-only arrays: (weak reference to the array's base, where the
+#: view starts, shape, strides) -> median.  The host's alignment and the hook adapter cut the
+#: same overlap of the same pair; the second pays nothing.
+_MEDIANS: "OrderedDict[tuple, tuple]" = OrderedDict()
+
+
+def _median(a: np.ndarray):
+    """``np.median(a)`` (a numpy scalar), remembered for views of a read-only array that owns its memory (a
+    streamed chunk's arrays are; their values cannot change while they live)."""
+    a = np.asarray(a)
+    base = a if a.base is None else a.base
+    if not (isinstance(base, np.ndarray) and base.base is None and not base.flags.writeable):
+        return np.median(a)
+    key = (id(base), a.__array_interface__["data"][0] - base.__array_interface__["data"][0], a.shape, a.strides)
+    hit = _MEDIANS.get(key)
+    if hit is not None and hit[0]() is base:
+        return hit[1]
+    value = np.median(a)                     # a numpy scalar of a's precision, as the host's
+    _MEDIANS[key] = (weakref.ref(base), value)
+    while len(_MEDIANS) > 8:
+        _MEDIANS.popitem(last=False)
+    return value
+
+
 def conf_threshold_rule(conf1: np.ndarray, conf2: np.ndarray) -> float:
     """VGGT-Long's pair threshold: ``0.1 * min(median(conf1), median(conf2))`` over the overlap frames."""
-    return float(min(np.median(conf1), np.median(conf2)) * 0.1)
+    return float(min(_median(conf1), _median(conf2)) * 0.1)
 
 
 def overlap_correspondences(point_map1: np.ndarray, conf1: np.ndarray, point_map2: np.ndarray, conf2: np.ndarray,
@@ -112,7 +138,7 @@ def overlap_correspondences(point_map1: np.ndarray, conf1: np.ndarray, point_map
 #: exactly as the host's compiled path does (cheap at this size); above it, in blocks.
 EXACT_SUM_MAX = 1 << 16
 #: Points per block of one sweep (:class:`_BlockedFits`): the block's arrays stay in the CPU cache.
-BLOCK = 1 << 14
+BLOCK = 1 << 15
 
 
 class _BlockedFits:
@@ -159,9 +185,9 @@ class _BlockedFits:
         v += Fb @ c
         cy = self._m[:, :b - a]
         np.multiply(Fb[4:7], c, out=cy)
+        x = Fb[0:3]
         for i in range(3):
-            for j in range(3):
-                H[i, j] += float(np.dot(cy[i], Fb[j]))
+            H[i] += x @ cy[i]
 
     def sweep(self, fit: tuple | None, delta: float) -> tuple[np.ndarray, np.ndarray, float]:
         """One pass: the sums ``(v (9,), H (3,3))`` under the weights ``w0 * huber(residual of

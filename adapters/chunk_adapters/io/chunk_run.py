@@ -26,7 +26,9 @@ from __future__ import annotations
 
 import logging
 import os
+import threading
 from collections import OrderedDict
+from concurrent.futures import Future, ThreadPoolExecutor
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -37,13 +39,22 @@ import numpy as np
 from chunk_adapters.core.chunking import chunk_windows
 from chunk_adapters.core.prediction import ChunkPrediction, ChunkValidationError
 from chunk_adapters.io.chunk_io import ChunkFileError, list_chunk_files, load_chunk_file
+from chunk_adapters.io.npy_index import ArrayRef, index_chunk_file
 
 log = logging.getLogger(__name__)
 
 __all__ = ["ChunkRun", "scan_chunk_run", "infer_overlap", "DEFAULT_CACHE_BYTES", "OverlapMismatchError"]
 
-#: Chunk files totalling at most this many bytes are kept in memory after the scan.
-DEFAULT_CACHE_BYTES = 2 * 1024 ** 3
+#: Chunk files totalling at most this many bytes are kept in memory after the scan; a larger
+#: folder is streamed (each file read once, when its pairs need it, three chunks in memory).
+DEFAULT_CACHE_BYTES = 512 * 1024 ** 2
+#: The arrays a streamed chunk reads into memory; the others are mapped from the file and
+#: read only if something uses them.  VGGT-Long's alignment uses these two; SwiftVGGT's
+#: also ``depth`` and ``depth_conf`` (:data:`SWIFT_HOT_KEYS`).
+HOT_KEYS = ("world_points", "world_points_conf")
+SWIFT_HOT_KEYS = HOT_KEYS + ("depth", "depth_conf")
+#: Streamed chunks held at once: the pair's two and the next one, read ahead in a thread.
+STREAM_CHUNKS = 3
 #: Images of two frames count as the same input when they differ by at most this (RGB in [0, 1]).
 IMAGE_ATOL = 1e-6
 #: Largest factor between two chunks' median focal lengths / median confidences of one run.
@@ -91,17 +102,31 @@ class ChunkRun:
     storage: dict = field(repr=False, default_factory=dict)
     reads: list[int] = field(default_factory=list)
     cached: bool = True
+    streamed: bool = False
+    _reader: Any = field(default=None, repr=False)
 
     @property
     def n_chunks(self) -> int:
         return len(self.files)
 
     def release(self) -> None:
-        """Drop the chunk dicts held in memory (:attr:`storage` empties); after this the run
-        only describes its folder.  Whoever still holds a chunk dict keeps that one alive."""
+        """Drop the chunk dicts held in memory (:attr:`storage` empties) and stop reading
+        ahead; after this the run only describes its folder.  Whoever still holds a chunk
+        dict keeps that one alive."""
+        if self._reader is not None:
+            self._reader.release()
         for chunk in self.storage.values():
             chunk.release()
         self.storage.clear()
+
+    def raise_deferred(self) -> None:
+        """Raise the first problem found in a streamed chunk's values while the run was
+        aligned (the scan checks them only when the chunk is read); nothing when there is none.
+
+        :raises ChunkFileError: naming the file, as the scan would have."""
+        errors = getattr(self._reader, "errors", None)
+        if errors:
+            raise errors[min(errors)]
 
     def keys_set(self, index: int) -> tuple[str, ...]:
         """The keys of chunk ``index``'s dict whose value is not None (known from the scan)."""
@@ -112,23 +137,46 @@ class ChunkRun:
         return {"chunk_dir": str(self.folder), "chunk_size": self.chunk_size, "overlap": self.overlap,
                 "overlap_source": self.overlap_source, "overlap_note": self.overlap_note,
                 "n_chunks": self.n_chunks, "n_frames": self.n_frames, "image_hw": list(self.image_shape),
-                "chunk_reads": list(self.reads), "chunks_in_memory": self.cached}
+                "chunk_reads": list(self.reads), "chunks_in_memory": self.cached, "streamed": self.streamed}
 
 
 class _Reader:
-    """Reads chunk files, counting reads; keeps the small arrays of every chunk and, when
-    ``keep``, the whole dicts; otherwise a 2-chunk cache of re-read dicts."""
+    """Reads chunk files, counting reads; keeps the small arrays of every chunk and either
+    the whole dicts (``keep``) or, streaming, the last :data:`STREAM_CHUNKS` chunks.
 
-    def __init__(self, files: list[Path], keep: bool):
+    Streaming, each file was indexed by the scan (:func:`~chunk_adapters.io.npy_index.index_chunk_file`);
+    a chunk is loaded when first used: its ``hot_keys`` arrays read into memory, the other
+    large arrays mapped from the file, then checked by ``check(i, dict)`` (the scan's value
+    checks, which the scan could not do without reading the file).  Loading chunk i starts
+    reading chunk i+1 in a background thread (file reads release the GIL), so the alignment
+    of one pair and the reading of the next chunk overlap.  A chunk whose check fails is
+    recorded in :attr:`errors`; the run is then refused at its end (:meth:`ChunkRun.raise_deferred`).
+    """
+
+    def __init__(self, files: list[Path], keep: bool, hot_keys: tuple[str, ...] = HOT_KEYS):
         self.files = files
         self.keep = keep
+        self.hot_keys = tuple(hot_keys)
         self.reads = [0] * len(files)
         self.small: dict[int, dict] = {}
         self.full: dict[int, dict] = {}
+        self.index: dict[int, dict | None] = {}
+        self.errors: dict[int, ChunkFileError] = {}
+        self.check = None                      # check(i, d): raises ChunkFileError (streaming)
+        self.checked: set[int] = set()
         self.lru: "OrderedDict[int, dict]" = OrderedDict()
+        self._pending: dict[int, Future] = {}
+        self._pool: ThreadPoolExecutor | None = None
+        self._lock = threading.Lock()
 
     def release(self) -> None:
-        """Forget every cached chunk dict (the small arrays stay)."""
+        """Forget every cached chunk dict (the small arrays stay) and stop reading ahead."""
+        for fut in self._pending.values():
+            fut.cancel()
+        self._pending.clear()
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+            self._pool = None
         self.full.clear()
         self.lru.clear()
 
@@ -136,16 +184,58 @@ class _Reader:
         self.reads[i] += 1
         return load_chunk_file(self.files[i])
 
+    def _load(self, i: int) -> dict:
+        """Chunk i's dict, read (hot keys) or mapped (the rest) through its index, then checked."""
+        idx = self.index.get(i)
+        if idx is None:
+            d = self.read(i)
+        else:
+            if not self.files[i].is_file():
+                raise ChunkFileError(f"chunk file not found: {self.files[i]}")
+            with self._lock:
+                self.reads[i] += 1
+            d = {}
+            try:
+                for key, value in idx.items():
+                    if isinstance(value, ArrayRef):
+                        value = value.read() if key in self.hot_keys else value.memmap()
+                    d[key] = value
+            except FileNotFoundError:
+                raise ChunkFileError(f"chunk file not found: {self.files[i]}") from None
+            except (OSError, ValueError) as exc:
+                raise ChunkFileError(f"chunk file {self.files[i]} cannot be read ({exc})") from None
+        for v in d.values():
+            if isinstance(v, np.ndarray):
+                v.flags.writeable = False
+        if self.check is not None and i not in self.checked:
+            try:
+                self.check(i, d)
+            except ChunkFileError as exc:
+                self.errors.setdefault(i, exc)
+                raise
+            self.checked.add(i)
+        return d
+
+    def _prefetch(self, i: int) -> None:
+        if i >= len(self.files) or i in self.lru or i in self._pending or i in self.errors:
+            return
+        if self._pool is None:
+            self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="chunk-read-ahead")
+        self._pending[i] = self._pool.submit(self._load, i)
+
     def full_dict(self, i: int) -> dict:
         if i in self.full:
             return self.full[i]
         if i in self.lru:
             self.lru.move_to_end(i)
             return self.lru[i]
-        d = self.read(i)
+        fut = self._pending.pop(i, None)
+        d = fut.result() if fut is not None else self._load(i)
         self.lru[i] = d
-        while len(self.lru) > 2:
+        while len(self.lru) > (STREAM_CHUNKS - 1 if self.check is not None else 2):
             self.lru.popitem(last=False)
+        if self.check is not None:
+            self._prefetch(i + 1)
         return d
 
 
@@ -158,7 +248,10 @@ class _CachedChunk(Mapping):
 
     @property
     def unusable(self) -> str | None:
-        """Why the chunk has no usable pixel (its pairs fall back), or None."""
+        """Why the chunk has no usable pixel (its pairs fall back), or None (a streamed chunk
+        is read and checked first)."""
+        if self._reader.check is not None and self._index not in self._reader.checked:
+            self._reader.full_dict(self._index)
         return self._reader.small[self._index]["_unusable"]
 
     def __init__(self, reader: _Reader, index: int):
@@ -302,39 +395,44 @@ def _check_same_run(path: Path, ref_path: Path, chunk: ChunkPrediction, ref: dic
 
 
 # --------------------------------------------------------------------------- the scan
-def scan_chunk_run(folder: str | os.PathLike, overlap: int | None = None,
-                   max_cache_bytes: int = DEFAULT_CACHE_BYTES) -> ChunkRun:
-    """Read, check and describe a chunk folder; see the module docstring.
+def _checked(path: Path, d: dict) -> tuple[ChunkPrediction, str | None]:
+    """Chunk dict ``d`` validated: (the prediction, why its pixels are unusable or None).
 
-    :param overlap: the overlap the user expects, in frames, or None to infer it.
-    :param max_cache_bytes: keep the chunk dicts in memory when the files total at most
-        this (0: keep only poses and intrinsics; pairs re-read their files).
-    :raises ChunkFileError: a missing, truncated, malformed or foreign chunk file (named).
-    :raises OverlapMismatchError: ``overlap`` disagrees with the cached images (both numbers).
-    :raises ValueError: ``overlap`` outside [1, chunk size), or no overlap can be known.
-    """
-    folder = Path(folder)
-    files = list_chunk_files(folder)
-    total = sum(p.stat().st_size for p in files)
-    reader = _Reader(files, keep=total <= int(max_cache_bytes))
+    :raises ChunkFileError: a fatal problem (shapes, dtypes, negative confidences, poses)."""
+    chunk = ChunkPrediction.from_vggt_long(d, validate=False)
+    try:
+        chunk.validate()
+    except ChunkValidationError as exc:
+        try:
+            chunk.validate(require_usable=False)     # fatal unless only the pixels are unusable
+        except ChunkValidationError as fatal:
+            raise ChunkFileError(f"chunk file {path}: {fatal}") from None
+        return chunk, str(exc)
+    return chunk, None
+
+
+def _run_ref(chunk: ChunkPrediction) -> dict:
+    """What every chunk of a run must share with chunk 0 (see :func:`_check_same_run`)."""
+    return {"hw": chunk.image_shape, "K": _intrinsics_summary(chunk.intrinsics), "conf": _conf_scale(chunk.conf)}
+
+
+def _small(d: dict, unusable: str | None) -> dict:
+    return {"extrinsic": d["extrinsic"], "intrinsic": d.get("intrinsic"), "_keys": tuple(d),
+            "_set": tuple(k for k, v in d.items() if v is not None), "_unusable": unusable}
+
+
+def _scan_in_memory(files: list[Path], reader: _Reader) -> tuple[list[int], list, dict]:
+    """Read and check every file once, keeping the dicts when ``reader.keep`` (else only the
+    small arrays: the pairs read the files again).  (frame counts, per-pair overlaps, chunk 0's ref)."""
     counts: list[int] = []
     per_pair: list[set[int] | None] = []
     ref: dict | None = None
     prev_images = None
     for i, p in enumerate(files):
         d = reader.read(i)
-        chunk = ChunkPrediction.from_vggt_long(d, validate=False)
-        unusable = None
-        try:
-            chunk.validate()
-        except ChunkValidationError as exc:
-            try:
-                chunk.validate(require_usable=False)     # fatal unless only the pixels are unusable
-            except ChunkValidationError as fatal:
-                raise ChunkFileError(f"chunk file {p}: {fatal}") from None
-            unusable = str(exc)
+        chunk, unusable = _checked(p, d)
         if ref is None:
-            ref = {"hw": chunk.image_shape, "K": _intrinsics_summary(chunk.intrinsics), "conf": _conf_scale(chunk.conf)}
+            ref = _run_ref(chunk)
         else:
             _check_same_run(p, files[0], chunk, ref)
         counts.append(chunk.num_frames)
@@ -342,11 +440,121 @@ def scan_chunk_run(folder: str | os.PathLike, overlap: int | None = None,
         if i > 0:
             per_pair.append(None if images is None or prev_images is None else _image_overlaps(prev_images, images))
         prev_images = images
-        reader.small[i] = {"extrinsic": d["extrinsic"], "intrinsic": d.get("intrinsic"), "_keys": tuple(d),
-                           "_set": tuple(k for k, v in d.items() if v is not None), "_unusable": unusable}
+        reader.small[i] = _small(d, unusable)
         if reader.keep:
             reader.full[i] = d
         del d, chunk
+    return counts, per_pair, ref
+
+
+def _placeholder(value: Any) -> Any:
+    """An :class:`ArrayRef` as a zero-memory array of its shape and dtype (structure checks)."""
+    if isinstance(value, ArrayRef):
+        return np.broadcast_to(np.zeros((), dtype=value.dtype), value.shape)
+    return value
+
+
+def _images(reader: _Reader, i: int, frames: slice | None = None) -> np.ndarray | None:
+    """Chunk i's cached ``images`` (or ``frames`` of them), read from its index."""
+    idx = reader.index.get(i)
+    value = load_chunk_file(reader.files[i]).get("images") if idx is None else idx.get("images")
+    if isinstance(value, ArrayRef):
+        return value.read(frames)
+    if value is None:
+        return None
+    value = np.asarray(value)
+    return value if frames is None else value[frames]
+
+
+def _scan_streamed(files: list[Path], reader: _Reader) -> tuple[list[int], list, dict]:
+    """Index every file (structure, shapes, camera poses, intrinsics: a few kB each) and
+    infer the overlap from the first pair's images; the values of each chunk are checked when
+    the chunk is first read (:meth:`_Reader._load`).  Returns as :func:`_scan_in_memory`,
+    with per-pair overlaps for the first pair only (all pairs when that one cannot tell)."""
+    counts: list[int] = []
+    for i, p in enumerate(files):
+        idx = index_chunk_file(p)
+        if idx is None:                           # not indexable: the ordinary load (and its error)
+            d = reader.read(i)
+            _, unusable = _checked(p, d)
+            reader.small[i] = _small(d, unusable)
+            counts.append(int(np.asarray(d["world_points"]).shape[0]))
+            reader.index[i] = None
+            del d
+            continue
+        for key in ("world_points", "world_points_conf", "extrinsic"):
+            if key not in idx:
+                raise ChunkFileError(f"chunk file {p}: missing key '{key}'")
+        shapes = {k: _placeholder(v) for k, v in idx.items()}
+        chunk = ChunkPrediction.from_vggt_long(shapes, validate=False)
+        try:
+            chunk.validate(require_usable=False)  # structure and camera poses; the values on first read
+        except ChunkValidationError as fatal:
+            raise ChunkFileError(f"chunk file {p}: {fatal}") from None
+        reader.index[i] = idx
+        reader.small[i] = _small(idx, None)
+        counts.append(chunk.num_frames)
+    per_pair: list[set[int] | None] = []
+    if len(files) > 1:
+        first = [_images(reader, 0), _images(reader, 1)]
+        per_pair.append(None if first[0] is None or first[1] is None else _image_overlaps(*first))
+        if per_pair[0] is not None and len(per_pair[0]) != 1:   # the first pair cannot tell: ask every pair
+            prev = first[1]
+            for i in range(2, len(files)):
+                cur = _images(reader, i)
+                per_pair.append(None if cur is None or prev is None else _image_overlaps(prev, cur))
+                prev = cur
+        del first
+    return counts, per_pair, {}
+
+
+def _stream_check(files: list[Path], reader: _Reader, ref: dict, overlap: int, pair_checked: set[int]):
+    """The value checks of a streamed chunk, run when it is first read: validity, the same run
+    as chunk 0, and that its first ``overlap`` cached images are its predecessor's last."""
+
+    def check(i: int, d: dict) -> None:
+        p = files[i]
+        chunk, unusable = _checked(p, d)
+        reader.small[i]["_unusable"] = unusable
+        if i == 0:
+            ref.update(_run_ref(chunk))
+        else:
+            if not ref:
+                reader.full_dict(0)
+            _check_same_run(p, files[0], chunk, ref)
+        if i > 0 and (i - 1) not in pair_checked and chunk.images is not None:
+            prev = _images(reader, i - 1, slice(-overlap, None))
+            if prev is not None:
+                cur = np.asarray(chunk.images[:overlap], dtype=np.float32)
+                if prev.shape != cur.shape or not np.abs(prev - cur).max() <= IMAGE_ATOL:
+                    raise ChunkFileError(
+                        f"chunk file {p}: its first {overlap} frames are not the last {overlap} of {files[i - 1].name} "
+                        f"(cached 'images'), while the first chunks of the folder overlap by {overlap}: the chunk "
+                        f"folder mixes runs (one folder must hold the chunk files of one run)")
+            pair_checked.add(i - 1)
+
+    return check
+
+
+def scan_chunk_run(folder: str | os.PathLike, overlap: int | None = None,
+                   max_cache_bytes: int = DEFAULT_CACHE_BYTES, hot_keys: tuple[str, ...] = HOT_KEYS) -> ChunkRun:
+    """Read, check and describe a chunk folder; see the module docstring.
+
+    :param overlap: the overlap the user expects, in frames, or None to infer it.
+    :param max_cache_bytes: keep the chunk dicts in memory when the files total at most
+        this; above it the run is streamed (each file read once, when its pairs need it;
+        its values checked then, and a failed check refuses the run at its end).
+    :param hot_keys: the arrays a streamed chunk reads into memory (the others are mapped).
+    :raises ChunkFileError: a missing, truncated, malformed or foreign chunk file (named).
+    :raises OverlapMismatchError: ``overlap`` disagrees with the cached images (both numbers).
+    :raises ValueError: ``overlap`` outside [1, chunk size), or no overlap can be known.
+    """
+    folder = Path(folder)
+    files = list_chunk_files(folder)
+    total = sum(p.stat().st_size for p in files)
+    reader = _Reader(files, keep=total <= int(max_cache_bytes), hot_keys=hot_keys)
+    streamed = not reader.keep and int(max_cache_bytes) > 0
+    counts, per_pair, ref = (_scan_streamed if streamed else _scan_in_memory)(files, reader)
     chunk_size = counts[0]
     if chunk_size < 2:
         raise ChunkFileError(f"chunk file {files[0]} has {chunk_size} frame: a chunk needs at least 2 frames "
@@ -379,9 +587,14 @@ def scan_chunk_run(folder: str | os.PathLike, overlap: int | None = None,
             f"chunk files in {folder} have frame counts {counts[:6]}{'...' if n > 6 else ''}, which do not match "
             f"VGGT-Long chunking with chunk size {chunk_size} and overlap {ov}")
     storage = {f"chunk_{i}": _CachedChunk(reader, i) for i in range(n)}
+    if streamed:
+        reader.check = _stream_check(files, reader, ref, ov, {0} if per_pair and per_pair[0] else set())
+        reader.full_dict(0)                       # chunk 0: the run's reference (and chunk 1 read ahead)
+    hw = ref["hw"]
     log.info("chunk folder %s: %d chunks of %d frames, overlap %d (%s), %d frames, %dx%d point maps%s", folder, n,
-             chunk_size, ov, source, n_frames, *ref["hw"], "" if reader.keep else
-             f"; {total / 2 ** 20:.0f} MiB of files: re-read per pair")
-    return ChunkRun(folder=folder, files=files, frame_counts=counts, image_shape=ref["hw"], chunk_size=chunk_size,
+             chunk_size, ov, source, n_frames, *hw, "" if reader.keep else
+             f"; {total / 2 ** 20:.0f} MiB of files: " + ("streamed, each read once" if streamed else
+                                                           "re-read per pair"))
+    return ChunkRun(folder=folder, files=files, frame_counts=counts, image_shape=hw, chunk_size=chunk_size,
                     overlap=ov, overlap_source=source, overlap_note=note, n_frames=n_frames, windows=windows,
-                    storage=storage, reads=reader.reads, cached=reader.keep)
+                    storage=storage, reads=reader.reads, cached=reader.keep, streamed=streamed, _reader=reader)

@@ -1,0 +1,259 @@
+"""realign at real size: wall time and peak RSS against the floor of reading every chunk file once.
+
+Rows, each run in a fresh child process (its peak RSS is the child's own ``ru_maxrss``), all
+rows' repeats in one seeded shuffled order, medians reported with each row's ratio to the
+read floor of the same run:
+
+* **read floor**: ``np.load`` of every chunk file once, nothing else;
+* **realign host**: ``vggt-align realign DIR --no-sgia`` (VGGT-Long's IRLS, numba path);
+* **realign SGIA**: ``vggt-align realign DIR --sgia`` (the global solve);
+* **realign writing PLYs**: ``--no-sgia`` with the host's point clouds (``pcd/{i}_pcd.ply``,
+  ``combined_pcd.ply``); only when realign can write them (``--no-pcd`` in its options,
+  issue #19), else the row is skipped with the reason;
+* with ``--long DIR`` once each: the read floor and ``realign --no-sgia`` of a long cache
+  (KITTI 00's length: 4,541 frames, 151 chunks, ~24 GB at 154x518);
+* with ``--fidelity N``: the first N chunks realigned with the compiled path's exact
+  element-by-element float32 sums at every size (``irls.EXACT_SUM_MAX`` raised) against the
+  default (blocked sums above 65,536 correspondences): the largest camera-position
+  difference over the path length.
+
+The chunk files are read once before timing (the page cache is then warm for every row
+alike).  BLAS runs single-threaded (``OPENBLAS_NUM_THREADS=1`` unless set).
+
+    vggt-align simulate --height 154 --width 518 --out /work/scratch/scale/k07
+    python benchmarks/bench_realign_scale.py --cache /work/scratch/scale/k07 [--repeats 3] \\
+        [--long /work/scratch/scale/k00] [--fidelity 8] [--json benchmarks/results/realign_scale.json]
+    python benchmarks/bench_realign_scale.py --quick --out OUT      # a small simulated cache, < 1 min
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import random
+import resource
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+HERE = Path(__file__).resolve()
+GiB = 1024 ** 3
+
+
+# --------------------------------------------------------------------------- child side
+def _child(spec: dict) -> dict:
+    """Run one measurement in this process; return seconds and peak RSS (bytes)."""
+    t0 = time.perf_counter()
+    if spec["kind"] == "read":
+        files = sorted(Path(spec["cache"]).glob("chunk_*.npy"), key=lambda p: int(p.stem.split("_")[1]))
+        for f in files:
+            d = np.load(f, allow_pickle=True)
+            del d
+    else:
+        import logging
+
+        if spec["kind"] == "exact":
+            import chunk_adapters.align.irls as irls
+
+            irls.EXACT_SUM_MAX = 1 << 62
+        from vggt_align.cli import main
+
+        logging.disable(logging.INFO)
+        rc = main(["realign", spec["cache"], "--out", spec["out"], *spec["args"]])
+        if rc:
+            raise SystemExit(f"realign exited {rc}")
+    seconds = time.perf_counter() - t0
+    return {"seconds": seconds, "peak_rss_bytes": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024}
+
+
+def _run_child(spec: dict) -> dict:
+    r = subprocess.run([sys.executable, str(HERE), "--child", json.dumps(spec)], capture_output=True, text=True)
+    if r.returncode != 0:
+        raise RuntimeError(f"{spec['kind']} failed: {r.stderr[-2000:]}")
+    return json.loads(r.stdout.strip().splitlines()[-1])
+
+
+# --------------------------------------------------------------------------- parent side
+def _pcd_supported() -> bool:
+    r = subprocess.run([sys.executable, "-m", "vggt_align.cli", "realign", "--help"], capture_output=True, text=True)
+    return "--no-pcd" in r.stdout
+
+
+def _cache_facts(cache: Path) -> dict:
+    files = list(cache.glob("chunk_*.npy"))
+    from chunk_adapters.io.npy_index import ArrayRef, index_chunk_file
+
+    idx = index_chunk_file(cache / "chunk_0.npy") or {}
+    wp = idx.get("world_points")
+    return {"path": str(cache), "files": len(files), "bytes": sum(f.stat().st_size for f in files),
+            "point_map": list(wp.shape[1:3]) if isinstance(wp, ArrayRef) else None}
+
+
+def _warm(cache: Path) -> None:
+    for f in cache.glob("chunk_*.npy"):
+        with open(f, "rb") as fh:
+            while fh.read(1 << 24):
+                pass
+
+
+def _rows(pcd: bool) -> dict[str, dict]:
+    no_pcd = ["--no-pcd"] if pcd else []
+    rows = {"read floor": {"kind": "read"},
+            "realign host (--no-sgia)": {"kind": "realign", "args": ["--no-sgia", *no_pcd]},
+            "realign SGIA (--sgia, global)": {"kind": "realign", "args": ["--sgia", *no_pcd]}}
+    if pcd:
+        rows["realign writing PLYs (--no-sgia, point clouds)"] = {"kind": "realign", "args": ["--no-sgia"]}
+    return rows
+
+
+def _stats(runs: list[dict], key: str) -> dict:
+    v = [r[key] for r in runs]
+    q = statistics.quantiles(v, n=4) if len(v) >= 2 else [v[0]] * 3
+    return {"median": statistics.median(v), "q1": q[0], "q3": q[2], "min": min(v), "max": max(v), "n": len(v)}
+
+
+def measure(cache: Path, repeats: int, seed: int, work: Path) -> dict:
+    pcd = _pcd_supported()
+    rows = _rows(pcd)
+    plan = [name for name in rows for _ in range(repeats)]
+    random.Random(seed).shuffle(plan)
+    runs: dict[str, list[dict]] = {name: [] for name in rows}
+    _warm(cache)
+    for k, name in enumerate(plan):
+        spec = dict(rows[name], cache=str(cache), out=str(work / f"out_{k}"))
+        res = _run_child(spec)
+        runs[name].append(res)
+        print(f"  [{k + 1}/{len(plan)}] {name}: {res['seconds']:.1f} s, {res['peak_rss_bytes'] / GiB:.2f} GiB",
+              file=sys.stderr)
+    out = {name: {"seconds": _stats(r, "seconds"), "peak_rss_bytes": _stats(r, "peak_rss_bytes"), "runs": r}
+           for name, r in runs.items()}
+    if not pcd:
+        out["realign writing PLYs (--no-sgia, point clouds)"] = {
+            "skipped": "this realign writes no point clouds (no --no-pcd option): needs issue #19 (dense "
+                       "reconstruction); rerun this benchmark once it is merged"}
+    return {"order": plan, "rows": out}
+
+
+def measure_long(cache: Path, work: Path) -> dict:
+    _warm(cache)
+    read = _run_child({"kind": "read", "cache": str(cache)})
+    args = ["--no-sgia"] + (["--no-pcd"] if _pcd_supported() else [])
+    t0 = time.perf_counter()
+    real = _run_child({"kind": "realign", "cache": str(cache), "out": str(work / "long"), "args": args})
+    diag = json.loads((work / "long" / "diagnostics.json").read_text())
+    return {"cache": _cache_facts(cache), "read floor": read, "realign host (--no-sgia)": real,
+            "ratio": real["seconds"] / read["seconds"], "wall_with_start": time.perf_counter() - t0,
+            "n_frames": diag["n_frames"], "n_chunks": diag["n_chunks"], "chunk_reads": sorted(set(diag["chunk_reads"]))}
+
+
+def measure_fidelity(cache: Path, n_chunks: int, work: Path) -> dict:
+    sub = work / "fidelity_chunks"
+    sub.mkdir(parents=True, exist_ok=True)
+    for i in range(n_chunks):
+        link = sub / f"chunk_{i}.npy"
+        if not link.exists():
+            link.symlink_to((cache / f"chunk_{i}.npy").resolve())
+    res = {}
+    for kind in ("realign", "exact"):
+        out = work / f"fidelity_{kind}"
+        res[kind] = _run_child({"kind": kind, "cache": str(sub), "out": str(out), "args": ["--no-sgia"]})
+        res[kind]["poses"] = str(out / "camera_poses.txt")
+    P = np.loadtxt(res["realign"]["poses"])[:, [3, 7, 11]]
+    Q = np.loadtxt(res["exact"]["poses"])[:, [3, 7, 11]]
+    length = float(np.linalg.norm(np.diff(Q, axis=0), axis=1).sum())
+    return {"chunks": n_chunks, "path_length": length,
+            "max_position_difference_over_path_length": float(np.abs(P - Q).max() / length),
+            "seconds_blocked": res["realign"]["seconds"], "seconds_exact": res["exact"]["seconds"]}
+
+
+def table(result: dict) -> str:
+    rows = result["rows"]
+    floor = rows["read floor"]["seconds"]["median"]
+    lines = ["| run | wall [s] median [IQR] | ratio to the read floor | peak RSS [GiB] |", "|---|---|---|---|"]
+    for name, r in rows.items():
+        if "skipped" in r:
+            lines.append(f"| {name} | skipped: {r['skipped']} | | |")
+            continue
+        s = r["seconds"]
+        lines.append(f"| {name} | {s['median']:.1f} [{s['q1']:.1f}-{s['q3']:.1f}] | {s['median'] / floor:.2f} | "
+                     f"{r['peak_rss_bytes']['median'] / GiB:.2f} |")
+    long = result.get("long")
+    if long:
+        lines.append(f"| KITTI-00 length ({long['n_frames']} frames, {long['n_chunks']} chunks, "
+                     f"{long['cache']['bytes'] / 1e9:.1f} GB): read floor | {long['read floor']['seconds']:.1f} | 1.00 | "
+                     f"{long['read floor']['peak_rss_bytes'] / GiB:.2f} |")
+        lines.append(f"| KITTI-00 length: realign host (--no-sgia) | {long['realign host (--no-sgia)']['seconds']:.1f} | "
+                     f"{long['ratio']:.2f} | {long['realign host (--no-sgia)']['peak_rss_bytes'] / GiB:.2f} |")
+    return "\n".join(lines)
+
+
+def _quick_cache(work: Path) -> Path:
+    from chunk_adapters.sim.model import SimConfig
+    from chunk_adapters.sim.run import simulate_chunks
+
+    cache = work / "quick_chunks"
+    simulate_chunks(cache, max_frames=150, config=SimConfig(height=42, width=136, seed=0))
+    return cache
+
+
+def main(argv=None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--cache", type=Path, default=None, help="chunk folder (vggt-align simulate --height 154 --width 518)")
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--long", type=Path, default=None, help="a long chunk folder (KITTI 00's length), run once")
+    ap.add_argument("--fidelity", type=int, default=0, metavar="N", help="exact-sum comparison on the first N chunks")
+    ap.add_argument("--json", type=Path, default=HERE.parent / "results" / "realign_scale.json")
+    ap.add_argument("--quick", action="store_true", help="a small simulated cache, 2 repeats (CI)")
+    ap.add_argument("--out", type=Path, default=None, help="with --quick: folder for the JSON")
+    args = ap.parse_args(argv)
+    if args.child is not None:
+        print(json.dumps(_child(json.loads(args.child))))
+        return {}
+    with tempfile.TemporaryDirectory(prefix="bench-realign-") as tmp:
+        work = Path(tmp)
+        if args.quick:
+            cache, repeats = _quick_cache(work), 2
+            json_path = (args.out or work) / "realign_scale.json"
+        elif args.cache is None:
+            ap.error("--cache is required (or --quick)")
+        else:
+            cache, repeats, json_path = args.cache, args.repeats, args.json
+        t0 = time.perf_counter()
+        result = {"command": " ".join([Path(sys.argv[0]).name, *(argv if argv is not None else sys.argv[1:])]),
+                  "created": time.strftime("%Y-%m-%d %H:%M:%S"), "quick": args.quick,
+                  "machine": {"platform": platform.platform(), "cpus": os.cpu_count(),
+                              "loadavg_start": list(os.getloadavg())},
+                  "cache": _cache_facts(cache), "repeats": repeats, "seed": args.seed}
+        result.update(measure(cache, repeats, args.seed, work))
+        if args.long is not None:
+            result["long"] = measure_long(args.long, work)
+        if args.fidelity:
+            result["fidelity"] = measure_fidelity(cache, args.fidelity, work)
+        result["seconds"] = time.perf_counter() - t0
+        result["machine"]["loadavg_end"] = list(os.getloadavg())
+        result["markdown"] = table(result)
+        json_path.parent.mkdir(parents=True, exist_ok=True)
+        json_path.write_text(json.dumps(result, indent=1))
+    print(result["markdown"])
+    if "fidelity" in result:
+        f = result["fidelity"]
+        print(f"\nfidelity, first {f['chunks']} chunks: exact element-by-element float32 sums vs blocked sums: "
+              f"max camera-position difference {f['max_position_difference_over_path_length']:.2e} of the path length")
+    print(f"\nwritten {json_path}")
+    return result
+
+
+if __name__ == "__main__":
+    main()
