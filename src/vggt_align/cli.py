@@ -1,4 +1,4 @@
-"""``vggt-align``: simulate, realign, eval and demo."""
+"""``vggt-align``: simulate, realign, eval, demo and batch."""
 
 from __future__ import annotations
 
@@ -143,6 +143,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--overlap", type=_positive_int, default=DEFAULT_OVERLAP)
     p.add_argument("--seed", type=_seed, default=0)
     p.add_argument("--no-plots", action="store_true")
+
+    p = sub.add_parser("batch", help="realign + eval of many sequences and methods, as tasks on Ray",
+                       description="Run realign and eval for every sequence of MANIFEST (TOML or CSV: name, chunk "
+                       "folder, ground-truth poses, options) and every requested method (host, sgia-global, "
+                       "sgia-sequential, sgia-online) as tasks on Ray; one failing sequence does not stop the "
+                       "others; finished tasks are skipped on a rerun. Writes results.csv, results.md and each "
+                       "task's plots under --out. Needs the [batch] extra (ray). See docs/batch.md.")
+    p.add_argument("manifest", type=Path)
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--address", default=None, help="an existing Ray cluster (default: a local Ray on this machine)")
+    p.add_argument("--num-cpus", type=_positive_int, default=None, help="CPUs of the local Ray (default: all)")
+    p.add_argument("--cpus-per-task", type=_positive_float, default=1.0)
+    p.add_argument("--no-plots", action="store_true")
+    p.add_argument("--force", action="store_true", help="rerun tasks that finished before")
     return ap
 
 
@@ -240,10 +254,25 @@ def cmd_demo(args) -> int:
     return 0
 
 
+def cmd_batch(args) -> int:
+    from vggt_align.batch import run_batch
+    from vggt_align.batch.table import to_markdown
+
+    res = run_batch(args.manifest, args.out, address=args.address, num_cpus=args.num_cpus,
+                    cpus_per_task=args.cpus_per_task, plots=not args.no_plots, force=args.force)
+    print(to_markdown(res))
+    print(f"\n{len(res)} tasks: {len(res) - len(res.failed)} ok ({len(res.skipped)} finished before), "
+          f"{len(res.failed)} failed; wrote {args.out / 'results.csv'} and {args.out / 'results.md'}")
+    for r in res.failed:
+        print(f"failed: {r['sequence']} / {r['method']}: {r.get('error')}", file=sys.stderr)
+    return 1 if res.failed else 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     _setup_logging(args.verbose, args.quiet)
-    handler = {"simulate": cmd_simulate, "realign": cmd_realign, "eval": cmd_eval, "demo": cmd_demo}[args.command]
+    handler = {"simulate": cmd_simulate, "realign": cmd_realign, "eval": cmd_eval, "demo": cmd_demo,
+               "batch": cmd_batch}[args.command]
     try:
         return handler(args)
     except (ValueError, OSError, RuntimeError) as exc:

@@ -524,8 +524,8 @@ def _stream_check(files: list[Path], reader: _Reader, ref: dict, overlap: int, p
             _check_same_run(p, files[0], chunk, ref)
         if i > 0 and (i - 1) not in pair_checked and chunk.images is not None:
             prev = _images(reader, i - 1, slice(-overlap, None))
-            if prev is not None:
-                cur = np.asarray(chunk.images[:overlap], dtype=np.float32)
+            if prev is not None:   # read copies of both overlaps (touching the mapped images would keep them resident)
+                cur = np.asarray(_images(reader, i, slice(0, overlap)), dtype=np.float32)
                 if prev.shape != cur.shape or not np.abs(prev - cur).max() <= IMAGE_ATOL:
                     raise ChunkFileError(
                         f"chunk file {p}: its first {overlap} frames are not the last {overlap} of {files[i - 1].name} "
