@@ -41,6 +41,7 @@ import tempfile
 import time
 from pathlib import Path
 
+import cli_options
 import numpy as np
 
 for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
@@ -206,6 +207,10 @@ def _quick_cache(work: Path) -> Path:
     return cache
 
 
+#: What ``--quick`` changes (CI): a small simulated cache is made in a temporary folder.
+QUICK = {"repeats": 2}
+
+
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
@@ -214,22 +219,18 @@ def main(argv=None) -> dict:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--long", type=Path, default=None, help="a long chunk folder (KITTI 00's length), run once")
     ap.add_argument("--fidelity", type=int, default=0, metavar="N", help="exact-sum comparison on the first N chunks")
-    ap.add_argument("--json", type=Path, default=HERE.parent / "results" / "realign_scale.json")
-    ap.add_argument("--quick", action="store_true", help="a small simulated cache, 2 repeats (CI)")
-    ap.add_argument("--out", type=Path, default=None, help="with --quick: folder for the JSON")
-    args = ap.parse_args(argv)
+    args, out = cli_options.parse_run_args(ap, argv, QUICK, quick_help="a small simulated cache, 2 repeats (CI)")
     if args.child is not None:
         print(json.dumps(_child(json.loads(args.child))))
         return {}
     with tempfile.TemporaryDirectory(prefix="bench-realign-") as tmp:
         work = Path(tmp)
         if args.quick:
-            cache, repeats = _quick_cache(work), 2
-            json_path = (args.out or work) / "realign_scale.json"
+            cache, repeats = _quick_cache(work), args.repeats
         elif args.cache is None:
             ap.error("--cache is required (or --quick)")
         else:
-            cache, repeats, json_path = args.cache, args.repeats, args.json
+            cache, repeats = args.cache, args.repeats
         t0 = time.perf_counter()
         result = {"command": " ".join([Path(sys.argv[0]).name, *(argv if argv is not None else sys.argv[1:])]),
                   "created": time.strftime("%Y-%m-%d %H:%M:%S"), "quick": args.quick,
@@ -244,8 +245,7 @@ def main(argv=None) -> dict:
         result["seconds"] = time.perf_counter() - t0
         result["machine"]["loadavg_end"] = list(os.getloadavg())
         result["markdown"] = table(result)
-        json_path.parent.mkdir(parents=True, exist_ok=True)
-        json_path.write_text(json.dumps(result, indent=1))
+        json_path = cli_options.write_json(out, "realign_scale.json", result, indent=1)
     print(result["markdown"])
     if "fidelity" in result:
         f = result["fidelity"]

@@ -19,6 +19,7 @@ EXPECTED = {
     "bench_false_loops.py": ("false_loops.json", {"benchmark", "sequence", "frames", "rows", "quick"}),
     "bench_irls.py": ("irls.json", {"correspondences", "median_s", "speedup_numpy", "scale_error", "quick"}),
     "bench_loop_closure.py": ("loop_closure.json", {"rows", "summary", "sim", "quick"}),
+    "bench_realign_scale.py": ("realign_scale.json", {"cache", "repeats", "rows", "markdown", "quick"}),
     "bench_sgia_accuracy.py": ("sgia_accuracy.json", {"benchmark", "sequences", "sgia_config", "quick"}),
     "bench_sgia_global.py": ("sgia_global.json", {"benchmark", "runs", "summary", "quick"}),
     "bench_sgia_speed.py": ("sgia_speed.json", {"benchmark", "chunk", "rows", "quick"}),
