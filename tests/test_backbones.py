@@ -45,6 +45,7 @@ def test_cached_layouts_are_the_hosts(cache):
         assert isinstance(d["depth"], np.ndarray) and d["depth"].shape == () and is_absent(d["depth"])
         assert 0.0 < float(d["world_points_conf"].min()) and float(d["world_points_conf"].max()) < 1.0   # sigmoid
         assert not np.allclose(d["extrinsic"][0], np.eye(4))              # Pi3: no camera at the origin
+        assert d["extrinsic"].dtype == np.float32                         # Pi3's tensor, as the real host caches it
     else:
         assert d["intrinsic"].shape == (CHUNK, 3, 3) and d["depth_conf"] is None
         assert d["mask"].shape == (CHUNK, 21, 70, 1) and d["mask"].dtype == bool

@@ -7,9 +7,10 @@ and the way the host caches it (``cached``), following the hosts' code:
 * ``pi3``: VGGT-Long's ``Pi3Adapter`` (``base_models/base_model.py``): ``world_points`` =
   Pi3's ``points``, ``world_points_conf`` = ``sigmoid(conf)`` (in (0, 1); here ``1 - 1/c`` of
   the VGGT confidence c >= 1, the same order), ``extrinsic`` = ``camera_poses`` (camera-to-world
-  4x4), ``intrinsic``, ``depth``, ``depth_conf``, ``mask`` None; VGGT-Long caches
-  ``np.squeeze(None)`` (a 0-d object array) as ``depth``.  Pi3 does not put the first camera at
-  the origin: each chunk's frame is moved by a seeded rigid transform.
+  4x4, float32 as the real host caches Pi3's tensor), ``intrinsic``, ``depth``, ``depth_conf``,
+  ``mask`` None; VGGT-Long caches ``np.squeeze(None)`` (a 0-d object array) as ``depth``.  Pi3
+  does not put the first camera at the origin: each chunk's frame is moved by a seeded rigid
+  transform.
 * ``mapanything``: ``MapAnythingAdapter``: metric points, poses (camera-to-world), intrinsics,
   ``depth`` (``depth_z``), ``mask`` (F,H,W,1) bool, ``depth_conf`` None.  A metric model has no
   per-chunk scale to speak of: :data:`FORMAT_SIM_SETTINGS` gives the simulator settings the
@@ -78,8 +79,8 @@ def model_output(d: dict, fmt: str) -> Any:
         T = _pi3_frame(d)
         moved = (pts.astype(np.float64) @ T[:3, :3].T + T[:3, 3]).astype(np.float32)
         return {"world_points": moved, "world_points_conf": (1.0 - 1.0 / np.maximum(conf, 1.0 + 1e-6)).astype(np.float32),
-                "extrinsic": np.einsum("ij,fjk->fik", T, c2w), "intrinsic": None, "depth": None, "depth_conf": None,
-                "images": images, "mask": None, "sim_meta": d.get("sim_meta")}
+                "extrinsic": np.einsum("ij,fjk->fik", T, c2w).astype(np.float32), "intrinsic": None, "depth": None,
+                "depth_conf": None, "images": images, "mask": None, "sim_meta": d.get("sim_meta")}
     if fmt == "mapanything":
         sky = conf <= 1.0 + 1e-3
         return {"world_points": pts, "world_points_conf": conf, "extrinsic": c2w,
