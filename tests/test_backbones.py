@@ -133,3 +133,23 @@ def test_cached_helper_matches_the_simulate_command(tmp_path, gt):
     c = cached(d, "pi3")
     assert is_absent(c["depth"]) and c["world_points"].dtype == np.float32
     assert Path(tmp_path).exists()
+
+
+#: ATE RMSE (m, Sim(3) Umeyama) of the real VGGT-Long's camera_poses.txt with ``Weights.model: Pi3`` on the
+#: simulated KITTI 07 (tests/data/vggt_long_pi3_kitti07/README.md): the host alone and with SGIA (global mode)
+REAL_VGGT_LONG_PI3_ATE = {"host": 16.044, "sgia": 1.011}
+
+
+def test_realign_of_the_simulated_pi3_run_gives_the_real_hosts_ate(tmp_path):
+    """The cache the real host wrote is the simulator's Pi3 cache but for its loader's images and a
+    float32 round trip of the confidence (<= 6e-8); realign on the regenerated cache gives its ATEs."""
+    out = tmp_path / "chunks"
+    assert cli_main(["-q", "simulate", "--out", str(out), "--chunk-size", "75", "--overlap", "30", "--height", "28",
+                     "--width", "98", "--format", "pi3"]) == 0
+    gt = load_trajectory(None)                                        # the shipped KITTI 07, 1,101 frames
+    host = realign(out, tmp_path / "host")
+    fixed = realign(out, tmp_path / "sgia", sgia=True)
+    assert len(fixed.pairs) == 23 and all(p["sgia"]["source"] == "ground+width" for p in fixed.pairs)
+    assert not np.allclose(host.poses[0], np.eye(4), atol=1e-3)        # chunk 0's frame is Pi3's own
+    assert ate_rmse(gt, host.poses) == pytest.approx(REAL_VGGT_LONG_PI3_ATE["host"], abs=0.002)
+    assert ate_rmse(gt, fixed.poses) == pytest.approx(REAL_VGGT_LONG_PI3_ATE["sgia"], abs=0.01)
