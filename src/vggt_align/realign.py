@@ -14,8 +14,12 @@ in-tree loop: masked Umeyama on depth, model outputs formed from the chunk files
 * ``intrinsic.txt``: the host's ``fx fy cx cy`` per frame,
 * ``diagnostics.json``: the run (chunk size, overlap and where it came from, reads per
   chunk file), the host and its options, one record per pair (pair, s_host, s_final,
-  source, alpha, host_method, ...), the hook-fallback counts (``hook_stats``) and the
-  pairs whose host alignment fell back (``host_fallbacks``).
+  source, alpha, host_method, ...), the hook-fallback counts (``hook_stats``), the
+  pairs whose host alignment fell back (``host_fallbacks``), the point clouds (``pcd``) and
+  the seam consistency per pair (``seams``, :mod:`vggt_align.dense.seams`),
+* the host's point clouds (unless ``pcd=False``; :mod:`vggt_align.dense.export`): VGGT-Long's
+  ``pcd/{i}_pcd.ply``, ``pcd/combined_pcd.ply`` and ``camera_poses.ply``, or SwiftVGGT's
+  ``points_3d.ply``, and ``seams.npz`` (the sampled seam points).
 
 Faults degrade, they do not abort: a VGGT-Long pair whose point maps cannot be aligned
 (no usable pixel, a chunk file that vanished during the run) is aligned on the overlap
@@ -47,6 +51,8 @@ from chunk_adapters.core.trajectory import Trajectory
 from chunk_adapters.io.atomic import atomic_write_json
 from chunk_adapters.io.chunk_run import DEFAULT_CACHE_BYTES, ChunkRun, scan_chunk_run
 from chunk_adapters.io.pose_io import write_intrinsics, write_poses
+from vggt_align.dense.host_rules import point_rule
+from vggt_align.dense.outputs import DenseOutputs
 from vggt_align.realign_hosts import HOSTS, HostOptions, HostRun, PluginSession, ProgressPlugin, run_host
 
 log = logging.getLogger(__name__)
@@ -89,6 +95,7 @@ class RealignResult:
     overlap: int | None = None
     overlap_source: str | None = None  # 'images', 'given' or 'single chunk'
     chunk_reads: list = field(default_factory=list)     # reads per chunk file
+    dense: dict = field(default_factory=dict)           # diagnostics' 'pcd' and 'seams'
 
     @property
     def poses(self) -> np.ndarray:
@@ -153,7 +160,8 @@ def realign(chunk_dir: str | os.PathLike, out_dir: str | os.PathLike, overlap: i
             seed: int = 0, sgia_options: dict | None = None, progress_every: int = 10,
             plugins: Sequence[Any] = (), host: str = "vggt-long",
             host_options: HostOptions | dict | None = None,
-            max_cache_bytes: int = DEFAULT_CACHE_BYTES) -> RealignResult:
+            max_cache_bytes: int = DEFAULT_CACHE_BYTES, pcd: bool = True, pcd_sample_ratio: float | None = None,
+            pcd_conf_coef: float | None = None, pcd_every_chunk: bool = False) -> RealignResult:
     """Align cached chunks (no model) with ``host``'s rule and write the output files.
 
     :param chunk_dir: folder with VGGT-Long chunk files (read only).
@@ -172,6 +180,11 @@ def realign(chunk_dir: str | os.PathLike, out_dir: str | os.PathLike, overlap: i
     :param host_options: :class:`HostOptions` (or its fields as a dict).
     :param max_cache_bytes: keep the chunk dicts in memory (each file read once) when the
         files total at most this; above it each file is read twice (scan, then its pairs).
+    :param pcd: write the host's point clouds (as the host does by default).
+    :param pcd_sample_ratio, pcd_conf_coef: the host's point rule's sample ratio and
+        confidence factor (None: the host's, VGGT-Long 0.015 / 0.75, SwiftVGGT 0.15 / 0.75).
+    :param pcd_every_chunk: VGGT-Long: chunk i to ``pcd/{i}_pcd.ply``, every chunk once (the
+        host's own loop writes chunk 0 twice and the last chunk never; that is the default).
     :raises ChunkFileError: a missing, truncated, malformed or foreign chunk file (named).
     :raises ValueError: a bad argument, overlap or output folder (named, with the value).
     """
@@ -184,6 +197,7 @@ def realign(chunk_dir: str | os.PathLike, out_dir: str | os.PathLike, overlap: i
     if se3:
         options = HostOptions(**{**options.to_dict(), "using_sim3": False})
     options.check(host)
+    point_rule(host, pcd_sample_ratio, pcd_conf_coef)  # a bad ratio or factor fails before any work
     run = scan_chunk_run(chunk_dir, None if overlap is None else int(overlap), max_cache_bytes=max_cache_bytes)
     _check_out_dir(chunk_dir, out_dir)
     sgia_kwargs = None
@@ -194,16 +208,18 @@ def realign(chunk_dir: str | os.PathLike, out_dir: str | os.PathLike, overlap: i
         if camera_height is not None:
             sgia_kwargs["camera_height"] = camera_height
         sgia_kwargs.setdefault("seed", seed)
-    session = PluginSession(n_pairs=run.n_chunks - 1, plugins=plugins, sgia_options=sgia_kwargs,
-                            progress_every=progress_every)
     out_dir.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     # the host loop writes its own files as the host does; they go to a private folder, so
     # out_dir only ever gets realign's files (taken from the pipeline, not from those files)
     work_dir = Path(tempfile.mkdtemp(prefix=".realign-", dir=out_dir))
     try:
+        dense = DenseOutputs(host, work_dir, pcd=pcd, sample_ratio=pcd_sample_ratio, conf_coef=pcd_conf_coef,
+                             seed=seed, every_chunk=pcd_every_chunk)
+        session = PluginSession(n_pairs=run.n_chunks - 1, plugins=[*plugins, *dense.plugins],
+                                sgia_options=sgia_kwargs, progress_every=progress_every)
         host_run = run_host(host, run, work_dir, options, session)
-        return _write_outputs(run, out_dir, host, options, session, host_run, camera_height, t0)
+        return _write_outputs(run, out_dir, host, options, session, host_run, camera_height, t0, dense)
     finally:
         shutil.rmtree(work_dir, ignore_errors=True)
         # The chunks held in memory (up to max_cache_bytes) go now: the host objects that
@@ -215,7 +231,8 @@ def realign(chunk_dir: str | os.PathLike, out_dir: str | os.PathLike, overlap: i
 
 
 def _write_outputs(run: ChunkRun, out_dir: Path, host: str, options: HostOptions, session: PluginSession,
-                   host_run: HostRun, camera_height: float | None, t0: float) -> RealignResult:
+                   host_run: HostRun, camera_height: float | None, t0: float,
+                   dense: DenseOutputs | None = None) -> RealignResult:
     ledger = session.ledger
     stats = ledger.stats_dict()
     pairs = [rec.to_dict() for rec in ledger.pair_list()]
@@ -237,6 +254,7 @@ def _write_outputs(run: ChunkRun, out_dir: Path, host: str, options: HostOptions
     write_poses(out_dir / "poses_kitti.txt", poses, fmt="kitti")
     if host_run.intrinsics is not None:
         write_intrinsics(out_dir / "intrinsic.txt", host_run.intrinsics)
+    dense_info = {} if dense is None else dense.write(run, host_run, out_dir, metric, trajectory.unit.value)
     seconds = time.perf_counter() - t0
     result = RealignResult(out_dir=out_dir, trajectory=trajectory, chunk_windows=run.windows, pairs=pairs,
                            loops=loops, seconds=seconds, metric_scale=metric, stats=stats, host=host,
@@ -251,5 +269,7 @@ def _write_outputs(run: ChunkRun, out_dir: Path, host: str, options: HostOptions
         "se3": not options.using_sim3, "alpha": (session.sgia_options or {}).get("alpha"),
         "camera_height": camera_height, "metric_scale": metric, "seconds": seconds, "hook_stats": stats,
         "host_fallbacks": result.host_fallbacks, "sgia_global": session.sgia_global, "pairs": pairs, "loops": loops,
+        **dense_info,
     })
+    result.dense = dense_info
     return result

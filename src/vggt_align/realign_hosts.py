@@ -30,6 +30,7 @@ import numpy as np
 from chunk_adapters.align.loop_closure import parse_loop_chunk_filename
 from chunk_adapters.core.hookspecs import hookimpl
 from chunk_adapters.core.records import Ledger
+from chunk_adapters.core.sim3 import Sim3
 from chunk_adapters.core.trajectory import Trajectory
 from chunk_adapters.hosts import registry as manager
 from chunk_adapters.io.chunk_run import ChunkRun
@@ -104,11 +105,16 @@ class HostRun:
         intrinsics: (N,3,3) the host's intrinsics per frame (pixels), or None.
         pose_layout: the layout of the host's own ``camera_poses.txt`` ('vggt_long' 16 numbers,
             'kitti' 12).
+        chunk_transforms: per chunk, the final Sim(3) chunk -> chunk 0's frame (the host's
+            accumulated ``sim3_list``; entry 0 the identity).
+        pipeline: the host object after its run (exports that read its state, e.g. SwiftVGGT's points).
     """
 
     trajectory: Trajectory
     intrinsics: np.ndarray | None = None
     pose_layout: str = "vggt_long"
+    chunk_transforms: list = field(default_factory=list)
+    pipeline: Any = None
 
 
 class ProgressPlugin:
@@ -204,7 +210,12 @@ def run_vggt_long(run: ChunkRun, work_dir: Path, options: HostOptions, session: 
         rec.host_method = "irls" if fb is None else fb["method"]
         rec.host_note = None if fb is None else fb["reason"]
     return HostRun(trajectory=Trajectory(pipeline.camera_poses()), intrinsics=pipeline.frame_intrinsics(),
-                   pose_layout="vggt_long")
+                   pose_layout="vggt_long", chunk_transforms=_chunk_transforms(pipeline.sim3_list), pipeline=pipeline)
+
+
+def _chunk_transforms(accumulated: Sequence) -> list[Sim3]:
+    """[identity, T_1, ..., T_{n-1}]: chunk k -> chunk 0 from a host's accumulated ``(s, R, t)`` list."""
+    return [Sim3()] + [Sim3.from_tuple(x) for x in accumulated]
 
 
 def _loop_folder(chunk_dir: Path, given: str | None) -> Path:
@@ -256,7 +267,8 @@ def run_swiftvggt(run: ChunkRun, work_dir: Path, options: HostOptions, session: 
     for rec in session.ledger.pair_list():
         rec.host_method = "umeyama"
     return HostRun(trajectory=Trajectory(pipeline.camera_poses()), intrinsics=pipeline.frame_intrinsics(),
-                   pose_layout="kitti")
+                   pose_layout="kitti", chunk_transforms=_chunk_transforms(pipeline.aligned_sim3_list),
+                   pipeline=pipeline)
 
 
 #: host name -> runner(run, work_dir, options, session) -> HostRun

@@ -41,6 +41,7 @@ from scipy.spatial.transform import Rotation
 
 from chunk_adapters.core.chunking import chunk_windows
 from chunk_adapters.io.pose_io import read_poses
+from chunk_adapters.sim.scene import OBSTACLE_HEIGHT, SKY, FrameScene, cast_rays
 
 log = logging.getLogger(__name__)
 
@@ -274,39 +275,27 @@ class SimulatedModel:
     def _occluded(self, frame: int) -> bool:
         return any(a <= frame < b for a, b in self.config.occluded_frames)
 
+    def frame_scene(self, frame: int) -> FrameScene:
+        """The true surfaces of ``frame`` in its camera coordinates (metres), see :mod:`chunk_adapters.sim.scene`."""
+        c = self.config
+        phase = 2 * np.pi * self._arc[frame] / c.facade_period
+        occluder = 3.0 + 2.0 * ((frame * 0.618) % 1.0) if self._occluded(frame) else None
+        return FrameScene(down=self._down[frame], road_height=float(self._road_height[frame]),
+                          right=c.facade_distance + c.facade_amplitude * np.sin(phase),
+                          left=c.facade_distance + c.facade_amplitude * np.cos(0.7 * phase + 1.0),
+                          facade_top_y=c.camera_height - c.facade_height, occluder_z=occluder,
+                          occluder_top_y=c.camera_height - OBSTACLE_HEIGHT)
+
     def render_frame(self, frame: int):
         """True geometry of one frame in its camera coordinates.
 
         :return: (depth (H,W) metres along z, label (H,W) int8: 0 ground, 1 facade, 2 sky,
             3 obstacle)
         """
-        c = self.config
-        d = self._rays
-        s = self._arc[frame]
-        phase = 2 * np.pi * s / c.facade_period
-        d_right = c.facade_distance + c.facade_amplitude * np.sin(phase)
-        d_left = c.facade_distance + c.facade_amplitude * np.cos(0.7 * phase + 1.0)
-        big = np.inf
-        down = self._down[frame]
-        along_down = d @ down
-        with np.errstate(divide="ignore", invalid="ignore"):
-            t_ground = np.where(along_down > 1e-9, self._road_height[frame] / along_down, big)
-            t_right = np.where(d[..., 0] > 1e-9, d_right / d[..., 0], big)
-            t_left = np.where(d[..., 0] < -1e-9, -d_left / d[..., 0], big)
-        t_wall = np.minimum(t_right, t_left)
-        wall_y = t_wall * d[..., 1]
-        t_wall = np.where(wall_y >= c.camera_height - c.facade_height, t_wall, big)
-        depth = np.minimum(t_ground, t_wall)
-        label = np.where(t_ground <= t_wall, 0, 1).astype(np.int8)
-        if self._occluded(frame):
-            z_occ = 3.0 + 2.0 * ((frame * 0.618) % 1.0)
-            occ_y = z_occ * d[..., 1]
-            hit = (occ_y >= c.camera_height - 3.5) & (z_occ < depth)
-            depth = np.where(hit, z_occ, depth)
-            label = np.where(hit, 3, label).astype(np.int8)
-        sky = ~np.isfinite(depth) | (depth > c.max_depth)
-        depth = np.where(sky, c.max_depth, depth)
-        label = np.where(sky, 2, label).astype(np.int8)
+        depth, label = cast_rays(self.frame_scene(frame), self._rays)
+        sky = ~np.isfinite(depth) | (depth > self.config.max_depth)
+        depth = np.where(sky, self.config.max_depth, depth)
+        label = np.where(sky, SKY, label).astype(np.int8)
         return depth, label
 
     # ---------------------------------------------------------------- chunks
