@@ -118,6 +118,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="SGIA scale rule: one robust solve over all chunks (default), the paper's pairwise "
                    "ratio, or the fixed-lag streaming solve")
     p.add_argument("--seed", type=_seed, default=0)
+    _add_pcd_options(p)
 
     p = sub.add_parser("eval", help="ATE / RPE / per-chunk scale ratio of an estimate against ground truth",
                        description="Evaluate an estimated trajectory (KITTI 12-number, VGGT-Long 16-number or TUM) "
@@ -144,6 +145,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=_seed, default=0)
     p.add_argument("--no-plots", action="store_true")
     return ap
+
+
+def _add_pcd_options(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("point clouds (the host's files: VGGT-Long pcd/{i}_pcd.ply, pcd/combined_pcd.ply, "
+                             "camera_poses.ply; SwiftVGGT points_3d.ply)")
+    g.add_argument("--no-pcd", dest="pcd", action="store_false", help="write no point cloud")
+    g.add_argument("--pcd-sample-ratio", type=_checked(_float, "a number in (0, 1]", lambda v: 0.0 < v <= 1.0,
+                                                       "in (0, 1]"), default=None,
+                   help="fraction of the confident points kept (VGGT-Long 0.015, SwiftVGGT 0.15); seeded by --seed")
+    g.add_argument("--pcd-conf-coef", type=_nonneg_float, default=None,
+                   help="keep points with confidence >= this times the mean confidence (0.75)")
+    g.add_argument("--pcd-every-chunk", action="store_true",
+                   help="VGGT-Long: chunk i to pcd/{i}_pcd.ply, every chunk once (VGGT-Long's own loop writes chunk "
+                        "0 twice and the last chunk never; its layout is the default)")
 
 
 def _setup_logging(verbose: int, quiet: bool) -> None:
@@ -190,7 +205,9 @@ def cmd_realign(args) -> int:
                           loop_dir=None if args.loop_dir is None else str(args.loop_dir))
     res = realign(args.chunk_dir, args.out, overlap=args.overlap, sgia=args.sgia, alpha=args.alpha,
                   camera_height=args.camera_height, seed=args.seed, host=args.host, host_options=options,
-                  sgia_options={"mode": args.sgia_mode} if args.sgia_mode else None)
+                  sgia_options={"mode": args.sgia_mode} if args.sgia_mode else None, pcd=args.pcd,
+                  pcd_sample_ratio=args.pcd_sample_ratio, pcd_conf_coef=args.pcd_conf_coef,
+                  pcd_every_chunk=args.pcd_every_chunk)
     n_fb = res.n_sgia_fallbacks
     how = {"images": "read from the cached images", "given": "as given (the cached images cannot tell)",
            "single chunk": "single chunk"}.get(res.overlap_source, res.overlap_source)
@@ -201,6 +218,12 @@ def cmd_realign(args) -> int:
     host = ", ".join(f"pair {f['pair']} ({f['method']})" for f in res.host_fallbacks)
     print(f"fallbacks: hooks {res.n_hook_fallbacks} ({hooks}); host alignment {len(res.host_fallbacks)} of "
           f"{len(res.pairs)} pairs{': ' + host if host else ''}; details in {res.out_dir / 'diagnostics.json'}")
+    pcd, seams = res.dense.get("pcd"), res.dense.get("seams") or {}
+    if pcd:
+        print(f"point cloud: {pcd['points']} points in {', '.join(pcd['files'][-2:])} ({pcd['unit']})")
+    if seams.get("median") is not None:
+        print(f"seams: median pixel distance between neighbouring chunks {seams['median']:.4g} {seams['unit']} "
+              f"(per seam in diagnostics.json)")
     return 0
 
 

@@ -17,7 +17,7 @@ in-tree loop: masked Umeyama on depth, model outputs formed from the chunk files
   source, alpha, host_method, ...), the hook-fallback counts (``hook_stats``), the
   pairs whose host alignment fell back (``host_fallbacks``), the point clouds (``pcd``) and
   the seam consistency per pair (``seams``, :mod:`vggt_align.dense.seams`),
-* the host's point clouds (unless ``pcd=False``; :mod:`vggt_align.dense.export`): VGGT-Long's
+* the host's point clouds (unless ``pcd=False``; :mod:`vggt_align.dense.outputs`): VGGT-Long's
   ``pcd/{i}_pcd.ply``, ``pcd/combined_pcd.ply`` and ``camera_poses.ply``, or SwiftVGGT's
   ``points_3d.ply``, and ``seams.npz`` (the sampled seam points).
 
@@ -214,7 +214,7 @@ def realign(chunk_dir: str | os.PathLike, out_dir: str | os.PathLike, overlap: i
     # out_dir only ever gets realign's files (taken from the pipeline, not from those files)
     work_dir = Path(tempfile.mkdtemp(prefix=".realign-", dir=out_dir))
     try:
-        dense = DenseOutputs(host, work_dir, pcd=pcd, sample_ratio=pcd_sample_ratio, conf_coef=pcd_conf_coef,
+        dense = DenseOutputs(host, run, work_dir, pcd=pcd, sample_ratio=pcd_sample_ratio, conf_coef=pcd_conf_coef,
                              seed=seed, every_chunk=pcd_every_chunk)
         session = PluginSession(n_pairs=run.n_chunks - 1, plugins=[*plugins, *dense.plugins],
                                 sgia_options=sgia_kwargs, progress_every=progress_every)
@@ -254,7 +254,7 @@ def _write_outputs(run: ChunkRun, out_dir: Path, host: str, options: HostOptions
     write_poses(out_dir / "poses_kitti.txt", poses, fmt="kitti")
     if host_run.intrinsics is not None:
         write_intrinsics(out_dir / "intrinsic.txt", host_run.intrinsics)
-    dense_info = {} if dense is None else dense.write(run, host_run, out_dir, metric, trajectory.unit.value)
+    dense_info = {} if dense is None else dense.write(host_run, out_dir, metric, trajectory.unit.value)
     seconds = time.perf_counter() - t0
     result = RealignResult(out_dir=out_dir, trajectory=trajectory, chunk_windows=run.windows, pairs=pairs,
                            loops=loops, seconds=seconds, metric_scale=metric, stats=stats, host=host,

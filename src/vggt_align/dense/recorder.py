@@ -3,34 +3,32 @@
 :class:`DenseRecorder` is a plugin that answers nothing: on ``post_irls_alignment`` (both
 hosts, every sequential pair, with both chunks in memory) it
 
-* keeps, for VGGT-Long's point rule, the chunk's exported points in the chunk's own frame
-  (confidence filter and seeded sample, :mod:`vggt_align.dense.host_rules`) with their
-  colours, one file per chunk in a spill folder: the chunk files are not read again after the
-  alignment, and only one chunk's points are in memory at a time;
+* hands each chunk, once, in order, to the host's point collector, which keeps what the
+  host's point export needs in a spill folder (:mod:`vggt_align.dense.vggt_long_points`,
+  :mod:`vggt_align.dense.swift_points`): the chunk files are not read again after the alignment;
 * samples the seam: pixels of the pair's shared frames that both chunks keep by the
   confidence rule (up to ``seam_samples`` of them, seeded), as points of chunk a and of chunk
   b in their own frames (:mod:`vggt_align.dense.seams` maps them once the transforms are final).
 
 Chunks the hook never saw (a run of one chunk, a pair whose chunk data could not be read) are
-taken afterwards with :meth:`DenseRecorder.add_chunk`.
+given to the collector afterwards (:mod:`vggt_align.dense.outputs`).
 """
 
 from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
-from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from chunk_adapters.core.hookspecs import hookimpl
 from chunk_adapters.core.prediction import ChunkPrediction
-from vggt_align.dense.host_rules import PointRule, confidence_threshold, confident_mask, host_colours, sample_indices
-from vggt_align.dense.ply import records
+from vggt_align.dense.host_rules import confidence_threshold, confident_mask
 
 log = logging.getLogger(__name__)
 
-__all__ = ["DenseRecorder", "SeamSample", "chunk_points"]
+__all__ = ["DenseRecorder", "SeamSample"]
 
 
 @dataclass
@@ -51,77 +49,41 @@ class SeamSample:
     points_b: np.ndarray
 
 
-def chunk_points(chunk: ChunkPrediction, rule: PointRule, rng: np.random.Generator) -> np.ndarray:
-    """VGGT-Long's exported points of one chunk, in the chunk's frame: (P,) :data:`VERTEX_DTYPE`
-    records in pixel order (confidence >= ``mean(conf) * rule.conf_coef``, finite, then
-    ``int(n * rule.sample_ratio)`` drawn by ``rng``), colours from the chunk's images."""
-    pts = np.asarray(chunk.world_points)
-    conf = np.asarray(chunk.conf)
-    n_pix = int(np.prod(conf.shape))
-    flat = np.flatnonzero(confident_mask(conf, confidence_threshold(conf, rule.conf_coef), pts).reshape(-1))
-    sel = sample_indices(flat.size, rule.sample_ratio, rng)
-    if sel is not None:
-        flat = flat[sel]
-    return records(pts.reshape(-1, 3)[flat], host_colours(chunk.images, flat, n_pix))
-
-
 class DenseRecorder:
     """The dense outputs' plugin (see the module docstring).
 
-    :param rule: the host's point rule; ``keep_points`` False: seams only (SwiftVGGT's points
-        are exported from the host's own state after the run).
-    :param spill_dir: where each chunk's points wait for the final transforms.
-    :param seed: seeds the point sample of chunk k (``[seed, k]``) and of seam i (``[seed, i, 1]``).
+    :param points: the host's point collector (:class:`~vggt_align.dense.vggt_long_points.ChunkPointSpill`
+        or :class:`~vggt_align.dense.swift_points.SwiftFrameCollector`): ``add_chunk(k, chunk)``
+        for every chunk, in order; None: seams only.
+    :param conf_coef: the host rule's confidence factor (which seam pixels count).
+    :param seed: seeds seam i's sample (``[seed, i, 1]``).
     :param seam_samples: at most this many pixels per seam.
     """
 
     plugin_key = "dense"
 
-    def __init__(self, rule: PointRule, spill_dir: str | Path, seed: int = 0, seam_samples: int = 20_000,
-                 keep_points: bool = True):
-        self.rule = rule
-        self.spill_dir = Path(spill_dir)
+    def __init__(self, points: Any = None, conf_coef: float = 0.75, seed: int = 0, seam_samples: int = 20_000):
+        self.points = points
+        self.conf_coef = float(conf_coef)
         self.seed = int(seed)
         self.seam_samples = int(seam_samples)
-        self.keep_points = bool(keep_points)
-        self.counts: dict[int, int] = {}
         self.seams: dict[int, SeamSample] = {}
-        self.spill_dir.mkdir(parents=True, exist_ok=True)
 
-    # ------------------------------------------------------------------ the hook
     @hookimpl(tryfirst=True)
     def post_irls_alignment(self, pair_index, chunk_a, chunk_b, overlap):
-        """Takes chunk b's points (and chunk a's at the first pair) and the seam; answers None."""
-        if self.keep_points:
-            if pair_index == 0 and 0 not in self.counts:
-                self.add_chunk(0, chunk_a)
-            self.add_chunk(int(pair_index) + 1, chunk_b)
+        """Passes chunk b (and chunk a at the first pair) to the point collector, samples the
+        seam; answers None."""
+        if self.points is not None:
+            if pair_index == 0:
+                self.points.add_chunk(0, chunk_a)
+            self.points.add_chunk(int(pair_index) + 1, chunk_b)
         self.add_seam(int(pair_index), chunk_a, chunk_b, overlap)
         return None
-
-    # ------------------------------------------------------------------ parts
-    def spill_path(self, index: int) -> Path:
-        return self.spill_dir / f"chunk_{int(index)}.npy"
-
-    def add_chunk(self, index: int, chunk: ChunkPrediction) -> int:
-        """Keep chunk ``index``'s exported points (chunk frame) in the spill folder; their count."""
-        rec = chunk_points(chunk, self.rule, np.random.default_rng([self.seed, int(index)]))
-        np.save(self.spill_path(index), rec)
-        self.counts[int(index)] = int(rec.shape[0])
-        return self.counts[int(index)]
-
-    def load_chunk(self, index: int) -> np.ndarray:
-        """Chunk ``index``'s spilled (P,) records (memory-mapped)."""
-        return np.load(self.spill_path(index), mmap_mode="r")
-
-    def missing(self, n_chunks: int) -> list[int]:
-        """Chunks whose points were not taken (only when ``keep_points``)."""
-        return [k for k in range(int(n_chunks)) if k not in self.counts] if self.keep_points else []
 
     def add_seam(self, pair: int, chunk_a: ChunkPrediction, chunk_b: ChunkPrediction, overlap) -> SeamSample:
         """Sample the pixels of the pair's shared frames that both chunks keep by the rule's
         confidence test (each chunk's own ``mean(conf) * conf_coef``), finite in both."""
-        coef = self.rule.conf_coef
+        coef = self.conf_coef
         keep = (confident_mask(overlap.conf_a, confidence_threshold(chunk_a.conf, coef), overlap.points_a)
                 & confident_mask(overlap.conf_b, confidence_threshold(chunk_b.conf, coef), overlap.points_b))
         flat = np.flatnonzero(keep.reshape(-1))
@@ -135,4 +97,3 @@ class DenseRecorder:
         frames = (int(idx[0]), int(idx[-1]) + 1) if idx is not None and len(idx) else (-1, -1)
         self.seams[int(pair)] = SeamSample(int(pair), frames, int(n), pa, pb)
         return self.seams[int(pair)]
-
