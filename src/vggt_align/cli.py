@@ -74,6 +74,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--occlusion-ratio", type=_unit_float, default=0.0,
                    help="fraction of chunks whose ground is hidden by a near obstacle")
     p.add_argument("--noiseless", action="store_true", help="turn every error source off except the chunk scale")
+    p.add_argument("--no-gt-cloud", dest="gt_cloud", action="store_false",
+                   help="do not write gt_cloud.ply (the simulated 64-beam LiDAR's view of the true surfaces)")
+    p.add_argument("--lidar-stride", type=_positive_int, default=None,
+                   help="scan every N-th frame for gt_cloud.ply (default 5)")
 
     p = sub.add_parser("realign", help="re-run a host's alignment on cached VGGT-Long chunk files, no model needed",
                        description="Re-run VGGT-Long's (default) or SwiftVGGT's alignment on cached chunk files "
@@ -132,6 +136,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--se3", action="store_true", help="align with SE(3) instead of Sim(3) before the ATE")
     p.add_argument("--scale-method", choices=("path", "displacement"), default="path",
                    help="per-chunk scale ratio: path-length ratio (the paper's) or least-squares displacement fit")
+    _add_dense_options(p)
 
     p = sub.add_parser("demo", help="simulated drive on a real KITTI trajectory, with and without SGIA",
                        description="Simulate a drive on a real KITTI trajectory (default: shipped sequence 07, "
@@ -161,6 +166,56 @@ def _add_pcd_options(p: argparse.ArgumentParser) -> None:
                         "0 twice and the last chunk never; its layout is the default)")
 
 
+def _add_dense_options(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("dense metrics (Accuracy / Completeness / Chamfer against a GT cloud, GT units)")
+    g.add_argument("--cloud", type=Path, default=None, help="the estimated cloud (realign's pcd/combined_pcd.ply), in "
+                   "the frame and units of --est; mapped into the GT frame by the ATE's Sim(3) (SE(3) with --se3)")
+    g.add_argument("--gt-cloud", type=Path, default=None,
+                   help="GT cloud: .ply, .pcd, .las/.laz, .npy, or a KITTI velodyne folder (scans accumulated with "
+                        "the --gt poses and the calibration's Tr)")
+    g.add_argument("--fscore-threshold", type=_positive_float, default=0.5, help="F-score distance (0.5 m)")
+    g.add_argument("--max-range", type=_positive_float, default=None,
+                   help="keep points within this distance of the nearest GT camera centre")
+    g.add_argument("--crop-to-gt", action="store_true", help="drop estimated points outside the GT cloud's extent")
+    g.add_argument("--voxel", type=_positive_float, default=None, help="voxel-downsample both clouds (cell size)")
+    g.add_argument("--calib", type=Path, default=None, help="KITTI calib.txt for a velodyne folder (default: beside it)")
+    g.add_argument("--velo-stride", type=_positive_int, default=1, help="use every N-th velodyne scan")
+    g.add_argument("--no-frame-check", dest="frame_check", action="store_false",
+                   help="measure even when most estimated points are far from the GT cloud")
+    g.add_argument("--kd-engine", choices=("pykdtree", "ckdtree"), default="pykdtree")
+    g.add_argument("--diagnostics", type=Path, default=None,
+                   help="realign's diagnostics.json for the seams in metres (default: the one beside --est)")
+
+
+def _eval_dense(args, res: dict) -> dict:
+    """The dense metrics and the seams (in GT units) for ``vggt-align eval``."""
+    import numpy as np
+
+    from chunk_adapters.core.sim3 import Sim3
+    from chunk_adapters.io.pose_io import read_poses
+    from vggt_align.dense.evaluate import DenseEvalConfig, evaluate_clouds, load_gt_cloud, seams_in_metres
+
+    out: dict = {}
+    S = Sim3(res["alignment"]["s"], np.asarray(res["alignment"]["R"]), np.asarray(res["alignment"]["t"]))
+    diag = args.diagnostics or (Path(args.est).parent / "diagnostics.json")
+    if diag.is_file():
+        out.update(seams_in_metres(diag, S.s) or {})
+    if (args.cloud is None) != (args.gt_cloud is None):
+        raise ValueError("--cloud and --gt-cloud go together (the estimate's cloud and the GT cloud)")
+    if args.cloud is not None:
+        from vggt_align.dense.clouds import read_cloud
+
+        gt_poses = read_poses(args.gt)
+        cfg = DenseEvalConfig(fscore_threshold=args.fscore_threshold, max_range=args.max_range,
+                              crop_to_gt=args.crop_to_gt, voxel=args.voxel, frame_check=args.frame_check,
+                              engine=args.kd_engine)
+        gt = load_gt_cloud(args.gt_cloud, gt_poses, args.calib, voxel=args.voxel, stride=args.velo_stride,
+                           max_range=args.max_range)
+        out.update(evaluate_clouds(read_cloud(args.cloud), gt, S, cfg, gt_centres=gt_poses[:, :3, 3]))
+        out.update(cloud_path=str(args.cloud), gt_cloud_path=str(args.gt_cloud))
+    return out
+
+
 def _setup_logging(verbose: int, quiet: bool) -> None:
     level = logging.WARNING if quiet else (logging.DEBUG if verbose > 1 else logging.INFO)
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
@@ -187,8 +242,17 @@ def cmd_simulate(args) -> int:
     cfg = replace(cfg, **kw)
     if args.noiseless:
         cfg = cfg.noiseless()
-    info = simulate_chunks(args.out, args.gt, args.chunk_size, args.overlap, cfg, max_frames=args.max_frames)
+    lidar = None
+    if args.gt_cloud:
+        from chunk_adapters.sim.lidar import LidarConfig
+        lidar = LidarConfig() if args.lidar_stride is None else LidarConfig(frame_stride=args.lidar_stride)
+    info = simulate_chunks(args.out, args.gt, args.chunk_size, args.overlap, cfg, max_frames=args.max_frames,
+                           lidar=lidar)
     print(f"wrote {len(info['windows'])} chunks ({info['n_frames']} frames) to {args.out}")
+    if info.get("gt_cloud"):
+        c = info["gt_cloud"]
+        print(f"wrote {args.out / c['path']}: {c['n_points']} points from {c['n_scans']} LiDAR scans (metres, the "
+              f"frame of {args.out / 'gt_poses_kitti.txt'})")
     return 0
 
 
@@ -230,9 +294,14 @@ def cmd_realign(args) -> int:
 def cmd_eval(args) -> int:
     from vggt_align import evaluation
 
+    from vggt_align.dense.evaluate import format_dense
+
     res = evaluation.evaluate_files(args.gt, args.est, chunk_size=args.chunk_size, overlap=args.overlap,
                                     with_scale=not args.se3, scale_ratio_method=args.scale_method)
+    res.update(_eval_dense(args, res))
     print(evaluation.format_metrics(res))
+    if format_dense(res):
+        print(format_dense(res))
     if args.json:
         from chunk_adapters.io.atomic import atomic_write_json
         atomic_write_json(args.json, res)

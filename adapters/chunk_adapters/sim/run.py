@@ -10,19 +10,25 @@ from chunk_adapters.core.chunking import DEFAULT_CHUNK_SIZE, DEFAULT_OVERLAP, ch
 from chunk_adapters.io.atomic import atomic_save_npy, atomic_write_json
 from chunk_adapters.io.chunk_io import chunk_path
 from chunk_adapters.io.pose_io import write_poses
+from chunk_adapters.sim.lidar import LidarConfig, write_gt_cloud
 from chunk_adapters.sim.model import SimConfig, SimulatedModel, load_trajectory
 
 log = logging.getLogger(__name__)
 
-__all__ = ["simulate_chunks"]
+__all__ = ["simulate_chunks", "GT_CLOUD_FILE"]
+
+GT_CLOUD_FILE = "gt_cloud.ply"
 
 
 def simulate_chunks(out_dir: str | os.PathLike, gt_path: str | os.PathLike | None = None, chunk_size: int = DEFAULT_CHUNK_SIZE,
-                    overlap: int = DEFAULT_OVERLAP, config: SimConfig | None = None, max_frames: int | None = None) -> dict:
+                    overlap: int = DEFAULT_OVERLAP, config: SimConfig | None = None, max_frames: int | None = None,
+                    lidar: LidarConfig | None = None) -> dict:
     """Predict every chunk of a sequence with the simulated model and save VGGT-Long chunk files.
 
     Writes ``chunk_{i}.npy`` for each chunk, ``gt_poses_kitti.txt`` (the ground truth used,
-    camera-to-world, metres) and ``sim_truth.json`` (windows, true chunk scales and biases).
+    camera-to-world, metres) and ``sim_truth.json`` (windows, true chunk scales and biases);
+    with ``lidar``, also ``gt_cloud.ply``: the scene's true surfaces seen by a simulated 64-beam
+    LiDAR along the path (:mod:`chunk_adapters.sim.lidar`; metres, the GT pose file's frame).
 
     A folder that already holds chunk files is only reused when it is an earlier simulation
     (it has ``sim_truth.json``); its chunk files beyond the new chunk count are removed, so
@@ -53,8 +59,12 @@ def simulate_chunks(out_dir: str | os.PathLike, gt_path: str | os.PathLike | Non
         if (i + 1) % 10 == 0 or i + 1 == len(windows):
             log.info("simulated chunk %d/%d", i + 1, len(windows))
     write_poses(out / "gt_poses_kitti.txt", gt, fmt="kitti")
+    cloud = None
+    if lidar is not None:
+        cloud = write_gt_cloud(out / GT_CLOUD_FILE, model, lidar)
+        cloud["path"] = GT_CLOUD_FILE
     info = {"gt_path": str(gt_path) if gt_path else "kitti_07 (shipped)", "n_frames": len(gt),
             "chunk_size": chunk_size, "overlap": overlap, "windows": windows, "chunks": truth,
-            "config": model.describe()}
+            "config": model.describe(), "gt_cloud": cloud}
     atomic_write_json(out / "sim_truth.json", info)
     return info
