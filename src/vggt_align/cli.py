@@ -138,6 +138,17 @@ def build_parser() -> argparse.ArgumentParser:
                    help="per-chunk scale ratio: path-length ratio (the paper's) or least-squares displacement fit")
     _add_dense_options(p)
 
+    p = sub.add_parser("seams", help="seams.png: one seam's shared-frame points from above, run against run, and "
+                       "the per-seam median distance", description="Draw seams.png from realign output folders "
+                       "(camera_poses.txt, diagnostics.json, seams.npz), each mapped into the GT frame by its own "
+                       "ATE Sim(3): one seam's points of chunk k and k+1 from above per run, and every run's per-seam "
+                       "median distance along the sequence, in metres.")
+    p.add_argument("runs", type=Path, nargs="+", help="realign output folders (e.g. the host's and SGIA's)")
+    p.add_argument("--gt", type=Path, required=True, help="ground-truth pose file")
+    p.add_argument("--labels", nargs="+", default=None, help="one label per run (default: the folder names)")
+    p.add_argument("--seam", type=_nonneg_int, default=None, help="the seam drawn from above (default: the middle one)")
+    p.add_argument("--out", type=Path, default=Path("seams.png"))
+
     p = sub.add_parser("demo", help="simulated drive on a real KITTI trajectory, with and without SGIA",
                        description="Simulate a drive on a real KITTI trajectory (default: shipped sequence 07, "
                        "1,101 frames), align it with IRLS only and with IRLS + SGIA, print the ATE table and "
@@ -317,6 +328,26 @@ def cmd_eval(args) -> int:
     return 0
 
 
+def cmd_seams(args) -> int:
+    import numpy as np
+
+    from chunk_adapters.io.pose_io import read_poses
+    from vggt_align.dense.seam_plot import load_run_seams, plot_seams
+
+    labels = args.labels or [r.name for r in args.runs]
+    if len(labels) != len(args.runs):
+        raise ValueError(f"--labels: {len(labels)} labels for {len(args.runs)} runs")
+    gt = read_poses(args.gt)
+    runs = {label: load_run_seams(r, gt) for label, r in zip(labels, args.runs)}
+    path = plot_seams(runs, args.out, seam=args.seam)
+    for label, r in runs.items():
+        ok = [v for v in r.medians if v is not None]
+        print(f"{label}: per-seam median distance {np.median(ok):.4f} m (worst {max(ok):.4f} m) over {len(ok)} seams"
+              if ok else f"{label}: no seam measured")
+    print(f"plot: {path}")
+    return 0
+
+
 def cmd_demo(args) -> int:
     from vggt_align.demo import format_table, run_demo
 
@@ -335,7 +366,8 @@ def cmd_demo(args) -> int:
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     _setup_logging(args.verbose, args.quiet)
-    handler = {"simulate": cmd_simulate, "realign": cmd_realign, "eval": cmd_eval, "demo": cmd_demo}[args.command]
+    handler = {"simulate": cmd_simulate, "realign": cmd_realign, "eval": cmd_eval, "seams": cmd_seams,
+               "demo": cmd_demo}[args.command]
     try:
         return handler(args)
     except (ValueError, OSError, RuntimeError) as exc:
