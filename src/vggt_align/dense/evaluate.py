@@ -84,9 +84,9 @@ def _extent(P: np.ndarray) -> str:
 
 
 def _mismatch(est: np.ndarray, gt: np.ndarray, why: str) -> DenseEvalError:
-    return DenseEvalError(f"{why}; estimate extent {_extent(est)}, GT extent {_extent(gt)} (x, y, z, GT units): is the "
-                          f"GT cloud in the GT poses' frame and unit (a velodyne-frame or millimetre cloud, another "
-                          f"sequence)?  Pass --no-frame-check to measure anyway")
+    return DenseEvalError(f"{why}: the GT cloud seems to be in another frame or unit than the GT poses (a velodyne-"
+                          f"frame or millimetre cloud, another sequence?); estimate extent {_extent(est)}, GT extent "
+                          f"{_extent(gt)} (x, y, z, GT units); pass --no-frame-check to measure anyway")
 
 
 def evaluate_clouds(est: np.ndarray, gt: np.ndarray, est_to_gt: Sim3, config: DenseEvalConfig | None = None,
