@@ -52,6 +52,7 @@ if str(HERE) not in sys.path:
     sys.path.insert(0, str(HERE))
 
 import numpy as np  # noqa: E402
+import suite_dense  # noqa: E402
 from suite_cases import CASES, build_case  # noqa: E402
 from suite_report import aggregate, format_markdown  # noqa: E402
 from suite_runners import LOOPS, METHODS, run_swiftvggt, run_vggt_long, swiftvggt_status  # noqa: E402
@@ -60,7 +61,8 @@ from suite_speed import SpeedPlan, run_speed, speed_table  # noqa: E402
 from chunk_adapters.io.atomic import atomic_write_json, atomic_write_text  # noqa: E402
 from chunk_adapters.io.pose_io import read_poses, write_poses  # noqa: E402
 from chunk_adapters.sim.model import SimConfig, default_trajectory_path, load_trajectory  # noqa: E402
-from chunk_adapters.sim.run import simulate_chunks  # noqa: E402
+from chunk_adapters.sim.run import GT_CLOUD_FILE, simulate_chunks  # noqa: E402
+from vggt_align.dense.clouds import read_cloud  # noqa: E402
 
 log = logging.getLogger("benchmarks.suite")
 
@@ -81,6 +83,7 @@ class Unit:
     methods: tuple = tuple(METHODS)
     swift_methods: tuple | None = None      # the SwiftVGGT loop's methods (None: ``methods``)
     plot: bool = False                      # write the trajectory and scale-ratio plots of this unit
+    dense: bool = False                     # also the dense rows (LiDAR GT, VGGT-Long's point cloud)
 
     def methods_for(self, loop: str) -> tuple:
         return self.methods if loop != "swiftvggt" or self.swift_methods is None else self.swift_methods
@@ -110,6 +113,14 @@ def _mark_plot(p: Plan) -> Plan:
     return p
 
 
+def _mark_dense(p: Plan) -> Plan:
+    """The dense rows: the seed-0 baseline unit of every sequence."""
+    for i, u in enumerate(p.units):
+        if u.case == "baseline" and u.seed == 0:
+            p.units[i] = replace(u, dense=True)
+    return p
+
+
 def make_plan(mode: str) -> Plan:
     """The fixed plans.  Seeds 0, 1, 2 where a run is short enough to repeat; the long
     sequences 00 and 05 run one seed (their 90-150 chunks already average the per-chunk
@@ -124,20 +135,20 @@ def make_plan(mode: str) -> Plan:
         p.units += _units("07", [0, 1, 2])
         p.units += _units("07", [0, 1, 2], robust, max_frames=600)
         p.speed = SpeedPlan("07", frames=600, repeats=5)
-        return _mark_plot(p)
+        return _mark_dense(_mark_plot(p))
     if mode == "quick":
         p = Plan(height=42, width=136)
         p.units += _units("04", [0])
         p.units += _units("07", [0])
         p.units += _units("07", [0], robust, max_frames=400)
         p.speed = SpeedPlan("07", frames=300, repeats=3)
-        return _mark_plot(p)
+        return _mark_dense(_mark_plot(p))
     if mode == "tiny":
         p = Plan(height=28, width=91)
         p.units += _units("07", [0], max_frames=200, swift_methods=("host", "ground"))
         p.units += _units("07", [0], robust[:3], max_frames=200, loops=("vggt_long",), methods=("host", "ground"))
         p.speed = SpeedPlan("07", frames=120, repeats=2, loops=("vggt_long",), methods=("host", "ground"))
-        return _mark_plot(p)
+        return _mark_dense(_mark_plot(p))
     raise ValueError(f"unknown mode {mode!r}")
 
 
@@ -152,9 +163,11 @@ def run_unit(unit: Unit, plan: Plan, gt_path: Path, work: Path, swift_ok: bool) 
     try:
         gt_txt = write_poses(d / "gt.txt", gt, fmt="kitti")
         t = time.perf_counter()
-        truth = simulate_chunks(d / "chunks", gt_txt, plan.chunk_size, plan.overlap, cfg)
+        truth = simulate_chunks(d / "chunks", gt_txt, plan.chunk_size, plan.overlap, cfg,
+                                lidar=suite_dense.LIDAR if unit.dense else None)
         sim_s = time.perf_counter() - t
         gt = read_poses(d / "chunks" / "gt_poses_kitti.txt")
+        gt_cloud = read_cloud(d / "chunks" / GT_CLOUD_FILE) if unit.dense else None
         windows = [tuple(w) for w in truth["windows"]]
         records = []
         for loop in unit.loops:
@@ -163,8 +176,12 @@ def run_unit(unit: Unit, plan: Plan, gt_path: Path, work: Path, swift_ok: bool) 
             for method in unit.methods_for(loop):
                 try:
                     if loop == "vggt_long":
+                        dense = unit.dense and method in suite_dense.DENSE_METHODS
                         rec = run_vggt_long(d / "chunks", d / f"out_{method}", gt, windows, plan.overlap, method,
-                                            unit.seed)
+                                            unit.seed, pcd=dense,
+                                            pcd_sample_ratio=suite_dense.PCD_SAMPLE_RATIO if dense else None)
+                        if dense:
+                            rec["dense"] = suite_dense.dense_record(d / f"out_{method}", gt, gt_cloud)
                     else:
                         rec = run_swiftvggt(d / "chunks", d / f"swift_{method}", truth, gt, windows, plan.overlap,
                                             method, unit.seed)
@@ -181,6 +198,8 @@ def run_unit(unit: Unit, plan: Plan, gt_path: Path, work: Path, swift_ok: bool) 
                              loop, method, rec["ate_rmse"], rec["scale_ratio_std"] or float("nan"), rec["seconds"])
         if unit.plot and plan.plot_dir is not None:
             write_plots(records, gt, windows, Path(plan.plot_dir), unit)
+            if unit.dense:
+                write_seam_plot(d, gt, Path(plan.plot_dir), unit)
         for rec in records:
             rec.pop("_poses", None)
         return records
@@ -188,7 +207,21 @@ def run_unit(unit: Unit, plan: Plan, gt_path: Path, work: Path, swift_ok: bool) 
         shutil.rmtree(d, ignore_errors=True)
 
 
-PLOT_FILES = {"trajectory": "suite_{seq}_trajectory.png", "scale_ratio": "suite_{seq}_scale_ratios.png"}
+PLOT_FILES = {"trajectory": "suite_{seq}_trajectory.png", "scale_ratio": "suite_{seq}_scale_ratios.png",
+              "seams": "suite_{seq}_seams.png"}
+
+
+def write_seam_plot(unit_dir: Path, gt: np.ndarray, out: Path, unit: Unit) -> str | None:
+    """seams.png of the unit's VGGT-Long runs: IRLS only against SGIA global."""
+    from vggt_align.dense.seam_plot import load_run_seams, plot_seams
+
+    runs = {label: unit_dir / f"out_{m}" for label, m in (("IRLS only", "host"), ("SGIA global", "global"))}
+    if not all((r / "seams.npz").is_file() for r in runs.values()):
+        return None
+    out.mkdir(parents=True, exist_ok=True)
+    return str(plot_seams({k: load_run_seams(v, gt) for k, v in runs.items()},
+                          out / PLOT_FILES["seams"].format(seq=unit.sequence),
+                          title=f"Seams, KITTI {unit.sequence}, simulated chunks (seed {unit.seed}), VGGT-Long-style loop"))
 
 
 def write_plots(records: list[dict], gt: np.ndarray, windows: list, out: Path, unit: Unit) -> dict:
@@ -369,7 +402,9 @@ def run_suite(mode: str = "full", out_dir: Path | None = DEFAULT_OUT, gt_dir: Pa
         "skipped": skipped,
         "runs": runs,
         "speed_runs": speed,
-        "summary": {"accuracy": aggregate(runs), "speed": speed_table(speed) if speed else []},
+        "summary": {"accuracy": aggregate(runs), "speed": speed_table(speed) if speed else [],
+                    "dense": [{k: r[k] for k in ("sequence", "method", "n_frames")} | r["dense"] for r in runs
+                              if r.get("dense")]},
     }
     result["seconds"] = time.perf_counter() - t0
     result["markdown"] = format_markdown(result)

@@ -8,6 +8,7 @@ from typing import Any, Iterable, Sequence
 
 import numpy as np
 from suite_cases import CASE_LABELS
+from suite_dense import dense_lines
 from suite_runners import HOST_ALIGNER, LOOP_LABELS, METHOD_LABELS, METHOD_SHORT, METHODS
 
 __all__ = ["aggregate", "format_markdown", "stat", "ERROR_MODEL"]
@@ -158,6 +159,7 @@ def format_markdown(result: dict) -> str:
                          f"{_med(r['sgia_ms_per_chunk'], 1)} | {_med(r['fps'], 0)} |")
         if unavailable:
             lines.append(f"| SwiftVGGT | TODO: not available ({unavailable['swiftvggt']}) | | | |")
+    lines += dense_lines(result["runs"])
     if result.get("plots"):
         lines += ["", "Plots (07, seed 0, VGGT-Long-style loop): " + ", ".join(
             f"`{name}`" for name in result["plots"].values()) + "."]

@@ -113,13 +113,14 @@ def _metrics(gt: np.ndarray, poses: np.ndarray, windows: list) -> dict:
 
 # --------------------------------------------------------------------------- VGGT-Long
 def run_vggt_long(chunk_dir: Path, out_dir: Path, gt: np.ndarray, windows: list, overlap: int, method: str,
-                  seed: int) -> dict:
+                  seed: int, pcd: bool = False, pcd_sample_ratio: float | None = None) -> dict:
     """One realign run of the VGGT-Long-style loop; metrics, SGIA usage and timings (and the
-    estimated poses under ``_poses``, which the suite drops before writing JSON)."""
+    estimated poses under ``_poses``, which the suite drops before writing JSON).  ``pcd``:
+    write VGGT-Long's point clouds too (the dense rows; off for the timed rows)."""
     opts = METHODS[method]
-    kwargs: dict[str, Any] = {}
+    kwargs: dict[str, Any] = {"pcd": pcd, "pcd_sample_ratio": pcd_sample_ratio}
     if opts is not None:
-        kwargs = {"sgia": True, "camera_height": CAMERA_HEIGHT_M, "sgia_options": dict(opts)}
+        kwargs.update(sgia=True, camera_height=CAMERA_HEIGHT_M, sgia_options=dict(opts))
     with timed_global("chunk_adapters.reference_hosts.vggt_long", "weighted_align_point_maps") as host_ms:
         res = realign(chunk_dir, out_dir, overlap=overlap, seed=seed, progress_every=10 ** 9, **kwargs)
     rec = {"loop": "vggt_long", "method": method, "_poses": res.poses, **_metrics(gt, res.poses, windows),
@@ -159,9 +160,9 @@ def run_swiftvggt(chunk_dir: Path, out_dir: Path, truth: dict, gt: np.ndarray, w
     metrics, SGIA usage, timings.  ``truth`` is the simulator's record (unused; kept for the
     callers' signature)."""
     opts = METHODS[method]
-    kwargs: dict[str, Any] = {}
+    kwargs: dict[str, Any] = {"pcd": False}
     if opts is not None:
-        kwargs = {"sgia": True, "camera_height": CAMERA_HEIGHT_M, "sgia_options": dict(opts)}
+        kwargs.update(sgia=True, camera_height=CAMERA_HEIGHT_M, sgia_options=dict(opts))
     with timed_global("chunk_adapters.reference_hosts.swiftvggt", "umeyama_sim3") as host_ms:
         res = realign(chunk_dir, out_dir, overlap=overlap, seed=seed, progress_every=10 ** 9, host="swiftvggt",
                       **kwargs)

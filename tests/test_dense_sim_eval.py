@@ -22,7 +22,8 @@ def model():
 def test_camera_rays_hit_the_surfaces_they_report(model):
     scene = model.frame_scene(40)
     t, label = cast_rays(scene, model._rays)
-    P = model._rays * t[..., None]
+    with np.errstate(invalid="ignore"):
+        P = model._rays * t[..., None]              # inf for the sky
     g = label == GROUND
     assert np.abs(P[g] @ scene.down - scene.road_height).max() < 1e-9
     f = label == FACADE

@@ -304,7 +304,6 @@ def cmd_realign(args) -> int:
 
 def cmd_eval(args) -> int:
     from vggt_align import evaluation
-
     from vggt_align.dense.evaluate import format_dense
 
     res = evaluation.evaluate_files(args.gt, args.est, chunk_size=args.chunk_size, overlap=args.overlap,
