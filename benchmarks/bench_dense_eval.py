@@ -23,7 +23,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import resource
 import subprocess
 import sys
@@ -33,6 +32,10 @@ from pathlib import Path
 import numpy as np
 
 HERE = Path(__file__).resolve().parent
+if str(HERE) not in sys.path:
+    sys.path.insert(0, str(HERE))
+from bench_common import machine, median_iqr, write_results  # noqa: E402
+
 ROWS = ("eval_pykdtree", "build_query_pykdtree", "build_query_ckdtree")
 LABELS = {"eval_pykdtree": "eval (pykdtree)", "build_query_pykdtree": "build+query (pykdtree)",
           "build_query_ckdtree": "build+query (cKDTree)"}
@@ -83,17 +86,14 @@ def run(n: int, repeats: int, seed: int = 0) -> dict:
     table = []
     for row in ROWS:
         rs = [r for r in runs if r["row"] == row]
-        sec = np.array([r["seconds"] for r in rs])
-        table.append({"row": row, "label": LABELS[row], "median_s": float(np.median(sec)),
-                      "iqr_s": [float(np.percentile(sec, 25)), float(np.percentile(sec, 75))],
+        med, iqr = median_iqr(r["seconds"] for r in rs)
+        table.append({"row": row, "label": LABELS[row], "median_s": med, "iqr_s": iqr,
                       "peak_rss_mib": float(np.median([r["peak_rss_mib"] for r in rs])),
                       "clouds_mib": rs[0]["clouds_mib"]})
     base = {t["row"]: t["median_s"] for t in table}
     for t in table:
         t["vs_build_query_pykdtree"] = t["median_s"] / base["build_query_pykdtree"]
-    return {"n": n, "repeats": repeats, "runs": runs, "table": table,
-            "machine": {"platform": platform.platform(), "cpus": os.cpu_count(),
-                        "loadavg": [round(x, 2) for x in os.getloadavg()]}}
+    return {"n": n, "repeats": repeats, "runs": runs, "table": table, "machine": machine()}
 
 
 def markdown(res: dict) -> str:
@@ -120,12 +120,7 @@ def main(argv=None) -> int:
     n = args.n or (300_000 if args.quick else 10_000_000)
     res = run(n, args.repeats or (2 if args.quick else 3))
     res["command"] = "python benchmarks/bench_dense_eval.py" + (" --quick" if args.quick else "")
-    text = markdown(res)
-    print(text)
-    args.out.mkdir(parents=True, exist_ok=True)
-    name = "dense_eval_quick" if args.quick else "dense_eval"
-    (args.out / f"{name}.json").write_text(json.dumps(res, indent=2) + "\n")
-    (args.out / f"{name}.md").write_text(text)
+    write_results(args.out, "dense_eval", args.quick, res, markdown(res))
     return 0
 
 

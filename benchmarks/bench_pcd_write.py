@@ -22,8 +22,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import shutil
 import subprocess
 import sys
@@ -33,6 +31,10 @@ from pathlib import Path
 import numpy as np
 
 HERE = Path(__file__).resolve().parent
+if str(HERE) not in sys.path:
+    sys.path.insert(0, str(HERE))
+from bench_common import machine, median_iqr, write_results  # noqa: E402
+
 ROWS = {"no pcd": {"pcd": False}, "pcd 0.015": {}, "pcd 1.0": {"pcd_sample_ratio": 1.0}}
 
 
@@ -67,9 +69,8 @@ def run(chunk_dir: Path, work: Path, repeats: int, seed: int = 0) -> dict:
     table = []
     for name, mem in rows:
         rs = [r for r in runs if r["row"] == name and r["memory"] == mem]
-        sec = np.array([r["seconds"] for r in rs])
-        table.append({"row": name, "memory": mem, "median_s": float(np.median(sec)),
-                      "iqr_s": [float(np.percentile(sec, 25)), float(np.percentile(sec, 75))],
+        med, iqr = median_iqr(r["seconds"] for r in rs)
+        table.append({"row": name, "memory": mem, "median_s": med, "iqr_s": iqr,
                       "points": rs[0]["points"], "reads_per_file": int(max(rs[0]["reads"]))})
     for t in table:
         base = next(b for b in table if b["row"] == "no pcd" and b["memory"] == t["memory"])
@@ -118,14 +119,8 @@ def main(argv=None) -> int:
         if args.work is None:
             shutil.rmtree(work, ignore_errors=True)
     res.update(sim=sim, command="python benchmarks/bench_pcd_write.py" + (" --quick" if args.quick else ""),
-               machine={"platform": platform.platform(), "cpus": os.cpu_count(),
-                        "loadavg": [round(x, 2) for x in os.getloadavg()]})
-    text = markdown(res)
-    print(text)
-    args.out.mkdir(parents=True, exist_ok=True)
-    name = "pcd_write_quick" if args.quick else "pcd_write"
-    (args.out / f"{name}.json").write_text(json.dumps(res, indent=2) + "\n")
-    (args.out / f"{name}.md").write_text(text)
+               machine=machine())
+    write_results(args.out, "pcd_write", args.quick, res, markdown(res))
     return 0
 
 

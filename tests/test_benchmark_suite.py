@@ -39,7 +39,11 @@ def test_tiny_suite_writes_json_and_markdown(tiny):
     assert "| sequence | frames | loop | seeds | ATE host |" in md
     assert "| 07 | 200 | VGGT-Long | 1 |" in md
     assert "**Robustness**" in md and "**Speed**" in md
-    assert sorted(res["plots"]) == ["scale_ratio", "trajectory"]
+    assert sorted(res["plots"]) == ["scale_ratio", "seams", "trajectory"]
+    assert "**Dense reconstruction**" in md and "| 07 | 200 |" in md.split("**Dense reconstruction**")[1]
+    dense = {r["method"]: r for r in res["summary"]["dense"]}
+    assert sorted(dense) == ["global", "ground", "host"]
+    assert all(r["chamfer"] > 0 and r["n_est"] > 0 and r["n_gt"] > 0 for r in dense.values())
     for name in res["plots"].values():
         png = out / name
         assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
