@@ -12,7 +12,6 @@ from chunk_adapters.core.voxels import VoxelAccumulator, voxel_centroids, voxel_
 from vggt_align.dense.clouds import CloudError, accumulate_velodyne, read_cloud, read_kitti_calib, read_velodyne_scan
 from vggt_align.dense.evaluate import DenseEvalConfig, DenseEvalError, evaluate_clouds
 from vggt_align.dense.metrics import KD_ENGINES, dense_metrics
-from vggt_align.dense.ply import write_cloud_ply
 
 RNG = np.random.default_rng(7)
 
@@ -109,7 +108,8 @@ def test_voxel_centroids_and_the_streaming_accumulator_agree():
 # --------------------------------------------------------------------------- readers
 def test_cloud_formats_read_the_same_points(tmp_path):
     P = RNG.uniform(-5, 5, (300, 3)).astype(np.float32).astype(np.float64)
-    write_cloud_ply(tmp_path / "c.ply", P, np.zeros((300, 3), np.uint8))
+    import trimesh
+    (tmp_path / "c.ply").write_bytes(trimesh.PointCloud(P, colors=np.zeros((300, 3), np.uint8)).export(file_type="ply"))
     np.save(tmp_path / "c.npy", np.concatenate([P, np.ones((300, 1))], 1))
     rec = np.zeros(300, dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("intensity", "<f4")])
     rec["x"], rec["y"], rec["z"] = P.T

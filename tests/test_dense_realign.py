@@ -69,6 +69,10 @@ def test_combined_cloud_matches_vggt_long_own_file(ref, tmp_path):
     assert diag["chunk_reads"] == [1] * 7                       # no chunk file read again for the clouds
     per_chunk = [int(trimesh.load(out / "pcd" / f"{i}_pcd.ply").vertices.shape[0]) for i in range(7)]
     assert per_chunk == diag["pcd"]["points_per_file"] and sum(per_chunk) == 478_251
+    # the per-chunk files have the host's layout: merge_ply_files' byte concatenation is the combined file
+    bodies = [read_ply(out / "pcd" / f"{i}_pcd.ply") for i in vggt_long_merge_order(7)]
+    assert all(h.startswith(h_ref.split(b"element vertex")[0]) for h, _ in bodies)
+    assert b"".join(r.tobytes() for _, r in bodies) == b.tobytes()
 
 
 def test_vggt_long_file_layout_and_merge_order():

@@ -1,9 +1,9 @@
-"""PLY files of the dense outputs: one chunk's cloud through trimesh, the combined cloud
-streamed one block at a time, the camera centres as ASCII.
+"""PLY files of the dense outputs: clouds streamed one block at a time in VGGT-Long's layout,
+the camera centres as ASCII through trimesh.
 
-The streamed file has VGGT-Long's layout (``write_ply_header`` / ``merge_ply_files``): binary
-little-endian, ``x y z`` float32 and ``red green blue`` uchar per vertex.  Every file is written
-atomically (a temp file beside it, then renamed).
+The streamed files have VGGT-Long's layout (``write_ply_header`` / ``write_ply_batch`` /
+``merge_ply_files``): binary little-endian, ``x y z`` float32 and ``red green blue`` uchar per
+vertex.  Every file is written atomically (a temp file beside it, then renamed).
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ import numpy as np
 
 from chunk_adapters.io.atomic import atomic_write
 
-__all__ = ["VERTEX_DTYPE", "records", "write_ply_stream", "write_cloud_ply", "write_centres_ply", "ply_header"]
+__all__ = ["VERTEX_DTYPE", "records", "write_ply_stream", "write_centres_ply", "ply_header"]
 
 #: VGGT-Long's vertex record (15 bytes)
 VERTEX_DTYPE = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"), ("green", "u1"), ("blue", "u1")])
@@ -67,19 +67,6 @@ def write_ply_stream(path: str | os.PathLike, n_vertices: int,
                              f"the header says {n}")
 
     return atomic_write(path, write)
-
-
-def write_cloud_ply(path: str | os.PathLike, points: np.ndarray, colours: np.ndarray) -> Path:
-    """One cloud as a binary PLY through trimesh (x y z float32, RGBA uchar), atomically."""
-    import trimesh
-
-    P = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-    C = np.asarray(colours, dtype=np.uint8).reshape(-1, 3)
-    if P.shape[0]:
-        data = trimesh.PointCloud(P, colors=C).export(file_type="ply")
-    else:  # trimesh refuses an empty cloud: the header alone, in VGGT-Long's layout
-        data = ply_header(0)
-    return atomic_write(path, lambda f: f.write(data))
 
 
 def write_centres_ply(path: str | os.PathLike, centres: np.ndarray, colour=(255, 0, 0)) -> Path:

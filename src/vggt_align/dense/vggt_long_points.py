@@ -28,7 +28,7 @@ import numpy as np
 from chunk_adapters.core.prediction import ChunkPrediction
 from chunk_adapters.core.sim3 import Sim3
 from vggt_align.dense.host_rules import PointRule, confidence_threshold, confident_mask, host_colours, sample_indices
-from vggt_align.dense.ply import records, write_centres_ply, write_cloud_ply, write_ply_stream
+from vggt_align.dense.ply import records, write_centres_ply, write_ply_stream
 
 log = logging.getLogger(__name__)
 
@@ -150,7 +150,7 @@ def write_vggt_long_clouds(spill: ChunkPointSpill, transforms: Sequence[Sim3], o
             rec = spill.load(k)
             pts = _map(rec, transforms[k]).astype(np.float32)
             cols = np.stack([rec["red"], rec["green"], rec["blue"]], axis=1)
-            write_cloud_ply(pcd / f"{i}_pcd.ply", pts, cols)
+            write_ply_stream(pcd / f"{i}_pcd.ply", len(pts), [(pts, cols)])   # the host's own layout
             yield pts, cols
 
     total = int(sum(counts))
