@@ -62,15 +62,17 @@ def cast_rays(scene: FrameScene, dirs: np.ndarray, origin: np.ndarray | None = N
         t_right = np.where(d[..., 0] > 1e-9, (scene.right - o[0]) / d[..., 0], big)
         t_left = np.where(d[..., 0] < -1e-9, (-scene.left - o[0]) / d[..., 0], big)
     t_wall = np.minimum(t_right, t_left)
-    wall_y = o[1] + t_wall * d[..., 1]
-    t_wall = np.where(wall_y >= scene.facade_top_y, t_wall, big)
+    with np.errstate(invalid="ignore"):      # inf * 0 for a ray along a facade: no hit (NaN >= y is False)
+        wall_y = o[1] + t_wall * d[..., 1]
+        t_wall = np.where(wall_y >= scene.facade_top_y, t_wall, big)
     t = np.minimum(t_ground, t_wall)
     label = np.where(t_ground <= t_wall, GROUND, FACADE).astype(np.int8)
     if scene.occluder_z is not None:
         with np.errstate(divide="ignore", invalid="ignore"):
             t_occ = np.where(d[..., 2] > 1e-9, (scene.occluder_z - o[2]) / d[..., 2], big)
-        occ_y = o[1] + t_occ * d[..., 1]
-        hit = (occ_y >= scene.occluder_top_y) & (t_occ < t)
+        with np.errstate(invalid="ignore"):
+            occ_y = o[1] + t_occ * d[..., 1]
+            hit = (occ_y >= scene.occluder_top_y) & (t_occ < t)
         t = np.where(hit, t_occ, t)
         label = np.where(hit, OBSTACLE, label).astype(np.int8)
     label = np.where(np.isfinite(t), label, SKY).astype(np.int8)

@@ -106,9 +106,11 @@ def vggt_long_file_chunks(n_chunks: int, every_chunk: bool = False) -> list[int]
 
 
 def _map(rec: np.ndarray, T: Sim3) -> np.ndarray:
-    """(P,3) points of spilled records mapped by ``T`` in float64 (the host's ``apply_sim3_direct``)."""
-    P = np.stack([rec["x"], rec["y"], rec["z"]], axis=1).astype(np.float64)
-    return T.apply(P)
+    """(P,3) float64 points of spilled records mapped by ``T`` (the host's ``apply_sim3_direct``:
+    ``s R p + t`` in float64), column by column (no BLAS threads for an (N,3) product)."""
+    A = T.s * T.R
+    x, y, z = (np.asarray(rec[c], dtype=np.float64) for c in ("x", "y", "z"))
+    return np.stack([A[i, 0] * x + A[i, 1] * y + A[i, 2] * z + T.t[i] for i in range(3)], axis=1)
 
 
 def _remove_stale(pcd_dir: Path, n_chunks: int) -> None:
