@@ -107,7 +107,9 @@ def lidar_cloud(model, config: LidarConfig | None = None, frames: Sequence[int] 
         frames = sorted(set(range(0, n, cfg.frame_stride)) | {n - 1})
     d = lidar_directions(cfg)
     acc = VoxelAccumulator(cfg.voxel)
-    for frame in frames:
+    from tqdm import tqdm
+
+    for frame in tqdm(frames, desc="LiDAR scans", unit="scan", disable=None, leave=False):   # a bar on a terminal
         acc.add(scan_frame(model, int(frame), cfg, d))
     pts = acc.centroids()
     return pts, {"n_scans": len(frames), "n_returns": acc.n_added, "n_points": int(pts.shape[0]),

@@ -216,8 +216,10 @@ def accumulate_velodyne(folder: str | os.PathLike, cam_poses: np.ndarray, calib:
     if last >= poses.shape[0]:
         raise CloudError(f"{d}: scan {last:06d}.bin has no pose (the pose file has {poses.shape[0]} poses); give the "
                          f"sequence's ground-truth poses")
+    from tqdm import tqdm
+
     acc = VoxelAccumulator(voxel)
-    for i, f in scans[::max(1, int(stride))]:
+    for i, f in tqdm(scans[::max(1, int(stride))], desc="velodyne scans", unit="scan", disable=None, leave=False):
         P = read_velodyne_scan(f)
         if max_range is not None:
             P = P[np.linalg.norm(P, axis=1) <= max_range]

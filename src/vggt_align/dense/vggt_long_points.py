@@ -147,7 +147,10 @@ def write_vggt_long_clouds(spill: ChunkPointSpill, transforms: Sequence[Sim3], o
         return {"files": [CAMERA_PLY], "points": 0, "file_chunks": [], "points_per_file": []}
 
     def blocks() -> Iterator[tuple[np.ndarray, np.ndarray]]:
-        for i in vggt_long_merge_order(len(file_chunks)):  # one file at a time: map, write it, pass it on
+        from tqdm import tqdm
+
+        order = vggt_long_merge_order(len(file_chunks))
+        for i in tqdm(order, desc="point clouds", unit="file", disable=None, leave=False):  # map, write, pass on
             k = file_chunks[i]
             rec = spill.load(k)
             pts = _map(rec, transforms[k]).astype(np.float32)
