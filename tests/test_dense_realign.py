@@ -203,3 +203,24 @@ def test_seams_in_diagnostics(small_run, tmp_path):
         assert row["n_sampled"] > 1000 and row["median"] > 0 and row["p90"] >= row["median"]
         assert row["frames"][1] - row["frames"][0] == 20
     assert (tmp_path / "d" / "seams.npz").is_file() and seams == r.dense["seams"]
+
+
+def test_a_chunk_file_lost_during_the_run_leaves_it_out_of_the_cloud(small_run, tmp_path):
+    import shutil
+
+    from chunk_adapters.core.hookspecs import hookimpl
+
+    cache = tmp_path / "cache"
+    shutil.copytree(small_run, cache)
+
+    class Vanish:
+        @hookimpl
+        def post_irls_alignment(self, pair_index):
+            if pair_index == 0:
+                (cache / "chunk_3.npy").unlink(missing_ok=True)   # before pairs 2 and 3 read it again
+
+    r = realign(cache, tmp_path / "o", max_cache_bytes=0, plugins=[Vanish()], pcd_every_chunk=True)
+    pcd = r.dense["pcd"]
+    assert list(pcd["missing_chunks"]) == ["3"] and "chunk_3.npy" in pcd["missing_chunks"]["3"]
+    assert pcd["points_per_file"][3] == 0 and all(n > 0 for i, n in enumerate(pcd["points_per_file"]) if i != 3)
+    assert (tmp_path / "o" / "pcd" / "combined_pcd.ply").is_file()

@@ -57,8 +57,13 @@ class DenseOutputs:
         return [self.recorder]
 
     def _images(self, k: int):
-        chunk = self.run.storage[f"chunk_{k}"]
-        return chunk["images"] if "images" in chunk else None
+        """Chunk k's cached images, or None (grey points) when they cannot be read."""
+        try:
+            chunk = self.run.storage[f"chunk_{k}"]
+            return chunk["images"] if "images" in chunk else None
+        except (OSError, ValueError, KeyError) as exc:
+            log.warning("point cloud: chunk %d's images unreadable (%s): its points are grey", k, exc)
+            return None
 
     def _fill_missing(self, host_run) -> None:
         """Chunks no aligned pair passed (a run of one chunk; a pair without chunk data): from
@@ -70,7 +75,12 @@ class DenseOutputs:
         for k in needed:
             log.info("point cloud: chunk %d taken after the run (no aligned pair passed it)", k)
             if self.host == "vggt-long":
-                chunk = ChunkPrediction.from_vggt_long(self.run.storage[f"chunk_{k}"], validate=False)
+                try:
+                    chunk = ChunkPrediction.from_vggt_long(self.run.storage[f"chunk_{k}"], validate=False)
+                except (OSError, ValueError, KeyError) as exc:   # a file gone since the scan: the cloud goes on
+                    log.warning("point cloud: chunk %d left out (%s)", k, exc)
+                    self.points.add_empty(k, f"{type(exc).__name__}: {exc}")
+                    continue
             else:
                 from chunk_adapters.hosts.swiftvggt import chunk_from_swiftvggt
                 chunk = chunk_from_swiftvggt(host_run.pipeline.temporal_chunk_list[k][1], validate=False)
@@ -98,6 +108,7 @@ class DenseOutputs:
             else:
                 pcd = write_swift_cloud(self.points, transforms, out_dir)
             pcd.update(rule=self.rule.to_dict(), seed=self.seed, unit=unit, every_chunk=self.every_chunk,
+                       missing_chunks={str(k): v for k, v in getattr(self.points, "missing_reasons", {}).items()},
                        seconds=time.perf_counter() - t0)
         seams = seam_statistics(self.recorder.seams, transforms, unit)
         write_seam_points(Path(out_dir) / SEAM_POINTS_FILE, self.recorder.seams, transforms)

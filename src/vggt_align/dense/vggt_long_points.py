@@ -65,6 +65,7 @@ class ChunkPointSpill:
         self.spill_dir = Path(spill_dir)
         self.seed = int(seed)
         self.counts: dict[int, int] = {}
+        self.missing_reasons: dict[int, str] = {}
         self.spill_dir.mkdir(parents=True, exist_ok=True)
 
     def path(self, index: int) -> Path:
@@ -77,6 +78,12 @@ class ChunkPointSpill:
         rec = chunk_points(chunk, self.rule, np.random.default_rng([self.seed, int(index)]))
         np.save(self.path(index), rec)
         self.counts[int(index)] = int(rec.shape[0])
+
+    def add_empty(self, index: int, reason: str) -> None:
+        """Chunk ``index`` could not be read: it contributes no point (``missing_reasons`` says why)."""
+        np.save(self.path(index), records(np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint8)))
+        self.counts[int(index)] = 0
+        self.missing_reasons[int(index)] = str(reason)
 
     def load(self, index: int) -> np.ndarray:
         """Chunk ``index``'s (P,) records (memory-mapped)."""
