@@ -110,8 +110,9 @@ def test_realign_never_writes_into_the_chunk_folder(cache, tmp_path, monkeypatch
     assert snapshot(cache) == before
     assert np.isfinite(res.poses).all() and res.poses.shape == (70, 4, 4)
     # realign's own scratch folder is gone
-    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["camera_poses.txt", "diagnostics.json",
-                                                                   "intrinsic.txt", "poses_kitti.txt"]
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["camera_poses.ply", "camera_poses.txt",
+                                                                   "diagnostics.json", "intrinsic.txt", "pcd",
+                                                                   "poses_kitti.txt", "seams.npz"]
 
 
 def test_realign_refuses_output_folders_that_would_lose_data(cache, tmp_path, capsys):
