@@ -157,7 +157,7 @@ def test_bad_clouds_name_the_file(tmp_path, case):
         read_cloud(path)
 
 
-def _kitti_sequence(tmp_path, n_scans=4):
+def _kitti_sequence(tmp_path, n_scans=4, poses=None):
     """A fake KITTI sequence: scans of a known world cloud seen from known poses through Tr."""
     seq = tmp_path / "seq"
     (seq / "velodyne").mkdir(parents=True)
@@ -167,8 +167,9 @@ def _kitti_sequence(tmp_path, n_scans=4):
     tr = " ".join(str(float(v)) for v in Tr[:3].ravel())
     (seq / "calib.txt").write_text("P0: " + " ".join(["0"] * 12) + "\nTr: " + tr + "\n")
     world = np.round(RNG.uniform(-20, 20, (500, 3)), 1) + 0.05       # one point per 0.1 m cell
-    poses = np.tile(np.eye(4), (n_scans, 1, 1))
-    poses[:, 2, 3] = np.arange(n_scans) * 2.0
+    if poses is None:
+        poses = np.tile(np.eye(4), (n_scans, 1, 1))
+        poses[:, 2, 3] = np.arange(n_scans) * 2.0
     for i in range(n_scans):
         T = poses[i] @ Tr                                              # velodyne -> world
         P = (world - T[:3, 3]) @ T[:3, :3]
@@ -201,3 +202,22 @@ def test_bad_velodyne_input_names_the_file(tmp_path):
         accumulate_velodyne(seq, poses)
     with pytest.raises(CloudError, match="no KITTI velodyne scans"):
         accumulate_velodyne(tmp_path / "nothing", poses)
+
+
+def test_eval_cli_accumulates_a_velodyne_folder(tmp_path):
+    import json
+
+    from chunk_adapters.io.pose_io import write_poses
+    from vggt_align.cli import main
+
+    poses = np.tile(np.eye(4), (4, 1, 1))
+    poses[:, 0, 3] = [0.0, 1.0, 3.0, 6.0]                      # a trajectory that moves (the ATE needs it)
+    poses[:, 2, 3] = [0.0, 2.0, 3.0, 7.0]
+    seq, poses, world = _kitti_sequence(tmp_path, 4, poses)
+    gt_txt = write_poses(tmp_path / "gt.txt", poses, fmt="kitti")
+    np.save(tmp_path / "est.npy", world)
+    js = tmp_path / "m.json"
+    assert main(["-q", "eval", "--gt", str(gt_txt), "--est", str(gt_txt), "--cloud", str(tmp_path / "est.npy"),
+                 "--gt-cloud", str(seq / "velodyne"), "--voxel", "0.1", "--json", str(js)]) == 0
+    res = json.loads(js.read_text())
+    assert res["n_gt"] == 500 and res["accuracy"] < 1e-4 and res["completeness"] < 1e-4 and res["fscore"] == 1.0
