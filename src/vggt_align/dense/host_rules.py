@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 
 __all__ = ["PointRule", "HOST_POINT_RULES", "point_rule", "confidence_threshold", "confident_mask",
-           "sample_indices", "host_colours"]
+           "confident_pixels", "sample_indices", "host_colours"]
 
 
 @dataclass(frozen=True)
@@ -88,7 +88,7 @@ def confidence_threshold(conf: np.ndarray, coef: float):
 
 def confident_mask(conf: np.ndarray, threshold, points: np.ndarray | None = None) -> np.ndarray:
     """The hosts' kept pixels: ``conf >= threshold`` and ``conf > 1e-5``; with ``points``
-    (..., 3) also finite points."""
+    (..., 3) also finite points (see :func:`confident_pixels` for the flat indices, faster)."""
     c = np.asarray(conf)
     with np.errstate(invalid="ignore"):
         m = (c >= threshold) & (c > 1e-5)
@@ -97,6 +97,15 @@ def confident_mask(conf: np.ndarray, threshold, points: np.ndarray | None = None
         with np.errstate(invalid="ignore", over="ignore"):
             m &= np.isfinite(p[..., 0] + p[..., 1] + p[..., 2])
     return m
+
+
+def confident_pixels(conf: np.ndarray, threshold, points: np.ndarray) -> np.ndarray:
+    """Flat indices (C order) of :func:`confident_mask`'s pixels; the points are checked for
+    finiteness only where the confidence passes."""
+    flat = np.flatnonzero(confident_mask(conf, threshold).reshape(-1))
+    p = np.asarray(points).reshape(-1, 3)[flat]
+    with np.errstate(invalid="ignore", over="ignore"):
+        return flat[np.isfinite(p[:, 0] + p[:, 1] + p[:, 2])]
 
 
 def sample_indices(n_valid: int, ratio: float, rng: np.random.Generator) -> np.ndarray | None:
@@ -111,11 +120,14 @@ def sample_indices(n_valid: int, ratio: float, rng: np.random.Generator) -> np.n
 def host_colours(images: np.ndarray | None, flat_index: np.ndarray, n_pixels: int) -> np.ndarray:
     """(P,3) uint8 RGB of the pixels ``flat_index`` (into the C-order (F*H*W) pixels) of
     (F,3,H,W) ``images`` in [0, 1], the hosts' ``(images * 255).astype(uint8)``; grey (128)
-    when there are no images."""
+    when there are no images.  Only the P pixels are read (no copy of the whole image stack)."""
     if images is None:
         return np.full((len(flat_index), 3), 128, dtype=np.uint8)
     img = np.asarray(images)
-    rgb = np.moveaxis(img, 1, -1).reshape(n_pixels, 3)[flat_index]
+    F = img.shape[0]
+    hw = n_pixels // F
+    idx = np.asarray(flat_index, dtype=np.int64)
+    rgb = img.reshape(F, 3, hw)[idx // hw, :, idx % hw]            # (P,3)
     if not np.issubdtype(img.dtype, np.floating):  # already 0..255 colour values
         return np.clip(rgb, 0, 255).astype(np.uint8)
     return np.clip(np.nan_to_num(rgb * img.dtype.type(255)), 0, 255).astype(np.uint8)

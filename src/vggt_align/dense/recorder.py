@@ -84,15 +84,18 @@ class DenseRecorder:
         """Sample the pixels of the pair's shared frames that both chunks keep by the rule's
         confidence test (each chunk's own ``mean(conf) * conf_coef``), finite in both."""
         coef = self.conf_coef
-        keep = (confident_mask(overlap.conf_a, confidence_threshold(chunk_a.conf, coef), overlap.points_a)
-                & confident_mask(overlap.conf_b, confidence_threshold(chunk_b.conf, coef), overlap.points_b))
+        keep = (confident_mask(overlap.conf_a, confidence_threshold(chunk_a.conf, coef))
+                & confident_mask(overlap.conf_b, confidence_threshold(chunk_b.conf, coef)))
         flat = np.flatnonzero(keep.reshape(-1))
+        pa = np.asarray(overlap.points_a).reshape(-1, 3)[flat].astype(np.float64)
+        pb = np.asarray(overlap.points_b).reshape(-1, 3)[flat].astype(np.float64)
+        finite = np.isfinite(pa).all(axis=1) & np.isfinite(pb).all(axis=1)
+        flat, pa, pb = flat[finite], pa[finite], pb[finite]
         n = flat.size
         if n > self.seam_samples:
             rng = np.random.default_rng([self.seed, int(pair), 1])
-            flat = flat[np.sort(rng.choice(n, size=self.seam_samples, replace=False))]
-        pa = np.asarray(overlap.points_a, dtype=np.float64).reshape(-1, 3)[flat]
-        pb = np.asarray(overlap.points_b, dtype=np.float64).reshape(-1, 3)[flat]
+            sel = np.sort(rng.choice(n, size=self.seam_samples, replace=False))
+            pa, pb = pa[sel], pb[sel]
         idx = overlap.frame_indices
         frames = (int(idx[0]), int(idx[-1]) + 1) if idx is not None and len(idx) else (-1, -1)
         self.seams[int(pair)] = SeamSample(int(pair), frames, int(n), pa, pb)

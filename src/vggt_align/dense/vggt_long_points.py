@@ -27,7 +27,7 @@ import numpy as np
 
 from chunk_adapters.core.prediction import ChunkPrediction
 from chunk_adapters.core.sim3 import Sim3
-from vggt_align.dense.host_rules import PointRule, confidence_threshold, confident_mask, host_colours, sample_indices
+from vggt_align.dense.host_rules import PointRule, confidence_threshold, confident_pixels, host_colours, sample_indices
 from vggt_align.dense.ply import records, write_centres_ply, write_ply_stream
 
 log = logging.getLogger(__name__)
@@ -48,7 +48,7 @@ def chunk_points(chunk: ChunkPrediction, rule: PointRule, rng: np.random.Generat
     pts = np.asarray(chunk.world_points)
     conf = np.asarray(chunk.conf)
     n_pix = int(np.prod(conf.shape))
-    flat = np.flatnonzero(confident_mask(conf, confidence_threshold(conf, rule.conf_coef), pts).reshape(-1))
+    flat = confident_pixels(conf, confidence_threshold(conf, rule.conf_coef), pts)
     sel = sample_indices(flat.size, rule.sample_ratio, rng)
     if sel is not None:
         flat = flat[sel]
