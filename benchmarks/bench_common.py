@@ -3,6 +3,7 @@ shuffled repeats, and writing a result as JSON + markdown (``<name>_quick.*`` in
 
 from __future__ import annotations
 
+import argparse
 import os
 import platform
 from pathlib import Path
@@ -11,7 +12,7 @@ import numpy as np
 
 from chunk_adapters.io.atomic import atomic_write_json, atomic_write_text
 
-__all__ = ["machine", "median_iqr", "write_results"]
+__all__ = ["machine", "median_iqr", "write_results", "md_table", "bench_parser"]
 
 
 def machine() -> dict:
@@ -33,3 +34,16 @@ def write_results(out_dir: Path, name: str, quick: bool, res: dict, text: str) -
     atomic_write_json(out / f"{stem}.json", res)
     atomic_write_text(out / f"{stem}.md", text)
     return out / f"{stem}.json"
+
+
+def md_table(head: list[str], rows: list[list[str]]) -> list[str]:
+    """A markdown table's lines."""
+    return ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)] + ["| " + " | ".join(r) + " |" for r in rows]
+
+
+def bench_parser(doc: str, quick_help: str, default_out: Path) -> argparse.ArgumentParser:
+    """The benchmarks' shared options: ``--quick`` and ``--out``."""
+    ap = argparse.ArgumentParser(description=doc.split("\n\n")[0])
+    ap.add_argument("--quick", action="store_true", help=quick_help)
+    ap.add_argument("--out", type=Path, default=default_out, help="folder for the JSON and markdown results")
+    return ap

@@ -34,7 +34,7 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 if str(HERE) not in sys.path:
     sys.path.insert(0, str(HERE))
-from bench_common import machine, median_iqr, write_results  # noqa: E402
+from bench_common import bench_parser, machine, md_table, median_iqr, write_results  # noqa: E402
 
 ROWS = ("eval_pykdtree", "build_query_pykdtree", "build_query_ckdtree")
 LABELS = {"eval_pykdtree": "eval (pykdtree)", "build_query_pykdtree": "build+query (pykdtree)",
@@ -98,18 +98,16 @@ def run(n: int, repeats: int, seed: int = 0) -> dict:
 
 def markdown(res: dict) -> str:
     lines = [f"Dense eval, {res['n']:,} estimated vs {res['n']:,} GT points ({res['repeats']} runs per row, shuffled, "
-             f"median [IQR]; {res['machine']['cpus']} cores, load {res['machine']['loadavg']})", "",
-             "| row | seconds | x build+query (pykdtree) | peak RSS [MiB] | clouds [MiB] |", "|---|---|---|---|---|"]
-    for t in res["table"]:
-        lines.append(f"| {t['label']} | {t['median_s']:.1f} [{t['iqr_s'][0]:.1f}-{t['iqr_s'][1]:.1f}] | "
-                     f"{t['vs_build_query_pykdtree']:.2f} | {t['peak_rss_mib']:.0f} | {t['clouds_mib']:.0f} |")
+             f"median [IQR]; {res['machine']['cpus']} cores, load {res['machine']['loadavg']})", ""]
+    lines += md_table(["row", "seconds", "x build+query (pykdtree)", "peak RSS [MiB]", "clouds [MiB]"],
+                      [[t["label"], f"{t['median_s']:.1f} [{t['iqr_s'][0]:.1f}-{t['iqr_s'][1]:.1f}]",
+                        f"{t['vs_build_query_pykdtree']:.2f}", f"{t['peak_rss_mib']:.0f}", f"{t['clouds_mib']:.0f}"]
+                       for t in res["table"]])
     return "\n".join(lines) + "\n"
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--quick", action="store_true", help="300k points, 2 runs per row")
-    ap.add_argument("--out", type=Path, default=HERE / "results", help="folder for dense_eval.json / .md")
+    ap = bench_parser(__doc__, "300k points, 2 runs per row", HERE / "results")
     ap.add_argument("--n", type=int, default=None)
     ap.add_argument("--repeats", type=int, default=None)
     ap.add_argument("--one", choices=ROWS, default=None, help=argparse.SUPPRESS)

@@ -20,7 +20,6 @@ mode, and the reads per chunk file.
 
 from __future__ import annotations
 
-import argparse
 import json
 import shutil
 import subprocess
@@ -33,7 +32,7 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 if str(HERE) not in sys.path:
     sys.path.insert(0, str(HERE))
-from bench_common import machine, median_iqr, write_results  # noqa: E402
+from bench_common import bench_parser, machine, md_table, median_iqr, write_results  # noqa: E402
 
 ROWS = {"no pcd": {"pcd": False}, "pcd 0.015": {}, "pcd 1.0": {"pcd_sample_ratio": 1.0}}
 
@@ -83,18 +82,16 @@ def markdown(res: dict) -> str:
     lines = [f"PLY writing in realign (host only), {s['n_chunks']} chunks of {s['chunk_size']} frames ({s['overlap']} "
              f"overlap), {s['height']}x{s['width']} point maps, {s['gb']:.2f} GB of chunk files; {res['repeats']} "
              f"runs per row, shuffled, median [IQR]; {res['machine']['cpus']} cores, load {res['machine']['loadavg']}",
-             "", "| chunks | row | seconds | overhead vs no pcd | points written | reads per file |",
-             "|---|---|---|---|---|---|"]
-    for t in res["table"]:
-        lines.append(f"| {t['memory']} | {t['row']} | {t['median_s']:.2f} [{t['iqr_s'][0]:.2f}-{t['iqr_s'][1]:.2f}] | "
-                     f"{t['overhead_pct']:+.1f} % | {t['points']:,} | {t['reads_per_file']} |")
+             ""]
+    lines += md_table(["chunks", "row", "seconds", "overhead vs no pcd", "points written", "reads per file"],
+                      [[t["memory"], t["row"], f"{t['median_s']:.2f} [{t['iqr_s'][0]:.2f}-{t['iqr_s'][1]:.2f}]",
+                        f"{t['overhead_pct']:+.1f} %", f"{t['points']:,}", str(t["reads_per_file"])]
+                       for t in res["table"]])
     return "\n".join(lines) + "\n"
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--quick", action="store_true", help="3 chunks of 20 frames at 77x259, 2 runs per row")
-    ap.add_argument("--out", type=Path, default=HERE / "results")
+    ap = bench_parser(__doc__, "3 chunks of 20 frames at 77x259, 2 runs per row", HERE / "results")
     ap.add_argument("--work", type=Path, default=None, help="scratch folder for the chunk files (default: a temp dir)")
     ap.add_argument("--repeats", type=int, default=None)
     args = ap.parse_args(argv)
