@@ -16,9 +16,11 @@ BENCH = Path(__file__).resolve().parents[1] / "benchmarks"
 CI_FLAG = {"run_suite.py": "--tiny"}
 #: Per benchmark: the JSON file its quick run writes into ``--out`` and top-level keys it must hold.
 EXPECTED = {
+    "bench_dense_eval.py": ("dense_eval.json", {"n", "repeats", "runs", "table", "quick"}),
     "bench_false_loops.py": ("false_loops.json", {"benchmark", "sequence", "frames", "rows", "quick"}),
     "bench_irls.py": ("irls.json", {"correspondences", "median_s", "speedup_numpy", "scale_error", "quick"}),
     "bench_loop_closure.py": ("loop_closure.json", {"rows", "summary", "sim", "quick"}),
+    "bench_pcd_write.py": ("pcd_write.json", {"sim", "repeats", "runs", "table", "quick"}),
     "bench_realign_scale.py": ("realign_scale.json", {"cache", "repeats", "rows", "markdown", "quick"}),
     "bench_sgia_accuracy.py": ("sgia_accuracy.json", {"benchmark", "sequences", "sgia_config", "quick"}),
     "bench_sgia_global.py": ("sgia_global.json", {"benchmark", "runs", "summary", "quick"}),

@@ -77,6 +77,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--format", choices=("vggt", "pi3", "mapanything", "da3"), default="vggt",
                    help="the cache layout: VGGT-Long with VGGT (default), Pi3 or MapAnything (metric: scale 1 with "
                    "3 %% per-chunk error), or DA3-Streaming's pickled Prediction")
+    p.add_argument("--no-gt-cloud", dest="gt_cloud", action="store_false",
+                   help="do not write gt_cloud.ply (the simulated 64-beam LiDAR's view of the true surfaces)")
+    p.add_argument("--lidar-stride", type=_positive_int, default=None,
+                   help="scan every N-th frame for gt_cloud.ply (default 5)")
 
     p = sub.add_parser("realign", help="re-run a host's alignment on cached chunk files, no model needed",
                        description="Re-run VGGT-Long's (default), SwiftVGGT's or DA3-Streaming's alignment on cached "
@@ -131,6 +135,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="SGIA scale rule: one robust solve over all chunks (default), the paper's pairwise "
                    "ratio, or the fixed-lag streaming solve")
     p.add_argument("--seed", type=_seed, default=0)
+    _add_pcd_options(p)
 
     p = sub.add_parser("eval", help="ATE / RPE / per-chunk scale ratio of an estimate against ground truth",
                        description="Evaluate an estimated trajectory (KITTI 12-number, VGGT-Long 16-number or TUM) "
@@ -144,6 +149,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--se3", action="store_true", help="align with SE(3) instead of Sim(3) before the ATE")
     p.add_argument("--scale-method", choices=("path", "displacement"), default="path",
                    help="per-chunk scale ratio: path-length ratio (the paper's) or least-squares displacement fit")
+    _add_dense_options(p)
+
+    p = sub.add_parser("seams", help="seams.png: one seam's shared-frame points from above, run against run, and "
+                       "the per-seam median distance", description="Draw seams.png from realign output folders "
+                       "(camera_poses.txt, diagnostics.json, seams.npz), each mapped into the GT frame by its own "
+                       "ATE Sim(3): one seam's points of chunk k and k+1 from above per run, and every run's per-seam "
+                       "median distance along the sequence, in metres.")
+    p.add_argument("runs", type=Path, nargs="+", help="realign output folders (e.g. the host's and SGIA's)")
+    p.add_argument("--gt", type=Path, required=True, help="ground-truth pose file")
+    p.add_argument("--labels", nargs="+", default=None, help="one label per run (default: the folder names)")
+    p.add_argument("--seam", type=_nonneg_int, default=None, help="the seam drawn from above (default: the middle one)")
+    p.add_argument("--out", type=Path, default=Path("seams.png"))
 
     p = sub.add_parser("demo", help="simulated drive on a real KITTI trajectory, with and without SGIA",
                        description="Simulate a drive on a real KITTI trajectory (default: shipped sequence 07, "
@@ -173,6 +190,70 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+def _add_pcd_options(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("point clouds (the host's files: VGGT-Long pcd/{i}_pcd.ply, pcd/combined_pcd.ply, "
+                             "camera_poses.ply; SwiftVGGT points_3d.ply)")
+    g.add_argument("--no-pcd", dest="pcd", action="store_false", help="write no point cloud")
+    g.add_argument("--pcd-sample-ratio", type=_checked(_float, "a number in (0, 1]", lambda v: 0.0 < v <= 1.0,
+                                                       "in (0, 1]"), default=None,
+                   help="fraction of the confident points kept (VGGT-Long 0.015, SwiftVGGT 0.15); seeded by --seed")
+    g.add_argument("--pcd-conf-coef", type=_nonneg_float, default=None,
+                   help="keep points with confidence >= this times the mean confidence (0.75)")
+    g.add_argument("--pcd-every-chunk", action="store_true",
+                   help="VGGT-Long: chunk i to pcd/{i}_pcd.ply, every chunk once (VGGT-Long's own loop writes chunk "
+                        "0 twice and the last chunk never; its layout is the default)")
+
+
+def _add_dense_options(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("dense metrics (Accuracy / Completeness / Chamfer against a GT cloud, GT units)")
+    g.add_argument("--cloud", type=Path, default=None, help="the estimated cloud (realign's pcd/combined_pcd.ply), in "
+                   "the frame and units of --est; mapped into the GT frame by the ATE's Sim(3) (SE(3) with --se3)")
+    g.add_argument("--gt-cloud", type=Path, default=None,
+                   help="GT cloud: .ply, .pcd, .las/.laz, .npy, or a KITTI velodyne folder (scans accumulated with "
+                        "the --gt poses and the calibration's Tr)")
+    g.add_argument("--fscore-threshold", type=_positive_float, default=0.5, help="F-score distance (0.5 m)")
+    g.add_argument("--max-range", type=_positive_float, default=None,
+                   help="keep points within this distance of the nearest GT camera centre")
+    g.add_argument("--crop-to-gt", action="store_true", help="drop estimated points outside the GT cloud's extent")
+    g.add_argument("--voxel", type=_positive_float, default=None, help="voxel-downsample both clouds (cell size)")
+    g.add_argument("--calib", type=Path, default=None, help="KITTI calib.txt for a velodyne folder (default: beside it)")
+    g.add_argument("--velo-stride", type=_positive_int, default=1, help="use every N-th velodyne scan")
+    g.add_argument("--no-frame-check", dest="frame_check", action="store_false",
+                   help="measure even when most estimated points are far from the GT cloud")
+    g.add_argument("--kd-engine", choices=("pykdtree", "ckdtree"), default="pykdtree")
+    g.add_argument("--diagnostics", type=Path, default=None,
+                   help="realign's diagnostics.json for the seams in metres (default: the one beside --est)")
+
+
+def _eval_dense(args, res: dict) -> dict:
+    """The dense metrics and the seams (in GT units) for ``vggt-align eval``."""
+    import numpy as np
+
+    from chunk_adapters.core.sim3 import Sim3
+    from chunk_adapters.io.pose_io import read_poses
+    from vggt_align.dense.evaluate import DenseEvalConfig, evaluate_clouds, load_gt_cloud, seams_in_metres
+
+    out: dict = {}
+    S = Sim3(res["alignment"]["s"], np.asarray(res["alignment"]["R"]), np.asarray(res["alignment"]["t"]))
+    diag = args.diagnostics or (Path(args.est).parent / "diagnostics.json")
+    if diag.is_file():
+        out.update(seams_in_metres(diag, S.s) or {})
+    if (args.cloud is None) != (args.gt_cloud is None):
+        raise ValueError("--cloud and --gt-cloud go together (the estimate's cloud and the GT cloud)")
+    if args.cloud is not None:
+        from vggt_align.dense.clouds import read_cloud
+
+        gt_poses = read_poses(args.gt)
+        cfg = DenseEvalConfig(fscore_threshold=args.fscore_threshold, max_range=args.max_range,
+                              crop_to_gt=args.crop_to_gt, voxel=args.voxel, frame_check=args.frame_check,
+                              engine=args.kd_engine)
+        gt = load_gt_cloud(args.gt_cloud, gt_poses, args.calib, voxel=args.voxel, stride=args.velo_stride,
+                           max_range=args.max_range)
+        out.update(evaluate_clouds(read_cloud(args.cloud), gt, S, cfg, gt_centres=gt_poses[:, :3, 3]))
+        out.update(cloud_path=str(args.cloud), gt_cloud_path=str(args.gt_cloud))
+    return out
+
+
 def _setup_logging(verbose: int, quiet: bool) -> None:
     level = logging.WARNING if quiet else (logging.DEBUG if verbose > 1 else logging.INFO)
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
@@ -199,9 +280,17 @@ def cmd_simulate(args) -> int:
     cfg = replace(cfg, **kw)
     if args.noiseless:
         cfg = cfg.noiseless()
+    lidar = None
+    if args.gt_cloud:
+        from chunk_adapters.sim.lidar import LidarConfig
+        lidar = LidarConfig() if args.lidar_stride is None else LidarConfig(frame_stride=args.lidar_stride)
     info = simulate_chunks(args.out, args.gt, args.chunk_size, args.overlap, cfg, max_frames=args.max_frames,
-                           fmt=args.format)
+                           fmt=args.format, lidar=lidar)
     print(f"wrote {len(info['windows'])} chunks ({info['n_frames']} frames, {args.format} layout) to {args.out}")
+    if info.get("gt_cloud"):
+        c = info["gt_cloud"]
+        print(f"wrote {args.out / c['path']}: {c['n_points']} points from {c['n_scans']} LiDAR scans (metres, the "
+              f"frame of {args.out / 'gt_poses_kitti.txt'})")
     return 0
 
 
@@ -219,7 +308,9 @@ def cmd_realign(args) -> int:
                           loop_dir=None if args.loop_dir is None else str(args.loop_dir))
     res = realign(args.chunk_dir, args.out, overlap=args.overlap, sgia=args.sgia, alpha=args.alpha,
                   camera_height=args.camera_height, seed=args.seed, host=args.host, host_options=options,
-                  sgia_options={"mode": args.sgia_mode} if args.sgia_mode else None)
+                  sgia_options={"mode": args.sgia_mode} if args.sgia_mode else None, pcd=args.pcd,
+                  pcd_sample_ratio=args.pcd_sample_ratio, pcd_conf_coef=args.pcd_conf_coef,
+                  pcd_every_chunk=args.pcd_every_chunk)
     n_fb = res.n_sgia_fallbacks
     how = {"images": "read from the cached images", "given": "as given (the cached images cannot tell)",
            "single chunk": "single chunk"}.get(res.overlap_source, res.overlap_source)
@@ -230,15 +321,25 @@ def cmd_realign(args) -> int:
     host = ", ".join(f"pair {f['pair']} ({f['method']})" for f in res.host_fallbacks)
     print(f"fallbacks: hooks {res.n_hook_fallbacks} ({hooks}); host alignment {len(res.host_fallbacks)} of "
           f"{len(res.pairs)} pairs{': ' + host if host else ''}; details in {res.out_dir / 'diagnostics.json'}")
+    pcd, seams = res.dense.get("pcd"), res.dense.get("seams") or {}
+    if pcd:
+        print(f"point cloud: {pcd['points']} points in {', '.join(pcd['files'][-2:])} ({pcd['unit']})")
+    if seams.get("median") is not None:
+        print(f"seams: median pixel distance between neighbouring chunks {seams['median']:.4g} {seams['unit']} "
+              f"(per seam in diagnostics.json)")
     return 0
 
 
 def cmd_eval(args) -> int:
     from vggt_align import evaluation
+    from vggt_align.dense.evaluate import format_dense
 
     res = evaluation.evaluate_files(args.gt, args.est, chunk_size=args.chunk_size, overlap=args.overlap,
                                     with_scale=not args.se3, scale_ratio_method=args.scale_method)
+    res.update(_eval_dense(args, res))
     print(evaluation.format_metrics(res))
+    if format_dense(res):
+        print(format_dense(res))
     if args.json:
         from chunk_adapters.io.atomic import atomic_write_json
         atomic_write_json(args.json, res)
@@ -251,6 +352,26 @@ def cmd_eval(args) -> int:
                                                                                       args.overlap),
                                                  title=str(args.est), scale_ratio_method=args.scale_method):
             print(f"plot: {path}")
+    return 0
+
+
+def cmd_seams(args) -> int:
+    import numpy as np
+
+    from chunk_adapters.io.pose_io import read_poses
+    from vggt_align.dense.seam_plot import load_run_seams, plot_seams
+
+    labels = args.labels or [r.name for r in args.runs]
+    if len(labels) != len(args.runs):
+        raise ValueError(f"--labels: {len(labels)} labels for {len(args.runs)} runs")
+    gt = read_poses(args.gt)
+    runs = {label: load_run_seams(r, gt) for label, r in zip(labels, args.runs)}
+    path = plot_seams(runs, args.out, seam=args.seam)
+    for label, r in runs.items():
+        ok = [v for v in r.medians if v is not None]
+        print(f"{label}: per-seam median distance {np.median(ok):.4f} m (worst {max(ok):.4f} m) over {len(ok)} seams"
+              if ok else f"{label}: no seam measured")
+    print(f"plot: {path}")
     return 0
 
 
@@ -286,8 +407,8 @@ def cmd_batch(args) -> int:
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     _setup_logging(args.verbose, args.quiet)
-    handler = {"simulate": cmd_simulate, "realign": cmd_realign, "eval": cmd_eval, "demo": cmd_demo,
-               "batch": cmd_batch}[args.command]
+    handler = {"simulate": cmd_simulate, "realign": cmd_realign, "eval": cmd_eval, "seams": cmd_seams,
+               "demo": cmd_demo, "batch": cmd_batch}[args.command]
     try:
         return handler(args)
     except (ValueError, OSError, RuntimeError) as exc:

@@ -1,0 +1,102 @@
+"""What the dense outputs need from each chunk, taken while the host aligns its pairs.
+
+:class:`DenseRecorder` is a plugin that answers nothing: on ``post_irls_alignment`` (both
+hosts, every sequential pair, with both chunks in memory) it
+
+* hands each chunk, once, in order, to the host's point collector, which keeps what the
+  host's point export needs in a spill folder (:mod:`vggt_align.dense.vggt_long_points`,
+  :mod:`vggt_align.dense.swift_points`): the chunk files are not read again after the alignment;
+* samples the seam: pixels of the pair's shared frames that both chunks keep by the
+  confidence rule (up to ``seam_samples`` of them, seeded), as points of chunk a and of chunk
+  b in their own frames (:mod:`vggt_align.dense.seams` maps them once the transforms are final).
+
+Chunks the hook never saw (a run of one chunk, a pair whose chunk data could not be read) are
+given to the collector afterwards (:mod:`vggt_align.dense.outputs`).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from chunk_adapters.core.hookspecs import hookimpl
+from chunk_adapters.core.prediction import ChunkPrediction
+from vggt_align.dense.host_rules import confidence_threshold, confident_mask
+
+log = logging.getLogger(__name__)
+
+__all__ = ["DenseRecorder", "SeamSample"]
+
+
+@dataclass
+class SeamSample:
+    """Pixels of one seam (pair ``pair``: chunks ``pair``, ``pair + 1``) kept by both chunks.
+
+    Attributes:
+        frames: (first, last + 1) global frames shared by the two chunks.
+        n_pixels: shared pixels both chunks keep (before sampling).
+        points_a, points_b: (n,3) float64 the sampled pixels' points in chunk a's and chunk
+            b's own frame and units (row j of both is the same pixel).
+    """
+
+    pair: int
+    frames: tuple[int, int]
+    n_pixels: int
+    points_a: np.ndarray
+    points_b: np.ndarray
+
+
+class DenseRecorder:
+    """The dense outputs' plugin (see the module docstring).
+
+    :param points: the host's point collector (:class:`~vggt_align.dense.vggt_long_points.ChunkPointSpill`
+        or :class:`~vggt_align.dense.swift_points.SwiftFrameCollector`): ``add_chunk(k, chunk)``
+        for every chunk, in order; None: seams only.
+    :param conf_coef: the host rule's confidence factor (which seam pixels count).
+    :param seed: seeds seam i's sample (``[seed, i, 1]``).
+    :param seam_samples: at most this many pixels per seam.
+    """
+
+    plugin_key = "dense"
+
+    def __init__(self, points: Any = None, conf_coef: float = 0.75, seed: int = 0, seam_samples: int = 20_000):
+        self.points = points
+        self.conf_coef = float(conf_coef)
+        self.seed = int(seed)
+        self.seam_samples = int(seam_samples)
+        self.seams: dict[int, SeamSample] = {}
+
+    @hookimpl(tryfirst=True)
+    def post_irls_alignment(self, pair_index, chunk_a, chunk_b, overlap):
+        """Passes chunk b (and chunk a at the first pair) to the point collector, samples the
+        seam; answers None."""
+        if self.points is not None:
+            if pair_index == 0:
+                self.points.add_chunk(0, chunk_a)
+            self.points.add_chunk(int(pair_index) + 1, chunk_b)
+        self.add_seam(int(pair_index), chunk_a, chunk_b, overlap)
+        return None
+
+    def add_seam(self, pair: int, chunk_a: ChunkPrediction, chunk_b: ChunkPrediction, overlap) -> SeamSample:
+        """Sample the pixels of the pair's shared frames that both chunks keep by the rule's
+        confidence test (each chunk's own ``mean(conf) * conf_coef``), finite in both."""
+        coef = self.conf_coef
+        keep = (confident_mask(overlap.conf_a, confidence_threshold(chunk_a.conf, coef))
+                & confident_mask(overlap.conf_b, confidence_threshold(chunk_b.conf, coef)))
+        flat = np.flatnonzero(keep.reshape(-1))
+        pa = np.asarray(overlap.points_a).reshape(-1, 3)[flat].astype(np.float64)
+        pb = np.asarray(overlap.points_b).reshape(-1, 3)[flat].astype(np.float64)
+        finite = np.isfinite(pa).all(axis=1) & np.isfinite(pb).all(axis=1)
+        flat, pa, pb = flat[finite], pa[finite], pb[finite]
+        n = flat.size
+        if n > self.seam_samples:
+            rng = np.random.default_rng([self.seed, int(pair), 1])
+            sel = np.sort(rng.choice(n, size=self.seam_samples, replace=False))
+            pa, pb = pa[sel], pb[sel]
+        idx = overlap.frame_indices
+        frames = (int(idx[0]), int(idx[-1]) + 1) if idx is not None and len(idx) else (-1, -1)
+        self.seams[int(pair)] = SeamSample(int(pair), frames, int(n), pa, pb)
+        return self.seams[int(pair)]
