@@ -217,3 +217,23 @@ def test_cached_layout_is_what_the_host_saves(short_drive):
     assert float(c.conf.min()) >= 0.0                      # minus 1, as the host stores it
     back = chunk_from_da3(c, range(60), validate=True)     # the host's unprojection gives back the simulated points
     assert np.abs(back.world_points - d["world_points"]).max() < 1e-3 * np.abs(d["world_points"]).max()
+
+
+def test_realign_writes_da3_streamings_point_clouds_by_its_rule(da3_chunks, tmp_path):
+    """DA3-Streaming saves every chunk once (``{i}_pcd.ply``; chunk 0 and chunk i+1 after pair i)
+    by VGGT-Long's ``save_confident_pointcloud_batch`` rule on its stored conf, coloured by its
+    uint8 ``processed_images`` as stored."""
+    import trimesh
+
+    res = realign(da3_chunks, tmp_path / "out", host="da3-streaming", pcd_sample_ratio=1.0, seed=0)
+    n = len(res.chunk_windows)
+    files = sorted(f for f in (tmp_path / "out" / "pcd").glob("*_pcd.ply") if f.name != "combined_pcd.ply")
+    assert sorted(int(f.name.split("_")[0]) for f in files) == list(range(n))     # every chunk once
+    last = load_da3_chunk_file(da3_chunks / f"chunk_{n - 1}.npy")
+    conf = np.asarray(last.conf, dtype=np.float32)
+    keep = conf >= np.mean(conf) * np.float32(0.75)
+    cloud = trimesh.load(tmp_path / "out" / "pcd" / f"{n - 1}_pcd.ply", process=False)
+    assert len(cloud.vertices) == int((keep & (conf > 1e-5)).sum())               # ratio 1: every confident pixel
+    colours = np.asarray(cloud.visual.vertex_colors)[:, :3]
+    stored = np.asarray(last.processed_images)[keep & (conf > 1e-5)]               # (P,3) uint8, pixel order
+    assert np.array_equal(colours, stored)                                        # the host's own colours, exactly

@@ -342,7 +342,7 @@ def run_da3_streaming(run: ChunkRun, work_dir: Path, options: HostOptions, sessi
     for rec, info in zip(session.ledger.pair_list(), pipeline.scale_info):
         rec.host_method = method if not info else f"{method} (depth scale {info['method']})"
     return HostRun(trajectory=Trajectory(pipeline.camera_poses()), intrinsics=pipeline.frame_intrinsics(),
-                   pose_layout="vggt_long")
+                   pose_layout="vggt_long", chunk_transforms=_chunk_transforms(pipeline.sim3_list), pipeline=pipeline)
 
 
 #: host name -> runner(run, work_dir, options, session) -> HostRun

@@ -9,9 +9,13 @@
   frame, the points and depth confidences of every chunk that holds the frame are averaged
   (after alignment); threshold ``mean(conf of the frame) * point_conf_threshold`` (0.75),
   then ``int(n * sampling_ratio)`` (0.15) of the frame's points.
+* **DA3-Streaming** (VGGT-Long's ``save_confident_pointcloud_batch`` and ``Pointcloud_Save``
+  defaults, called for chunk 0 and for chunk i+1 after pair i: every chunk once, to
+  ``{i}_pcd.ply``), on its stored ``conf`` (minus 1) and its uint8 ``processed_images``.
 
 Colours are the host's: ``(images * 255).astype(uint8)`` (truncation) of the cached
-(F,3,H,W) images in [0, 1].  The hosts sample with numpy's global, unseeded generator
+(F,3,H,W) images in [0, 1] (DA3-Streaming: its uint8 images as stored, recovered by rounding
+from the chunk's ``processed_images / 255``).  The hosts sample with numpy's global, unseeded generator
 (reservoir sampling); here sampling is seeded and keeps the points in pixel order.  The
 hosts write non-finite points as they come; here they are dropped (the mean of a chunk's
 confidences skips non-finite values), which changes nothing on a finite chunk.
@@ -32,17 +36,20 @@ class PointRule:
     """One host's point export.
 
     Attributes:
-        host: 'vggt-long' or 'swiftvggt'.
+        host: 'vggt-long', 'swiftvggt' or 'da3-streaming'.
         sample_ratio: fraction of the confident points kept, in (0, 1].
         conf_coef: confidence threshold as a factor of the mean confidence.
-        per: 'chunk' (VGGT-Long: one threshold and one sample per chunk) or 'frame'
-            (SwiftVGGT: per frame, chunks averaged).
+        per: 'chunk' (VGGT-Long, DA3-Streaming: one threshold and one sample per chunk) or
+            'frame' (SwiftVGGT: per frame, chunks averaged).
+        colours: 'truncate' (``(images * 255).astype(uint8)``) or 'round' (images that are
+            uint8 colours / 255).
     """
 
     host: str
     sample_ratio: float
     conf_coef: float
     per: str
+    colours: str = "truncate"
 
     def check(self) -> "PointRule":
         """``self``; ValueError naming the option and the value."""
@@ -55,13 +62,14 @@ class PointRule:
 
     def to_dict(self) -> dict:
         return {"host": self.host, "sample_ratio": float(self.sample_ratio), "conf_coef": float(self.conf_coef),
-                "per": self.per}
+                "per": self.per, "colours": self.colours}
 
 
 #: the hosts' defaults (VGGT-Long ``configs/base_config.yaml``, SwiftVGGT ``run.py``)
 HOST_POINT_RULES = {
     "vggt-long": PointRule("vggt-long", sample_ratio=0.015, conf_coef=0.75, per="chunk"),
     "swiftvggt": PointRule("swiftvggt", sample_ratio=0.15, conf_coef=0.75, per="frame"),
+    "da3-streaming": PointRule("da3-streaming", sample_ratio=0.015, conf_coef=0.75, per="chunk", colours="round"),
 }
 
 
@@ -72,7 +80,7 @@ def point_rule(host: str, sample_ratio: float | None = None, conf_coef: float | 
     except KeyError:
         raise ValueError(f"no point-export rule for host {host!r} (have {', '.join(HOST_POINT_RULES)})") from None
     return PointRule(base.host, base.sample_ratio if sample_ratio is None else float(sample_ratio),
-                     base.conf_coef if conf_coef is None else float(conf_coef), base.per).check()
+                     base.conf_coef if conf_coef is None else float(conf_coef), base.per, base.colours).check()
 
 
 def confidence_threshold(conf: np.ndarray, coef: float):
@@ -117,10 +125,12 @@ def sample_indices(n_valid: int, ratio: float, rng: np.random.Generator) -> np.n
     return np.sort(rng.choice(int(n_valid), size=k, replace=False)) if k else np.zeros(0, dtype=np.int64)
 
 
-def host_colours(images: np.ndarray | None, flat_index: np.ndarray, n_pixels: int) -> np.ndarray:
+def host_colours(images: np.ndarray | None, flat_index: np.ndarray, n_pixels: int,
+                 rounding: str = "truncate") -> np.ndarray:
     """(P,3) uint8 RGB of the pixels ``flat_index`` (into the C-order (F*H*W) pixels) of
-    (F,3,H,W) ``images`` in [0, 1], the hosts' ``(images * 255).astype(uint8)``; grey (128)
-    when there are no images.  Only the P pixels are read (no copy of the whole image stack)."""
+    (F,3,H,W) ``images`` in [0, 1], the hosts' ``(images * 255).astype(uint8)`` (``rounding``
+    'round': rounded, for images that are uint8 colours / 255); grey (128) when there are no
+    images.  Only the P pixels are read (no copy of the whole image stack)."""
     if images is None:
         return np.full((len(flat_index), 3), 128, dtype=np.uint8)
     img = np.asarray(images)
@@ -130,4 +140,5 @@ def host_colours(images: np.ndarray | None, flat_index: np.ndarray, n_pixels: in
     rgb = img.reshape(F, 3, hw)[idx // hw, :, idx % hw]            # (P,3)
     if not np.issubdtype(img.dtype, np.floating):  # already 0..255 colour values
         return np.clip(rgb, 0, 255).astype(np.uint8)
-    return np.clip(np.nan_to_num(rgb * img.dtype.type(255)), 0, 255).astype(np.uint8)
+    scaled = np.nan_to_num(rgb * img.dtype.type(255))
+    return np.clip(np.rint(scaled) if rounding == "round" else scaled, 0, 255).astype(np.uint8)

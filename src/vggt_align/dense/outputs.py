@@ -25,7 +25,8 @@ __all__ = ["DenseOutputs"]
 class DenseOutputs:
     """The point clouds and seams of one realign run.
 
-    :param host: 'vggt-long' or 'swiftvggt' (whose files and rule).
+    :param host: 'vggt-long', 'swiftvggt' or 'da3-streaming' (whose files and rule; DA3-Streaming
+        writes VGGT-Long's files, every chunk once).
     :param run: the scanned :class:`~chunk_adapters.io.chunk_run.ChunkRun` (windows, and the
         cached chunks: images for SwiftVGGT's colours, chunks no pair passed).
     :param work_dir: a private folder for the spill files.
@@ -40,12 +41,13 @@ class DenseOutputs:
         self.host = host
         self.run = run
         self.pcd = bool(pcd)
-        self.every_chunk = bool(every_chunk)
+        self.every_chunk = bool(every_chunk) or host == "da3-streaming"
+        self.per_chunk = host in ("vggt-long", "da3-streaming")
         self.rule = point_rule(host, sample_ratio, conf_coef)
         self.seed = int(seed)
         spill = Path(work_dir) / "dense_spill"
         points = None
-        if self.pcd and host == "vggt-long":
+        if self.pcd and self.per_chunk:
             points = ChunkPointSpill(self.rule, spill, self.seed)
         elif self.pcd:
             points = SwiftFrameCollector(self.rule, run.windows, spill, self._images, self.seed)
@@ -70,11 +72,11 @@ class DenseOutputs:
         the host's state (SwiftVGGT) or the cache (VGGT-Long; a file is read again above the
         memory budget)."""
         needed = self.points.missing(self.run.n_chunks)
-        if self.host == "vggt-long":
+        if self.per_chunk:
             needed = sorted(set(needed) & set(vggt_long_file_chunks(self.run.n_chunks, self.every_chunk)))
         for k in needed:
             log.info("point cloud: chunk %d taken after the run (no aligned pair passed it)", k)
-            if self.host == "vggt-long":
+            if self.per_chunk:
                 try:
                     chunk = ChunkPrediction.from_vggt_long(self.run.storage[f"chunk_{k}"], validate=False)
                 except (OSError, ValueError, KeyError) as exc:   # a file gone since the scan: the cloud goes on
@@ -102,7 +104,7 @@ class DenseOutputs:
         pcd = None
         if self.points is not None:
             self._fill_missing(host_run)
-            if self.host == "vggt-long":
+            if self.per_chunk:
                 centres = host_run.trajectory.poses[:, :3, 3] * (1.0 if metric is None else float(metric))
                 pcd = write_vggt_long_clouds(self.points, transforms, out_dir, centres, self.every_chunk)
             else:

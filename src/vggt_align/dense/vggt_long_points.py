@@ -52,7 +52,7 @@ def chunk_points(chunk: ChunkPrediction, rule: PointRule, rng: np.random.Generat
     sel = sample_indices(flat.size, rule.sample_ratio, rng)
     if sel is not None:
         flat = flat[sel]
-    return records(pts.reshape(-1, 3)[flat], host_colours(chunk.images, flat, n_pix))
+    return records(pts.reshape(-1, 3)[flat], host_colours(chunk.images, flat, n_pix, rule.colours))
 
 
 class ChunkPointSpill:
