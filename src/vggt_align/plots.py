@@ -39,6 +39,16 @@ def _figure(figsize: tuple[float, float]):
     return fig
 
 
+def _finish(fig, ax, xlabel: str, ylabel: str, title: str, path: str | os.PathLike) -> Path:
+    """Label, title, grid and legend of a one-axes figure, then :func:`_save`."""
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    ax.grid(True, alpha=0.3)
+    ax.legend(loc="best", fontsize=9)
+    return _save(fig, path)
+
+
 def _save(fig, path: str | os.PathLike) -> Path:
     buf = io.BytesIO()
     fig.savefig(buf, format="png", bbox_inches="tight")
@@ -81,12 +91,7 @@ def plot_trajectories(
         ax.plot(A[:, 0, 3], A[:, 2, 3], color=_COLOURS[k % len(_COLOURS)], lw=1.3,
                 label=f"{label} (ATE {rmse:.2f})")
     ax.set_aspect("equal", adjustable="datalim")
-    ax.set_xlabel("x (right)")
-    ax.set_ylabel("z (forward)")
-    ax.set_title(title)
-    ax.grid(True, alpha=0.3)
-    ax.legend(loc="best", fontsize=9)
-    return _save(fig, path)
+    return _finish(fig, ax, "x (right)", "z (forward)", title, path)
 
 
 def plot_scale_ratios(
@@ -118,12 +123,7 @@ def plot_scale_ratios(
     ax.axhspan(1.0 - band, 1.0 + band, color="tab:green", alpha=0.15, label=f"$\\pm${band:.0%}")
     ax.axhline(1.0, color="black", lw=0.8, ls="--")
     ax.set_xlim(-0.5, kmax - 0.5)
-    ax.set_xlabel("chunk")
-    ax.set_ylabel("scale ratio")
-    ax.set_title(title)
-    ax.grid(True, alpha=0.3)
-    ax.legend(loc="best", fontsize=9)
-    return _save(fig, path)
+    return _finish(fig, ax, "chunk", "scale ratio", title, path)
 
 
 def write_evaluation_plots(

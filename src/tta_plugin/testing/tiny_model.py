@@ -29,6 +29,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from tta_plugin.testing.image_input import batched_images
+
 __all__ = ["TinyVGGT", "Block", "fit_to_scene", "supervised_targets"]
 
 _MEAN = (0.485, 0.456, 0.406)
@@ -145,14 +147,9 @@ class TinyVGGT(nn.Module):
         self.register_buffer("_std", torch.tensor(_STD).view(1, 3, 1, 1), persistent=False)
 
     def forward(self, images: torch.Tensor) -> dict[str, Any]:
-        if images.dim() == 4:
-            images = images[None]
-        if images.dim() != 5 or images.shape[2] != 3:
-            raise ValueError(f"TinyVGGT: expected (S,3,H,W) or (B,S,3,H,W) images, got {tuple(images.shape)}")
+        images = batched_images(images, "TinyVGGT", self.patch_size)
         B, S, _, H, W = images.shape
         p = self.patch_size
-        if H % p or W % p:
-            raise ValueError(f"TinyVGGT: H and W must be multiples of {p}, got {H}x{W}")
         h, w = H // p, W // p
         x = (images.flatten(0, 1) - self._mean) / self._std
         tok = self.patch_embed(x).flatten(2).transpose(1, 2)                      # (B*S, h*w, D)

@@ -55,6 +55,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from tta_plugin.testing.image_input import batched_images
+
 __all__ = ["VGGTArchConfig", "VGGTArch", "vggt_1b_config", "small_config", "trained_config", "load_trained_small",
            "VGGT_1B_PARAMS", "TRAINED_WEIGHTS", "count_parameters"]
 
@@ -516,13 +518,8 @@ class VGGTArch(nn.Module):
         self.point_head = DPTHead(D, 4, "inv_log", layers, cfg.dpt_features, cfg.dpt_out_channels)
 
     def forward(self, images: torch.Tensor) -> dict[str, Any]:
-        if images.dim() == 4:
-            images = images[None]
-        if images.dim() != 5 or images.shape[2] != 3:
-            raise ValueError(f"VGGTArch: expected (S,3,H,W) or (B,S,3,H,W) images, got {tuple(images.shape)}")
+        images = batched_images(images, "VGGTArch", 14)
         B, S, _, H, W = images.shape
-        if H % 14 or W % 14:
-            raise ValueError(f"VGGTArch: H and W must be multiples of 14, got {H}x{W}")
         tokens, start = self.aggregator(images)
         with torch.autocast(device_type=images.device.type, enabled=False):
             dtype = self.camera_head.token_norm.weight.dtype
