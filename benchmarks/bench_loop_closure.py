@@ -24,6 +24,7 @@ from cli_options import parse_run_args, write_json, write_text
 from kitti_data import trajectory
 
 import sgia_plugin
+from chunk_adapters import get_attachment
 from chunk_adapters.reference_hosts.swiftvggt import SwiftVGGT
 from chunk_adapters.reference_hosts.vggt_long import VGGT_Long, default_config
 from chunk_adapters.sim.loop_model import LoopSimulatedModel, far_pair, loop_pairs_from_trajectory
@@ -102,8 +103,11 @@ def run_variant(host: str, gt: np.ndarray, models: dict, loops: bool, sgia: dict
         _timed(p, "get_sim3_for_loops", align_ms)
     plugin = sgia_plugin.install(p, **sgia) if sgia is not None else None
     t0 = time.perf_counter()
+    graph_choice = None
     try:
         p.run()
+        if plugin is not None:
+            graph_choice = get_attachment(p).ledger.loop_graph
     finally:
         if plugin is not None:
             plugin.uninstall()
@@ -112,13 +116,18 @@ def run_variant(host: str, gt: np.ndarray, models: dict, loops: bool, sgia: dict
     ate = float(evaluation.evaluate_trajectory(gt, poses)["ate_rmse"])
     n_edges = len(p.loop_sim3_list)
     n_items = len(getattr(p, "loop_predict_list", None) or getattr(p, "loop_prediction_list", None) or [])
-    graph = p.loop_optimizer.last if loops else None
+    graph = None
+    if loops and (graph_choice or {}).get("optimizer") != "locked":
+        graph = p.loop_optimizer.last
     sgia_loop_ms = [r.get("ms", 0.0) for r in (plugin.loop_diagnostics if plugin is not None else [])]
     rejected = sum(1 for r in (plugin.loop_diagnostics if plugin is not None else []) if r.get("source") == "rejected")
     return {"ate": ate, "wall_s": wall, "loop_items": n_items, "loop_edges_kept": n_edges, "rejected": rejected,
             "host_loop_align_ms_per_edge": (sum(align_ms) / n_items) if (loops and n_items) else None,
             "sgia_loop_ms_per_edge": float(np.mean(sgia_loop_ms)) if sgia_loop_ms else None,
-            "pose_graph_ms_per_edge": (graph.ms / max(n_edges, 1)) if graph is not None and graph.ms else None}
+            "pose_graph_ms_per_edge": (graph.ms / max(n_edges, 1)) if graph is not None and graph.ms
+            else ((graph_choice or {}).get("ms", 0.0) / max(n_edges, 1) if (graph_choice or {}).get("ms") else None),
+            "loop_graph": graph_choice,
+            "loop_lock": plugin.loop_lock_diagnostics if plugin is not None else None}
 
 
 def main(argv=None) -> int:

@@ -131,6 +131,10 @@ class SGIAConfig:
         loop_gate: reject a loop edge whose rotation or translation disagrees with the
             SGIA-fixed chain by more than the bounds below; a rejected edge is dropped from
             the host's pose graph (``REJECT_LOOP``).
+        loop_lock: once SGIA has fixed the chunk scales (every pair answered, or the global
+            solve ran), the host's loop pose graph runs with the scales held (SE(3); 4-DoF, roll
+            and pitch held too, when ``attitude.enabled``) instead of its Sim(3) graph, which
+            would re-open them (hook ``loop_optimizer_locks``).  False keeps the host's graph.
         loop_max_rotation_deg: largest rotation between a loop edge and the chain.
         loop_max_translation_ratio: largest distance between the pivot mapped by the loop
             edge and by the chain, as a fraction of the path length between the two chunks.
@@ -210,6 +214,7 @@ class SGIAConfig:
     # loop closure
     loop_edges: bool = True
     loop_gate: bool = True
+    loop_lock: bool = True
     loop_max_rotation_deg: float = 10.0
     loop_max_translation_ratio: float = 0.05
     # SE(3) runs
@@ -286,7 +291,7 @@ class SGIAConfig:
         check(self.mode in ("sequential", "global", "online"), "mode", "'sequential', 'global' or 'online'")
         check(self.se3_runs in ("correct", "report"), "se3_runs", "'correct' or 'report'")
         check(isinstance(self.global_use_width, bool), "global_use_width", "True or False")
-        for name in ("loop_edges", "loop_gate"):
+        for name in ("loop_edges", "loop_gate", "loop_lock"):
             check(isinstance(getattr(self, name), bool), name, "True or False")
         check(is_number(self.loop_max_rotation_deg) and 0 < self.loop_max_rotation_deg <= 180, "loop_max_rotation_deg",
               "in (0, 180]")

@@ -26,6 +26,7 @@ from sgia_plugin.config import SGIAConfig
 from sgia_plugin.geometry.invariants import Invariants, estimate_invariants
 from sgia_plugin.global_mode import GlobalMode
 from sgia_plugin.loop_answers import LoopEdgeAnswerer
+from sgia_plugin.loop_lock import decide_locks
 from sgia_plugin.online_mode import OnlineMode
 from sgia_plugin.pivots import pair_pivot
 from sgia_plugin.run_state import RunState
@@ -137,6 +138,8 @@ class SGIAPlugin:
         self._online = OnlineMode(self.config) if self.config.mode == "online" else None
         self.global_solution: GlobalSolution | None = None
         self.global_diagnostics: dict[str, Any] | None = None
+        #: SGIA's answer to ``loop_optimizer_locks`` this run: ``{"locks", "reason"}``, None before
+        self.loop_lock_diagnostics: dict[str, Any] | None = None
 
     # ------------------------------------------------------------------ invariants
     def invariants_for(self, chunk: Any, index: int) -> Invariants:
@@ -346,6 +349,20 @@ class SGIAPlugin:
             raise
         finally:
             rec["ms"] = (time.perf_counter() - t0) * 1e3
+
+    @hookimpl
+    def loop_optimizer_locks(self, pipeline: Any, sequential: Any, loop_edges: Any, ledger: Any) -> Any:
+        """Hold the chunk scales in the host's loop pose graph once SGIA has fixed them (and
+        roll / pitch with ``attitude.enabled``); None keeps the host's Sim(3) graph
+        (``loop_lock`` off, or a pair whose scale SGIA did not fix).  See
+        :mod:`sgia_plugin.loop_lock`; the verdict is in :attr:`loop_lock_diagnostics`."""
+        locks, why = decide_locks(self.config, sequential, self.diagnostics, self.global_solution,
+                                  self.chunk_invariants)
+        self.loop_lock_diagnostics = {"locks": None if locks is None else locks.held,
+                                      "reason": why if locks is None else locks.reason}
+        if locks is None:
+            log.info("SGIA: the host's loop optimiser keeps its Sim(3) graph (%s)", why)
+        return locks
 
     def _bridge(self, host: Sim3, inv_b: Invariants, pair_index: int) -> ScaleDecision | None:
         """Bridge decision for pair ``pair_index`` whose chunk a has no ground (see

@@ -116,6 +116,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "(loop_{a0}_{a1}_{b0}_{b1}.npy) come from --loop-dir")
     g.add_argument("--loop-dir", type=Path, default=None,
                    help="cached loop chunks (default: _tmp_results_loop beside the chunk folder, else inside it)")
+    g.add_argument("--no-loop-lock", dest="loop_lock", action="store_false",
+                   help="with --sgia and --loops: keep the host's Sim(3) loop pose graph (by default, once SGIA has "
+                        "fixed the chunk scales, the graph holds them: SE(3))")
     g = p.add_argument_group("DA3-Streaming options (config['Model']; also --align-method, --se3, --irls-*)")
     g.add_argument("--align-lib", choices=("numba", "numpy", "torch", "triton"), default=None,
                    help="DA3-Streaming's align_lib (default triton; torch and triton run numba's float32 rule here, "
@@ -294,12 +297,30 @@ def cmd_simulate(args) -> int:
     return 0
 
 
+def _loop_graph_text(graph: dict) -> str:
+    """One line on the loop pose graph that ran (``Ledger.loop_graph``)."""
+    n = graph.get("edges")
+    if graph["optimizer"] == "locked":
+        return (f"pose graph with {'+'.join(graph['held'])} held ({graph.get('by')}: {graph.get('reason')}), {n} "
+                f"edges, loop residual {graph['loop_rotation_deg_before']:.3g} deg / "
+                f"{graph['loop_translation_before']:.3g} -> {graph['loop_rotation_deg_after']:.3g} deg / "
+                f"{graph['loop_translation_after']:.3g} chunk units")
+    if graph["optimizer"] == "fallback":
+        return f"the host's Sim(3) pose graph, {n} edges (the scale-locked solve failed: {graph.get('reason')})"
+    return f"the host's Sim(3) pose graph, {n} edges"
+
+
 def cmd_realign(args) -> int:
     from vggt_align.realign import realign
     from vggt_align.realign_hosts import HostOptions
 
     if args.sgia_mode and not args.sgia:
         raise ValueError("--sgia-mode needs --sgia")
+    if not args.loop_lock and not args.sgia:
+        raise ValueError("--no-loop-lock needs --sgia (without SGIA the host's own loop optimiser always runs)")
+    sgia_options = {"mode": args.sgia_mode} if args.sgia_mode else {}
+    if not args.loop_lock:
+        sgia_options["loop_lock"] = False
     options = HostOptions(using_sim3=args.using_sim3, align_method=args.align_method, align_lib=args.align_lib,
                           scale_compute_method=args.scale_compute_method, irls_delta=args.irls_delta,
                           irls_max_iters=args.irls_iters, depth_diff_threshold=args.depth_diff_threshold,
@@ -308,7 +329,7 @@ def cmd_realign(args) -> int:
                           loop_dir=None if args.loop_dir is None else str(args.loop_dir))
     res = realign(args.chunk_dir, args.out, overlap=args.overlap, sgia=args.sgia, alpha=args.alpha,
                   camera_height=args.camera_height, seed=args.seed, host=args.host, host_options=options,
-                  sgia_options={"mode": args.sgia_mode} if args.sgia_mode else None, pcd=args.pcd,
+                  sgia_options=sgia_options or None, pcd=args.pcd,
                   pcd_sample_ratio=args.pcd_sample_ratio, pcd_conf_coef=args.pcd_conf_coef,
                   pcd_every_chunk=args.pcd_every_chunk)
     n_fb = res.n_sgia_fallbacks
@@ -321,6 +342,9 @@ def cmd_realign(args) -> int:
     host = ", ".join(f"pair {f['pair']} ({f['method']})" for f in res.host_fallbacks)
     print(f"fallbacks: hooks {res.n_hook_fallbacks} ({hooks}); host alignment {len(res.host_fallbacks)} of "
           f"{len(res.pairs)} pairs{': ' + host if host else ''}; details in {res.out_dir / 'diagnostics.json'}")
+    graph = res.loop_graph
+    if graph is not None:
+        print(f"loop closure: {_loop_graph_text(graph)}")
     pcd, seams = res.dense.get("pcd"), res.dense.get("seams") or {}
     if pcd:
         print(f"point cloud: {pcd['points']} points in {', '.join(pcd['files'][-2:])} ({pcd['unit']})")

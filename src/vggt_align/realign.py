@@ -96,6 +96,7 @@ class RealignResult:
     overlap_source: str | None = None  # 'images', 'given' or 'single chunk'
     chunk_reads: list = field(default_factory=list)     # reads per chunk file
     dense: dict = field(default_factory=dict)           # diagnostics' 'pcd' and 'seams'
+    loop_graph: dict | None = None                      # which loop pose graph ran (Ledger.loop_graph)
 
     @property
     def poses(self) -> np.ndarray:
@@ -263,7 +264,8 @@ def _write_outputs(run: ChunkRun, out_dir: Path, host: str, options: HostOptions
     seconds = time.perf_counter() - t0
     result = RealignResult(out_dir=out_dir, trajectory=trajectory, chunk_windows=run.windows, pairs=pairs,
                            loops=loops, seconds=seconds, metric_scale=metric, stats=stats, host=host,
-                           overlap=run.overlap, overlap_source=run.overlap_source, chunk_reads=list(run.reads))
+                           overlap=run.overlap, overlap_source=run.overlap_source, chunk_reads=list(run.reads),
+                           loop_graph=None if ledger.loop_graph is None else dict(ledger.loop_graph))
     sgia = session.sgia_options is not None
     if result.n_hook_fallbacks or result.host_fallbacks or (sgia and result.n_sgia_fallbacks):
         log.warning("realign: %d hook fallbacks (%s); host alignment fell back on %d of %d pairs%s",
@@ -274,7 +276,7 @@ def _write_outputs(run: ChunkRun, out_dir: Path, host: str, options: HostOptions
         "se3": not options.using_sim3, "alpha": (session.sgia_options or {}).get("alpha"),
         "camera_height": camera_height, "metric_scale": metric, "seconds": seconds, "hook_stats": stats,
         "host_fallbacks": result.host_fallbacks, "sgia_global": session.sgia_global, "pairs": pairs, "loops": loops,
-        **dense_info,
+        "loop_graph": result.loop_graph, **dense_info,
     })
     result.dense = dense_info
     return result

@@ -128,3 +128,21 @@ def post_sequential_alignment(pipeline: Any, alignments: Sequence[Any], host_ali
         replace the loop edges too (b into a's frame, in ``loop_edges`` order; an entry may
         be ``REJECT_LOOP`` to drop that edge).  First non-None answer wins.
     """
+
+
+@hookspec(firstresult=True)
+def loop_optimizer_locks(pipeline: Any, sequential: Sequence[Any], loop_edges: Sequence[Any], ledger: Any) -> Any:
+    """Called once per run, right before the host's loop optimiser (``loop_optimizer.optimize``).
+
+    :param pipeline: the host object.
+    :param sequential: the sequential transforms the host hands its optimiser (``Sim3``, entry i
+        maps chunk i+1 into chunk i), after every other hook.
+    :param loop_edges: the loop edges it hands over, as :class:`~chunk_adapters.core.loop_edges.LoopEdge`
+        (b into a's frame; rejected edges already dropped).
+    :param ledger: the run's :class:`~chunk_adapters.core.records.Ledger`.
+    :return: a :class:`~chunk_adapters.core.loop_locks.LoopLocks` (which degrees of freedom the
+        pose graph holds: the scales, and roll / pitch with ``attitude``), or None to run the
+        host's own optimiser unchanged.  First non-None answer wins; guarded and validated
+        like the other hooks.  A locked solve that fails on the data falls back to the host's
+        optimiser with a warning; the choice is in ``ledger.loop_graph``.
+    """

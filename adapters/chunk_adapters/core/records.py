@@ -148,6 +148,8 @@ class Ledger:
         self.chunk_events: dict[int, list[Event]] = {}
         self.run_events: list[Event] = []
         self.calls: Counter = Counter()
+        #: the loop pose graph's choice this run (``record_loop_graph``), None before it ran
+        self.loop_graph: dict[str, Any] | None = None
 
     def new_run(self) -> None:
         """A host run starts: forget the previous run's records (the call counts stay)."""
@@ -155,6 +157,15 @@ class Ledger:
         self.loops.clear()
         self.chunk_events.clear()
         self.run_events.clear()
+        self.loop_graph = None
+
+    def record_loop_graph(self, optimizer: str, held: list[str], by: str | None = None, reason: str | None = None,
+                          **numbers: Any) -> None:
+        """Which loop optimiser ran: ``optimizer`` 'host' (the host's own, Sim(3)), 'locked' (the
+        scale-locked graph, ``held`` naming what it held, ``by`` the plugin that asked) or
+        'fallback' (the locked solve failed: the host's ran, ``reason`` says why); ``numbers``
+        (edges, costs, residuals, ms) as given."""
+        self.loop_graph = {"optimizer": optimizer, "held": list(held), "by": by, "reason": reason, **numbers}
 
     # ------------------------------------------------------------------ records
     def pair(self, index: int) -> PairRecord:

@@ -32,6 +32,7 @@ from chunk_adapters.core.guards import Attachment
 from chunk_adapters.core.overlap import Overlap
 from chunk_adapters.hosts.base import ABSENT as _ABSENT
 from chunk_adapters.hosts.base import HookedSim3List, PairHookAdapter, resolve_torch_model, restore_saved
+from chunk_adapters.hosts.loop_lock import install_loop_seam
 from chunk_adapters.io.chunk_io import MemoryChunkStore, chunk_path
 from chunk_adapters.io.da3_cache import load_da3_chunk_file
 
@@ -127,6 +128,7 @@ class DA3StreamingAdapter(PairHookAdapter):
 
             get_loop_sim3_from_loop_predict.__wrapped__ = orig_loops  # type: ignore[attr-defined]
             p.get_loop_sim3_from_loop_predict = get_loop_sim3_from_loop_predict
+        install_loop_seam(self, self._saved)
         self._installed = True
 
     def uninstall(self) -> None:

@@ -27,6 +27,7 @@ from chunk_adapters.core.overlap import Overlap, no_threshold
 from chunk_adapters.core.prediction import ChunkPrediction, ChunkValidationError
 from chunk_adapters.hosts.base import ABSENT as _ABSENT
 from chunk_adapters.hosts.base import PairHookAdapter, resolve_torch_model
+from chunk_adapters.hosts.loop_lock import install_loop_seam
 from chunk_adapters.io.chunk_io import MemoryChunkStore
 
 log = logging.getLogger(__name__)
@@ -169,6 +170,7 @@ class SwiftVGGTAdapter(PairHookAdapter):
         run_single_temporal_chunk.__wrapped__ = orig  # type: ignore[attr-defined]
         p.run_single_temporal_chunk = run_single_temporal_chunk
         self._install_loop_seams()
+        install_loop_seam(self, self._saved_loops)
         self._installed = True
 
     def _install_loop_seams(self) -> None:

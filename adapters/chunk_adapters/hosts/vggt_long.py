@@ -21,6 +21,7 @@ from chunk_adapters.core.prediction import ChunkPrediction
 from chunk_adapters.hosts.backbones import vggt_long_backbone
 from chunk_adapters.hosts.base import ABSENT as _ABSENT
 from chunk_adapters.hosts.base import HookedSim3List, PairHookAdapter, resolve_torch_model, restore_saved
+from chunk_adapters.hosts.loop_lock import install_loop_seam
 from chunk_adapters.io.chunk_io import ChunkStore, MemoryChunkStore
 
 log = logging.getLogger(__name__)
@@ -138,6 +139,7 @@ class VGGTLongAdapter(PairHookAdapter):
         process_long_sequence.__wrapped__ = orig_seq  # type: ignore[attr-defined]
         p.process_single_chunk = process_single_chunk
         p.process_long_sequence = process_long_sequence
+        install_loop_seam(self, self._saved)
         self._installed = True
 
     def uninstall(self) -> None:
