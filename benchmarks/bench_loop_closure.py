@@ -1,10 +1,14 @@
-"""Loop closure with SGIA on KITTI 00, 05 and 07, both in-tree loops, several seeds (docs/benchmarks.md).
+"""Loop closure with SGIA on KITTI 00, 05, 07 and 00's first 1600 frames (one loop edge, end to
+start, as KITTI 09), both in-tree loops, several seeds (docs/benchmarks.md).
 
 Every variant (host, host + loop closure, SGIA with the host's or its own loop edges, the
-global solve, an injected false loop) runs on the same simulated predictions; ATE over seeds
-and the loop-closure time per edge.  Writes ``loop_closure.json`` and ``loop_closure.md``.
+global solve, each with the scale-locked loop pose graph (SGIA's default) and with the host's
+Sim(3) graph ('unlocked', ``loop_lock=False``), an injected false loop) runs on the same
+simulated predictions; ATE over seeds, the worst per-seed change of SGIA with loop closure
+against SGIA alone, and the loop-closure time per edge.  Writes ``loop_closure.json`` and
+``loop_closure.md``.  A sequence ``NN:F`` is KITTI NN's first F frames.
 
-    python benchmarks/bench_loop_closure.py [--out DIR]        # about 8 minutes on one core
+    python benchmarks/bench_loop_closure.py [--out DIR]        # about 15 minutes on one core
     python benchmarks/bench_loop_closure.py --quick --out /tmp/q   # 07, seed 0, five variants
 """
 
@@ -40,14 +44,22 @@ VARIANTS = {                         # name -> (loop closure, SGIA options or No
     "SGIA": (False, {"mode": "sequential"}, False),
     "SGIA+LC host edges": (True, {"mode": "sequential", "loop_edges": False}, False),
     "SGIA+LC SGIA edges": (True, {"mode": "sequential"}, False),
+    "SGIA+LC unlocked": (True, {"mode": "sequential", "loop_lock": False}, False),
+    "global": (False, {"mode": "global"}, False),
     "global+LC": (True, {"mode": "global"}, False),
+    "global+LC unlocked": (True, {"mode": "global", "loop_lock": False}, False),
     "host+LC false loop": (True, None, True),
     "SGIA+LC false loop": (True, {"mode": "sequential"}, True),
 }
-TABLE = ["host", "host+LC", "SGIA", "SGIA+LC host edges", "SGIA+LC SGIA edges", "global+LC"]
+TABLE = ["host", "host+LC", "SGIA", "SGIA+LC host edges", "SGIA+LC SGIA edges", "SGIA+LC unlocked", "global",
+         "global+LC", "global+LC unlocked"]
+#: (with loop closure, alone): the per-seed comparisons of the "never costs" table
+AGAINST_ALONE = [("SGIA+LC SGIA edges", "SGIA"), ("SGIA+LC unlocked", "SGIA"), ("global+LC", "global"),
+                 ("global+LC unlocked", "global")]
 #: --quick: KITTI 07 (the loop at its end), seed 0, both hosts, the loop-closure variants
 QUICK = {"seqs": ["07"], "seeds": [0],
-         "variants": ["host+LC", "host+LC false loop", "SGIA+LC SGIA edges", "SGIA+LC false loop", "global+LC"]}
+         "variants": ["host+LC", "host+LC false loop", "SGIA", "SGIA+LC SGIA edges", "SGIA+LC false loop", "global",
+                      "global+LC", "global+LC unlocked"]}
 
 log = logging.getLogger("bench_loop_closure")
 
@@ -132,7 +144,8 @@ def run_variant(host: str, gt: np.ndarray, models: dict, loops: bool, sgia: dict
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--seqs", nargs="+", default=["00", "05", "07"])
+    ap.add_argument("--seqs", nargs="+", default=["00", "00:1600", "05", "07"],
+                    help="KITTI sequences; NN:F is NN's first F frames")
     ap.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     ap.add_argument("--hosts", nargs="+", default=["vggt-long", "swiftvggt"], choices=["vggt-long", "swiftvggt"])
     ap.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
@@ -151,7 +164,8 @@ def main(argv=None) -> int:
     rows = []
     t_all = time.perf_counter()
     for seq in args.seqs:
-        gt = trajectory(seq)
+        name, _, cut = seq.partition(":")
+        gt = trajectory(name, max_frames=int(cut) if cut else None)
         pairs = loop_pairs_from_trajectory(gt)
         for seed in args.seeds:
             cfg = SimConfig(**{**sim.__dict__, "seed": int(seed)})
@@ -202,6 +216,17 @@ def summarise(rows: list[dict]) -> dict:
         for key in ("host_loop_align_ms_per_edge", "sgia_loop_ms_per_edge", "pose_graph_ms_per_edge"):
             v = [r[key] for r in sub if r.get(key) is not None]
             cell[key] = float(np.median(v)) if v else None
+        for with_lc, alone in AGAINST_ALONE:
+            ch = []
+            for seed in sorted({r["seed"] for r in sub}):
+                a = [r["ate"] for r in sub if r["variant"] == alone and r["seed"] == seed]
+                b = [r["ate"] for r in sub if r["variant"] == with_lc and r["seed"] == seed]
+                if a and b:
+                    ch.append(b[0] / a[0] - 1.0)
+            if ch:
+                cell[f"vs alone {with_lc}"] = {"mean": float(np.mean(ch)), "worst": float(np.max(ch))}
+        locked = [r for r in sub if (r.get("loop_graph") or {}).get("optimizer") == "locked"]
+        cell["locked_runs"] = len(locked)
         cell["loop_items"] = max(r["loop_items"] for r in sub if r["variant"] == "host+LC") \
             if any(r["variant"] == "host+LC" for r in sub) else None
         out[f"{host} {seq}"] = cell
@@ -225,6 +250,15 @@ def markdown(summary: dict, args) -> str:
                        if k in cell else "–")
         lines.append(f"| {host} | {seq} | {f('false loop change host+LC')} | "
                      f"{f('false loop change SGIA+LC SGIA edges')} |")
+    lines += ["", "Loop closure against no loop closure, per seed: ATE(with LC) / ATE(alone) - 1, mean over seeds "
+              "[worst seed] (at or below 0: loop closure never costs)", "",
+              "| host | seq | " + " | ".join(f"{a} vs {b}" for a, b in AGAINST_ALONE) + " |",
+              "|" + "---|" * (2 + len(AGAINST_ALONE))]
+    for key, cell in summary.items():
+        host, seq = key.split()
+        v = lambda k: (f"{100 * cell[k]['mean']:+.1f} % [{100 * cell[k]['worst']:+.1f} %]"  # noqa: E731
+                       if k in cell else "–")
+        lines.append(f"| {host} | {seq} | " + " | ".join(v(f"vs alone {a}") for a, _ in AGAINST_ALONE) + " |")
     lines += ["", "Loop closure run time per loop edge (ms, median over runs; this machine's CPU)", "",
               "| host | seq | host loop alignment | SGIA post_loop_alignment | pose graph |", "|---|---|---|---|---|"]
     for key, cell in summary.items():

@@ -144,7 +144,9 @@ class Sim3LoopOptimizer:
         acc = accumulate_sim3_transforms(sim3_list)
         return torch.tensor(np.array([[0.0, 0.0, 0.0]] + [t for _, _, t in acc]))
 
-    def optimize(self, sim3_list, loop_sim3_list):
+    def optimize(self, sequential_transforms, loop_constraints, max_iterations=None, lambda_init=None):
+        # the real signature (VGGT-Long loop_utils/sim3loop.py; SwiftVGGT's and DA3-Streaming's alike)
+        sim3_list, loop_sim3_list = sequential_transforms, loop_constraints
         self.inputs.append(([tuple(x) for x in sim3_list], list(loop_sim3_list)))
         if self.solve and len(loop_sim3_list):
             from chunk_adapters.align.posegraph import optimize_pose_graph

@@ -199,7 +199,7 @@ def test_mimics_optimise_with_sgia_loop_edges(tmp_path, kitti07_gt, caplog):
     img_dir = hm.make_image_dir(tmp_path / "images", 70)
     p = hm.VGGT_Long(str(img_dir), str(tmp_path / "run"),
                      hm.vggt_long_config(sim, 20, 5, [(65, 5), (50, 10)], optimise=True))
-    plugin = sgia_plugin.install(p, mode="sequential", loop_gate=False)
+    plugin = sgia_plugin.install(p, mode="sequential", loop_gate=False, loop_lock=False)   # the host's graph
     with caplog.at_level(logging.WARNING):
         p.run()
     plugin.uninstall()

@@ -1,0 +1,305 @@
+"""Scale-locked loop closure: the pose graph with held degrees of freedom, the seam around each
+host's ``loop_optimizer`` (install, restore, fallback), SGIA's answer to ``loop_optimizer_locks``,
+and the in-tree loops end to end (docs/sgia.md, "Loop closure")."""
+
+from __future__ import annotations
+
+import logging
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+import sgia_plugin
+from chunk_adapters.align.posegraph import Sim3LoopOptimizer, edge_residuals, optimize_pose_graph
+from chunk_adapters.core.hookspecs import hookimpl
+from chunk_adapters.core.loop_locks import LoopLocks, loop_locks_problem
+from chunk_adapters.core.sim3 import Sim3, accumulate
+from chunk_adapters.hosts.loop_lock import LoopOptimizerSeam
+from chunk_adapters.hosts.registry import attach, detach, get_attachment
+from chunk_adapters.reference_hosts.vggt_long import VGGT_Long, default_config
+from chunk_adapters.sim.loop_model import LoopSimulatedModel, far_pair
+from chunk_adapters.sim.model import SimConfig, SimulatedModel
+from sgia_plugin.config import SGIAConfig
+from sgia_plugin.loop_lock import decide_locks
+from vggt_align import evaluation
+
+UP = np.array([0.0, -1.0, 0.0])          # the cameras' up (OpenCV: y down), chunk 0's frame
+
+
+def _ring(n: int = 12, seed: int = 0, loop_scale: float = 1.0):
+    """A drifted chain of ``n`` chunks around a ring (scales about 1, tilts of a few degrees)
+    and one loop edge from the last chunk to chunk 0 made from the true poses."""
+    rng = np.random.default_rng(seed)
+    true = [Sim3()]
+    for k in range(1, n):
+        yaw = 2 * np.pi * k / n
+        R = Rotation.from_rotvec(UP * yaw).as_matrix()
+        true.append(Sim3(1.0, R, np.array([np.sin(yaw), 0.0, 1 - np.cos(yaw)]) * 5.0))
+    seq = []
+    for k in range(n - 1):
+        rel = true[k].inverse().compose(true[k + 1])
+        noise = Rotation.from_rotvec(rng.normal(0, 0.02, 3)).as_matrix()
+        seq.append((float(np.exp(rng.normal(0, 0.03))), noise @ rel.R, rel.t + rng.normal(0, 0.05, 3)))
+    loop = true[n - 1].inverse().compose(true[0])           # chunk 0 into chunk n-1 ... stored a into b
+    edge = true[0].inverse().compose(true[n - 1])           # chunk n-1 into chunk 0
+    entry = (n - 1, 0, (loop_scale * edge.s, edge.R, edge.t))
+    del loop
+    return seq, [entry]
+
+
+def _loop_rows(seq, loops):
+    r = edge_residuals(seq, loops)[len(seq):]
+    return np.linalg.norm(r[:, :3], axis=1), np.linalg.norm(r[:, 3:6], axis=1)
+
+
+# --------------------------------------------------------------------------- the pose graph
+@pytest.mark.parametrize("loop_scale", [1.0, 1.3])
+def test_scale_held_graph_keeps_every_relative_scale_and_closes_the_loop(loop_scale):
+    seq, loops = _ring(loop_scale=loop_scale)
+    res = optimize_pose_graph(seq, loops, max_nfev=50, hold="scale")
+    for (s0, _, _), (s1, R1, _) in zip(seq, res.sequential):
+        assert abs(s1 / s0 - 1.0) <= 1e-12
+        assert np.allclose(R1.T @ R1, np.eye(3), atol=1e-9)
+    rot0, tr0 = _loop_rows(seq, loops)
+    rot1, tr1 = _loop_rows(res.sequential, loops)
+    assert tr1[0] < 0.3 * tr0[0] and rot1[0] < 0.3 * rot0[0], (rot0, tr0, rot1, tr1)
+    assert res.cost < res.cost0 and res.hold == "scale"
+    free = optimize_pose_graph(seq, loops, max_nfev=50)           # the Sim(3) graph moves the scales
+    assert max(abs(a[0] / b[0] - 1.0) for a, b in zip(free.sequential, seq)) > 1e-3
+
+
+def test_four_dof_graph_keeps_roll_and_pitch_of_every_chunk():
+    seq, loops = _ring(seed=3)
+    res = optimize_pose_graph(seq, loops, max_nfev=50, hold="scale+attitude", up=2.0 * UP)
+    before = [Sim3()] + accumulate([Sim3.from_tuple(x) for x in seq])
+    after = [Sim3()] + accumulate([Sim3.from_tuple(x) for x in res.sequential])
+    for A, B in zip(before, after):                      # each chunk's tilt against up: the same
+        assert np.allclose(A.R.T @ UP, B.R.T @ UP, atol=1e-9)
+    assert all(abs(a[0] / b[0] - 1.0) <= 1e-12 for a, b in zip(res.sequential, seq))
+    _, tr0 = _loop_rows(seq, loops)
+    _, tr1 = _loop_rows(res.sequential, loops)
+    assert tr1[0] < 0.5 * tr0[0], (tr0, tr1)
+    six = optimize_pose_graph(seq, loops, max_nfev=50, hold="scale")     # SE(3) does tilt the chunks
+    tilted = [Sim3()] + accumulate([Sim3.from_tuple(x) for x in six.sequential])
+    assert max(float(np.linalg.norm(A.R.T @ UP - B.R.T @ UP)) for A, B in zip(before, tilted)) > 1e-4
+
+
+def test_pose_graph_refuses_a_bad_hold():
+    seq, loops = _ring()
+    with pytest.raises(ValueError, match="hold must be one of"):
+        optimize_pose_graph(seq, loops, hold="yaw")
+    with pytest.raises(ValueError, match="up vector"):
+        optimize_pose_graph(seq, loops, hold="scale+attitude")
+    with pytest.raises(ValueError, match="up vector"):
+        optimize_pose_graph(seq, loops, hold="scale+attitude", up=[0.0, 0.0, 0.0])
+
+
+def test_loop_locks_validation():
+    assert loop_locks_problem(LoopLocks()) is None
+    assert "expected a LoopLocks" in loop_locks_problem("scale")
+    assert "must be True" in loop_locks_problem(LoopLocks(scale=False))
+    assert "up" in loop_locks_problem(LoopLocks(attitude=True))
+    assert "finite non-zero" in loop_locks_problem(LoopLocks(attitude=True, up=(0.0, float("nan"), 0.0)))
+    assert LoopLocks(attitude=True, up=(0, -1, 0)).held == ["scale", "roll", "pitch"]
+
+
+# --------------------------------------------------------------------------- the seam on the mimics
+class Locker:
+    """A plugin that always asks to hold the scales."""
+
+    def __init__(self, locks=LoopLocks(reason="test")):
+        self.locks = locks
+        self.calls = []
+
+    @hookimpl
+    def loop_optimizer_locks(self, pipeline, sequential, loop_edges, ledger):
+        self.calls.append((list(sequential), list(loop_edges)))
+        return self.locks
+
+
+class Passive:
+    """A plugin with no loop_optimizer_locks (as TTA): the host's optimiser must run untouched."""
+
+    @hookimpl
+    def post_irls_alignment(self, pipeline, pair_index, alignment):
+        return None
+
+
+def _mimic_vggt_long(tmp_path, gt, optimise=True):
+    import host_mimics as hm
+
+    sim = SimulatedModel(gt[:70], SimConfig(height=12, width=40))
+    img_dir = hm.make_image_dir(tmp_path / "images", 70)
+    return hm.VGGT_Long(str(img_dir), str(tmp_path / "run"),
+                        hm.vggt_long_config(sim, 20, 5, [(65, 5)], optimise=optimise))
+
+
+def test_seam_installs_around_the_mimics_optimiser_and_uninstall_restores_the_object(tmp_path, kitti07_gt):
+    import inspect
+
+    import host_mimics as hm
+
+    p = _mimic_vggt_long(tmp_path, kitti07_gt)
+    original = p.loop_optimizer
+    # the mimic keeps the real class's call signature: (sequential_transforms, loop_constraints, max_iterations, lambda_init)
+    assert list(inspect.signature(hm.Sim3LoopOptimizer.optimize).parameters) == [
+        "self", "sequential_transforms", "loop_constraints", "max_iterations", "lambda_init"]
+    plugin = Locker()
+    attach(p, plugin)
+    seam = p.loop_optimizer
+    assert isinstance(seam, LoopOptimizerSeam) and seam.original is original
+    assert seam.config is original.config and seam.sequential_to_absolute_poses == original.sequential_to_absolute_poses
+    p.run()
+    graph = get_attachment(p).ledger.loop_graph
+    detach(p, plugin)
+    assert p.loop_optimizer is original and vars(p)["loop_optimizer"] is original
+    assert original.inputs == []                           # locked: the host's optimiser was not asked
+    assert graph["optimizer"] == "locked" and graph["held"] == ["scale"] and graph["by"] == "Locker"
+    assert graph["loop_translation_after"] < graph["loop_translation_before"]
+    seq_in, edges = plugin.calls[0]
+    assert len(edges) == 1 and all(isinstance(T, Sim3) for T in seq_in)
+
+
+def test_without_a_lock_the_hosts_optimiser_runs_bit_identically(tmp_path, kitti07_gt):
+    runs = {}
+    for name, plugin in (("bare", None), ("passive", Passive())):
+        p = _mimic_vggt_long(tmp_path / name, kitti07_gt)
+        if plugin is not None:
+            attach(p, plugin)
+        p.run()
+        graph = get_attachment(p).ledger.loop_graph if plugin is not None else None
+        if plugin is not None:
+            detach(p, plugin)
+        runs[name] = (p, graph)
+    (bare, _), (passive, graph) = runs["bare"], runs["passive"]
+    assert graph["optimizer"] == "host" and graph["held"] == []
+    assert len(passive.loop_optimizer.inputs) == len(bare.loop_optimizer.inputs) == 1
+    for (a, b) in zip(bare.loop_optimizer.inputs[0][0], passive.loop_optimizer.inputs[0][0]):
+        assert a[0] == b[0] and np.array_equal(a[1], b[1]) and np.array_equal(a[2], b[2])
+    assert np.array_equal(np.loadtxt(f"{bare.output_dir}/camera_poses.txt"),
+                          np.loadtxt(f"{passive.output_dir}/camera_poses.txt"))
+
+
+def test_a_failed_locked_solve_falls_back_to_the_hosts_optimiser_with_a_warning(tmp_path, kitti07_gt, caplog):
+    p = _mimic_vggt_long(tmp_path, kitti07_gt, optimise=False)
+    original = p.loop_optimizer
+    plugin = Locker()
+    att = attach(p, plugin)
+    seq, loops = _ring(n=4)
+    bad = [(9, 0, loops[0][2])]                           # a loop edge to a chunk the chain does not have
+    with caplog.at_level(logging.WARNING):
+        out = p.loop_optimizer.optimize(seq, bad)
+    assert "scale-locked pose graph failed" in caplog.text
+    assert len(original.inputs) == 1 and [x[0] for x in out] == [x[0] for x in seq]   # the host's answer
+    assert att.ledger.loop_graph["optimizer"] == "fallback" and att.ledger.fallbacks == {"loop_optimizer_locks": 1}
+    nan = [(3, 0, (1.0, np.eye(3), np.array([np.nan, 0.0, 0.0])))]       # unreadable: the plugin is not asked
+    with caplog.at_level(logging.WARNING):
+        p.loop_optimizer.optimize(seq, nan)
+    assert "loop_optimizer_locks at index None: adapter error" in caplog.text and len(original.inputs) == 2
+    assert att.ledger.loop_graph["optimizer"] == "host"
+    good = p.loop_optimizer.optimize(seq, loops)
+    assert att.ledger.loop_graph["optimizer"] == "locked" and len(original.inputs) == 2
+    assert all(abs(a[0] / b[0] - 1) <= 1e-12 for a, b in zip(good, seq))
+    detach(p, plugin)
+    assert p.loop_optimizer is original
+
+
+def test_swiftvggt_and_da3_seams_are_restored(tmp_path, kitti07_gt):
+    import host_mimics as hm
+    from chunk_adapters.align.da3 import default_config as da3_config
+    from chunk_adapters.reference_hosts.da3_streaming import DA3_Streaming
+
+    sim = SimulatedModel(kitti07_gt[:70], SimConfig(height=12, width=40))
+    img_dir = hm.make_image_dir(tmp_path / "img", 70)
+    (tmp_path / "out").mkdir()
+    p = hm.SwiftVGGT(hm.swiftvggt_args(sim, img_dir, tmp_path / "out", 20, 5, [(65, 5)], optimise=True), "cpu", None)
+    original = p.loop_optimizer
+    plugin = sgia_plugin.install(p)
+    assert isinstance(p.loop_optimizer, LoopOptimizerSeam) and p.loop_optimizer.original is original
+    plugin.uninstall()
+    assert p.loop_optimizer is original
+    d = DA3_Streaming(None, tmp_path / "da3", da3_config(60, 30, align_lib="numpy"), model=None, img_list=["a.png"])
+    d.loop_optimizer = Sim3LoopOptimizer(d.config)       # as the real host's __init__ makes it
+    original = d.loop_optimizer
+    plugin = sgia_plugin.install(d)
+    assert isinstance(d.loop_optimizer, LoopOptimizerSeam) and d.loop_optimizer.original is original
+    plugin.uninstall()
+    assert d.loop_optimizer is original and vars(d)["loop_optimizer"] is original
+
+
+# --------------------------------------------------------------------------- SGIA's answer
+def test_sgia_decides_from_its_own_scales_and_holds_attitude_only_when_anchored():
+    seq = [Sim3(1.0, np.eye(3), np.array([0.0, 0.0, 1.0]))] * 3
+    diags = [{"pair": i, "source": "ground"} for i in range(3)]
+    cfg = SGIAConfig(mode="sequential")
+    locks, _ = decide_locks(cfg, seq, diags, None, {})
+    assert locks == LoopLocks(scale=True, reason=locks.reason) and not locks.attitude
+    locks, why = decide_locks(cfg, seq, diags[:2] + [{"pair": 2, "source": "fallback"}], None, {})
+    assert locks is None and "1 of 3 pairs keep the host's scale" in why
+    locks, why = decide_locks(cfg.with_(loop_lock=False), seq, diags, None, {})
+    assert locks is None and why == "loop_lock is off"
+    locks, why = decide_locks(SGIAConfig(), seq, diags, None, {})          # global mode, no solve
+    assert locks is None and "global solve did not answer" in why
+    # an attitude setting (the attitude branch's SGIAConfig.attitude): 4-DoF about chunk 1's ground normal
+    tilt = Rotation.from_rotvec([0.1, 0.0, 0.0]).as_matrix()
+    seq = [Sim3(1.0, tilt, np.zeros(3))] * 3
+    cfg4 = SimpleNamespace(loop_lock=True, mode="sequential", attitude=SimpleNamespace(enabled=True))
+    inv = {1: SimpleNamespace(normal=np.array([0.0, -2.0, 0.0]))}
+    locks, _ = decide_locks(cfg4, seq, diags, None, inv)
+    assert locks.attitude and np.allclose(locks.up, tilt @ np.array([0.0, -1.0, 0.0]), atol=1e-12)
+    locks, _ = decide_locks(cfg4, seq, diags, None, {})
+    assert not locks.attitude and "no ground normal" in locks.reason
+
+
+# --------------------------------------------------------------------------- the in-tree loops end to end
+def _run(root, gt, sgia=None, loops=True, false=False):
+    base = SimulatedModel(gt, SimConfig(height=14, width=46))
+    model = LoopSimulatedModel(base, false_loops=[far_pair(gt)] if false else [])
+    p = VGGT_Long(None, root, default_config(60, 30, loop_enable=loops), model=model, img_list=base.image_paths())
+    plugin = sgia_plugin.install(p, **sgia) if sgia is not None else None
+    graph = None
+    try:
+        p.run()
+        graph = get_attachment(p).ledger.loop_graph if plugin is not None else None
+    finally:
+        if plugin is not None:
+            plugin.uninstall()
+    return evaluation.evaluate_trajectory(gt, p.camera_poses())["ate_rmse"], graph, plugin
+
+
+def test_in_tree_vggt_long_with_sgia_locks_the_scales_and_stays_at_or_below_sgia_alone(tmp_path, kitti07_gt,
+                                                                                          monkeypatch):
+    import chunk_adapters.hosts.loop_lock as seam_module
+
+    gt = kitti07_gt[::2]
+    seen = []
+    real = seam_module.optimize_pose_graph
+
+    def spy(sequential, loops, **kw):
+        res = real(sequential, loops, **kw)
+        seen.append(([x[0] for x in sequential], [x[0] for x in res.sequential], kw["hold"]))
+        return res
+
+    monkeypatch.setattr(seam_module, "optimize_pose_graph", spy)
+    ate_alone, _, _ = _run(tmp_path / "alone", gt, {"mode": "global"}, loops=False)
+    ate_locked, graph, _ = _run(tmp_path / "locked", gt, {"mode": "global"})
+    assert graph["optimizer"] == "locked" and graph["held"] == ["scale"] and graph["by"] == "sgia"
+    s_in, s_out, hold = seen[-1]
+    assert hold == "scale" and all(abs(b / a - 1.0) <= 1e-12 for a, b in zip(s_in, s_out))
+    assert graph["loop_translation_after"] < graph["loop_translation_before"]
+    assert ate_locked <= ate_alone, (ate_alone, ate_locked)
+    ate_open, graph_open, _ = _run(tmp_path / "open", gt, {"mode": "global", "loop_lock": False})
+    assert graph_open["optimizer"] == "host" and len(seen) == 1
+    # a false loop is still rejected, and the locked run does not move
+    ate_false, graph_f, plugin_f = _run(tmp_path / "false", gt, {"mode": "global"}, false=True)
+    assert sum(r["source"] == "rejected" for r in plugin_f.global_diagnostics["loops"]) == 1
+    assert graph_f["optimizer"] == "locked" and abs(ate_false - ate_locked) < 0.15 * ate_locked
+
+
+def test_realign_no_loop_lock_needs_sgia(tmp_path, capsys):
+    from vggt_align.cli import main as cli_main
+
+    assert cli_main(["realign", str(tmp_path), "--out", str(tmp_path / "o"), "--no-loop-lock"]) != 0
+    assert "--no-loop-lock needs --sgia" in capsys.readouterr().err
