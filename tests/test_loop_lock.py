@@ -5,6 +5,8 @@ and the in-tree loops end to end (docs/sgia.md, "Loop closure")."""
 from __future__ import annotations
 
 import logging
+import sys
+from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
@@ -303,3 +305,47 @@ def test_realign_no_loop_lock_needs_sgia(tmp_path, capsys):
 
     assert cli_main(["realign", str(tmp_path), "--out", str(tmp_path / "o"), "--no-loop-lock"]) != 0
     assert "--no-loop-lock needs --sgia" in capsys.readouterr().err
+
+
+# --------------------------------------------------------------------------- the real host's record
+def _record_poses(name):
+    rows = np.loadtxt(Path(__file__).parent / "data" / "vggt_long_loop_lock" / f"camera_poses_{name}_every8.txt")
+    return rows[:, 0].astype(int), rows[:, 1:].reshape(-1, 3, 4)
+
+
+def test_in_tree_locked_loop_closure_matches_the_real_vggt_long_with_sgia(tmp_path):
+    """tests/data/vggt_long_loop_lock: the real VGGT-Long with ``sgia_plugin.install`` on KITTI 00's
+    first 1600 frames (one loop edge).  The in-tree loop on the same simulated predictions, through
+    the same seam, gives the real host's locked poses; the host's own Sim(3) graph gave others."""
+    bench = str(Path(__file__).resolve().parents[1] / "benchmarks")
+    if bench not in sys.path:
+        sys.path.insert(0, bench)
+    from kitti_data import trajectory_path
+
+    from chunk_adapters.sim.loop_model import loop_pairs_from_trajectory
+    from chunk_adapters.sim.model import load_trajectory
+
+    path = trajectory_path("00")
+    if path is None:
+        pytest.skip("KITTI 00 ground truth (../shared/data/kitti_odometry_gt/00.txt) not present")
+    gt = load_trajectory(path, max_frames=1600)
+    pairs = loop_pairs_from_trajectory(gt)
+    assert len(pairs) == 1
+    base = SimulatedModel(gt, SimConfig(height=12, width=40, seed=0))
+    model = LoopSimulatedModel(base, loop_pairs=pairs)
+    p = VGGT_Long(None, tmp_path, default_config(60, 30, loop_enable=True, temp_files_location="cpu_memory"),
+                  model=model, img_list=base.image_paths())
+    plugin = sgia_plugin.install(p)
+    p.run()
+    graph = get_attachment(p).ledger.loop_graph
+    plugin.uninstall()
+    assert graph["optimizer"] == "locked" and graph["held"] == ["scale"] and graph["edges"] == 1
+    frames, locked = _record_poses("locked")
+    _, unlocked = _record_poses("host_sim3_graph")
+    ours = p.camera_poses()[frames, :3, :4]
+    path_length = float(np.sum(np.linalg.norm(np.diff(locked[:, :, 3], axis=0), axis=1)))
+    # measured: 2.9e-6 of the path in translation, 2.1e-5 in rotation (the host's numba IRLS against ours)
+    assert np.max(np.abs(ours[:, :, 3] - locked[:, :, 3])) < 1e-5 * path_length
+    assert np.max(np.abs(ours[:, :, :3] - locked[:, :, :3])) < 1e-4
+    # the lock moved the real host's answer by 5.7e-4 of the path: 50 times the bound above
+    assert np.max(np.abs(unlocked[:, :, 3] - locked[:, :, 3])) > 2e-4 * path_length
