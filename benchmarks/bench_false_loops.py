@@ -19,6 +19,7 @@ from cli_options import parse_run_args, write_json
 from kitti_data import trajectory
 
 import sgia_plugin
+from chunk_adapters import get_attachment
 from chunk_adapters.reference_hosts.vggt_long import VGGT_Long, default_config
 from chunk_adapters.sim.loop_model import LoopSimulatedModel, loop_pairs_from_trajectory
 from chunk_adapters.sim.model import SimConfig, SimulatedModel
@@ -49,20 +50,24 @@ def hard_false_pairs(gt: np.ndarray, n: int = 3, seed: int = 5) -> list[tuple[in
 def run_false_loop(gt: np.ndarray, base: SimulatedModel, pairs: list, false: tuple[int, int],
                    sgia: dict | None) -> dict:
     """One VGGT-Long run with loop closure and the false loop ``false`` (frame pair), SGIA
-    installed with ``sgia`` options (None: the host alone); its ATE and SGIA's rejections."""
+    installed with ``sgia`` options (None: the host alone); its ATE, SGIA's rejections and the
+    loop optimiser that ran ('locked', 'host'; None without SGIA)."""
     model = LoopSimulatedModel(base, loop_pairs=pairs, false_loops=[false])
     cfg = default_config(60, 30, loop_enable=True, temp_files_location="cpu_memory")
     with tempfile.TemporaryDirectory() as work:
         p = VGGT_Long(None, work, cfg, model=model, img_list=base.image_paths())
         plugin = sgia_plugin.install(p, **sgia) if sgia is not None else None
+        graph = None
         try:
             p.run()
+            if plugin is not None:
+                graph = (get_attachment(p).ledger.loop_graph or {}).get("optimizer")
         finally:
             if plugin is not None:
                 plugin.uninstall()
         ate = float(evaluation.evaluate_trajectory(gt, p.camera_poses())["ate_rmse"])
     why = [r.get("reason") for r in (plugin.loop_diagnostics if plugin else []) if r.get("source") == "rejected"]
-    return {"ate_rmse": ate, "rejected": why}
+    return {"ate_rmse": ate, "rejected": why, "loop_graph": graph}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -66,7 +66,8 @@ def world_up(sequential: Sequence[Sim3], invariants: dict[int, Invariants]) -> n
 def decide_locks(config: SGIAConfig, sequential: Sequence[Any], diagnostics: Sequence[dict],
                  global_solution: GlobalSolution | None, invariants: dict[int, Invariants]
                  ) -> tuple[LoopLocks | None, str]:
-    """``(locks, why)``: the degrees of freedom to hold (None: the host's own optimiser)."""
+    """``(locks, why)``: the degrees of freedom to hold (None: the host's own optimiser) and why
+    (the answer's ``reason``, or why SGIA leaves the host's graph)."""
     if not config.loop_lock:
         return None, "loop_lock is off"
     seq = [T if isinstance(T, Sim3) else Sim3.from_tuple(T) for T in sequential]
@@ -74,11 +75,12 @@ def decide_locks(config: SGIAConfig, sequential: Sequence[Any], diagnostics: Seq
     if why is not None:
         return None, f"scales not fixed by SGIA: {why}"
     mode = "global solve" if config.mode == "global" else f"{config.mode} mode, every pair"
+    locks = LoopLocks(scale=True, reason=f"scales fixed by SGIA ({mode})")
     if attitude_enabled(config):
         up = world_up(seq, invariants)
-        if up is not None:
-            return LoopLocks(scale=True, attitude=True, up=tuple(float(x) for x in up),
-                             reason=f"scales fixed by SGIA ({mode}); attitude anchored"), "4-DoF"
-        return LoopLocks(scale=True, reason=f"scales fixed by SGIA ({mode}); attitude not held: no ground "
-                                            f"normal"), "SE(3)"
-    return LoopLocks(scale=True, reason=f"scales fixed by SGIA ({mode})"), "SE(3)"
+        if up is None:
+            locks = LoopLocks(scale=True, reason=f"{locks.reason}; attitude not held: no ground normal")
+        else:
+            locks = LoopLocks(scale=True, attitude=True, up=tuple(float(x) for x in up),
+                              reason=f"{locks.reason}; attitude anchored")
+    return locks, locks.reason

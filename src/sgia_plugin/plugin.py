@@ -358,8 +358,7 @@ class SGIAPlugin:
         :mod:`sgia_plugin.loop_lock`; the verdict is in :attr:`loop_lock_diagnostics`."""
         locks, why = decide_locks(self.config, sequential, self.diagnostics, self.global_solution,
                                   self.chunk_invariants)
-        self.loop_lock_diagnostics = {"locks": None if locks is None else locks.held,
-                                      "reason": why if locks is None else locks.reason}
+        self.loop_lock_diagnostics = {"locks": None if locks is None else locks.held, "reason": why}
         if locks is None:
             log.info("SGIA: the host's loop optimiser keeps its Sim(3) graph (%s)", why)
         return locks

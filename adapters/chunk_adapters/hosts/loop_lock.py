@@ -61,7 +61,11 @@ class LoopOptimizerSeam:
         self.locked_result = None
 
     def __getattr__(self, name: str) -> Any:       # everything else is the host's
-        return getattr(vars(self)["_original"], name)
+        try:
+            original = vars(self)["_original"]
+        except KeyError:
+            raise AttributeError(name) from None
+        return getattr(original, name)
 
     @property
     def original(self) -> Any:
