@@ -42,14 +42,14 @@ VARIANTS = {                         # name -> (loop closure, SGIA options or No
     "host": (False, None, False),
     "host+LC": (True, None, False),
     "SGIA": (False, {"mode": "sequential"}, False),
-    "SGIA+LC host edges": (True, {"mode": "sequential", "loop_edges": False}, False),
-    "SGIA+LC SGIA edges": (True, {"mode": "sequential"}, False),
+    "SGIA+LC host edges": (True, {"mode": "sequential", "loop_edges": False, "loop_lock": True}, False),
+    "SGIA+LC SGIA edges": (True, {"mode": "sequential", "loop_lock": True}, False),
     "SGIA+LC unlocked": (True, {"mode": "sequential", "loop_lock": False}, False),
     "global": (False, {"mode": "global"}, False),
-    "global+LC": (True, {"mode": "global"}, False),
+    "global+LC": (True, {"mode": "global", "loop_lock": True}, False),
     "global+LC unlocked": (True, {"mode": "global", "loop_lock": False}, False),
     "host+LC false loop": (True, None, True),
-    "SGIA+LC false loop": (True, {"mode": "sequential"}, True),
+    "SGIA+LC false loop": (True, {"mode": "sequential", "loop_lock": True}, True),
 }
 TABLE = ["host", "host+LC", "SGIA", "SGIA+LC host edges", "SGIA+LC SGIA edges", "SGIA+LC unlocked", "global",
          "global+LC", "global+LC unlocked"]

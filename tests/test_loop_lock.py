@@ -235,14 +235,16 @@ def test_swiftvggt_and_da3_seams_are_restored(tmp_path, kitti07_gt):
 def test_sgia_decides_from_its_own_scales_and_holds_attitude_only_when_anchored():
     seq = [Sim3(1.0, np.eye(3), np.array([0.0, 0.0, 1.0]))] * 3
     diags = [{"pair": i, "source": "ground"} for i in range(3)]
-    cfg = SGIAConfig(mode="sequential")
+    locks, why = decide_locks(SGIAConfig(mode="sequential"), seq, diags, None, {})
+    assert locks is None and why == "loop_lock is off"          # the default: the host's Sim(3) graph
+    cfg = SGIAConfig(mode="sequential", loop_lock=True)
     locks, _ = decide_locks(cfg, seq, diags, None, {})
     assert locks == LoopLocks(scale=True, reason=locks.reason) and not locks.attitude
     locks, why = decide_locks(cfg, seq, diags[:2] + [{"pair": 2, "source": "fallback"}], None, {})
     assert locks is None and "1 of 3 pairs keep the host's scale" in why
     locks, why = decide_locks(cfg.with_(loop_lock=False), seq, diags, None, {})
     assert locks is None and why == "loop_lock is off"
-    locks, why = decide_locks(SGIAConfig(), seq, diags, None, {})          # global mode, no solve
+    locks, why = decide_locks(SGIAConfig(loop_lock=True), seq, diags, None, {})   # global mode, no solve
     assert locks is None and "global solve did not answer" in why
     # an attitude setting (the attitude branch's SGIAConfig.attitude): 4-DoF about chunk 1's ground normal
     tilt = Rotation.from_rotvec([0.1, 0.0, 0.0]).as_matrix()
@@ -286,25 +288,26 @@ def test_in_tree_vggt_long_with_sgia_locks_the_scales_and_stays_at_or_below_sgia
 
     monkeypatch.setattr(seam_module, "optimize_pose_graph", spy)
     ate_alone, _, _ = _run(tmp_path / "alone", gt, {"mode": "global"}, loops=False)
-    ate_locked, graph, _ = _run(tmp_path / "locked", gt, {"mode": "global"})
+    ate_locked, graph, _ = _run(tmp_path / "locked", gt, {"mode": "global", "loop_lock": True})
     assert graph["optimizer"] == "locked" and graph["held"] == ["scale"] and graph["by"] == "sgia"
     s_in, s_out, hold = seen[-1]
     assert hold == "scale" and all(abs(b / a - 1.0) <= 1e-12 for a, b in zip(s_in, s_out))
     assert graph["loop_translation_after"] < graph["loop_translation_before"]
     assert ate_locked <= ate_alone, (ate_alone, ate_locked)
-    ate_open, graph_open, _ = _run(tmp_path / "open", gt, {"mode": "global", "loop_lock": False})
+    ate_open, graph_open, _ = _run(tmp_path / "open", gt, {"mode": "global"})      # the default: unlocked
     assert graph_open["optimizer"] == "host" and len(seen) == 1
     # a false loop is still rejected, and the locked run does not move
-    ate_false, graph_f, plugin_f = _run(tmp_path / "false", gt, {"mode": "global"}, false=True)
+    ate_false, graph_f, plugin_f = _run(tmp_path / "false", gt, {"mode": "global", "loop_lock": True}, false=True)
     assert sum(r["source"] == "rejected" for r in plugin_f.global_diagnostics["loops"]) == 1
     assert graph_f["optimizer"] == "locked" and abs(ate_false - ate_locked) < 0.15 * ate_locked
 
 
-def test_realign_no_loop_lock_needs_sgia(tmp_path, capsys):
+@pytest.mark.parametrize("flag", ["--loop-lock", "--no-loop-lock"])
+def test_realign_loop_lock_flags_need_sgia(tmp_path, capsys, flag):
     from vggt_align.cli import main as cli_main
 
-    assert cli_main(["realign", str(tmp_path), "--out", str(tmp_path / "o"), "--no-loop-lock"]) != 0
-    assert "--no-loop-lock needs --sgia" in capsys.readouterr().err
+    assert cli_main(["realign", str(tmp_path), "--out", str(tmp_path / "o"), flag]) != 0
+    assert f"{flag} needs --sgia" in capsys.readouterr().err
 
 
 # --------------------------------------------------------------------------- the real host's record
@@ -335,7 +338,7 @@ def test_in_tree_locked_loop_closure_matches_the_real_vggt_long_with_sgia(tmp_pa
     model = LoopSimulatedModel(base, loop_pairs=pairs)
     p = VGGT_Long(None, tmp_path, default_config(60, 30, loop_enable=True, temp_files_location="cpu_memory"),
                   model=model, img_list=base.image_paths())
-    plugin = sgia_plugin.install(p)
+    plugin = sgia_plugin.install(p, loop_lock=True)
     p.run()
     graph = get_attachment(p).ledger.loop_graph
     plugin.uninstall()

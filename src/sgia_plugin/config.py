@@ -134,7 +134,9 @@ class SGIAConfig:
         loop_lock: once SGIA has fixed the chunk scales (every pair answered, or the global
             solve ran), the host's loop pose graph runs with the scales held (SE(3); 4-DoF, roll
             and pitch held too, when ``attitude.enabled``) instead of its Sim(3) graph, which
-            would re-open them (hook ``loop_optimizer_locks``).  False keeps the host's graph.
+            re-opens them (hook ``loop_optimizer_locks``).  Off by default: on the loop benchmark
+            it helps the one-loop sequence but costs on sequences with many loops, where the
+            Sim(3) graph still corrects scale (benchmarks/results/loop_closure.md).
         loop_max_rotation_deg: largest rotation between a loop edge and the chain.
         loop_max_translation_ratio: largest distance between the pivot mapped by the loop
             edge and by the chain, as a fraction of the path length between the two chunks.
@@ -214,7 +216,7 @@ class SGIAConfig:
     # loop closure
     loop_edges: bool = True
     loop_gate: bool = True
-    loop_lock: bool = True
+    loop_lock: bool = False
     loop_max_rotation_deg: float = 10.0
     loop_max_translation_ratio: float = 0.05
     # SE(3) runs

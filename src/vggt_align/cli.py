@@ -116,9 +116,12 @@ def build_parser() -> argparse.ArgumentParser:
                         "(loop_{a0}_{a1}_{b0}_{b1}.npy) come from --loop-dir")
     g.add_argument("--loop-dir", type=Path, default=None,
                    help="cached loop chunks (default: _tmp_results_loop beside the chunk folder, else inside it)")
-    g.add_argument("--no-loop-lock", dest="loop_lock", action="store_false",
-                   help="with --sgia and --loops: keep the host's Sim(3) loop pose graph (by default, once SGIA has "
-                        "fixed the chunk scales, the graph holds them: SE(3))")
+    lk = g.add_mutually_exclusive_group()
+    lk.add_argument("--loop-lock", dest="loop_lock", action="store_true", default=None,
+                    help="with --sgia and --loops: once SGIA has fixed the chunk scales, the loop pose graph holds "
+                         "them (SE(3)) instead of the host's Sim(3) graph")
+    lk.add_argument("--no-loop-lock", dest="loop_lock", action="store_false",
+                    help="with --sgia: keep the host's Sim(3) loop pose graph (the default)")
     g = p.add_argument_group("DA3-Streaming options (config['Model']; also --align-method, --se3, --irls-*)")
     g.add_argument("--align-lib", choices=("numba", "numpy", "torch", "triton"), default=None,
                    help="DA3-Streaming's align_lib (default triton; torch and triton run numba's float32 rule here, "
@@ -316,11 +319,12 @@ def cmd_realign(args) -> int:
 
     if args.sgia_mode and not args.sgia:
         raise ValueError("--sgia-mode needs --sgia")
-    if not args.loop_lock and not args.sgia:
-        raise ValueError("--no-loop-lock needs --sgia (without SGIA the host's own loop optimiser always runs)")
+    if args.loop_lock is not None and not args.sgia:
+        flag = "--loop-lock" if args.loop_lock else "--no-loop-lock"
+        raise ValueError(f"{flag} needs --sgia (without SGIA the host's own loop optimiser always runs)")
     sgia_options = {"mode": args.sgia_mode} if args.sgia_mode else {}
-    if not args.loop_lock:
-        sgia_options["loop_lock"] = False
+    if args.loop_lock is not None:
+        sgia_options["loop_lock"] = bool(args.loop_lock)
     options = HostOptions(using_sim3=args.using_sim3, align_method=args.align_method, align_lib=args.align_lib,
                           scale_compute_method=args.scale_compute_method, irls_delta=args.irls_delta,
                           irls_max_iters=args.irls_iters, depth_diff_threshold=args.depth_diff_threshold,
