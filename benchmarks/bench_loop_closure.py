@@ -8,7 +8,7 @@ simulated predictions; ATE over seeds, the worst per-seed change of SGIA with lo
 against SGIA alone, and the loop-closure time per edge.  Writes ``loop_closure.json`` and
 ``loop_closure.md``.  A sequence ``NN:F`` is KITTI NN's first F frames.
 
-    python benchmarks/bench_loop_closure.py [--out DIR]        # about 15 minutes on one core
+    python benchmarks/bench_loop_closure.py [--out DIR]        # roughly 12 CPU minutes (an estimate from the previous run)
     python benchmarks/bench_loop_closure.py --quick --out /tmp/q   # 07, seed 0, five variants
 """
 

@@ -44,11 +44,8 @@ def _ring(n: int = 12, seed: int = 0, loop_scale: float = 1.0):
         rel = true[k].inverse().compose(true[k + 1])
         noise = Rotation.from_rotvec(rng.normal(0, 0.02, 3)).as_matrix()
         seq.append((float(np.exp(rng.normal(0, 0.03))), noise @ rel.R, rel.t + rng.normal(0, 0.05, 3)))
-    loop = true[n - 1].inverse().compose(true[0])           # chunk 0 into chunk n-1 ... stored a into b
-    edge = true[0].inverse().compose(true[n - 1])           # chunk n-1 into chunk 0
-    entry = (n - 1, 0, (loop_scale * edge.s, edge.R, edge.t))
-    del loop
-    return seq, [entry]
+    edge = true[0].inverse().compose(true[n - 1])           # chunk n-1 into chunk 0: the host's (a, b) = (n-1, 0)
+    return seq, [(n - 1, 0, (loop_scale * edge.s, edge.R, edge.t))]
 
 
 def _loop_rows(seq, loops):
