@@ -13,6 +13,13 @@ configuration are turned into the baseline and the robustness cases.
   ``atan(e'(s))`` so it keeps looking along the road, as a car's camera does.  Within a
   60-frame chunk the grade changes by up to a few percent, so the chunk's ground is no
   longer one plane.
+* ``climb``: a long steady climb.  :func:`add_climb` lifts every camera by ``grade * s``
+  (3 %: 30 m per km of horizontal path) and pitches it by ``atan(grade)``, so the road's
+  normal in the world tilts by 1.7 degrees toward the heading and turns with it on every bend.
+* ``attitude_drift``: the simulator's pitch and roll drift on (``SimConfig.attitude_drift``,
+  :data:`ATTITUDE_DRIFT`): every chunk bends by ``N(0.3, 0.1)`` degrees of pitch and
+  ``N(-0.2, 0.1)`` of roll across its frames, and each seam adds ``N(0, 0.1)`` degrees of
+  each (see :mod:`chunk_adapters.sim.attitude_drift`).
 * ``stops``: the car stands still.  :func:`add_stops` repeats the pose at 25 %, 50 % and
   75 % of the sequence 60 extra times (three stops of about 6 s at KITTI's 10 Hz); the
   simulator's per-frame noise still differs frame to frame, as a real standing camera's
@@ -33,11 +40,12 @@ from dataclasses import replace
 
 import numpy as np
 
+from chunk_adapters.sim.attitude_drift import AttitudeDrift
 from chunk_adapters.sim.model import SimConfig, occlusion_windows
 
-__all__ = ["CASES", "CASE_LABELS", "add_slope", "add_stops", "horizontal_arc", "build_case"]
+__all__ = ["CASES", "CASE_LABELS", "ATTITUDE_DRIFT", "add_slope", "add_climb", "add_elevation", "add_stops", "horizontal_arc", "build_case"]
 
-CASES = ("baseline", "occluded", "slope", "stops", "zero_mean_bias", "varying_bias")
+CASES = ("baseline", "occluded", "slope", "stops", "zero_mean_bias", "varying_bias", "climb", "attitude_drift")
 
 CASE_LABELS = {
     "baseline": "baseline",
@@ -46,6 +54,8 @@ CASE_LABELS = {
     "stops": "3 stops of 60 frames",
     "zero_mean_bias": "zero-mean host error (b ~ N(0, 4 %))",
     "varying_bias": "slowly varying host bias (4 % sine, 600 frames)",
+    "climb": "long steady climb (grade 3 %)",
+    "attitude_drift": "pitch/roll drift (bend 0.3/-0.2 deg per chunk, seams 0.1 deg)",
 }
 
 #: ``SimConfig`` changes of the error-model cases.
@@ -58,6 +68,10 @@ ERROR_MODELS = {
 OCCLUSION_RATIO = 0.3
 SLOPE_GRADE = 0.04
 SLOPE_PERIOD_M = 400.0
+CLIMB_GRADE = 0.03
+#: the pitch / roll drift of the ``attitude_drift`` case (degrees; see AttitudeDrift)
+ATTITUDE_DRIFT = AttitudeDrift(pitch_bend_deg=0.3, roll_bend_deg=-0.2, bend_std_deg=0.1, seam_pitch_std_deg=0.1,
+                               seam_roll_std_deg=0.1)
 STOP_FRACTIONS = (0.25, 0.5, 0.75)
 STOP_FRAMES = 60
 
@@ -91,12 +105,33 @@ def add_slope(T: np.ndarray, grade: float = SLOPE_GRADE, period_m: float = SLOPE
         points this far behind and ahead along the path (defined while the car stands).
     :return: (N,4,4) new camera-to-world poses.
     """
+    s = horizontal_arc(T)
+    w = 2.0 * np.pi / period_m
+    return add_elevation(T, grade / w * (1.0 - np.cos(w * s)), grade * np.sin(w * s), heading_baseline_m)
+
+
+def add_climb(T: np.ndarray, grade: float = CLIMB_GRADE, heading_baseline_m: float = 4.0) -> np.ndarray:
+    """The trajectory on a long steady climb: ``e(s) = grade * s`` added along the world's up
+    axis (s the horizontal path length, metres) and every camera pitched by ``atan(grade)``
+    about its horizontal lateral axis.  The road's normal in the world then tilts by the
+    grade toward the heading and turns with it on every bend.
+
+    :param T: (N,4,4) camera-to-world poses (KITTI axes, metres).
+    :param grade: the constant grade (0.03 = 3 %; negative descends).
+    :return: (N,4,4) new camera-to-world poses.
+    """
+    s = horizontal_arc(T)
+    return add_elevation(T, grade * s, np.full_like(s, grade), heading_baseline_m)
+
+
+def add_elevation(T: np.ndarray, elevation: np.ndarray, slope: np.ndarray,
+                  heading_baseline_m: float = 4.0) -> np.ndarray:
+    """Every camera lifted by ``elevation`` (N,) metres along the world's up axis and pitched
+    by ``atan(slope)`` (N,) about its horizontal lateral axis (the heading: the horizontal
+    chord over ``heading_baseline_m`` of path around the frame)."""
     T = np.asarray(T, dtype=np.float64)
     n = len(T)
     s = horizontal_arc(T)
-    w = 2.0 * np.pi / period_m
-    elevation = grade / w * (1.0 - np.cos(w * s))
-    slope = grade * np.sin(w * s)
     c = T[:, :3, 3]
     ahead = np.clip(np.searchsorted(s, s + heading_baseline_m / 2, side="left"), 0, n - 1)
     behind = np.clip(np.searchsorted(s, s - heading_baseline_m / 2, side="right") - 1, 0, n - 1)
@@ -149,6 +184,12 @@ def build_case(case: str, gt: np.ndarray, config: SimConfig, chunk_size: int, ov
         rise = sl[:, :3, 3] @ _UP - gt[:, :3, 3] @ _UP
         return sl, config, {"grade": SLOPE_GRADE, "period_m": SLOPE_PERIOD_M,
                             "max_added_elevation_m": float(rise.max())}
+    if case == "climb":
+        cl = add_climb(gt)
+        rise = cl[:, :3, 3] @ _UP - gt[:, :3, 3] @ _UP
+        return cl, config, {"grade": CLIMB_GRADE, "total_added_elevation_m": float(rise[-1])}
+    if case == "attitude_drift":
+        return gt, replace(config, attitude_drift=ATTITUDE_DRIFT), {"attitude_drift": ATTITUDE_DRIFT.to_dict()}
     if case == "stops":
         st, stops = add_stops(gt)
         return st, config, {"stops": [list(x) for x in stops], "stop_frames": STOP_FRAMES}

@@ -11,10 +11,11 @@ import math
 from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any, Mapping
 
+from sgia_plugin.solve.attitude_settings import AttitudeSettings
 from sgia_plugin.solve.settings import GlobalSettings
 from sgia_plugin.validation import field_checker, is_number, plain_scalars
 
-__all__ = ["SGIAConfig", "KITTI_CAMERA_HEIGHT_M"]
+__all__ = ["SGIAConfig", "AttitudeSettings", "KITTI_CAMERA_HEIGHT_M"]
 
 #: Height of the KITTI odometry camera above the road, metres.
 KITTI_CAMERA_HEIGHT_M = 1.65
@@ -126,6 +127,12 @@ class SGIAConfig:
             level) to the global and online solves.
         online_window: chunks per window solve in ``mode = 'online'``.
 
+    Attitude (pitch and roll anchoring, ``mode = 'global'`` only)
+        attitude: an :class:`~sgia_plugin.solve.attitude_settings.AttitudeSettings` (or a
+            mapping of its fields, ``attitude={"enabled": True}``): with ``enabled`` the global
+            answer also corrects every chunk's pitch and roll from the ground normals and the
+            host's seam rotations (docs/sgia.md, "Attitude anchoring").  Off by default.
+
     Loop closure (``post_loop_alignment`` and the loop edges of ``post_sequential_alignment``)
         loop_edges: answer the hosts' loop edges (True); False leaves them to the host.
         loop_gate: reject a loop edge whose rotation or translation disagrees with the
@@ -207,6 +214,8 @@ class SGIAConfig:
     solve: GlobalSettings = field(default_factory=GlobalSettings)
     global_use_width: bool = False
     online_window: int = 20
+    # attitude (pitch / roll) anchoring, off by default
+    attitude: AttitudeSettings = field(default_factory=AttitudeSettings)
     # loop closure
     loop_edges: bool = True
     loop_gate: bool = True
@@ -225,6 +234,12 @@ class SGIAConfig:
             object.__setattr__(self, "solve", GlobalSettings.from_mapping(self.solve, owner="SGIAConfig.solve"))
         if not isinstance(self.solve, GlobalSettings):
             raise TypeError(f"SGIAConfig.solve={self.solve!r}: must be a GlobalSettings or a mapping of its fields")
+        if isinstance(self.attitude, Mapping):
+            object.__setattr__(self, "attitude", AttitudeSettings.from_mapping(self.attitude,
+                                                                               owner="SGIAConfig.attitude"))
+        if not isinstance(self.attitude, AttitudeSettings):
+            raise TypeError(f"SGIAConfig.attitude={self.attitude!r}: must be an AttitudeSettings or a mapping of its "
+                            f"fields")
         check = field_checker(self, "SGIAConfig")
         check(is_number(self.rho) and 0.0 < self.rho <= 1.0, "rho", "in (0, 1]")
         check(is_number(self.tau) and 0.0 <= self.tau < 100.0, "tau", "in [0, 100)")
@@ -284,6 +299,9 @@ class SGIAConfig:
         check(self.max_host_deviation is None or (is_number(self.max_host_deviation) and self.max_host_deviation > 0),
               "max_host_deviation", "None or > 0")
         check(self.mode in ("sequential", "global", "online"), "mode", "'sequential', 'global' or 'online'")
+        if self.attitude.enabled and self.mode != "global":
+            raise ValueError(f"SGIAConfig.attitude: attitude anchoring runs in the global solve; it needs "
+                             f"mode='global', got mode={self.mode!r}")
         check(self.se3_runs in ("correct", "report"), "se3_runs", "'correct' or 'report'")
         check(isinstance(self.global_use_width, bool), "global_use_width", "True or False")
         for name in ("loop_edges", "loop_gate"):
@@ -315,10 +333,13 @@ class SGIAConfig:
         if isinstance(overrides.get("solve"), Mapping):
             overrides["solve"] = GlobalSettings.from_mapping({**asdict(self.solve), **overrides["solve"]},
                                                              owner="SGIAConfig.solve")
+        if isinstance(overrides.get("attitude"), Mapping):
+            overrides["attitude"] = AttitudeSettings.from_mapping({**asdict(self.attitude), **overrides["attitude"]},
+                                                                  owner="SGIAConfig.attitude")
         return replace(self, **overrides)
 
     def to_dict(self) -> dict[str, Any]:
-        """JSON-ready: ``camera_down`` a list, ``solve`` a dict of its fields."""
+        """JSON-ready: ``camera_down`` a list, ``solve`` and ``attitude`` dicts of their fields."""
         d = asdict(self)
         d["camera_down"] = list(self.camera_down)
         return d

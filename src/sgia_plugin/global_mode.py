@@ -13,6 +13,7 @@ from typing import Any, Callable, Sequence
 import numpy as np
 
 from chunk_adapters.core.sim3 import Sim3
+from sgia_plugin.attitude_mode import correct_attitude
 from sgia_plugin.config import SGIAConfig
 from sgia_plugin.geometry.invariants import Invariants
 from sgia_plugin.invariant_rows import invariant_kinds, invariant_row
@@ -79,6 +80,10 @@ class GlobalMode:
         sol, fit = self._solve(host, invs, loops)
         exact = sol.status.host_chain
         pairs = host if exact else [self._pair_transform(i, T, sol, state, chunk_store) for i, T in enumerate(host)]
+        attitude = None
+        if self.config.attitude.enabled:
+            pairs, attitude, _ = correct_attitude(pairs, invs, lambda i: self._pivot(i, state, chunk_store),
+                                                  self.config.attitude)
         loop_out, loop_recs = global_loop_answers(loops, fit, pairs, exact, state, chunk_store, self.config)
         kinds = invariant_kinds(self.config.global_use_width)
         chunks = sol.chunk_records(kinds)
@@ -88,6 +93,8 @@ class GlobalMode:
             rec["invariant_reason"] = None if inv is None else inv.reason
         diagnostics = {"mode": "global", "status": sol.status, "summary": sol.summary(kinds), "chunks": chunks,
                        "loops": loop_recs, "sigma_loop": num_or_none(fit.sigma_loop) if fit is not None else None}
+        if attitude is not None:
+            diagnostics["attitude"] = attitude
         return GlobalAnswer(transforms=list(pairs) + loop_out, solution=sol, diagnostics=diagnostics,
                             loop_records=loop_recs)
 
@@ -104,13 +111,18 @@ class GlobalMode:
         return solve_with_loops(np.log(s_host), log_inv, conf, [e.chunk_a for e in loops], [e.chunk_b for e in loops],
                                 [math.log(e.host.s) for e in loops], self.config.solve)
 
-    def _pair_transform(self, i: int, T: Sim3, sol: GlobalSolution, state: RunState, chunk_store: Any) -> Sim3:
-        """Pair i with the solved scale, the host's rotation and its pivot kept in place."""
+    def _pivot(self, i: int, state: RunState, chunk_store: Any) -> np.ndarray:
+        """Pair i's pivot: measured this run, else read from ``chunk_store`` (and kept)."""
         pivot = state.pivots.get(i)
         if pivot is None:
             if chunk_store is None:
                 raise ValueError(f"pair {i}: no pivot (not seen by post_irls_alignment, no chunk_store)")
             pivot = state.pivots[i] = pivot_from_chunk_store(i, chunk_store, self.config.pivot)
+        return pivot
+
+    def _pair_transform(self, i: int, T: Sim3, sol: GlobalSolution, state: RunState, chunk_store: Any) -> Sim3:
+        """Pair i with the solved scale, the host's rotation and its pivot kept in place."""
+        pivot = self._pivot(i, state, chunk_store)
         R = inject_scale(T, float(sol.pair_scales[i]), pivot)
         if not R.is_finite():
             raise ValueError(f"pair {i}: non-finite transform")

@@ -74,6 +74,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--occlusion-ratio", type=_unit_float, default=0.0,
                    help="fraction of chunks whose ground is hidden by a near obstacle")
     p.add_argument("--noiseless", action="store_true", help="turn every error source off except the chunk scale")
+    p.add_argument("--pitch-bend", type=float, default=0.0, metavar="DEG",
+                   help="pitch drift: mean pitch change across each chunk, degrees per chunk (default 0: off)")
+    p.add_argument("--roll-bend", type=float, default=0.0, metavar="DEG",
+                   help="roll drift: mean roll change across each chunk, degrees per chunk (default 0: off)")
+    p.add_argument("--bend-std", type=_nonneg_float, default=0.0, metavar="DEG",
+                   help="per-chunk spread (std) of the pitch and roll bends, degrees")
+    p.add_argument("--seam-rotation-std", type=_nonneg_float, default=0.0, metavar="DEG",
+                   help="pitch and roll error at each seam, standard deviation in degrees (default 0: off)")
     p.add_argument("--format", choices=("vggt", "pi3", "mapanything", "da3"), default="vggt",
                    help="the cache layout: VGGT-Long with VGGT (default), Pi3 or MapAnything (metric: scale 1 with "
                    "3 %% per-chunk error), or DA3-Streaming's pickled Prediction")
@@ -131,6 +139,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--alpha", type=_unit_float, default=None, help="SGIA blend weight, 1 = invariant scale only")
     p.add_argument("--camera-height", type=_positive_float, default=None,
                    help="known camera height in metres (KITTI 1.65): output in metres")
+    p.add_argument("--attitude", action="store_true",
+                   help="SGIA also anchors every chunk's pitch and roll on its ground plane (global mode; needs --sgia)")
     p.add_argument("--sgia-mode", choices=("global", "sequential", "online"), default=None,
                    help="SGIA scale rule: one robust solve over all chunks (default), the paper's pairwise "
                    "ratio, or the fixed-lag streaming solve")
@@ -276,8 +286,13 @@ def cmd_simulate(args) -> int:
     if args.occlusion_ratio:
         n = len(load_trajectory(args.gt, max_frames=args.max_frames))
         kw["occluded_frames"] = occlusion_windows(n, args.chunk_size, args.overlap, args.occlusion_ratio, args.seed)
+    if args.pitch_bend or args.roll_bend or args.bend_std or args.seam_rotation_std:
+        from chunk_adapters.sim.attitude_drift import AttitudeDrift
+        kw["attitude_drift"] = AttitudeDrift(pitch_bend_deg=args.pitch_bend, roll_bend_deg=args.roll_bend,
+                                             bend_std_deg=args.bend_std, seam_pitch_std_deg=args.seam_rotation_std,
+                                             seam_roll_std_deg=args.seam_rotation_std)
     from dataclasses import replace
-    cfg = replace(cfg, **kw)
+    cfg = replace(cfg, **kw).validate()
     if args.noiseless:
         cfg = cfg.noiseless()
     lidar = None
@@ -300,6 +315,11 @@ def cmd_realign(args) -> int:
 
     if args.sgia_mode and not args.sgia:
         raise ValueError("--sgia-mode needs --sgia")
+    if args.attitude and not args.sgia:
+        raise ValueError("--attitude needs --sgia (the attitude is anchored on SGIA's ground planes)")
+    sgia_options = {"mode": args.sgia_mode} if args.sgia_mode else {}
+    if args.attitude:
+        sgia_options["attitude"] = {"enabled": True}
     options = HostOptions(using_sim3=args.using_sim3, align_method=args.align_method, align_lib=args.align_lib,
                           scale_compute_method=args.scale_compute_method, irls_delta=args.irls_delta,
                           irls_max_iters=args.irls_iters, depth_diff_threshold=args.depth_diff_threshold,
@@ -308,7 +328,7 @@ def cmd_realign(args) -> int:
                           loop_dir=None if args.loop_dir is None else str(args.loop_dir))
     res = realign(args.chunk_dir, args.out, overlap=args.overlap, sgia=args.sgia, alpha=args.alpha,
                   camera_height=args.camera_height, seed=args.seed, host=args.host, host_options=options,
-                  sgia_options={"mode": args.sgia_mode} if args.sgia_mode else None, pcd=args.pcd,
+                  sgia_options=sgia_options or None, pcd=args.pcd,
                   pcd_sample_ratio=args.pcd_sample_ratio, pcd_conf_coef=args.pcd_conf_coef,
                   pcd_every_chunk=args.pcd_every_chunk)
     n_fb = res.n_sgia_fallbacks

@@ -18,6 +18,12 @@ Metrics
   least L long is compared with the estimate's; translation error in % of L, rotation error
   in degrees per 100 m, averaged over all segments.  The global Sim(3) scale is applied
   first, so a monocular estimate in arbitrary units is comparable.
+* **Vertical error**: the height error of the aligned camera centres along the ground
+  truth's up axis (:func:`gt_up_axis`: the mean of the true cameras' up axes, minus their
+  image y axis, which is the world's -y for KITTI, whose world frame is the first camera's
+  with y pointing down); its RMSE (``vertical_rmse``, gt units) and the last frame's height
+  error as a share of the true path length (``final_height_error_pct``, %).  Pitch and roll
+  drift shows here first: a trajectory that tilts climbs or sinks away from the truth.
 * **Per-chunk scale ratio**: for every chunk ``[start, end)`` of the reconstruction, the
   path length of the globally aligned estimate divided by the true path length over the
   same frames; 1 is perfect, the spread (``scale_ratio_std``) is the paper's drift measure.
@@ -49,6 +55,8 @@ __all__ = [
     "path_length",
     "chunk_scale_ratios",
     "scale_ratio_std",
+    "gt_up_axis",
+    "vertical_errors",
     "evaluate_trajectory",
     "evaluate_files",
     "evo_ate_rmse",
@@ -356,6 +364,50 @@ def _none_if_nan(x: float) -> float | None:
     return None if x is None or not math.isfinite(x) else float(x)
 
 
+def gt_up_axis(gt: np.ndarray, camera_down: Sequence[float] = (0.0, 1.0, 0.0)) -> np.ndarray:
+    """(3,) unit up axis of the ground truth's world frame: minus the mean of the true
+    cameras' down axes (``R_i @ camera_down``; (0, 1, 0) for KITTI / OpenCV cameras, y down).
+
+    For KITTI the world frame is the first camera's, so this is close to (0, -1, 0); the mean
+    over the sequence rather than the first camera alone averages out the camera's own pitch
+    against the road and the road's grade where the first frame stands on one.
+
+    :param gt: (N,4,4) camera-to-world ground-truth poses.
+    :raises EvaluationError: when the mean down axis vanishes (cameras pointing every way).
+    """
+    G = _as_poses("ground truth", gt)
+    d = np.asarray(camera_down, dtype=np.float64).reshape(3)
+    mean_down = np.einsum("nij,j->i", G[:, :3, :3], d / np.linalg.norm(d)) / G.shape[0]
+    n = float(np.linalg.norm(mean_down))
+    if not n > 1e-6:
+        raise EvaluationError("gt_up_axis: the ground truth's camera down axes average to zero (no up axis)")
+    return -mean_down / n
+
+
+def vertical_errors(gt: np.ndarray, est: np.ndarray, with_scale: bool = True, alignment: Sim3 | None = None,
+                    camera_down: Sequence[float] = (0.0, 1.0, 0.0)) -> dict[str, Any]:
+    """Height errors of the aligned estimate along the ground truth's up axis (:func:`gt_up_axis`).
+
+    The estimate is first mapped onto the ground truth by the ATE's Sim(3) (``alignment``,
+    estimate -> ground truth; computed when None), so a global tilt of the whole estimate
+    is removed and what remains is the height the estimate gains or loses along the way.
+
+    :param gt, est: (N,4,4) camera-to-world poses.
+    :return: ``vertical_rmse`` and ``vertical_max`` (gt units), ``final_height_error``
+        (gt units, signed: estimate minus truth along up), ``final_height_error_pct``
+        (``|final_height_error|`` / true path length, in %), ``up_axis`` (list of 3).
+    """
+    G, E = _check_pair(gt, est)
+    S = alignment if alignment is not None else align_trajectory(G[:, :3, 3], E[:, :3, 3], with_scale=with_scale)
+    up = gt_up_axis(G, camera_down)
+    dh = (S.apply(E[:, :3, 3]) - G[:, :3, 3]) @ up
+    length = path_length(G[:, :3, 3])
+    return {"vertical_rmse": float(np.sqrt(np.mean(dh * dh))), "vertical_max": float(np.abs(dh).max()),
+            "final_height_error": float(dh[-1]),
+            "final_height_error_pct": float(100.0 * abs(dh[-1]) / length) if length > 0 else None,
+            "up_axis": [float(v) for v in up]}
+
+
 def evaluate_trajectory(
     gt: np.ndarray,
     est: np.ndarray,
@@ -380,7 +432,9 @@ def evaluate_trajectory(
         path is shorter than every segment length); ``scale_ratios`` (list, None for
         chunks that barely move, or None without chunks), ``scale_ratio_std``;
         ``n_frames``, ``n_chunks``, ``gt_path_length``; ``alignment_scale`` and
-        ``alignment`` (``{"s", "R", "t"}``, estimate -> ground truth).
+        ``alignment`` (``{"s", "R", "t"}``, estimate -> ground truth); ``vertical_rmse``,
+        ``vertical_max``, ``final_height_error``, ``final_height_error_pct`` and ``up_axis``
+        (:func:`vertical_errors`, after the same alignment).
     """
     G, E = _check_pair(gt, est)
     err, S = ate_errors(G, E, with_scale=with_scale)
@@ -403,6 +457,7 @@ def evaluate_trajectory(
         "alignment_scale": float(S.s),
         "alignment": {"s": float(S.s), "R": S.R.tolist(), "t": S.t.tolist()},
     }
+    out.update(vertical_errors(G, E, alignment=S))
     if chunk_ranges is not None:
         ranges = list(chunk_ranges)
         ratios = chunk_scale_ratios(G, E, ranges, alignment=S, method=scale_ratio_method)
@@ -473,6 +528,9 @@ def format_metrics(result: dict[str, Any]) -> str:
         f"RPE trans {f(result['rpe_trans_pct'], '.3f')} %  rot {f(result['rpe_rot_deg_per_100m'], '.3f')} deg/100m"
         f"  ({result['rpe_segments']} segments)",
     ]
+    if result.get("vertical_rmse") is not None:
+        lines.append(f"vertical rmse {result['vertical_rmse']:.4f}  final height error "
+                     f"{result['final_height_error']:+.4f} ({f(result.get('final_height_error_pct'), '.3f')} % of path)")
     if result.get("scale_ratios") is not None:
         lines.append(f"scale ratio sigma {f(result['scale_ratio_std'], '.4f')} over {result['n_chunks']} chunks")
     return "\n".join(lines)

@@ -20,7 +20,10 @@ the chunk (frame j of F is scaled by ``1 + b_k (j/(F-1) - 1/2)``; this is what m
 overlap scales drift by about ``b_k / 2`` per step; ``b_k ~ N(scale_bias_mean, scale_bias_std)``,
 independent per chunk, plus an optional slow wave ``A sin(2 pi first_frame / period)``: the
 default is a constant +4 % bias, zero-mean and slowly varying host errors are options), bent by a small yaw drift across the
-chunk, with multiplicative depth noise, pose noise and a fraction of gross outliers.
+chunk, with multiplicative depth noise, pose noise and a fraction of gross outliers.  On request
+(``SimConfig.attitude_drift``, :mod:`chunk_adapters.sim.attitude_drift`; off by default) the
+chunk also bends in pitch and roll and carries a rotation error at its seam; those rotations
+turn each frame's pose and its point map together, so the chunk's ground turns with them.
 
 Everything is seeded: the prediction of a chunk depends only on the configuration, the
 seed and the chunk's frames, so the same chunk predicted twice is bit-identical.
@@ -31,7 +34,7 @@ from __future__ import annotations
 import logging
 import os
 import re
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass, field, replace
 from importlib import resources
 from pathlib import Path
 from typing import Iterable, Sequence
@@ -41,6 +44,7 @@ from scipy.spatial.transform import Rotation
 
 from chunk_adapters.core.chunking import chunk_windows
 from chunk_adapters.io.pose_io import read_poses
+from chunk_adapters.sim.attitude_drift import AttitudeDrift, attitude_errors
 from chunk_adapters.sim.scene import OBSTACLE_HEIGHT, SKY, FrameScene, cast_rays
 
 log = logging.getLogger(__name__)
@@ -111,12 +115,14 @@ class SimConfig:
     occlusion_ratio: float = 0.0           # probability that a chunk-sized window is occluded
     occluded_frames: tuple = ()            # explicit ((start, end), ...) frame ranges with the obstacle
     seed: int = 0
+    # pitch / roll bend inside each chunk and rotation error at each seam (degrees); all zero: off
+    attitude_drift: AttitudeDrift = field(default_factory=AttitudeDrift)
 
     def noiseless(self) -> "SimConfig":
         """The same scene with every error source off (only the per-chunk scale remains)."""
         return replace(self, scale_bias_mean=0.0, scale_bias_std=0.0, scale_bias_wave_amplitude=0.0,
                        yaw_bend_std_deg=0.0, depth_noise=0.0,
-                       rot_noise_deg=0.0, trans_noise=0.0, outlier_ratio=0.0)
+                       rot_noise_deg=0.0, trans_noise=0.0, outlier_ratio=0.0, attitude_drift=AttitudeDrift())
 
     def validate(self) -> "SimConfig":
         """Check every field; return ``self``.
@@ -171,6 +177,9 @@ class SimConfig:
         for a, b in ranges:
             if not 0 <= a < b:
                 raise ValueError(f"SimConfig.occluded_frames: range ({a}, {b}) must have 0 <= start < end")
+        if not isinstance(self.attitude_drift, AttitudeDrift):
+            raise ValueError(f"SimConfig.attitude_drift must be an AttitudeDrift, got {self.attitude_drift!r}")
+        self.attitude_drift.validate()
         return self
 
 
@@ -317,8 +326,12 @@ class SimulatedModel:
         if c.scale_bias_wave_amplitude > 0:
             b_k += c.scale_bias_wave_amplitude * float(np.sin(2.0 * np.pi * int(frames[0]) / c.scale_bias_wave_period))
         bend = float(rng.normal(0.0, c.yaw_bend_std_deg)) if c.yaw_bend_std_deg > 0 else 0.0
-        return {"scale": s_k, "bias": b_k, "bend_deg": bend, "first_frame": int(frames[0]),
-                "num_frames": int(len(frames)), "rng": rng}
+        out = {"scale": s_k, "bias": b_k, "bend_deg": bend, "first_frame": int(frames[0]),
+               "num_frames": int(len(frames)), "rng": rng}
+        if c.attitude_drift.active:
+            # the attitude draws have their own generator: the chunk's main stream is unchanged
+            out["attitude_rotations"], out["attitude"] = attitude_errors(c.attitude_drift, frames, c.seed)
+        return out
 
     def predict_chunk(self, frames: Sequence[int]) -> dict:
         """VGGT-Long chunk dict for the given global frame numbers (consecutive)."""
@@ -330,6 +343,7 @@ class SimulatedModel:
         c = self.config
         truth = self.chunk_truth(frames)
         rng = truth.pop("rng")
+        R_att = truth.pop("attitude_rotations", None)
         F, H, W = len(frames), c.height, c.width
         T0_inv = np.linalg.inv(self.gt[frames[0]])
         denom = max(F - 1, 1)
@@ -361,6 +375,8 @@ class SimulatedModel:
             u = j / denom - 0.5
             scale_j = truth["scale"] * (1.0 + truth["bias"] * u)
             R_bend = Rotation.from_rotvec([0.0, np.radians(truth["bend_deg"]) * u, 0.0]).as_matrix()
+            if R_att is not None:      # pitch / roll drift: the frame's pose and points turn together
+                R_bend = R_att[j] @ R_bend
             R_pred = R_bend @ T_rel[:3, :3]
             c_pred = scale_j * (R_bend @ T_rel[:3, 3])
             pts[j] = (scale_j * P) @ R_pred.T + c_pred
@@ -414,4 +430,9 @@ class SimulatedModel:
         return [self.chunk_truth(list(range(a, b)))["scale"] for a, b in windows]
 
     def describe(self) -> dict:
-        return {"num_frames": self.num_frames, **asdict(self.config)}
+        """The configuration, JSON-ready; ``attitude_drift`` only when it is on (so a run
+        without it records what it recorded before the option existed)."""
+        d = {"num_frames": self.num_frames, **asdict(self.config)}
+        if not self.config.attitude_drift.active:
+            d.pop("attitude_drift")
+        return d
