@@ -113,7 +113,7 @@ def make_plan(mode: str) -> Plan:
     """The fixed plans.  Seeds 0, 1, 2 where a run is short enough to repeat; the long
     sequences 00 and 05 run one seed (their 90-150 chunks already average the per-chunk
     noise); the robustness cases run on the first 600 frames of 07 (19 chunks)."""
-    robust = ("occluded", "slope", "stops", "zero_mean_bias", "varying_bias")
+    robust = ("occluded", "slope", "stops", "zero_mean_bias", "varying_bias", "climb", "attitude_drift")
     if mode == "full":
         p = Plan(height=42, width=136)
         p.units += _units("00", [0])
@@ -135,6 +135,8 @@ def make_plan(mode: str) -> Plan:
         p = Plan(height=28, width=91)
         p.units += _units("07", [0], max_frames=200, swift_methods=("host", "ground"))
         p.units += _units("07", [0], robust[:3], max_frames=200, loops=("vggt_long",), methods=("host", "ground"))
+        p.units += _units("07", [0], ("attitude_drift",), max_frames=200, loops=("vggt_long",),
+                          methods=("host", "global", "attitude"))
         p.speed = SpeedPlan("07", frames=120, repeats=2, loops=("vggt_long",), methods=("host", "ground"))
         return _mark_dense(_mark_plot(p))
     raise ValueError(f"unknown mode {mode!r}")

@@ -22,11 +22,13 @@ ERROR_MODEL = (
     "noise 1 %, pose noise (0.05°, 1 cm per frame), a 0.2° yaw bend per chunk, 2 % outliers and "
     "low-confidence sky. A constant per-step bias is exactly what the global solve's model estimates, so "
     "the *global* column is at its best here; the rows *zero-mean host error* and *slowly varying host "
-    "bias* show it where that model does not hold."
+    "bias* show it where that model does not hold. Pitch and roll drift (`SimConfig.attitude_drift`) is off "
+    "except in the row *pitch/roll drift*: bends of N(0.3, 0.1)° of pitch and N(-0.2, 0.1)° of roll across "
+    "every chunk and N(0, 0.1)° of each at every seam (`benchmarks/suite_cases.py`, ATTITUDE_DRIFT)."
 )
 
 _METRICS = ("ate_rmse", "scale_ratio_std", "scale_ratio_std_displacement", "rpe_trans_pct", "metric_scale_error",
-            "sgia_pairs_used")
+            "sgia_pairs_used", "vertical_rmse", "final_height_error_pct")
 
 
 def stat(values: Iterable[Any]) -> dict | None:
@@ -122,7 +124,8 @@ def format_markdown(result: dict) -> str:
         "has no IRLS), *ground* = + SGIA from the ground height only, *g+w* = + SGIA ground + road width, "
         "*adaptive* = g+w with confidence-adaptive blending (these three: the paper's pairwise rule), "
         "*global* = SGIA's default, one robust solve of all chunk scales from the ground heights and the "
-        "host's relative scales. \"failed\": the run raised an exception (the message "
+        "host's relative scales, *+att* = global with the attitude solve (`SGIAConfig.attitude`: every chunk's "
+        "pitch and roll anchored on its ground plane; off by default). \"failed\": the run raised an exception (the message "
         "is in suite.json).",
         "",
         ERROR_MODEL,

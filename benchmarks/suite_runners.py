@@ -45,6 +45,7 @@ METHODS: dict[str, dict | None] = {
     "ground_width": {"mode": "sequential", "use_width": True, "adaptive_alpha": False},
     "adaptive": {"mode": "sequential", "use_width": True, "adaptive_alpha": True},
     "global": {"mode": "global"},
+    "attitude": {"mode": "global", "attitude": {"enabled": True}},
 }
 METHOD_LABELS = {
     "host": "host only",
@@ -52,10 +53,11 @@ METHOD_LABELS = {
     "ground_width": "SGIA ground+width",
     "adaptive": "SGIA adaptive",
     "global": "SGIA global",
+    "attitude": "SGIA global + attitude",
 }
 #: short column names of the markdown tables
 METHOD_SHORT = {"host": "host", "ground": "ground", "ground_width": "g+w", "adaptive": "adaptive",
-                "global": "global"}
+                "global": "global", "attitude": "+att"}
 #: the host's own aligner, per loop
 HOST_ALIGNER = {"vggt_long": "IRLS", "swiftvggt": "Umeyama"}
 LOOPS = ("vggt_long", "swiftvggt")
@@ -108,6 +110,7 @@ def _metrics(gt: np.ndarray, poses: np.ndarray, windows: list) -> dict:
     return {"ate_rmse": ev["ate_rmse"], "scale_ratio_std": ev["scale_ratio_std"],
             "scale_ratio_std_displacement": float(disp.std()) if disp.size else None,
             "rpe_trans_pct": ev["rpe_trans_pct"], "rpe_rot_deg_per_100m": ev["rpe_rot_deg_per_100m"],
+            "vertical_rmse": ev["vertical_rmse"], "final_height_error_pct": ev["final_height_error_pct"],
             "alignment_scale": ev["alignment_scale"]}
 
 

@@ -53,7 +53,7 @@ def test_tiny_suite_writes_json_and_markdown(tiny):
     runs = res["runs"]
     assert runs and not [r for r in runs if "error" in r]
     cases = {r["case"] for r in runs}
-    assert cases == {"baseline", "occluded", "slope", "stops"}
+    assert cases == {"baseline", "occluded", "slope", "stops", "attitude_drift"}
     for r in runs:
         for key in ("ate_rmse", "scale_ratio_std", "seconds", "fps"):
             assert _finite(r[key]), (r["loop"], r["method"], r["case"], key, r[key])

@@ -7,18 +7,24 @@ World frame: chunk 0's, through the host's chained rotations ``Rc_k = R_0 R_1 ..
 reference up ``z0`` (chunk 0's normal).  Unknowns, each a tilt 2-vector:
 
 * ``theta_k``: chunk k's attitude error (``theta_0 = 0``: chunk 0 defines the world),
-* ``nu_k``: the true road normal's tilt at chunk k (the grade, seen from chunk 0),
-* ``beta``: a systematic pitch / roll change per seam, in each chunk's own axes (x: pitch,
-  z: roll), mapped into the world tilt by ``M_i`` (the chained rotation's x and z axes).
+* ``p_k``: the road's grade and bank at chunk k, in the chunk's own axes (a rotation of the
+  true up about the chunk's x axis, then its z axis), mapped into a world tilt by ``M_k``
+  (the chained rotation's x and z axes); a steady climb is a constant ``p``, whatever the
+  heading,
+* ``gamma``: the tilt of the true up (gravity) against chunk 0's ground normal,
+* ``beta``: a systematic pitch / roll change per seam, in each chunk's own axes, mapped
+  into the world by ``M_i`` too.
 
 Observations (robust, each group with its own re-estimated noise level, as in the global
 scale solve :mod:`sgia_plugin.solve.chain`):
 
-* ground: ``tau_k = theta_k + nu_k`` (confidence: the chunk's ground confidence),
+* ground: ``tau_k = theta_k + gamma + M_k p_k`` (confidence: the chunk's ground confidence),
 * seam: ``theta_{i+1} - theta_i = M_i beta`` (the host's seam rotation is right up to its error).
 
-Fixed priors: the grade varies slowly (``nu_{k+1} - nu_k ~ N(0, grade_step)``), stays within a
-few degrees (``nu_k ~ N(0, grade_limit)``) and the bias is small.  The relative normal of two
+Fixed priors: the grade varies slowly along the road (``p_{k+1} - p_k ~ N(0, grade_step)``),
+stays within a few degrees (``p_k ~ N(0, grade_limit)``), the bias is small and gravity is
+near chunk 0's normal.  An attitude error accumulates along the chain and turns with the
+path; a grade stays bounded and belongs to the chunk where it is: that is what tells them apart.  The relative normal of two
 neighbouring chunks in their own frames against the host's seam rotation is what separates
 attitude error from grade: the solve is invariant to the host's rotations in the sense that
 it only uses their tilt disagreement with the ground.  Linear least squares (dense; a few
@@ -44,6 +50,9 @@ from sgia_plugin.solve.attitude_settings import AttitudeSettings
 from sgia_plugin.solve.robust_irls import ObservationGroup, two_phase_irls
 from sgia_plugin.solve.settings import GlobalSettings
 
+#: standard deviation of the prior on gravity's tilt against chunk 0's ground normal (degrees)
+GRAVITY_PRIOR_DEG = 10.0
+
 __all__ = ["AttitudeSolution", "solve_attitude", "apply_attitude", "tilt_basis", "rotate_about_pivot"]
 
 
@@ -54,7 +63,7 @@ class AttitudeSolution:
     Attributes:
         corrections: (n,3,3) world rotations ``C_k`` that remove chunk k's attitude error.
         errors_deg: (n,2) each chunk's attitude error ``theta_k``.
-        grade_deg: (n,2) the road normal's tilt ``nu_k`` against chunk 0's.
+        grade_deg: (n,2) the road's grade and bank ``p_k`` (chunk axes x, z).
         bias_deg: (2,) the per-seam pitch and roll bias (chunk axes x, z).
         sigmas_deg: {'ground', 'seam'} final noise levels.
         ground_weights: (n,) robust weight of each chunk's normal (NaN: not used).
@@ -101,7 +110,7 @@ class AttitudeSolution:
         for k in range(self.errors_deg.shape[0]):
             w, r = float(self.ground_weights[k]), float(self.ground_residual_deg[k])
             out.append({"chunk": k, "attitude_error_deg": [float(v) for v in self.errors_deg[k]],
-                        "grade_tilt_deg": [float(v) for v in self.grade_deg[k]],
+                        "grade_bank_deg": [float(v) for v in self.grade_deg[k]],
                         "normal_weight": w if math.isfinite(w) else None,
                         "normal_residual_deg": r if math.isfinite(r) else None})
         return out
@@ -191,38 +200,46 @@ def solve_attitude(pair_rotations: Sequence[np.ndarray], normals: Sequence[np.nd
     basis = tilt_basis(z0)
     tau = {k: _tilt(u[k], basis) for k in have}
 
-    n_theta, n_nu = 2 * (n - 1), 2 * n
+    def axes_tilt(Rk: np.ndarray) -> np.ndarray:
+        """(2,2) world tilt (columns) of a unit rotation about chunk axes x and z, chained by ``Rk``."""
+        Mk = np.zeros((2, 2))
+        for col, axis in enumerate((np.array([1.0, 0, 0]), np.array([0, 0, 1.0]))):
+            d = np.cross(Rk @ axis, basis[0])
+            Mk[:, col] = [d @ basis[1], d @ basis[2]]
+        return Mk
+
+    M = [axes_tilt(r) for r in Rc]
+    n_theta, n_p = 2 * (n - 1), 2 * n
+    o_gamma = n_theta + n_p
+    o_beta = o_gamma + 2
     nb = 2 if settings.estimate_bias else 0
-    nx = n_theta + n_nu + nb
+    nx = o_beta + nb
 
     def th(k: int, c: int) -> int | None:
         return None if k == 0 else 2 * (k - 1) + c
 
-    def nu(k: int, c: int) -> int:
+    def pp(k: int, c: int) -> int:
         return n_theta + 2 * k + c
 
     rows, y = [], []
-    for k in have:                                       # ground: tau_k = theta_k + nu_k
+    for k in have:                                       # ground: tau_k = theta_k + gamma + M_k p_k
         for c in range(2):
             a = np.zeros(nx)
             if th(k, c) is not None:
                 a[th(k, c)] = 1.0
-            a[nu(k, c)] = 1.0
+            a[o_gamma + c] = 1.0
+            a[pp(k, 0)], a[pp(k, 1)] = M[k][c]
             rows.append(a)
             y.append(tau[k][c])
     n_ground = len(rows)
     for i in range(n - 1):                               # seam: theta_{i+1} - theta_i = M_i beta
-        Mi = np.zeros((2, 2))
-        for col, axis in enumerate((np.array([1.0, 0, 0]), np.array([0, 0, 1.0]))):
-            d = np.cross(Rc[i] @ axis, basis[0])
-            Mi[:, col] = [d @ basis[1], d @ basis[2]]
         for c in range(2):
             a = np.zeros(nx)
             a[th(i + 1, c)] = 1.0
             if th(i, c) is not None:
                 a[th(i, c)] = -1.0
             if nb:
-                a[n_theta + n_nu:] = -Mi[c]
+                a[o_beta:] = -M[i][c]
             rows.append(a)
             y.append(0.0)
     A, y = np.array(rows), np.array(y)
@@ -230,9 +247,9 @@ def solve_attitude(pair_rotations: Sequence[np.ndarray], normals: Sequence[np.nd
         raise ValueError("solve_attitude: non-finite normals")
     prior = np.zeros((nx, nx))
     w_step = 1.0 / math.radians(settings.grade_step_deg) ** 2
-    for k in range(n - 1):                               # the grade varies slowly
+    for k in range(n - 1):                               # the grade varies slowly along the road
         for c in range(2):
-            i, j = nu(k, c), nu(k + 1, c)
+            i, j = pp(k, c), pp(k + 1, c)
             prior[i, i] += w_step
             prior[j, j] += w_step
             prior[i, j] -= w_step
@@ -240,10 +257,12 @@ def solve_attitude(pair_rotations: Sequence[np.ndarray], normals: Sequence[np.nd
     if settings.grade_limit_deg is not None:             # and stays within a few degrees
         for k in range(n):
             for c in range(2):
-                prior[nu(k, c), nu(k, c)] += 1.0 / math.radians(settings.grade_limit_deg) ** 2
+                prior[pp(k, c), pp(k, c)] += 1.0 / math.radians(settings.grade_limit_deg) ** 2
+    for c in range(2):                                   # gravity is near chunk 0's normal
+        prior[o_gamma + c, o_gamma + c] += 1.0 / math.radians(GRAVITY_PRIOR_DEG) ** 2
     if nb:
         for c in range(2):
-            prior[n_theta + n_nu + c, n_theta + n_nu + c] += 1.0 / math.radians(settings.bias_prior_deg) ** 2
+            prior[o_beta + c, o_beta + c] += 1.0 / math.radians(settings.bias_prior_deg) ** 2
     cg = np.repeat(np.clip([float(conf[k]) for k in have], 1e-3, 1.0), 2)
     groups = [ObservationGroup(index=np.arange(n_ground), conf=cg, sigma0=math.radians(settings.normal_sigma0_deg)),
               ObservationGroup(index=np.arange(n_ground, len(y)), conf=np.ones(len(y) - n_ground),
@@ -256,8 +275,8 @@ def solve_attitude(pair_rotations: Sequence[np.ndarray], normals: Sequence[np.nd
         raise FloatingPointError("solve_attitude: non-finite solution")
     theta = np.zeros((n, 2))
     theta[1:] = x[:n_theta].reshape(n - 1, 2)
-    grade = x[n_theta:n_theta + n_nu].reshape(n, 2)
-    bias = x[n_theta + n_nu:] if nb else np.zeros(2)
+    grade = x[n_theta:n_theta + n_p].reshape(n, 2)
+    bias = x[o_beta:] if nb else np.zeros(2)
     gw, gr = np.full(n, np.nan), np.full(n, np.nan)
     res = irls.fit.residuals
     for idx, k in enumerate(have):
