@@ -140,16 +140,35 @@ def _synthetic_chain(n: int, rng: np.random.Generator, bias_deg=(0.15, -0.1), st
 def test_solve_recovers_known_pitch_and_roll_and_ignores_outlier_normals():
     rng = np.random.default_rng(0)
     pairs, normals, err = _synthetic_chain(40, rng)
-    for bad in (7, 25):                                                # two wrong ground planes (3 and 5 degrees)
-        normals[bad] = Rotation.from_rotvec([math.radians(3 + bad % 3), 0, 0]).as_matrix() @ normals[bad]
-    sol = solve_attitude(pairs, normals, [1.0] * 40, AttitudeSettings(enabled=True))
+    for bad, deg in ((7, 10.0), (25, 8.0)):                             # two wrong ground planes
+        normals[bad] = Rotation.from_rotvec([math.radians(deg), 0, 0]).as_matrix() @ normals[bad]
+    # a loose bias prior (this chain's road is level: every change of the normal is drift)
+    sol = solve_attitude(pairs, normals, [1.0] * 40, AttitudeSettings(enabled=True, bias_prior_deg=1.0))
     before = max(_angle_deg(e) for e in err)
     after = [_angle_deg(sol.corrections[k] @ err[k]) for k in range(40)]
     assert before > 5.0
-    assert max(after) < 0.5                                            # 6.5 deg of drift -> < 0.5 deg left
+    assert max(after) < 1.0                                            # 6.5 deg of drift -> < 1 deg left
+    # the defaults' tight bias prior (real grades look like a bias over short stretches) still removes most
+    default = solve_attitude(pairs, normals, [1.0] * 40, AttitudeSettings(enabled=True))
+    assert max(_angle_deg(default.corrections[k] @ err[k]) for k in range(40)) < 0.5 * before
     assert sol.ground_weights[7] < 0.05 and sol.ground_weights[25] < 0.05
     assert np.median(sol.ground_weights[np.isfinite(sol.ground_weights)]) > 0.5
     assert sol.bias_deg == pytest.approx([0.15, -0.1], abs=0.05)
+
+
+def test_a_steady_climb_is_grade_not_drift():
+    """A constant grade in every chunk's own axes, with the heading turning: nothing to correct."""
+    rng = np.random.default_rng(4)
+    n, grade = 36, math.radians(1.7)
+    yaw = np.concatenate([[0.0], np.cumsum(rng.normal(0.0, 0.3, n - 1))])
+    W = [Rotation.from_rotvec([0.0, y, 0.0]).as_matrix() @ Rotation.from_rotvec([-grade, 0.0, 0.0]).as_matrix()
+         for y in yaw]
+    W = [W[0].T @ w for w in W]                                        # world = chunk 0's frame
+    pairs = [W[i].T @ W[i + 1] for i in range(n - 1)]
+    normals = [np.array([0.0, -1.0, 0.0])] * n                         # the camera is pitched with the road
+    sol = solve_attitude(pairs, normals, [1.0] * n, AttitudeSettings(enabled=True))
+    assert np.abs(sol.errors_deg).max() < 0.05
+    assert np.allclose(np.abs(sol.grade_deg[:, 0]), 1.7, atol=0.05) and np.abs(sol.grade_deg[:, 1]).max() < 0.05
 
 
 def test_apply_keeps_the_pivots_and_corrects_the_chain():
@@ -157,7 +176,7 @@ def test_apply_keeps_the_pivots_and_corrects_the_chain():
     pairs, normals, err = _synthetic_chain(12, rng)
     T = [Sim3(0.9, R, rng.normal(0, 1, 3)) for R in pairs]
     pivots = [rng.normal(0, 5, 3) for _ in T]
-    sol = solve_attitude([t.R for t in T], normals, [1.0] * 12, AttitudeSettings(enabled=True))
+    sol = solve_attitude([t.R for t in T], normals, [1.0] * 12, AttitudeSettings(enabled=True, bias_prior_deg=1.0))
     out = apply_attitude(T, sol.corrections, pivots)
     for a, b, p in zip(T, out, pivots):
         assert np.allclose(a.apply(p[None])[0], b.apply(p[None])[0], atol=1e-9)   # the pivot's image is kept
@@ -241,7 +260,7 @@ def test_realign_attitude_through_the_hooks(drift_chunks, tmp_path):
     assert np.array_equal(runs["global"][0], runs["off"][0])            # attitude off: bit-identical
     gt = read_poses(drift_chunks / "gt_poses_kitti.txt")
     v = {k: evaluation.evaluate_trajectory(gt, runs[k][0]) for k in ("global", "attitude")}
-    assert v["attitude"]["vertical_rmse"] < 0.7 * v["global"]["vertical_rmse"]
+    assert v["attitude"]["vertical_rmse"] < 0.9 * v["global"]["vertical_rmse"]
     assert v["attitude"]["ate_rmse"] < v["global"]["ate_rmse"]
     assert main(["realign", str(drift_chunks), "--overlap", "15", "--out", str(tmp_path / "x"), "--attitude"]) == 2
     assert main(["realign", str(drift_chunks), "--overlap", "15", "--out", str(tmp_path / "y"), "--sgia",

@@ -22,7 +22,8 @@ scale solve :mod:`sgia_plugin.solve.chain`):
 * seam: ``theta_{i+1} - theta_i = M_i beta`` (the host's seam rotation is right up to its error).
 
 Fixed priors: the grade varies slowly along the road (``p_{k+1} - p_k ~ N(0, grade_step)``),
-stays within a few degrees (``p_k ~ N(0, grade_limit)``), the bias is small and gravity is
+stays within a few degrees of its mean over the sequence (``p_k - mean(p) ~ N(0, grade_limit)``;
+a steady climb is free), the bias is small and gravity is
 near chunk 0's normal.  An attitude error accumulates along the chain and turns with the
 path; a grade stays bounded and belongs to the chunk where it is: that is what tells them apart.  The relative normal of two
 neighbouring chunks in their own frames against the host's seam rotation is what separates
@@ -66,7 +67,8 @@ class AttitudeSolution:
         grade_deg: (n,2) the road's grade and bank ``p_k`` (chunk axes x, z).
         bias_deg: (2,) the per-seam pitch and roll bias (chunk axes x, z).
         sigmas_deg: {'ground', 'seam'} final noise levels.
-        ground_weights: (n,) robust weight of each chunk's normal (NaN: not used).
+        ground_weights: (n,) robust weight of each chunk's normal, the smaller of its two
+            components' (NaN: not used).
         seam_weights: (n-1,) robust weight of each seam.
         ground_residual_deg: (n,) norm of each chunk's ground residual (NaN: not used).
         basis: (3,3) rows z0, e1, e2 (world).
@@ -254,17 +256,23 @@ def solve_attitude(pair_rotations: Sequence[np.ndarray], normals: Sequence[np.nd
             prior[j, j] += w_step
             prior[i, j] -= w_step
             prior[j, i] -= w_step
-    if settings.grade_limit_deg is not None:             # and stays within a few degrees
-        for k in range(n):
-            for c in range(2):
-                prior[pp(k, c), pp(k, c)] += 1.0 / math.radians(settings.grade_limit_deg) ** 2
+    if settings.grade_limit_deg is not None:             # and stays within a few degrees of its mean
+        w_lim = 1.0 / math.radians(settings.grade_limit_deg) ** 2
+        centre = np.eye(n) - 1.0 / n                     # (p - mean p): a steady climb costs nothing
+        for c in range(2):
+            idx = np.array([pp(k, c) for k in range(n)])
+            prior[np.ix_(idx, idx)] += w_lim * centre
     for c in range(2):                                   # gravity is near chunk 0's normal
         prior[o_gamma + c, o_gamma + c] += 1.0 / math.radians(GRAVITY_PRIOR_DEG) ** 2
     if nb:
         for c in range(2):
             prior[o_beta + c, o_beta + c] += 1.0 / math.radians(settings.bias_prior_deg) ** 2
     cg = np.repeat(np.clip([float(conf[k]) for k in have], 1e-3, 1.0), 2)
-    groups = [ObservationGroup(index=np.arange(n_ground), conf=cg, sigma0=math.radians(settings.normal_sigma0_deg)),
+    # the ground's noise level starts at the grade step's: a wrong plane then shows as a large
+    # residual in the first fit (not absorbed into a one-chunk grade spike) and is down-weighted
+    start = math.radians(max(settings.normal_sigma0_deg, settings.grade_step_deg))
+    groups = [ObservationGroup(index=np.arange(n_ground), conf=cg, sigma0=math.radians(settings.normal_sigma0_deg),
+                               start=start),
               ObservationGroup(index=np.arange(n_ground, len(y)), conf=np.ones(len(y) - n_ground),
                                sigma0=math.radians(settings.seam_sigma0_deg))]
     irls = two_phase_irls(_Problem(A, y, prior, groups),
@@ -280,7 +288,7 @@ def solve_attitude(pair_rotations: Sequence[np.ndarray], normals: Sequence[np.nd
     gw, gr = np.full(n, np.nan), np.full(n, np.nan)
     res = irls.fit.residuals
     for idx, k in enumerate(have):
-        gw[k] = float(np.mean(irls.weights[2 * idx:2 * idx + 2]))
+        gw[k] = float(np.min(irls.weights[2 * idx:2 * idx + 2]))
         gr[k] = math.degrees(float(np.hypot(res[2 * idx], res[2 * idx + 1])))
     sw = irls.weights[n_ground:].reshape(n - 1, 2).mean(axis=1) if n > 1 else np.zeros(0)
     corrections = np.stack([_tilt_rotation(-theta[k], basis) for k in range(n)])

@@ -22,13 +22,18 @@ class AttitudeSettings:
     loss: robust loss of the ground-normal and seam observations: 'cauchy', 'huber' or 'l2'.
     normal_sigma0_deg: starting noise level of a chunk's ground normal (re-estimated).
     seam_sigma0_deg: starting noise level of the host's seam rotation (re-estimated).
-    grade_step_deg: standard deviation of the road normal's change from one chunk to the next
-        (the grade varies slowly; a fixed prior, not re-estimated).
-    grade_limit_deg: standard deviation of the road normal's tilt against chunk 0's (a weak
-        prior: grades stay within a few degrees); None: no such prior.
+    grade_step_deg: standard deviation of the road's grade (and bank) change from one chunk to
+        the next, in the chunk's own axes (the grade varies slowly; a fixed prior, not
+        re-estimated; 1 degree: a 4 % rolling road of 400 m period changes by about that much
+        per 30-frame step at KITTI's speeds).
+    grade_limit_deg: standard deviation of a chunk's grade and bank around their mean over the
+        sequence (grades stay within a few degrees; a steady climb costs nothing); None: no
+        such prior.
     estimate_bias: estimate a systematic pitch and roll change per seam (in each chunk's own
         axes), the attitude counterpart of the scale solve's per-step bias.
-    bias_prior_deg: standard deviation of the zero-mean prior on that bias.
+    bias_prior_deg: standard deviation of the zero-mean prior on that bias (degrees per seam;
+        small, because a real road's slow grade changes look like a bias over short stretches:
+        benchmarks/bench_attitude.py).
     max_correction_deg: a solved chunk correction larger than this is taken for a failure:
         the attitude is left as the scale solve had it (with a warning).
     min_ground_conf: a chunk's ground normal is used when its invariants are usable and its
@@ -40,10 +45,10 @@ class AttitudeSettings:
     loss: str = "cauchy"
     normal_sigma0_deg: float = 0.1
     seam_sigma0_deg: float = 0.1
-    grade_step_deg: float = 0.3
-    grade_limit_deg: float | None = 5.0
+    grade_step_deg: float = 1.0
+    grade_limit_deg: float | None = 3.0
     estimate_bias: bool = True
-    bias_prior_deg: float = 1.0
+    bias_prior_deg: float = 0.05
     max_correction_deg: float = 15.0
     min_ground_conf: float = 0.2
     iterations: int = 40
