@@ -16,6 +16,7 @@ BENCH = Path(__file__).resolve().parents[1] / "benchmarks"
 CI_FLAG = {"run_suite.py": "--tiny"}
 #: Per benchmark: the JSON file its quick run writes into ``--out`` and top-level keys it must hold.
 EXPECTED = {
+    "bench_attitude.py": ("attitude.json", {"benchmark", "rows", "summary", "drift_model", "quick"}),
     "bench_dense_eval.py": ("dense_eval.json", {"n", "repeats", "runs", "table", "quick"}),
     "bench_false_loops.py": ("false_loops.json", {"benchmark", "sequence", "frames", "rows", "quick"}),
     "bench_irls.py": ("irls.json", {"correspondences", "median_s", "speedup_numpy", "scale_error", "quick"}),

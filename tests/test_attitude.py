@@ -284,3 +284,33 @@ def test_attitude_failure_in_the_hook_keeps_the_scale_solve(drift_chunks, tmp_pa
     assert "solver exploded" in caplog.text
     diag = json.loads((tmp_path / "a" / "diagnostics.json").read_text())["sgia_global"]["attitude"]
     assert diag["status"] == "fallback" and "solver exploded" in diag["reason"]
+
+
+def test_real_host_mimic_gets_the_attitude_through_install(tmp_path, kitti07_gt):
+    """VGGT-Long's real loop shape (tests/host_mimics.py): ``sgia_plugin.install`` with the flag
+    changes its camera_poses.txt through the global answer; off, it is the plain global run."""
+    pytest.importorskip("torch")
+    import host_mimics as hm
+
+    import sgia_plugin
+
+    n, chunk, overlap = 160, 40, 20
+    sim = SimulatedModel(kitti07_gt[:n], SimConfig(height=20, width=64, attitude_drift=AttitudeDrift(
+        pitch_bend_deg=1.0, roll_bend_deg=-0.6)))
+    img = hm.make_image_dir(tmp_path / "images", n)
+    written, diags = {}, {}
+    for name, opts in (("global", {}), ("attitude", {"attitude": {"enabled": True}}), ("again", {})):
+        p = hm.VGGT_Long(str(img), str(tmp_path / name), hm.vggt_long_config(sim, chunk, overlap, [], "disk"))
+        sgia = sgia_plugin.install(p, **opts)
+        p.run()
+        diags[name] = sgia.global_diagnostics
+        sgia.uninstall()
+        written[name] = hm.read_pose_lines(tmp_path / name / "camera_poses.txt")
+    assert diags["attitude"]["attitude"]["status"] == "solved"
+    assert "attitude" not in diags["global"]
+    assert np.array_equal(written["global"], written["again"])
+    assert not np.allclose(written["global"], written["attitude"])
+    gt = kitti07_gt[:n]
+    est = {k: written[k].reshape(-1, 4, 4) for k in ("global", "attitude")}
+    v = {k: evaluation.evaluate_trajectory(gt, e)["vertical_rmse"] for k, e in est.items()}
+    assert v["attitude"] < v["global"]
