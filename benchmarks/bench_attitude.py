@@ -47,8 +47,8 @@ from vggt_align.realign import realign  # noqa: E402
 
 log = logging.getLogger("bench_attitude")
 
-#: --quick: 200 frames of 07 and its climb, both error models
-QUICK = {"rows": ["07", "07-climb"], "max_frames": 200, "workers": 1}
+#: --quick: 200 frames of 07, both error models
+QUICK = {"rows": ["07"], "max_frames": 200, "workers": 1}
 #: (label, KITTI sequence, trajectory change)
 ROWS = {"00": ("00", None), "05": ("05", None), "07": ("07", None), "07-slope": ("07", "slope"),
         "07-climb": ("07", "climb")}
