@@ -39,7 +39,7 @@ def model_pair():
 
 def test_drift_off_by_default_and_records_nothing(model_pair):
     off, _, _ = model_pair
-    assert not SimConfig().attitude_drift.active
+    assert SimConfig().attitude_drift is None
     assert "attitude_drift" not in off.describe()
     assert "attitude" not in off.predict_chunk(FRAMES)["sim_meta"]
     # an explicit all-zero drift is the default, bit for bit
@@ -84,7 +84,7 @@ def test_drift_validation():
         replace(SIM, attitude_drift=AttitudeDrift(bend_std_deg=-1.0)).validate()
     with pytest.raises(ValueError, match="AttitudeDrift.pitch_bend_deg"):
         AttitudeDrift(pitch_bend_deg=float("nan")).validate()
-    with pytest.raises(ValueError, match="attitude_drift must be an AttitudeDrift"):
+    with pytest.raises(ValueError, match="attitude_drift must be None or an AttitudeDrift"):
         replace(SIM, attitude_drift={"pitch_bend_deg": 1.0}).validate()
 
 

@@ -34,7 +34,7 @@ from __future__ import annotations
 import logging
 import os
 import re
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, replace
 from importlib import resources
 from pathlib import Path
 from typing import Iterable, Sequence
@@ -115,14 +115,14 @@ class SimConfig:
     occlusion_ratio: float = 0.0           # probability that a chunk-sized window is occluded
     occluded_frames: tuple = ()            # explicit ((start, end), ...) frame ranges with the obstacle
     seed: int = 0
-    # pitch / roll bend inside each chunk and rotation error at each seam (degrees); all zero: off
-    attitude_drift: AttitudeDrift = field(default_factory=AttitudeDrift)
+    # pitch / roll bend inside each chunk and rotation error at each seam (degrees); None: off
+    attitude_drift: AttitudeDrift | None = None
 
     def noiseless(self) -> "SimConfig":
         """The same scene with every error source off (only the per-chunk scale remains)."""
         return replace(self, scale_bias_mean=0.0, scale_bias_std=0.0, scale_bias_wave_amplitude=0.0,
                        yaw_bend_std_deg=0.0, depth_noise=0.0,
-                       rot_noise_deg=0.0, trans_noise=0.0, outlier_ratio=0.0, attitude_drift=AttitudeDrift())
+                       rot_noise_deg=0.0, trans_noise=0.0, outlier_ratio=0.0, attitude_drift=None)
 
     def validate(self) -> "SimConfig":
         """Check every field; return ``self``.
@@ -177,9 +177,11 @@ class SimConfig:
         for a, b in ranges:
             if not 0 <= a < b:
                 raise ValueError(f"SimConfig.occluded_frames: range ({a}, {b}) must have 0 <= start < end")
-        if not isinstance(self.attitude_drift, AttitudeDrift):
-            raise ValueError(f"SimConfig.attitude_drift must be an AttitudeDrift, got {self.attitude_drift!r}")
-        self.attitude_drift.validate()
+        if self.attitude_drift is not None:
+            if not isinstance(self.attitude_drift, AttitudeDrift):
+                raise ValueError(f"SimConfig.attitude_drift must be None or an AttitudeDrift, got "
+                                 f"{self.attitude_drift!r}")
+            self.attitude_drift.validate()
         return self
 
 
@@ -277,6 +279,11 @@ class SimulatedModel:
         self._rays = np.stack([(u - self.K[0, 2]) / f, (v - self.K[1, 2]) / f, np.ones_like(u)], -1)
 
     @property
+    def attitude_active(self) -> bool:
+        """Whether the pitch / roll drift (``SimConfig.attitude_drift``) draws anything."""
+        return self.config.attitude_drift is not None and self.config.attitude_drift.active
+
+    @property
     def num_frames(self) -> int:
         return int(self.gt.shape[0])
 
@@ -328,7 +335,7 @@ class SimulatedModel:
         bend = float(rng.normal(0.0, c.yaw_bend_std_deg)) if c.yaw_bend_std_deg > 0 else 0.0
         out = {"scale": s_k, "bias": b_k, "bend_deg": bend, "first_frame": int(frames[0]),
                "num_frames": int(len(frames)), "rng": rng}
-        if c.attitude_drift.active:
+        if self.attitude_active:
             # the attitude draws have their own generator: the chunk's main stream is unchanged
             out["attitude_rotations"], out["attitude"] = attitude_errors(c.attitude_drift, frames, c.seed)
         return out
@@ -433,6 +440,6 @@ class SimulatedModel:
         """The configuration, JSON-ready; ``attitude_drift`` only when it is on (so a run
         without it records what it recorded before the option existed)."""
         d = {"num_frames": self.num_frames, **asdict(self.config)}
-        if not self.config.attitude_drift.active:
+        if not self.attitude_active:
             d.pop("attitude_drift")
         return d
