@@ -255,8 +255,8 @@ def test_sgia_decides_from_its_own_scales_and_holds_attitude_only_when_anchored(
 
 
 # --------------------------------------------------------------------------- the in-tree loops end to end
-def _run(root, gt, sgia=None, loops=True, false=False):
-    base = SimulatedModel(gt, SimConfig(height=14, width=46))
+def _run(root, gt, sgia=None, loops=True, false=False, sim=None):
+    base = SimulatedModel(gt, sim or SimConfig(height=14, width=46))
     model = LoopSimulatedModel(base, false_loops=[far_pair(gt)] if false else [])
     p = VGGT_Long(None, root, default_config(60, 30, loop_enable=loops), model=model, img_list=base.image_paths())
     plugin = sgia_plugin.install(p, **sgia) if sgia is not None else None
@@ -297,6 +297,40 @@ def test_in_tree_vggt_long_with_sgia_locks_the_scales_and_stays_at_or_below_sgia
     ate_false, graph_f, plugin_f = _run(tmp_path / "false", gt, {"mode": "global", "loop_lock": True}, false=True)
     assert sum(r["source"] == "rejected" for r in plugin_f.global_diagnostics["loops"]) == 1
     assert graph_f["optimizer"] == "locked" and abs(ate_false - ate_locked) < 0.15 * ate_locked
+
+
+def test_in_tree_loop_with_the_attitude_anchored_runs_the_four_dof_graph(tmp_path, kitti07_gt, monkeypatch):
+    """Attitude anchored + loop_lock: the graph holds scales, roll and pitch (4-DoF) end to end,
+    and loop closure does not cost against the same anchored run without it."""
+    import chunk_adapters.hosts.loop_lock as seam_module
+    from chunk_adapters.sim.attitude_drift import AttitudeDrift
+
+    gt = kitti07_gt[::2]
+    sim = SimConfig(height=14, width=46, attitude_drift=AttitudeDrift(pitch_bend_deg=0.3, roll_bend_deg=-0.2,
+                                                                      bend_std_deg=0.1, seam_pitch_std_deg=0.1,
+                                                                      seam_roll_std_deg=0.1))
+    seen = []
+    real = seam_module.optimize_pose_graph
+
+    def spy(sequential, loops, **kw):
+        res = real(sequential, loops, **kw)
+        seen.append((list(sequential), list(res.sequential), kw["hold"], kw.get("up")))
+        return res
+
+    monkeypatch.setattr(seam_module, "optimize_pose_graph", spy)
+    opts = {"mode": "global", "attitude": {"enabled": True}}
+    ate_alone, _, _ = _run(tmp_path / "alone", gt, opts, loops=False, sim=sim)
+    ate_4dof, graph, _ = _run(tmp_path / "4dof", gt, {**opts, "loop_lock": True}, sim=sim)
+    assert graph["optimizer"] == "locked" and graph["held"] == ["scale", "roll", "pitch"], graph
+    before, after, hold, up = seen[-1]
+    assert hold == "scale+attitude" and up is not None
+    up = np.asarray(up, dtype=float) / np.linalg.norm(up)
+    chain_in = [Sim3()] + accumulate([Sim3.from_tuple(T) for T in before])
+    chain_out = [Sim3()] + accumulate([Sim3.from_tuple(T) for T in after])
+    for a, b in zip(chain_in, chain_out):            # each chunk turned about the world's up only
+        assert abs(b.s / a.s - 1.0) <= 1e-12
+        assert np.linalg.norm(b.R.T @ up - a.R.T @ up) <= 1e-9
+    assert ate_4dof <= ate_alone, (ate_alone, ate_4dof)
 
 
 @pytest.mark.parametrize("flag", ["--loop-lock", "--no-loop-lock"])

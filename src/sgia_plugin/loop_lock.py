@@ -4,7 +4,7 @@ once SGIA has fixed them (docs/sgia.md, "Loop closure").
 The host's Sim(3) pose graph gives every edge unit weight and frees every chunk's scale, so a
 loop edge re-opens the scales SGIA anchored on the ground.  When the scales are SGIA's, the
 graph should move only rotations and translations (SE(3)); with the attitude anchored
-(``config.attitude.enabled``, when that setting exists) roll and pitch are held too and the
+(``config.attitude.enabled``) roll and pitch are held too and the
 graph turns each chunk about the world's up axis only (4-DoF, as VINS-Mono's pose graph).
 """
 
@@ -25,8 +25,8 @@ __all__ = ["attitude_enabled", "decide_locks", "world_up"]
 
 
 def attitude_enabled(config: SGIAConfig) -> bool:
-    """``config.attitude.enabled`` where the config has an attitude setting, else False."""
-    return bool(getattr(getattr(config, "attitude", None), "enabled", False))
+    """Whether SGIA anchors the attitude (``config.attitude.enabled``)."""
+    return bool(config.attitude.enabled)
 
 
 def _scales_fixed(config: SGIAConfig, diagnostics: Sequence[dict], global_solution: GlobalSolution | None,
