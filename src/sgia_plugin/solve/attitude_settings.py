@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from typing import Any, Mapping
 
 from sgia_plugin.solve.settings import LOSSES
-from sgia_plugin.validation import field_checker, is_number, plain_scalars
+from sgia_plugin.validation import check_iterations, field_checker, from_known_fields, is_number, plain_scalars
 
 __all__ = ["AttitudeSettings"]
 
@@ -67,16 +67,9 @@ class AttitudeSettings:
         check(self.grade_limit_deg is None or (is_number(self.grade_limit_deg) and self.grade_limit_deg > 0),
               "grade_limit_deg", "None or > 0 degrees")
         check(is_number(self.min_ground_conf) and 0.0 <= self.min_ground_conf <= 1.0, "min_ground_conf", "in [0, 1]")
-        check(isinstance(self.iterations, int) and not isinstance(self.iterations, bool) and self.iterations >= 1,
-              "iterations", "an integer >= 1")
-        check(is_number(self.sigma_prior_obs) and self.sigma_prior_obs >= 0, "sigma_prior_obs", ">= 0")
-        check(is_number(self.tol) and self.tol > 0, "tol", "> 0")
+        check_iterations(self, check)
 
     @classmethod
     def from_mapping(cls, values: Mapping[str, Any], owner: str = "AttitudeSettings") -> "AttitudeSettings":
         """Build from a mapping of field names; unknown names raise ``TypeError`` naming them."""
-        known = sorted(f.name for f in fields(cls))
-        unknown = sorted(set(values) - set(known))
-        if unknown:
-            raise TypeError(f"{owner}: unknown field(s) {unknown}; known fields are {known}")
-        return cls(**values)
+        return from_known_fields(cls, values, owner)

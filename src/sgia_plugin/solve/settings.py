@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from typing import Any, Mapping
 
-from sgia_plugin.validation import field_checker, is_number, plain_scalars
+from sgia_plugin.validation import check_iterations, field_checker, from_known_fields, is_number, plain_scalars
 
 __all__ = ["GlobalSettings", "DEFAULT_K", "LOSSES"]
 
@@ -56,19 +56,12 @@ class GlobalSettings:
         check(isinstance(self.estimate_bias, bool), "estimate_bias", "True or False")
         for name in ("bias_prior", "min_sigma", "host_sigma0", "invariant_sigma0", "loop_sigma0"):
             check(is_number(getattr(self, name)) and getattr(self, name) > 0, name, "> 0")
-        check(isinstance(self.iterations, int) and not isinstance(self.iterations, bool) and self.iterations >= 1,
-              "iterations", "an integer >= 1")
-        check(is_number(self.sigma_prior_obs) and self.sigma_prior_obs >= 0, "sigma_prior_obs", ">= 0")
-        check(is_number(self.tol) and self.tol > 0, "tol", "a finite number > 0")
+        check_iterations(self, check)
 
     @classmethod
     def from_mapping(cls, values: Mapping[str, Any], owner: str = "GlobalSettings") -> "GlobalSettings":
         """Build from a mapping of field names; unknown names raise ``TypeError`` naming them (and ``owner``)."""
-        known = sorted(f.name for f in fields(cls))
-        unknown = sorted(set(values) - set(known))
-        if unknown:
-            raise TypeError(f"{owner}: unknown field(s) {unknown}; known fields are {known}")
-        return cls(**values)
+        return from_known_fields(cls, values, owner)
 
     @property
     def k(self) -> float:
