@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import logging
-from typing import Any, Sequence
+from contextlib import contextmanager
+from typing import Any, Callable, Iterator, Sequence
 
 from chunk_adapters.core.guards import Attachment, sim3_list_problem, sim3_problem, valid_sim3, validator
 from chunk_adapters.core.loop_edges import LoopEdge, host_from_hook, is_reject, parse_host_loop_entry
@@ -14,7 +15,8 @@ from chunk_adapters.core.sim3 import Sim3
 
 log = logging.getLogger(__name__)
 
-__all__ = ["PairHookAdapter", "PairStore", "HookedSim3List", "ABSENT", "resolve_torch_model", "restore_saved",
+__all__ = ["PairHookAdapter", "PairStore", "HookedSim3List", "first_missing_attribute", "hooked_list", "set_wrapper",
+           "ABSENT", "resolve_torch_model", "restore_saved",
            "valid_loop_answer", "valid_sequential_answer"]
 
 
@@ -67,20 +69,64 @@ def restore_saved(pipeline: Any, saved: dict[str, Any]) -> None:
     saved.clear()
 
 
+def first_missing_attribute(obj: Any, required: Sequence[str], callables: Sequence[str] = ()) -> str | None:
+    """None when ``obj`` has every attribute in ``required`` and those in ``callables`` are
+    callable; else a text naming the first one missing (or not callable)."""
+    for name in required:
+        if not hasattr(obj, name):
+            return f"missing attribute '{name}'"
+    for name in callables:
+        if not callable(getattr(obj, name)):
+            return f"'{name}' is not callable"
+    return None
+
+
 class HookedSim3List(list):
     """A host's ``sim3_list`` stand-in: each ``append`` of pair i's ``(s, R, t)`` goes through the
-    adapter's ``on_pair_aligned`` (``post_irls_alignment``) and then ``maybe_finish_sequential``."""
+    adapter's ``on_pair_aligned`` (``post_irls_alignment``) and then ``maybe_finish_sequential``.
+    A subclass names another hook and the adapter's two methods (``HOOK``, ``ON_ITEM``, ``FINISH``)."""
+
+    HOOK = "post_irls_alignment"
+    ON_ITEM = "on_pair_aligned"
+    FINISH = "maybe_finish_sequential"
 
     def __init__(self, adapter: Any, items=()):
         super().__init__(items)
         self._adapter = adapter
 
     def append(self, item):  # noqa: D401 - list API
-        pair_index = len(self)
+        index = len(self)
         ad = self._adapter
-        super().append(ad.shielded("post_irls_alignment", pair_index, ad.on_pair_aligned, pair_index, item,
-                                   default=item))
-        ad.shielded("post_sequential_alignment", None, ad.maybe_finish_sequential, self)
+        super().append(ad.shielded(self.HOOK, index, getattr(ad, self.ON_ITEM), index, item, default=item))
+        ad.shielded("post_sequential_alignment", None, getattr(ad, self.FINISH), self)
+
+
+@contextmanager
+def hooked_list(adapter: Any, attr: str, cls: type = HookedSim3List, only_lists: bool = False) -> Iterator[Any]:
+    """For the ``with`` block, the pipeline's list ``attr`` is ``cls(adapter, items)`` (the hooked
+    list, yielded; None, and nothing replaced, when ``only_lists`` and ``attr`` is no list).  If the
+    host has not replaced the list by the end (it failed before), the original list object takes
+    the hooked list's items and is put back."""
+    p = adapter.pipeline
+    original = getattr(p, attr, None)
+    if only_lists and not isinstance(original, list):
+        yield None
+        return
+    hooked = cls(adapter, original)
+    setattr(p, attr, hooked)
+    try:
+        yield hooked
+    finally:
+        if getattr(p, attr, None) is hooked:
+            original[:] = list(hooked)
+            setattr(p, attr, original)
+
+
+def set_wrapper(pipeline: Any, name: str, wrapper: Callable, original: Callable) -> None:
+    """Install ``wrapper`` as the pipeline's ``name`` (an instance attribute), with ``__wrapped__``
+    naming the host's ``original``."""
+    wrapper.__wrapped__ = original  # type: ignore[attr-defined]
+    setattr(pipeline, name, wrapper)
 
 
 def resolve_torch_model(obj: Any, depth: int = 3) -> Any:

@@ -31,7 +31,8 @@ from chunk_adapters.align.irls import conf_threshold_rule
 from chunk_adapters.core.guards import Attachment
 from chunk_adapters.core.overlap import Overlap
 from chunk_adapters.hosts.base import ABSENT as _ABSENT
-from chunk_adapters.hosts.base import HookedSim3List, PairHookAdapter, resolve_torch_model, restore_saved
+from chunk_adapters.hosts.base import (PairHookAdapter, first_missing_attribute, hooked_list, resolve_torch_model,
+                                       restore_saved, set_wrapper)
 from chunk_adapters.hosts.loop_lock import install_loop_seam
 from chunk_adapters.io.chunk_io import MemoryChunkStore, chunk_path
 from chunk_adapters.io.da3_cache import load_da3_chunk_file
@@ -47,13 +48,7 @@ _WRAPPED = ("process_single_chunk", "process_long_sequence", "get_loop_sim3_from
 
 def missing_da3_attribute(obj: Any) -> str | None:
     """None when ``obj`` looks like a ``DA3_Streaming``; else a text naming the missing attribute."""
-    for name in _REQUIRED:
-        if not hasattr(obj, name):
-            return f"missing attribute '{name}'"
-    for name in ("process_single_chunk", "align_2pcds"):
-        if not callable(getattr(obj, name)):
-            return f"'{name}' is not callable"
-    return None
+    return first_missing_attribute(obj, _REQUIRED, ("process_single_chunk", "align_2pcds"))
 
 
 class DA3StreamingAdapter(PairHookAdapter):
@@ -97,37 +92,29 @@ class DA3StreamingAdapter(PairHookAdapter):
             return predictions
 
         def process_long_sequence(*args, **kwargs):
-            original = p.sim3_list
-            hooked = HookedSim3List(self, original)
-            p.sim3_list = hooked
             self._kept.clear()
             self._store = None
             self._finished = False
             self.start_run()
             try:
-                return orig_seq(*args, **kwargs)
+                with hooked_list(self, "sim3_list"):
+                    return orig_seq(*args, **kwargs)
             finally:
-                if p.sim3_list is hooked:  # the host failed before replacing it
-                    original[:] = list(hooked)
-                    p.sim3_list = original
                 self._kept.clear()
                 self._store = None
                 if self.ledger.total_fallbacks:
                     log.warning("DA3-Streaming run: %d hook fallbacks to the host's result (%s)",
                                 self.ledger.total_fallbacks, self.ledger.summary())
 
-        process_single_chunk.__wrapped__ = orig_chunk  # type: ignore[attr-defined]
-        process_long_sequence.__wrapped__ = orig_seq  # type: ignore[attr-defined]
-        p.process_single_chunk = process_single_chunk
-        p.process_long_sequence = process_long_sequence
+        set_wrapper(p, "process_single_chunk", process_single_chunk, orig_chunk)
+        set_wrapper(p, "process_long_sequence", process_long_sequence, orig_seq)
         if callable(orig_loops):
             def get_loop_sim3_from_loop_predict(loop_predict_list):
                 entries = orig_loops(loop_predict_list)
                 return self.shielded("post_loop_alignment", None, self.on_loop_entries, entries, loop_predict_list,
                                      default=entries)
 
-            get_loop_sim3_from_loop_predict.__wrapped__ = orig_loops  # type: ignore[attr-defined]
-            p.get_loop_sim3_from_loop_predict = get_loop_sim3_from_loop_predict
+            set_wrapper(p, "get_loop_sim3_from_loop_predict", get_loop_sim3_from_loop_predict, orig_loops)
         install_loop_seam(self, self._saved)
         self._installed = True
 

@@ -26,7 +26,7 @@ from chunk_adapters.core.guards import Attachment
 from chunk_adapters.core.overlap import Overlap, no_threshold
 from chunk_adapters.core.prediction import ChunkPrediction, ChunkValidationError
 from chunk_adapters.hosts.base import ABSENT as _ABSENT
-from chunk_adapters.hosts.base import PairHookAdapter, resolve_torch_model
+from chunk_adapters.hosts.base import PairHookAdapter, first_missing_attribute, resolve_torch_model, set_wrapper
 from chunk_adapters.hosts.loop_lock import install_loop_seam
 from chunk_adapters.io.chunk_io import MemoryChunkStore
 
@@ -40,11 +40,9 @@ _REQUIRED = ("run_single_temporal_chunk", "temporal_chunk_list", "sim3_list", "c
 
 def missing_swiftvggt_attribute(obj: Any) -> str | None:
     """None when ``obj`` looks like a ``SwiftVGGT``; else a text naming the missing attribute."""
-    for name in _REQUIRED:
-        if not hasattr(obj, name):
-            return f"missing attribute '{name}'"
-    if not callable(getattr(obj, "run_single_temporal_chunk")):
-        return "'run_single_temporal_chunk' is not callable"
+    missing = first_missing_attribute(obj, _REQUIRED, ("run_single_temporal_chunk",))
+    if missing is not None:
+        return missing
     for name in ("chunk_size", "overlap_size"):
         if not hasattr(obj.args, name):
             return f"missing attribute 'args.{name}'"
@@ -167,8 +165,7 @@ class SwiftVGGTAdapter(PairHookAdapter):
                           n_chunks)
             return result
 
-        run_single_temporal_chunk.__wrapped__ = orig  # type: ignore[attr-defined]
-        p.run_single_temporal_chunk = run_single_temporal_chunk
+        set_wrapper(p, "run_single_temporal_chunk", run_single_temporal_chunk, orig)
         self._install_loop_seams()
         install_loop_seam(self, self._saved_loops)
         self._installed = True
@@ -186,8 +183,7 @@ class SwiftVGGTAdapter(PairHookAdapter):
                 self.shielded("post_sequential_alignment", None, self.count_loops, result)
                 return result
 
-            run_loop_detection.__wrapped__ = orig_detect  # type: ignore[attr-defined]
-            p.run_loop_detection = run_loop_detection
+            set_wrapper(p, "run_loop_detection", run_loop_detection, orig_detect)
         if "get_sim3_for_loops" in self._saved_loops:
             orig_loops = getattr(p, "get_sim3_for_loops")
 
@@ -197,8 +193,7 @@ class SwiftVGGTAdapter(PairHookAdapter):
                 self.shielded("post_loop_alignment", None, self.after_loops, n_before)
                 return result
 
-            get_sim3_for_loops.__wrapped__ = orig_loops  # type: ignore[attr-defined]
-            p.get_sim3_for_loops = get_sim3_for_loops
+            set_wrapper(p, "get_sim3_for_loops", get_sim3_for_loops, orig_loops)
 
     def uninstall(self) -> None:
         if not self._installed:

@@ -20,7 +20,8 @@ from chunk_adapters.core.overlap import Overlap
 from chunk_adapters.core.prediction import ChunkPrediction
 from chunk_adapters.hosts.backbones import vggt_long_backbone
 from chunk_adapters.hosts.base import ABSENT as _ABSENT
-from chunk_adapters.hosts.base import HookedSim3List, PairHookAdapter, resolve_torch_model, restore_saved
+from chunk_adapters.hosts.base import (HookedSim3List, PairHookAdapter, first_missing_attribute, hooked_list,
+                                       resolve_torch_model, restore_saved, set_wrapper)
 from chunk_adapters.hosts.loop_lock import install_loop_seam
 from chunk_adapters.io.chunk_io import ChunkStore, MemoryChunkStore
 
@@ -33,27 +34,15 @@ _REQUIRED = ("process_long_sequence", "process_single_chunk", "sim3_list", "over
 
 def missing_vggt_long_attribute(obj: Any) -> str | None:
     """None when ``obj`` looks like a ``VGGT_Long``; else a text naming the missing attribute."""
-    for name in _REQUIRED:
-        if not hasattr(obj, name):
-            return f"missing attribute '{name}'"
-    if not callable(getattr(obj, "process_single_chunk")):
-        return "'process_single_chunk' is not callable"
-    return None
+    return first_missing_attribute(obj, _REQUIRED, ("process_single_chunk",))
 
 
-class _HookedLoopList(list):
+class _HookedLoopList(HookedSim3List):
     """``loop_sim3_list`` stand-in: each ``append`` goes through ``post_loop_alignment`` first."""
 
-    def __init__(self, adapter: "VGGTLongAdapter", items=()):
-        super().__init__(items)
-        self._adapter = adapter
-
-    def append(self, item):  # noqa: D401 - list API
-        loop_index = len(self)
-        ad = self._adapter
-        super().append(ad.shielded("post_loop_alignment", loop_index, ad.on_loop_entry, loop_index, item,
-                                   default=item))
-        ad.shielded("post_sequential_alignment", None, ad.maybe_finish_loops, self)
+    HOOK = "post_loop_alignment"
+    ON_ITEM = "on_loop_entry"
+    FINISH = "maybe_finish_loops"
 
 
 class VGGTLongAdapter(PairHookAdapter):
@@ -107,26 +96,13 @@ class VGGTLongAdapter(PairHookAdapter):
             return orig_chunk(*args, **kwargs)
 
         def process_long_sequence(*args, **kwargs):
-            original_list = p.sim3_list
-            hooked = HookedSim3List(self, original_list)
-            p.sim3_list = hooked
-            original_loops = getattr(p, "loop_sim3_list", None)
-            hooked_loops = None
-            if isinstance(original_loops, list):
-                hooked_loops = _HookedLoopList(self, original_loops)
-                p.loop_sim3_list = hooked_loops
             self._store = None
             self._finished = self._deferred = self._loops_done = False
             self.start_run()
             try:
-                return orig_seq(*args, **kwargs)
+                with hooked_list(self, "sim3_list"), hooked_list(self, "loop_sim3_list", _HookedLoopList, True):
+                    return orig_seq(*args, **kwargs)
             finally:
-                if p.sim3_list is hooked:  # the host failed before replacing it
-                    original_list[:] = list(hooked)
-                    p.sim3_list = original_list
-                if hooked_loops is not None and p.loop_sim3_list is hooked_loops:
-                    original_loops[:] = list(hooked_loops)
-                    p.loop_sim3_list = original_loops
                 if self._deferred and not self._loops_done:
                     log.warning("VGGT-Long run: %d of %d loop edges arrived; post_sequential_alignment was not "
                                 "called", len(self.ledger.loops), self._expected_loops())
@@ -135,10 +111,8 @@ class VGGTLongAdapter(PairHookAdapter):
                     log.warning("VGGT-Long run: %d hook fallbacks to the host's result (%s)",
                                 self.ledger.total_fallbacks, self.ledger.summary())
 
-        process_single_chunk.__wrapped__ = orig_chunk  # type: ignore[attr-defined]
-        process_long_sequence.__wrapped__ = orig_seq  # type: ignore[attr-defined]
-        p.process_single_chunk = process_single_chunk
-        p.process_long_sequence = process_long_sequence
+        set_wrapper(p, "process_single_chunk", process_single_chunk, orig_chunk)
+        set_wrapper(p, "process_long_sequence", process_long_sequence, orig_seq)
         install_loop_seam(self, self._saved)
         self._installed = True
 
