@@ -52,6 +52,7 @@ from collections import OrderedDict
 
 import numpy as np
 
+from chunk_adapters.align.irls_seq32 import SequentialFloat32Engine
 from chunk_adapters.align.irls_config import (ALIGN_METHODS, IRLS_DEFAULTS, SCALE_RULES, IRLSConfig,  # noqa: F401
                                               irls_config_from_host)
 from chunk_adapters.core.prediction import finite_points
@@ -72,18 +73,52 @@ __all__ = [
 _MEDIANS: "OrderedDict[tuple, tuple]" = OrderedDict()
 
 
+def exact_median(a: np.ndarray):
+    """``np.median(a)``, the same numpy scalar, without partitioning the whole array.
+
+    A strided sample of ~16k values brackets the middle element(s) between two sample values
+    ``lo <= hi``; one pass counts the values below ``lo`` and gathers those in ``[lo, hi]``,
+    and only those are partitioned.  The counts prove the middle ranks lie in the bracket
+    (else ``np.median`` runs instead), so the result is exact whatever the sample.  The middle
+    pair is averaged by ``np.mean``, as ``np.median`` does.  Arrays with a NaN, a bracket
+    holding zero (its two signs), and small or non-float arrays go to ``np.median``.
+    """
+    a = np.asarray(a)
+    n = a.size
+    if n < (1 << 16) or a.dtype.kind != "f":
+        return np.median(a)
+    v = a.reshape(-1)
+    if np.isnan(v.min()):
+        return np.median(a)
+    step = max(1, n >> 14)
+    sample = np.sort(v[::step])
+    m = sample.size
+    ks = (n // 2,) if n % 2 else (n // 2 - 1, n // 2)
+    margin = 4 * int(np.sqrt(m)) + 8
+    lo = sample[max(0, ks[0] * m // n - margin)]
+    hi = sample[min(m - 1, ks[-1] * m // n + margin)]
+    if lo <= 0 <= hi:
+        return np.median(a)
+    below = int(np.count_nonzero(v < lo))
+    inside = v[(v >= lo) & (v <= hi)]
+    if not (below <= ks[0] and ks[-1] < below + inside.size):
+        return np.median(a)
+    part = np.partition(inside, [k - below for k in ks])
+    return np.mean(part[[k - below for k in ks]])
+
+
 def _median(a: np.ndarray):
-    """``np.median(a)`` (a numpy scalar), remembered for views of a read-only array that owns its memory (a
+    """``np.median(a)`` (a numpy scalar, :func:`exact_median`), remembered for views of a read-only array that owns its memory (a
     streamed chunk's arrays are; their values cannot change while they live)."""
     a = np.asarray(a)
     base = a if a.base is None else a.base
     if not (isinstance(base, np.ndarray) and base.base is None and not base.flags.writeable):
-        return np.median(a)
+        return exact_median(a)
     key = (id(base), a.__array_interface__["data"][0] - base.__array_interface__["data"][0], a.shape, a.strides)
     hit = _MEDIANS.get(key)
     if hit is not None and hit[0]() is base:
         return hit[1]
-    value = np.median(a)                     # a numpy scalar of a's precision, as the host's
+    value = exact_median(a)                  # a numpy scalar of a's precision, as the host's
     _MEDIANS[key] = (weakref.ref(base), value)
     while len(_MEDIANS) > 8:
         _MEDIANS.popitem(last=False)
@@ -409,8 +444,10 @@ def _prepare(src: np.ndarray, dst: np.ndarray, weights: np.ndarray, dtype: type)
     total = w0.sum()
     if not total >= 1e-6:
         raise ValueError("Total weight too small for meaningful estimation")
-    if dtype is np.float32 and src.shape[0] <= EXACT_SUM_MAX:
-        return _ExactFloat32Engine(src, dst, w0)
+    if dtype is np.float32:
+        if src.shape[0] <= EXACT_SUM_MAX:
+            return _ExactFloat32Engine(src, dst, w0)
+        return SequentialFloat32Engine(src, dst, w0)
     return _BlockedEngine(src, dst, w0, dtype)
 
 

@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from chunk_adapters.core.hookspecs import hookimpl
-from chunk_adapters.core.prediction import ChunkPrediction
+from chunk_adapters.core.prediction import ChunkPrediction, finite_points
 from vggt_align.dense.host_rules import confidence_threshold, confident_mask
 
 log = logging.getLogger(__name__)
@@ -87,15 +87,19 @@ class DenseRecorder:
         keep = (confident_mask(overlap.conf_a, confidence_threshold(chunk_a.conf, coef))
                 & confident_mask(overlap.conf_b, confidence_threshold(chunk_b.conf, coef)))
         flat = np.flatnonzero(keep.reshape(-1))
-        pa = np.asarray(overlap.points_a).reshape(-1, 3)[flat].astype(np.float64)
-        pb = np.asarray(overlap.points_b).reshape(-1, 3)[flat].astype(np.float64)
-        finite = np.isfinite(pa).all(axis=1) & np.isfinite(pb).all(axis=1)
-        flat, pa, pb = flat[finite], pa[finite], pb[finite]
+        # gathered in the maps' own dtype (np.take: one pass), widened only once sampled
+        pa = np.take(np.asarray(overlap.points_a).reshape(-1, 3), flat, axis=0)
+        pb = np.take(np.asarray(overlap.points_b).reshape(-1, 3), flat, axis=0)
+        finite = finite_points(pa) & finite_points(pb)
+        if not finite.all():
+            flat, pa, pb = flat[finite], pa[finite], pb[finite]
         n = flat.size
         if n > self.seam_samples:
             rng = np.random.default_rng([self.seed, int(pair), 1])
             sel = np.sort(rng.choice(n, size=self.seam_samples, replace=False))
             pa, pb = pa[sel], pb[sel]
+        pa = pa.astype(np.float64)
+        pb = pb.astype(np.float64)
         idx = overlap.frame_indices
         frames = (int(idx[0]), int(idx[-1]) + 1) if idx is not None and len(idx) else (-1, -1)
         self.seams[int(pair)] = SeamSample(int(pair), frames, int(n), pa, pb)

@@ -1,0 +1,252 @@
+"""The host's compiled (numba) IRLS path at any size: float32 sums added element by element.
+
+VGGT-Long's ``_weighted_estimate_sim3_numba`` runs its ``np.sum`` calls inside ``@njit``, where a
+vector sum is a loop ``acc += v[i]`` in float32 (not numpy's pairwise sum).  Its fit per IRLS
+step is, in this order (w float32 weights, src/dst (N,3) float32):
+
+1. ``total = sum(w)``;  ``wn = w / total``;
+2. ``mu_src = sum(wn * src, axis=0)``, ``mu_dst`` likewise (per column, sequential);
+3. ``var_src = sum(wn * ((xc*xc + yc*yc) + zc*zc))`` of the centred points, ``var_dst``
+   likewise; ``s = sqrt(var_dst) / sqrt(var_src)``;
+4. ``H = (wn * src_c)^T dst_c`` (a BLAS product in the host: no fixed order), scaled by ``s``.
+
+Between fits, outside ``@njit``: residuals of ``s R x + t`` (``s`` a float64, the transform
+rounded to float32), Huber weights ``float32(delta) / r`` where ``r > delta`` (compared in
+float32), ``combined = w0 * huber``, ``combined /= sum(combined) + 1e-12`` and the Huber error
+``sum(huber_loss(r) * w0)`` -- those two sums are numpy's (pairwise) over the whole array.
+
+:class:`SequentialFloat32Engine` computes exactly these values (every sequential sum is the same
+float32 chain, bit for bit, as ``chunk_adapters.align.irls._ExactFloat32Engine``'s ``np.cumsum``
+over the whole array) in a few passes per IRLS step, block by block in the CPU cache:
+
+* with numba importable (optional, never required): one compiled loop per pass, the six (or
+  two) independent chains of a pass interleaved; ``H`` accumulated in float64;
+* without it: numpy, :data:`BLOCK` points at a time, each chain an ``np.add.accumulate`` of the
+  block whose first element carries the previous blocks' float32 sum (the same chain);
+  ``H`` from one BLAS product per block, accumulated in float64.
+
+The only difference from the element-by-element reference is ``H`` (float64 accumulation in
+place of one float32 BLAS product over all points; the host's own BLAS has an order of its
+own): it moves the rotation by ~1e-7 rad.  Set ``VGGT_ALIGN_NO_NUMBA=1`` to use the numpy
+path with numba installed.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+__all__ = ["SequentialFloat32Engine", "BLOCK", "numba_available", "finish_fit"]
+
+#: Points per block of the numpy path (the block's temporaries stay in the CPU cache).
+BLOCK = 1 << 14
+
+_KERNELS = None     # (fit_kernel, residual_kernel) once compiled, False when numba is unusable
+
+
+def _compile():
+    """The numba kernels, or None (numba missing, disabled by ``VGGT_ALIGN_NO_NUMBA`` or failing)."""
+    global _KERNELS
+    if _KERNELS is None:
+        _KERNELS = False
+        if os.environ.get("VGGT_ALIGN_NO_NUMBA", "").strip() not in ("", "0"):
+            return None
+        try:
+            from chunk_adapters.align import irls_seq32_numba
+            _KERNELS = (irls_seq32_numba.fit_sums, irls_seq32_numba.step_weights, irls_seq32_numba.rows_of)
+        except Exception as exc:  # ImportError, or numba failing to compile on this machine
+            if not isinstance(exc, ImportError):
+                log.warning("numba kernels unavailable (%s: %s); the numpy path is used", type(exc).__name__, exc)
+    return _KERNELS or None
+
+
+def numba_available() -> bool:
+    """Whether the compiled kernels are used (numba importable and not disabled)."""
+    return _compile() is not None
+
+
+def finish_fit(total, mu_s, mu_d, var_s, var_d, H, using_sim3: bool, scale_rule: str):
+    """The host's fit from its float32 sums (``H = sum wn x_c y_c^T`` before the scale): the
+    scale, the rotation from the SVD with the reflection fix, ``t = mu_d - s R mu_s``.
+
+    :return: ``(s, R, t)`` as (np.float32, (3,3) float32, (3,) float32).
+    :raises ValueError: total weight under 1e-6, or a non-finite / non-positive scale.
+    """
+    if not total >= 1e-6:
+        raise ValueError("Total weight too small for meaningful estimation")
+    s = np.float32(1.0)
+    if using_sim3 and scale_rule == "spread":
+        s = np.sqrt(var_d) / np.sqrt(var_s)
+    H = np.array(H, dtype=np.float32)
+    if scale_rule == "spread":
+        H *= s                                          # the host's H carries the scale
+    U, D, Vt = np.linalg.svd(H)
+    R = Vt.T @ U.T
+    sign = np.ones(3, dtype=np.float32)
+    if np.linalg.det(R) < 0:
+        Vt[2, :] *= -1
+        sign[2] = -1.0
+        R = Vt.T @ U.T
+    if using_sim3 and scale_rule == "umeyama":
+        s = np.float32((D * sign).sum() / var_s) if var_s > 0 else np.float32(np.inf)
+    if not np.isfinite(s) or s <= 0:
+        raise ValueError(f"non-finite or non-positive scale {float(s)!r} (degenerate points)")
+    t = mu_d - s * (R @ mu_s)
+    return s, R.astype(np.float32), t.astype(np.float32)
+
+
+class SequentialFloat32Engine:
+    """The IRLS steps of the host's float32 path (see the module docstring), any N.
+
+    :param src: (N,3) chunk b's points.  :param dst: (N,3) chunk a's points.
+    :param w0: (N,) float32 prior weights.
+    """
+
+    def __init__(self, src: np.ndarray, dst: np.ndarray, w0: np.ndarray, block: int = BLOCK):
+        self.kernels = _compile()
+        self.src = self._rows(src)      # (3,N): every per-point loop runs over contiguous rows
+        self.dst = self._rows(dst)
+        self.w0 = np.ascontiguousarray(np.asarray(w0, dtype=np.float32).reshape(-1))
+        self.block = int(block)
+        n = self.w0.shape[0]
+        self._combined = np.empty(n, dtype=np.float32)
+        self._loss = np.empty(n, dtype=np.float32)
+        b = min(self.block, max(n, 1))
+        self._t = [np.empty(b, dtype=np.float32) for _ in range(4)]
+
+    def _rows(self, points: np.ndarray) -> np.ndarray:
+        p = np.asarray(points, dtype=np.float32)
+        if self.kernels is None or p.ndim != 2 or p.shape[1] != 3:
+            return np.ascontiguousarray(p.T)
+        out = np.empty((3, p.shape[0]), dtype=np.float32)
+        self.kernels[2](np.ascontiguousarray(p), out)
+        return out
+
+    # ------------------------------------------------------------------ the sums of one fit
+    def _sums(self, w: np.ndarray, denom):
+        """The host's float32 sums of a fit on weights ``w / denom`` (``denom`` None: ``w``).
+
+        With ``denom`` given ``w`` is divided in place (as the host's ``combined /= ...``).
+        :return: (total, mu_s (3,), mu_d (3,), var_s, var_d, H (3,3) float64).
+        """
+        if self.kernels is not None:
+            out = np.empty(9, dtype=np.float32)
+            H = self.kernels[0](self.src, self.dst, w, np.float32(0 if denom is None else denom), denom is not None,
+                                out)
+            return out[0], out[1:4].copy(), out[4:7].copy(), out[7], out[8], H
+        return self._sums_numpy(w, denom)
+
+    def _chain(self, v: np.ndarray, carry):
+        """``carry + v[0] + v[1] + ...`` in float32, element by element (``v`` is overwritten)."""
+        if carry is not None:
+            v[0] = carry + v[0]
+        np.add.accumulate(v, out=v)
+        return v[-1]
+
+    def _sums_numpy(self, w: np.ndarray, denom):
+        n = w.shape[0]
+        blocks = [(a, min(a + self.block, n)) for a in range(0, n, self.block)]
+        tmp = self._t[0]
+        total = None
+        for a, b in blocks:
+            wb = w[a:b]
+            if denom is not None:
+                np.divide(wb, denom, out=wb)
+            v = tmp[:b - a]
+            v[:] = wb
+            total = self._chain(v, total)
+        mu = [None] * 6
+        wn = self._t[1]
+        rows = (*self.src, *self.dst)
+        for a, b in blocks:
+            k = b - a
+            np.divide(w[a:b], total, out=wn[:k])
+            v = tmp[:k]
+            for j in range(6):
+                np.multiply(wn[:k], rows[j][a:b], out=v)
+                mu[j] = self._chain(v, mu[j])
+        mu_s = np.array(mu[:3], dtype=np.float32)
+        mu_d = np.array(mu[3:], dtype=np.float32)
+        var = [None, None]
+        H = np.zeros((3, 3))
+        sc = np.empty((3, min(self.block, n)), dtype=np.float32)
+        tc = np.empty_like(sc)
+        acc = self._t[2]
+        for a, b in blocks:
+            k = b - a
+            np.divide(w[a:b], total, out=wn[:k])
+            np.subtract(self.src[:, a:b], mu_s[:, None], out=sc[:, :k])
+            np.subtract(self.dst[:, a:b], mu_d[:, None], out=tc[:, :k])
+            for j, c in enumerate((sc, tc)):
+                v = tmp[:k]
+                np.multiply(c[0, :k], c[0, :k], out=v)
+                np.multiply(c[1, :k], c[1, :k], out=acc[:k])
+                v += acc[:k]
+                np.multiply(c[2, :k], c[2, :k], out=acc[:k])
+                v += acc[:k]
+                v *= wn[:k]
+                var[j] = self._chain(v, var[j])
+            sc[:, :k] *= wn[:k]
+            H += sc[:, :k] @ tc[:, :k].T
+        return total, mu_s, mu_d, var[0], var[1], H
+
+    def _fit(self, w: np.ndarray, denom, using_sim3: bool, scale_rule: str):
+        total, mu_s, mu_d, var_s, var_d, H = self._sums(w, denom)
+        return finish_fit(np.float32(total), mu_s, mu_d, np.float32(var_s), np.float32(var_d), H, using_sim3,
+                          scale_rule)
+
+    # ------------------------------------------------------------------ the engine protocol
+    def first_fit(self, using_sim3: bool, scale_rule: str):
+        return self._fit(self.w0, None, using_sim3, scale_rule)
+
+    def step(self, fit, delta: float, using_sim3: bool, scale_rule: str):
+        """(the next fit, the Huber error of ``fit``), as the host's loop computes them."""
+        s, R, t = fit
+        R = np.ascontiguousarray(R, dtype=np.float32)
+        t = np.ascontiguousarray(t, dtype=np.float32)
+        C, L = self._combined, self._loss
+        if self.kernels is not None:
+            self.kernels[1](self.src, self.dst, self.w0, float(s), R, t, float(delta), C, L)
+        else:
+            self._step_numpy(float(s), R, t, float(delta), C, L)
+        denom = C.sum() + np.float32(1e-12)          # numpy's sum of the whole array, as the host's
+        new = self._fit(C, denom, using_sim3, scale_rule)
+        return new, float(L.sum())
+
+    def _step_numpy(self, s: float, R: np.ndarray, t: np.ndarray, delta: float, C: np.ndarray, L: np.ndarray):
+        n = self.w0.shape[0]
+        r2, rk, d, r64 = self._t[0], self._t[1], self._t[2], None
+        x, y, z = self.src
+        for a in range(0, n, self.block):
+            b = min(a + self.block, n)
+            k = b - a
+            acc = r2[:k]
+            for j in range(3):
+                q = rk[:k]
+                np.multiply(R[j, 0], x[a:b], out=q)
+                q += R[j, 1] * y[a:b]
+                q += R[j, 2] * z[a:b]
+                moved = (s * q.astype(np.float64) + t[j]).astype(np.float32)
+                np.subtract(self.dst[j, a:b], moved, out=d[:k])
+                d[:k] *= d[:k]
+                if j == 0:
+                    acc[:] = d[:k]
+                else:
+                    acc += d[:k]
+            r = np.sqrt(acc)
+            big = r > delta
+            huber = np.ones_like(r)
+            np.divide(delta, r, out=huber, where=big, casting="unsafe")
+            np.multiply(self.w0[a:b], huber, out=C[a:b])
+            r64 = r.astype(np.float64)
+            loss = np.where(big, delta * (r64 - 0.5 * delta), 0.5 * r64 * r64).astype(np.float32)
+            np.multiply(loss, self.w0[a:b], out=L[a:b])
+
+    @staticmethod
+    def raw(fit):
+        s, R, t = fit
+        return float(s), np.asarray(R, dtype=np.float64), np.asarray(t, dtype=np.float64)
