@@ -52,7 +52,7 @@ from collections import OrderedDict
 
 import numpy as np
 
-from chunk_adapters.align.irls_seq32 import SequentialFloat32Engine
+from chunk_adapters.align.irls_seq32 import SequentialFloat32Engine, gather_rows
 from chunk_adapters.align.irls_config import (ALIGN_METHODS, IRLS_DEFAULTS, SCALE_RULES, IRLSConfig,  # noqa: F401
                                               irls_config_from_host)
 from chunk_adapters.core.prediction import finite_points
@@ -489,8 +489,14 @@ def robust_weighted_estimate_sim3(src: np.ndarray, tgt: np.ndarray, init_weights
         DA3-Streaming's numpy path for ``scale+se3`` starts rigid and iterates with scale.
     :return: ``(s, R, t)`` as float64 (``float``, (3,3), (3,)).
     """
-    iterate_sim3 = using_sim3 if iterate_sim3 is None else iterate_sim3
     E = _prepare(src, tgt, init_weights, ALIGN_METHODS[align_method])
+    return _irls(E, delta, max_iters, tol, using_sim3, scale_rule, iterate_sim3)
+
+
+def _irls(E, delta: float, max_iters: int, tol: float, using_sim3: bool, scale_rule: str,
+          iterate_sim3: bool | None = None):
+    """The host's IRLS loop on an engine (:func:`_prepare`); see :func:`robust_weighted_estimate_sim3`."""
+    iterate_sim3 = using_sim3 if iterate_sim3 is None else iterate_sim3
     fit = E.first_fit(using_sim3, scale_rule)
     raw = E.raw(fit)
     prev_error = float("inf")
@@ -534,8 +540,39 @@ def weighted_align_point_maps(point_map1, conf1, point_map2, conf2, mask=None, c
     p2 = np.asarray(point_map2)
     if precompute_scale is not None:
         p2 = p2 * float(precompute_scale)
+    if ALIGN_METHODS[cfg.align_method] is np.float32:
+        T = _rows_alignment(point_map1, conf1, p2, conf2, conf_threshold, mask, cfg)
+        if T is not None:
+            return T.s, T.R, T.t
     pts1, pts2, w = overlap_correspondences(point_map1, conf1, p2, conf2, conf_threshold, mask)
     log.debug("overlap alignment on %d correspondences (%s, %s)", pts1.shape[0], cfg.align_method,
               "sim3" if cfg.using_sim3 else "se3")
     T = robust_sim3(pts2, pts1, w, cfg)
     return T.s, T.R, T.t
+
+
+def _rows_alignment(point_map1, conf1, point_map2, conf2, conf_threshold, mask, cfg: IRLSConfig) -> Sim3 | None:
+    """The float32 path with the correspondences gathered by the compiled kernel straight into
+    the engine's rows (no (N,3) copies, no transposes): the same correspondences, weights and
+    fit as :func:`overlap_correspondences` + :func:`robust_sim3`.  None where the kernel does
+    not apply (no numba, other dtypes, few correspondences: the caller's path runs)."""
+    p1, p2, c1, c2 = (np.asarray(a) for a in (point_map1, point_map2, conf1, conf2))
+    if not (p1.ndim == 4 and p2.ndim == 4 and p1.shape == p2.shape and p1.shape[-1] == 3
+            and c1.shape[:3] == p1.shape[:3] and c2.shape[:3] == p2.shape[:3] and c1.size == c2.size == p1.size // 3):
+        return None                     # unequal frame counts, odd shapes: the general path (and its errors)
+    if mask is not None and np.asarray(mask).size != c1.size:
+        return None
+    got = gather_rows(p1, c1, p2, c2, conf_threshold, mask)
+    if got is None:
+        return None
+    rows, w0 = got
+    n = w0.shape[0]
+    if n <= EXACT_SUM_MAX:
+        return None                     # small: the exact reference engine on (N,3) arrays
+    log.debug("overlap alignment on %d correspondences (%s, %s, rows)", n, cfg.align_method,
+              "sim3" if cfg.using_sim3 else "se3")
+    if not w0.sum() >= 1e-6:
+        raise ValueError("Total weight too small for meaningful estimation")
+    E = SequentialFloat32Engine(None, None, w0, rows=rows[3:] + rows[:3])   # src: chunk b, dst: chunk a
+    s, R, t = _irls(E, cfg.delta, cfg.max_iters, cfg.tol, cfg.using_sim3, cfg.scale_rule)
+    return Sim3(s, R, t)

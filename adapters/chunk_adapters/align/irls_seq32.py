@@ -40,7 +40,7 @@ import numpy as np
 
 log = logging.getLogger(__name__)
 
-__all__ = ["SequentialFloat32Engine", "BLOCK", "numba_available", "finish_fit"]
+__all__ = ["SequentialFloat32Engine", "BLOCK", "numba_available", "finish_fit", "gather_rows"]
 
 #: Points per block of the numpy path (the block's temporaries stay in the CPU cache).
 BLOCK = 1 << 14
@@ -57,7 +57,8 @@ def _compile():
             return None
         try:
             from chunk_adapters.align import irls_seq32_numba
-            _KERNELS = (irls_seq32_numba.fit_sums, irls_seq32_numba.step_weights, irls_seq32_numba.rows_of)
+            _KERNELS = (irls_seq32_numba.fit_sums, irls_seq32_numba.step_weights, irls_seq32_numba.rows_of,
+                        irls_seq32_numba.gather_rows)
         except Exception as exc:  # ImportError, or numba failing to compile on this machine
             if not isinstance(exc, ImportError):
                 log.warning("numba kernels unavailable (%s: %s); the numpy path is used", type(exc).__name__, exc)
@@ -99,6 +100,27 @@ def finish_fit(total, mu_s, mu_d, var_s, var_d, H, using_sim3: bool, scale_rule:
     return s, R.astype(np.float32), t.astype(np.float32)
 
 
+def gather_rows(p1: np.ndarray, c1: np.ndarray, p2: np.ndarray, c2: np.ndarray, threshold: float,
+                mask: np.ndarray | None):
+    """The correspondences of :func:`chunk_adapters.align.irls.overlap_correspondences` in one
+    compiled pass, as rows: ``(rows (x1, y1, z1, x2, y2, z2), w)``, each a contiguous (N,)
+    float32 view, or None where the kernels are not available or the inputs are not float32
+    (the caller then takes the numpy path).  ``p1``, ``p2``: (B,H,W,3); ``c1``, ``c2``: (B,H,W);
+    ``mask``: (B,H,W) bool or None.
+    """
+    kernels = _compile()
+    if kernels is None or any(np.asarray(a).dtype != np.float32 for a in (p1, c1, p2, c2)):
+        return None
+    n = int(np.asarray(c1).size)
+    flat = [np.ascontiguousarray(np.asarray(a).reshape(shape))
+            for a, shape in ((p1, (n, 3)), (c1, (n,)), (p2, (n, 3)), (c2, (n,)))]
+    m = np.ones(1, dtype=np.bool_) if mask is None else np.ascontiguousarray(np.asarray(mask, dtype=bool).reshape(n))
+    out = np.empty((7, n), dtype=np.float32)
+    k = int(kernels[3](flat[0], flat[1], flat[2], flat[3], np.float32(threshold), m, mask is not None, out))
+    rows = tuple(out[j, :k] for j in range(7))
+    return rows[:6], rows[6]
+
+
 class SequentialFloat32Engine:
     """The IRLS steps of the host's float32 path (see the module docstring), any N.
 
@@ -106,10 +128,14 @@ class SequentialFloat32Engine:
     :param w0: (N,) float32 prior weights.
     """
 
-    def __init__(self, src: np.ndarray, dst: np.ndarray, w0: np.ndarray, block: int = BLOCK):
+    def __init__(self, src: np.ndarray | None, dst: np.ndarray | None, w0: np.ndarray, block: int = BLOCK,
+                 rows: tuple | None = None):
         self.kernels = _compile()
-        self.src = self._rows(src)      # (3,N): every per-point loop runs over contiguous rows
-        self.dst = self._rows(dst)
+        if rows is not None:            # six contiguous float32 rows (:func:`gather_rows`), kernels only
+            self.src, self.dst = rows[:3], rows[3:]
+        else:
+            self.src = self._rows(src)  # (3,N): every per-point loop runs over contiguous rows
+            self.dst = self._rows(dst)
         self.w0 = np.ascontiguousarray(np.asarray(w0, dtype=np.float32).reshape(-1))
         self.block = int(block)
         n = self.w0.shape[0]
@@ -135,8 +161,8 @@ class SequentialFloat32Engine:
         """
         if self.kernels is not None:
             out = np.empty(9, dtype=np.float32)
-            H = self.kernels[0](self.src, self.dst, w, np.float32(0 if denom is None else denom), denom is not None,
-                                out)
+            H = self.kernels[0](*self.src, *self.dst, w, np.float32(0 if denom is None else denom),
+                                denom is not None, out)
             return out[0], out[1:4].copy(), out[4:7].copy(), out[7], out[8], H
         return self._sums_numpy(w, denom)
 
@@ -210,7 +236,7 @@ class SequentialFloat32Engine:
         t = np.ascontiguousarray(t, dtype=np.float32)
         C, L = self._combined, self._loss
         if self.kernels is not None:
-            self.kernels[1](self.src, self.dst, self.w0, float(s), R, t, float(delta), C, L)
+            self.kernels[1](*self.src, *self.dst, self.w0, float(s), R, t, float(delta), C, L)
         else:
             self._step_numpy(float(s), R, t, float(delta), C, L)
         denom = C.sum() + np.float32(1e-12)          # numpy's sum of the whole array, as the host's

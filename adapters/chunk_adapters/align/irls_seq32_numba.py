@@ -15,7 +15,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-__all__ = ["fit_sums", "step_weights", "rows_of", "BLOCK"]
+__all__ = ["fit_sums", "step_weights", "rows_of", "gather_rows", "BLOCK"]
 
 #: Points per block (its float32 temporaries stay in the CPU cache).
 BLOCK = 4096
@@ -37,8 +37,8 @@ def _cross(P, Q, k, H):  # pragma: no cover - compiled
 
 
 @numba.njit(**_F)
-def fit_sums(src, dst, w, denom, divide, out):  # pragma: no cover - compiled
-    """(``src``, ``dst``: (3,N) C-contiguous float32 rows.)  The float32 sums of one fit (see irls_seq32): ``out[:9] = [total, mu_s(3), mu_d(3), var_s,
+def fit_sums(sx, sy, sz, dx, dy, dz, w, denom, divide, out):  # pragma: no cover - compiled
+    """(The points: six contiguous float32 rows, x, y, z of src then of dst.)  The float32 sums of one fit (see irls_seq32): ``out[:9] = [total, mu_s(3), mu_d(3), var_s,
     var_d]`` (float32 chains) and ``H = sum (wn x_c) y_c^T`` (float64, returned).  With
     ``divide``, ``w /= denom`` in place first (float32 division, as the host's ``combined /= ...``).
     One-dimensional views throughout (LLVM vectorises the element-wise loops over them)."""
@@ -54,8 +54,6 @@ def fit_sums(src, dst, w, denom, divide, out):  # pragma: no cover - compiled
     Q = np.empty((3, blk), dtype=np.float32)
     p0, p1, p2 = P[0], P[1], P[2]
     q0, q1, q2 = Q[0], Q[1], Q[2]
-    sx, sy, sz = src[0], src[1], src[2]
-    dx, dy, dz = dst[0], dst[1], dst[2]
     total = np.float32(0.0)
     if divide:
         for i in range(n):
@@ -129,7 +127,7 @@ def fit_sums(src, dst, w, denom, divide, out):  # pragma: no cover - compiled
 
 
 @numba.njit(**_F)
-def step_weights(src, dst, w0, s, R, t, delta, C, L):  # pragma: no cover - compiled
+def step_weights(sx, sy, sz, dx, dy, dz, w0, s, R, t, delta, C, L):  # pragma: no cover - compiled
     """Residuals of ``s R x + t`` (float32 rotation products, ``s`` float64, rounded to float32),
     ``C = w0 * huber`` (``float32(delta) / r`` where ``r > float32(delta)``, else 1) and
     ``L = float32(huber_loss(r)) * w0`` (the loss in float64 with ``delta`` as given)."""
@@ -140,8 +138,6 @@ def step_weights(src, dst, w0, s, R, t, delta, C, L):  # pragma: no cover - comp
     r10, r11, r12 = R[1, 0], R[1, 1], R[1, 2]
     r20, r21, r22 = R[2, 0], R[2, 1], R[2, 2]
     t0, t1, t2 = np.float64(t[0]), np.float64(t[1]), np.float64(t[2])
-    sx, sy, sz = src[0], src[1], src[2]
-    dx, dy, dz = dst[0], dst[1], dst[2]
     for i in range(n):
         x = sx[i]
         y = sy[i]
@@ -165,3 +161,34 @@ def rows_of(points, out):  # pragma: no cover - compiled
         out[0, i] = points[i, 0]
         out[1, i] = points[i, 1]
         out[2, i] = points[i, 2]
+
+
+@numba.njit(**_F)
+def gather_rows(p1, c1, p2, c2, thr, mask, use_mask, out):  # pragma: no cover - compiled
+    """The host's correspondences in one pass: pixel i (flat, the host's order) is kept when
+    ``c1[i] > thr`` and ``c2[i] > thr`` (float32 comparisons), ``mask[i]`` (with ``use_mask``)
+    and both points are finite (``isfinite((x + y) + z)`` in float32, as
+    ``core.prediction.finite_points``).  Writes rows ``out[0:3]`` = point 1, ``out[3:6]`` =
+    point 2, ``out[6]`` = ``sqrt(c1 * c2)`` (float32) for the kept pixels, in order; returns
+    how many.  ``p1``, ``p2``: (n,3) float32; ``c1``, ``c2``: (n,) float32; ``out``: (7, n)."""
+    k = 0
+    for i in range(c1.shape[0]):
+        a = c1[i]
+        b = c2[i]
+        if a > thr and b > thr and (mask[i] or not use_mask):
+            x1 = p1[i, 0]
+            y1 = p1[i, 1]
+            z1 = p1[i, 2]
+            x2 = p2[i, 0]
+            y2 = p2[i, 1]
+            z2 = p2[i, 2]
+            if np.isfinite((x1 + y1) + z1) and np.isfinite((x2 + y2) + z2):
+                out[0, k] = x1
+                out[1, k] = y1
+                out[2, k] = z1
+                out[3, k] = x2
+                out[4, k] = y2
+                out[5, k] = z2
+                out[6, k] = np.sqrt(a * b)
+                k += 1
+    return k
