@@ -12,9 +12,10 @@ read floor of the same run:
   issue #19), else the row is skipped with the reason;
 * with ``--long DIR`` once each: the read floor and ``realign --no-sgia`` of a long cache
   (KITTI 00's length: 4,541 frames, 151 chunks, ~24 GB at 154x518);
-* with ``--fidelity N``: the first N chunks realigned with the compiled path's exact
-  element-by-element float32 sums at every size (``irls.EXACT_SUM_MAX`` raised) against the
-  default (blocked sums above 65,536 correspondences): the largest camera-position
+* with ``--fidelity N``: the first N chunks realigned by the element-by-element reference
+  (``irls.EXACT_SUM_MAX`` raised: ``np.cumsum`` over the whole arrays and one BLAS product
+  for ``H``, at every size) against the default (the same float32 chains block by block,
+  ``align/irls_seq32.py``, compiled where numba is installed): the largest camera-position
   difference over the path length.
 
 The chunk files are read once before timing (the page cache is then warm for every row
@@ -85,6 +86,13 @@ def _run_child(spec: dict) -> dict:
 
 
 # --------------------------------------------------------------------------- parent side
+def _numba_used() -> bool:
+    """Whether realign's float32 IRLS runs the compiled kernels (numba installed, not disabled)."""
+    r = subprocess.run([sys.executable, "-c", "from chunk_adapters.align.irls_seq32 import numba_available as f; "
+                        "print(int(f()))"], capture_output=True, text=True)
+    return r.stdout.strip() == "1"
+
+
 def _pcd_supported() -> bool:
     r = subprocess.run([sys.executable, "-m", "vggt_align.cli", "realign", "--help"], capture_output=True, text=True)
     return "--no-pcd" in r.stdout
@@ -174,7 +182,8 @@ def measure_fidelity(cache: Path, n_chunks: int, work: Path) -> dict:
     length = float(np.linalg.norm(np.diff(Q, axis=0), axis=1).sum())
     return {"chunks": n_chunks, "path_length": length,
             "max_position_difference_over_path_length": float(np.abs(P - Q).max() / length),
-            "seconds_blocked": res["realign"]["seconds"], "seconds_exact": res["exact"]["seconds"]}
+            "seconds_default": res["realign"]["seconds"], "seconds_exact_reference": res["exact"]["seconds"],
+            "numba": _numba_used()}
 
 
 def table(result: dict) -> str:
@@ -236,7 +245,7 @@ def main(argv=None) -> dict:
                   "created": time.strftime("%Y-%m-%d %H:%M:%S"), "quick": args.quick,
                   "machine": {"platform": platform.platform(), "cpus": os.cpu_count(),
                               "loadavg_start": list(os.getloadavg())},
-                  "cache": _cache_facts(cache), "repeats": repeats, "seed": args.seed}
+                  "cache": _cache_facts(cache), "repeats": repeats, "seed": args.seed, "numba": _numba_used()}
         result.update(measure(cache, repeats, args.seed, work))
         if args.long is not None:
             result["long"] = measure_long(args.long, work)
@@ -249,7 +258,7 @@ def main(argv=None) -> dict:
     print(result["markdown"])
     if "fidelity" in result:
         f = result["fidelity"]
-        print(f"\nfidelity, first {f['chunks']} chunks: exact element-by-element float32 sums vs blocked sums: "
+        print(f"\nfidelity, first {f['chunks']} chunks: element-by-element reference vs the default float32 path: "
               f"max camera-position difference {f['max_position_difference_over_path_length']:.2e} of the path length")
     print(f"\nwritten {json_path}")
     return result

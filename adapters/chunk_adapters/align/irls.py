@@ -1,8 +1,8 @@
 """VGGT-Long's overlap alignment, vectorised: confidence-weighted Huber IRLS Sim(3)/SE(3).
 
 The same mathematics as VGGT-Long's ``loop_utils/sim3utils.py`` (``weighted_align_point_maps``
-and its numpy and numba procedures), written here without per-frame Python loops, centred
-copies or compiled kernels:
+and its numpy and numba procedures), written here without per-frame Python loops or centred
+copies (compiled kernels only as an optional accelerator of the float32 path, numba):
 
 * correspondences: pixel (f, i, j) of the two (B,H,W,3) point maps, where both confidences
   exceed the threshold (the host's ``0.1 * min(median(conf1), median(conf2))``, see
@@ -19,16 +19,17 @@ copies or compiled kernels:
   otherwise it takes the new fit (at most ``max_iters`` iterations);
 * ``align_method: 'numba'`` (the host's default) runs the same procedure in float32, as the
   host's compiled path does: inputs, fits, residuals, weights and errors are float32, so the
-  stopping rule sees float32 changes.  Up to :data:`EXACT_SUM_MAX` (65,536) correspondences
-  its vector sums add element by element, as numba's compiled ``np.sum`` does, and the fitted
-  scale is the host's to the last bit (``benchmarks/bench_irls.py``; the shared references'
-  overlaps have ~30k).  Above that, that rounding is not reproduced: the sums are taken in
-  blocks (BLAS sums inside a block of :data:`BLOCK` points, float64 across blocks), which is
-  the exact arithmetic's result; the host's own sequential float32 sum is off it by ~5e-5 in
-  scale at 2.4 M correspondences (``benchmarks/bench_realign_scale.py --fidelity`` measures
-  what that does to a trajectory);
+  stopping rule sees float32 changes.  Its vector sums add element by element in float32, as
+  numba's compiled ``np.sum`` does, at any size: up to :data:`EXACT_SUM_MAX` (65,536)
+  correspondences over the whole arrays (``np.cumsum``), above it block by block with the
+  running float32 sum carried from block to block (:mod:`chunk_adapters.align.irls_seq32`:
+  the same chain bit for bit, compiled with numba where it is installed, numpy otherwise).
+  The fitted scale of a step is then the host's to the last bit; the cross-covariance ``H``
+  (one BLAS product in the host, whose order is its BLAS's) is summed in float64 per block
+  above 65,536, which moves the rotation by ~1e-7 rad (``benchmarks/bench_realign_scale.py
+  --fidelity`` measures what remains on a trajectory: ~1e-8 of the path length);
 * ``'numpy'`` runs it in float64 (the host's numpy path), always in blocks.
-* Both go through :class:`_BlockedFits` above :data:`EXACT_SUM_MAX`: the points are stored
+* ``'numpy'`` goes through :class:`_BlockedFits` above :data:`EXACT_SUM_MAX`: the points are stored
   once about a fixed pivot and every IRLS iteration is *one* sweep over them (residuals,
   Huber weights, Huber error and every weighted sum of the next fit, block by block in the
   CPU cache) instead of a dozen passes over memory; the host's numpy path and ours agree to
@@ -169,8 +170,8 @@ def overlap_correspondences(point_map1: np.ndarray, conf1: np.ndarray, point_map
 
 
 # --------------------------------------------------------------------------- the fits
-#: Up to this many correspondences the float32 path adds its vector sums element by element,
-#: exactly as the host's compiled path does (cheap at this size); above it, in blocks.
+#: Up to this many correspondences the float32 path adds its vector sums element by element over
+#: the whole arrays (the reference); above it block by block with the float32 carry (the same sums).
 EXACT_SUM_MAX = 1 << 16
 #: Points per block of one sweep (:class:`_BlockedFits`): the block's arrays stay in the CPU cache.
 BLOCK = 1 << 15

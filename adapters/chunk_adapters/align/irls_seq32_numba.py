@@ -18,7 +18,7 @@ import numpy as np
 __all__ = ["fit_sums", "step_weights", "rows_of", "gather_rows", "BLOCK"]
 
 #: Points per block (its float32 temporaries stay in the CPU cache).
-BLOCK = 4096
+BLOCK = 256
 
 _F = dict(cache=True, error_model="numpy", nogil=True)
 

@@ -17,6 +17,7 @@ given to the collector afterwards (:mod:`vggt_align.dense.outputs`).
 from __future__ import annotations
 
 import logging
+import weakref
 from dataclasses import dataclass
 from typing import Any
 
@@ -68,6 +69,7 @@ class DenseRecorder:
         self.seed = int(seed)
         self.seam_samples = int(seam_samples)
         self.seams: dict[int, SeamSample] = {}
+        self._last_threshold: tuple | None = None
 
     @hookimpl(tryfirst=True)
     def post_irls_alignment(self, pair_index, chunk_a, chunk_b, overlap):
@@ -80,12 +82,28 @@ class DenseRecorder:
         self.add_seam(int(pair_index), chunk_a, chunk_b, overlap)
         return None
 
+    def _threshold(self, conf: np.ndarray):
+        """:func:`confidence_threshold` of a chunk's confidences; the last chunk's is kept (chunk
+        b of pair i is chunk a of pair i + 1: its mean is taken once), checked by identity of the
+        array's memory (a weak reference, so a freed chunk is never mistaken for a new one)."""
+        c = np.asarray(conf)
+        base = c if c.base is None else c.base
+        key = (c.__array_interface__["data"][0], c.shape, c.strides, str(c.dtype))
+        last = self._last_threshold
+        if last is not None and last[0] == key and last[1]() is base:
+            return last[2]
+        value = confidence_threshold(c, self.conf_coef)
+        try:
+            self._last_threshold = (key, weakref.ref(base), value)
+        except TypeError:                   # a base that takes no weak reference: not remembered
+            self._last_threshold = None
+        return value
+
     def add_seam(self, pair: int, chunk_a: ChunkPrediction, chunk_b: ChunkPrediction, overlap) -> SeamSample:
         """Sample the pixels of the pair's shared frames that both chunks keep by the rule's
         confidence test (each chunk's own ``mean(conf) * conf_coef``), finite in both."""
-        coef = self.conf_coef
-        keep = (confident_mask(overlap.conf_a, confidence_threshold(chunk_a.conf, coef))
-                & confident_mask(overlap.conf_b, confidence_threshold(chunk_b.conf, coef)))
+        keep = (confident_mask(overlap.conf_a, self._threshold(chunk_a.conf))
+                & confident_mask(overlap.conf_b, self._threshold(chunk_b.conf)))
         flat = np.flatnonzero(keep.reshape(-1))
         # gathered in the maps' own dtype (np.take: one pass), widened only once sampled
         pa = np.take(np.asarray(overlap.points_a).reshape(-1, 3), flat, axis=0)
