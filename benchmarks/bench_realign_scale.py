@@ -131,12 +131,32 @@ def _stats(runs: list[dict], key: str) -> dict:
     return {"median": statistics.median(v), "q1": q[0], "q3": q[2], "min": min(v), "max": max(v), "n": len(v)}
 
 
+def _subset(cache: Path, n_chunks: int, folder: Path) -> Path:
+    """A folder of symbolic links to the first ``n_chunks`` chunk files of ``cache``."""
+    folder.mkdir(parents=True, exist_ok=True)
+    for i in range(n_chunks):
+        link = folder / f"chunk_{i}.npy"
+        if not link.exists():
+            link.symlink_to((cache / f"chunk_{i}.npy").resolve())
+    return folder
+
+
+def _warm_kernels(cache: Path, work: Path) -> dict:
+    """realign (SGIA, so every kernel and solve runs) on the first 3 chunks, untimed: numba's
+    on-disk cache of the compiled kernels is then filled, and no timed run pays a compilation."""
+    t0 = time.perf_counter()
+    _run_child({"kind": "realign", "cache": str(_subset(cache, 3, work / "warm_chunks")), "out": str(work / "warm"),
+                "args": ["--sgia", "--no-pcd"]})
+    return {"seconds": time.perf_counter() - t0}
+
+
 def measure(cache: Path, repeats: int, seed: int, work: Path) -> dict:
     pcd = _pcd_supported()
     rows = _rows(pcd)
     plan = [name for name in rows for _ in range(repeats)]
     random.Random(seed).shuffle(plan)
     runs: dict[str, list[dict]] = {name: [] for name in rows}
+    warm = _warm_kernels(cache, work)
     _warm(cache)
     for k, name in enumerate(plan):
         spec = dict(rows[name], cache=str(cache), out=str(work / f"out_{k}"))
@@ -150,7 +170,7 @@ def measure(cache: Path, repeats: int, seed: int, work: Path) -> dict:
         out["realign writing PLYs (--no-sgia, point clouds)"] = {
             "skipped": "this realign writes no point clouds (no --no-pcd option): needs issue #19 (dense "
                        "reconstruction); rerun this benchmark once it is merged"}
-    return {"order": plan, "rows": out}
+    return {"order": plan, "warm_up": warm, "rows": out}
 
 
 def measure_long(cache: Path, work: Path) -> dict:
@@ -166,12 +186,7 @@ def measure_long(cache: Path, work: Path) -> dict:
 
 
 def measure_fidelity(cache: Path, n_chunks: int, work: Path) -> dict:
-    sub = work / "fidelity_chunks"
-    sub.mkdir(parents=True, exist_ok=True)
-    for i in range(n_chunks):
-        link = sub / f"chunk_{i}.npy"
-        if not link.exists():
-            link.symlink_to((cache / f"chunk_{i}.npy").resolve())
+    sub = _subset(cache, n_chunks, work / "fidelity_chunks")
     res = {}
     for kind in ("realign", "exact"):
         out = work / f"fidelity_{kind}"
