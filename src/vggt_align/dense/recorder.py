@@ -39,7 +39,7 @@ class SeamSample:
     Attributes:
         frames: (first, last + 1) global frames shared by the two chunks.
         n_pixels: shared pixels both chunks keep (before sampling).
-        points_a, points_b: (n,3) float64 the sampled pixels' points in chunk a's and chunk
+        points_a, points_b: (n,3) in the point maps' dtype (float32 for the hosts' caches) the sampled pixels' points in chunk a's and chunk
             b's own frame and units (row j of both is the same pixel).
     """
 
@@ -116,8 +116,10 @@ class DenseRecorder:
             rng = np.random.default_rng([self.seed, int(pair), 1])
             sel = np.sort(rng.choice(n, size=self.seam_samples, replace=False))
             pa, pb = pa[sel], pb[sel]
-        pa = pa.astype(np.float64)
-        pb = pb.astype(np.float64)
+        # kept in the maps' dtype (float32: half the memory of float64 per seam, for every seam of
+        # a long run); widened where they are mapped (dense.seams)
+        pa = np.ascontiguousarray(pa)
+        pb = np.ascontiguousarray(pb)
         idx = overlap.frame_indices
         frames = (int(idx[0]), int(idx[-1]) + 1) if idx is not None and len(idx) else (-1, -1)
         self.seams[int(pair)] = SeamSample(int(pair), frames, int(n), pa, pb)

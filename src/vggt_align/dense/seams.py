@@ -26,9 +26,15 @@ __all__ = ["seam_statistics", "write_seam_points", "read_seam_points", "SEAM_POI
 SEAM_POINTS_FILE = "seams.npz"
 
 
+def _f64(points: np.ndarray) -> np.ndarray:
+    """A seam sample's points (stored in the maps' dtype) as float64, where they are mapped."""
+    return np.asarray(points, dtype=np.float64)
+
+
 def _distances(sample: SeamSample, transforms: Sequence[Sim3]) -> np.ndarray:
     i = sample.pair
-    return np.linalg.norm(transforms[i].apply(sample.points_a) - transforms[i + 1].apply(sample.points_b), axis=1)
+    return np.linalg.norm(transforms[i].apply(_f64(sample.points_a)) - transforms[i + 1].apply(_f64(sample.points_b)),
+                          axis=1)
 
 
 def seam_statistics(samples: Mapping[int, SeamSample], transforms: Sequence[Sim3], unit: str) -> dict:
@@ -63,8 +69,8 @@ def write_seam_points(path: str | os.PathLike, samples: Mapping[int, SeamSample]
         if i + 1 >= len(transforms) or not s.points_a.shape[0]:
             continue
         k = min(int(n_points), s.points_a.shape[0])
-        arrays[f"a_{i}"] = transforms[i].apply(s.points_a[:k]).astype(np.float32)
-        arrays[f"b_{i}"] = transforms[i + 1].apply(s.points_b[:k]).astype(np.float32)
+        arrays[f"a_{i}"] = transforms[i].apply(_f64(s.points_a[:k])).astype(np.float32)
+        arrays[f"b_{i}"] = transforms[i + 1].apply(_f64(s.points_b[:k])).astype(np.float32)
         pairs.append(i)
     arrays["pairs"] = np.asarray(pairs, dtype=np.int64)
     return atomic_write(path, lambda f: np.savez(f, **arrays))
