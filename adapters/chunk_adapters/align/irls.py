@@ -1,8 +1,8 @@
 """VGGT-Long's overlap alignment, vectorised: confidence-weighted Huber IRLS Sim(3)/SE(3).
 
 The same mathematics as VGGT-Long's ``loop_utils/sim3utils.py`` (``weighted_align_point_maps``
-and its numpy and numba procedures), written here without per-frame Python loops, centred
-copies or compiled kernels:
+and its numpy and numba procedures), written here without per-frame Python loops or centred
+copies (compiled kernels only as an optional accelerator of the float32 path, numba):
 
 * correspondences: pixel (f, i, j) of the two (B,H,W,3) point maps, where both confidences
   exceed the threshold (the host's ``0.1 * min(median(conf1), median(conf2))``, see
@@ -19,16 +19,17 @@ copies or compiled kernels:
   otherwise it takes the new fit (at most ``max_iters`` iterations);
 * ``align_method: 'numba'`` (the host's default) runs the same procedure in float32, as the
   host's compiled path does: inputs, fits, residuals, weights and errors are float32, so the
-  stopping rule sees float32 changes.  Up to :data:`EXACT_SUM_MAX` (65,536) correspondences
-  its vector sums add element by element, as numba's compiled ``np.sum`` does, and the fitted
-  scale is the host's to the last bit (``benchmarks/bench_irls.py``; the shared references'
-  overlaps have ~30k).  Above that, that rounding is not reproduced: the sums are taken in
-  blocks (BLAS sums inside a block of :data:`BLOCK` points, float64 across blocks), which is
-  the exact arithmetic's result; the host's own sequential float32 sum is off it by ~5e-5 in
-  scale at 2.4 M correspondences (``benchmarks/bench_realign_scale.py --fidelity`` measures
-  what that does to a trajectory);
+  stopping rule sees float32 changes.  Its vector sums add element by element in float32, as
+  numba's compiled ``np.sum`` does, at any size: up to :data:`EXACT_SUM_MAX` (65,536)
+  correspondences over the whole arrays (``np.cumsum``), above it block by block with the
+  running float32 sum carried from block to block (:mod:`chunk_adapters.align.irls_seq32`:
+  the same chain bit for bit, compiled with numba where it is installed, numpy otherwise).
+  The fitted scale of a step is then the host's to the last bit; the cross-covariance ``H``
+  (one BLAS product in the host, whose order is its BLAS's) is summed in float64 per block
+  above 65,536, which moves the rotation by ~1e-7 rad (``benchmarks/bench_realign_scale.py
+  --fidelity`` measures what remains on a trajectory: ~1e-8 of the path length);
 * ``'numpy'`` runs it in float64 (the host's numpy path), always in blocks.
-* Both go through :class:`_BlockedFits` above :data:`EXACT_SUM_MAX`: the points are stored
+* ``'numpy'`` goes through :class:`_BlockedFits` above :data:`EXACT_SUM_MAX`: the points are stored
   once about a fixed pivot and every IRLS iteration is *one* sweep over them (residuals,
   Huber weights, Huber error and every weighted sum of the next fit, block by block in the
   CPU cache) instead of a dozen passes over memory; the host's numpy path and ours agree to
@@ -52,6 +53,7 @@ from collections import OrderedDict
 
 import numpy as np
 
+from chunk_adapters.align.irls_seq32 import SequentialFloat32Engine, gather_rows
 from chunk_adapters.align.irls_config import (ALIGN_METHODS, IRLS_DEFAULTS, SCALE_RULES, IRLSConfig,  # noqa: F401
                                               irls_config_from_host)
 from chunk_adapters.core.prediction import finite_points
@@ -72,18 +74,52 @@ __all__ = [
 _MEDIANS: "OrderedDict[tuple, tuple]" = OrderedDict()
 
 
+def exact_median(a: np.ndarray):
+    """``np.median(a)``, the same numpy scalar, without partitioning the whole array.
+
+    A strided sample of ~16k values brackets the middle element(s) between two sample values
+    ``lo <= hi``; one pass counts the values below ``lo`` and gathers those in ``[lo, hi]``,
+    and only those are partitioned.  The counts prove the middle ranks lie in the bracket
+    (else ``np.median`` runs instead), so the result is exact whatever the sample.  The middle
+    pair is averaged by ``np.mean``, as ``np.median`` does.  Arrays with a NaN, a bracket
+    holding zero (its two signs), and small or non-float arrays go to ``np.median``.
+    """
+    a = np.asarray(a)
+    n = a.size
+    if n < (1 << 16) or a.dtype.kind != "f":
+        return np.median(a)
+    v = a.reshape(-1)
+    if np.isnan(v.min()):
+        return np.median(a)
+    step = max(1, n >> 14)
+    sample = np.sort(v[::step])
+    m = sample.size
+    ks = (n // 2,) if n % 2 else (n // 2 - 1, n // 2)
+    margin = 4 * int(np.sqrt(m)) + 8
+    lo = sample[max(0, ks[0] * m // n - margin)]
+    hi = sample[min(m - 1, ks[-1] * m // n + margin)]
+    if lo <= 0 <= hi:
+        return np.median(a)
+    below = int(np.count_nonzero(v < lo))
+    inside = v[(v >= lo) & (v <= hi)]
+    if not (below <= ks[0] and ks[-1] < below + inside.size):
+        return np.median(a)
+    part = np.partition(inside, [k - below for k in ks])
+    return np.mean(part[[k - below for k in ks]])
+
+
 def _median(a: np.ndarray):
-    """``np.median(a)`` (a numpy scalar), remembered for views of a read-only array that owns its memory (a
+    """``np.median(a)`` (a numpy scalar, :func:`exact_median`), remembered for views of a read-only array that owns its memory (a
     streamed chunk's arrays are; their values cannot change while they live)."""
     a = np.asarray(a)
     base = a if a.base is None else a.base
     if not (isinstance(base, np.ndarray) and base.base is None and not base.flags.writeable):
-        return np.median(a)
+        return exact_median(a)
     key = (id(base), a.__array_interface__["data"][0] - base.__array_interface__["data"][0], a.shape, a.strides)
     hit = _MEDIANS.get(key)
     if hit is not None and hit[0]() is base:
         return hit[1]
-    value = np.median(a)                     # a numpy scalar of a's precision, as the host's
+    value = exact_median(a)                  # a numpy scalar of a's precision, as the host's
     _MEDIANS[key] = (weakref.ref(base), value)
     while len(_MEDIANS) > 8:
         _MEDIANS.popitem(last=False)
@@ -134,8 +170,8 @@ def overlap_correspondences(point_map1: np.ndarray, conf1: np.ndarray, point_map
 
 
 # --------------------------------------------------------------------------- the fits
-#: Up to this many correspondences the float32 path adds its vector sums element by element,
-#: exactly as the host's compiled path does (cheap at this size); above it, in blocks.
+#: Up to this many correspondences the float32 path adds its vector sums element by element over
+#: the whole arrays (the reference); above it block by block with the float32 carry (the same sums).
 EXACT_SUM_MAX = 1 << 16
 #: Points per block of one sweep (:class:`_BlockedFits`): the block's arrays stay in the CPU cache.
 BLOCK = 1 << 15
@@ -409,8 +445,10 @@ def _prepare(src: np.ndarray, dst: np.ndarray, weights: np.ndarray, dtype: type)
     total = w0.sum()
     if not total >= 1e-6:
         raise ValueError("Total weight too small for meaningful estimation")
-    if dtype is np.float32 and src.shape[0] <= EXACT_SUM_MAX:
-        return _ExactFloat32Engine(src, dst, w0)
+    if dtype is np.float32:
+        if src.shape[0] <= EXACT_SUM_MAX:
+            return _ExactFloat32Engine(src, dst, w0)
+        return SequentialFloat32Engine(src, dst, w0)
     return _BlockedEngine(src, dst, w0, dtype)
 
 
@@ -452,8 +490,14 @@ def robust_weighted_estimate_sim3(src: np.ndarray, tgt: np.ndarray, init_weights
         DA3-Streaming's numpy path for ``scale+se3`` starts rigid and iterates with scale.
     :return: ``(s, R, t)`` as float64 (``float``, (3,3), (3,)).
     """
-    iterate_sim3 = using_sim3 if iterate_sim3 is None else iterate_sim3
     E = _prepare(src, tgt, init_weights, ALIGN_METHODS[align_method])
+    return _irls(E, delta, max_iters, tol, using_sim3, scale_rule, iterate_sim3)
+
+
+def _irls(E, delta: float, max_iters: int, tol: float, using_sim3: bool, scale_rule: str,
+          iterate_sim3: bool | None = None):
+    """The host's IRLS loop on an engine (:func:`_prepare`); see :func:`robust_weighted_estimate_sim3`."""
+    iterate_sim3 = using_sim3 if iterate_sim3 is None else iterate_sim3
     fit = E.first_fit(using_sim3, scale_rule)
     raw = E.raw(fit)
     prev_error = float("inf")
@@ -497,8 +541,39 @@ def weighted_align_point_maps(point_map1, conf1, point_map2, conf2, mask=None, c
     p2 = np.asarray(point_map2)
     if precompute_scale is not None:
         p2 = p2 * float(precompute_scale)
+    if ALIGN_METHODS[cfg.align_method] is np.float32:
+        T = _rows_alignment(point_map1, conf1, p2, conf2, conf_threshold, mask, cfg)
+        if T is not None:
+            return T.s, T.R, T.t
     pts1, pts2, w = overlap_correspondences(point_map1, conf1, p2, conf2, conf_threshold, mask)
     log.debug("overlap alignment on %d correspondences (%s, %s)", pts1.shape[0], cfg.align_method,
               "sim3" if cfg.using_sim3 else "se3")
     T = robust_sim3(pts2, pts1, w, cfg)
     return T.s, T.R, T.t
+
+
+def _rows_alignment(point_map1, conf1, point_map2, conf2, conf_threshold, mask, cfg: IRLSConfig) -> Sim3 | None:
+    """The float32 path with the correspondences gathered by the compiled kernel straight into
+    the engine's rows (no (N,3) copies, no transposes): the same correspondences, weights and
+    fit as :func:`overlap_correspondences` + :func:`robust_sim3`.  None where the kernel does
+    not apply (no numba, other dtypes, few correspondences: the caller's path runs)."""
+    p1, p2, c1, c2 = (np.asarray(a) for a in (point_map1, point_map2, conf1, conf2))
+    if not (p1.ndim == 4 and p2.ndim == 4 and p1.shape == p2.shape and p1.shape[-1] == 3
+            and c1.shape[:3] == p1.shape[:3] and c2.shape[:3] == p2.shape[:3] and c1.size == c2.size == p1.size // 3):
+        return None                     # unequal frame counts, odd shapes: the general path (and its errors)
+    if mask is not None and np.asarray(mask).size != c1.size:
+        return None
+    got = gather_rows(p1, c1, p2, c2, conf_threshold, mask)
+    if got is None:
+        return None
+    rows, w0 = got
+    n = w0.shape[0]
+    if n <= EXACT_SUM_MAX:
+        return None                     # small: the exact reference engine on (N,3) arrays
+    log.debug("overlap alignment on %d correspondences (%s, %s, rows)", n, cfg.align_method,
+              "sim3" if cfg.using_sim3 else "se3")
+    if not w0.sum() >= 1e-6:
+        raise ValueError("Total weight too small for meaningful estimation")
+    E = SequentialFloat32Engine(None, None, w0, rows=rows[3:] + rows[:3])   # src: chunk b, dst: chunk a
+    s, R, t = _irls(E, cfg.delta, cfg.max_iters, cfg.tol, cfg.using_sim3, cfg.scale_rule)
+    return Sim3(s, R, t)

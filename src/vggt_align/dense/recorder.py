@@ -17,13 +17,14 @@ given to the collector afterwards (:mod:`vggt_align.dense.outputs`).
 from __future__ import annotations
 
 import logging
+import weakref
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from chunk_adapters.core.hookspecs import hookimpl
-from chunk_adapters.core.prediction import ChunkPrediction
+from chunk_adapters.core.prediction import ChunkPrediction, finite_points
 from vggt_align.dense.host_rules import confidence_threshold, confident_mask
 
 log = logging.getLogger(__name__)
@@ -38,7 +39,7 @@ class SeamSample:
     Attributes:
         frames: (first, last + 1) global frames shared by the two chunks.
         n_pixels: shared pixels both chunks keep (before sampling).
-        points_a, points_b: (n,3) float64 the sampled pixels' points in chunk a's and chunk
+        points_a, points_b: (n,3) in the point maps' dtype (float32 for the hosts' caches) the sampled pixels' points in chunk a's and chunk
             b's own frame and units (row j of both is the same pixel).
     """
 
@@ -68,6 +69,7 @@ class DenseRecorder:
         self.seed = int(seed)
         self.seam_samples = int(seam_samples)
         self.seams: dict[int, SeamSample] = {}
+        self._last_threshold: tuple | None = None
 
     @hookimpl(tryfirst=True)
     def post_irls_alignment(self, pair_index, chunk_a, chunk_b, overlap):
@@ -80,22 +82,44 @@ class DenseRecorder:
         self.add_seam(int(pair_index), chunk_a, chunk_b, overlap)
         return None
 
+    def _threshold(self, conf: np.ndarray):
+        """:func:`confidence_threshold` of a chunk's confidences; the last chunk's is kept (chunk
+        b of pair i is chunk a of pair i + 1: its mean is taken once), checked by identity of the
+        array's memory (a weak reference, so a freed chunk is never mistaken for a new one)."""
+        c = np.asarray(conf)
+        base = c if c.base is None else c.base
+        key = (c.__array_interface__["data"][0], c.shape, c.strides, str(c.dtype))
+        last = self._last_threshold
+        if last is not None and last[0] == key and last[1]() is base:
+            return last[2]
+        value = confidence_threshold(c, self.conf_coef)
+        try:
+            self._last_threshold = (key, weakref.ref(base), value)
+        except TypeError:                   # a base that takes no weak reference: not remembered
+            self._last_threshold = None
+        return value
+
     def add_seam(self, pair: int, chunk_a: ChunkPrediction, chunk_b: ChunkPrediction, overlap) -> SeamSample:
         """Sample the pixels of the pair's shared frames that both chunks keep by the rule's
         confidence test (each chunk's own ``mean(conf) * conf_coef``), finite in both."""
-        coef = self.conf_coef
-        keep = (confident_mask(overlap.conf_a, confidence_threshold(chunk_a.conf, coef))
-                & confident_mask(overlap.conf_b, confidence_threshold(chunk_b.conf, coef)))
+        keep = (confident_mask(overlap.conf_a, self._threshold(chunk_a.conf))
+                & confident_mask(overlap.conf_b, self._threshold(chunk_b.conf)))
         flat = np.flatnonzero(keep.reshape(-1))
-        pa = np.asarray(overlap.points_a).reshape(-1, 3)[flat].astype(np.float64)
-        pb = np.asarray(overlap.points_b).reshape(-1, 3)[flat].astype(np.float64)
-        finite = np.isfinite(pa).all(axis=1) & np.isfinite(pb).all(axis=1)
-        flat, pa, pb = flat[finite], pa[finite], pb[finite]
+        # gathered in the maps' own dtype (np.take: one pass), widened only once sampled
+        pa = np.take(np.asarray(overlap.points_a).reshape(-1, 3), flat, axis=0)
+        pb = np.take(np.asarray(overlap.points_b).reshape(-1, 3), flat, axis=0)
+        finite = finite_points(pa) & finite_points(pb)
+        if not finite.all():
+            flat, pa, pb = flat[finite], pa[finite], pb[finite]
         n = flat.size
         if n > self.seam_samples:
             rng = np.random.default_rng([self.seed, int(pair), 1])
             sel = np.sort(rng.choice(n, size=self.seam_samples, replace=False))
             pa, pb = pa[sel], pb[sel]
+        # kept in the maps' dtype (float32: half the memory of float64 per seam, for every seam of
+        # a long run); widened where they are mapped (dense.seams)
+        pa = np.ascontiguousarray(pa)
+        pb = np.ascontiguousarray(pb)
         idx = overlap.frame_indices
         frames = (int(idx[0]), int(idx[-1]) + 1) if idx is not None and len(idx) else (-1, -1)
         self.seams[int(pair)] = SeamSample(int(pair), frames, int(n), pa, pb)
