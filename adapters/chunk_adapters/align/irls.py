@@ -53,7 +53,7 @@ from collections import OrderedDict
 
 import numpy as np
 
-from chunk_adapters.align.irls_seq32 import SequentialFloat32Engine, gather_rows
+from chunk_adapters.align.irls_seq32 import SequentialFloat32Engine, finish_fit, gather_rows
 from chunk_adapters.align.irls_config import (ALIGN_METHODS, IRLS_DEFAULTS, SCALE_RULES, IRLSConfig,  # noqa: F401
                                               irls_config_from_host)
 from chunk_adapters.core.prediction import finite_points
@@ -328,29 +328,15 @@ class _Float32Fits:
         mu_d = np.array([seq(wn * y) for y in self.dst], dtype=np.float32)
         sc = self.src - mu_s[:, None]
         tc = self.dst - mu_d[:, None]
-        s = np.float32(1.0)
-        var_s = None
+        var_s = var_d = None
         if using_sim3:
             var_s = seq(wn * ((sc[0] * sc[0] + sc[1] * sc[1]) + sc[2] * sc[2]))
             if scale_rule == "spread":
-                s = np.sqrt(seq(wn * ((tc[0] * tc[0] + tc[1] * tc[1]) + tc[2] * tc[2]))) / np.sqrt(var_s)
+                var_d = seq(wn * ((tc[0] * tc[0] + tc[1] * tc[1]) + tc[2] * tc[2]))
         sc *= wn
         H = sc @ tc.T                                       # sum_i w_i x_i y_i^T (centred)
-        if scale_rule == "spread":
-            H *= s                                          # the host's H carries the scale
-        U, D, Vt = np.linalg.svd(H)
-        R = Vt.T @ U.T
-        sign = np.ones(3, dtype=np.float32)
-        if np.linalg.det(R) < 0:
-            Vt[2, :] *= -1
-            sign[2] = -1.0
-            R = Vt.T @ U.T
-        if using_sim3 and scale_rule == "umeyama":
-            s = np.float32((D * sign).sum() / var_s) if var_s > 0 else np.float32(np.inf)
-        if not np.isfinite(s) or s <= 0:
-            raise ValueError(f"non-finite or non-positive scale {float(s)!r} (degenerate points)")
-        t = mu_d - s * (R @ mu_s)
-        return float(s), R.astype(np.float32), t.astype(np.float32)
+        s, R, t = finish_fit(total, mu_s, mu_d, var_s, var_d, H, using_sim3, scale_rule)
+        return float(s), R, t
 
     def residuals(self, s: float, R: np.ndarray, t: np.ndarray) -> np.ndarray:
         """(N,) float32 |dst - (s R src + t)|, the host's per-point transform (s in float64)."""
