@@ -3,7 +3,7 @@
 Both in-tree loops align the same simulated chunks with the host's alignment alone and with
 SGIA's variants, on KITTI sequences and robustness cases (docs/benchmarks.md)::
 
-    python benchmarks/run_suite.py            # full suite, about 13 minutes on 2 cores
+    python benchmarks/run_suite.py            # full suite, about 15 minutes on 2 cores (idle; several times that when the machine is shared)
     python benchmarks/run_suite.py --quick    # about 4 minutes: a subset, one seed
     python benchmarks/run_suite.py --tiny     # seconds, what CI runs: 200 frames of 07
 
