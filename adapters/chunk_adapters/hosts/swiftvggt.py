@@ -26,7 +26,8 @@ from chunk_adapters.core.guards import Attachment
 from chunk_adapters.core.overlap import Overlap, no_threshold
 from chunk_adapters.core.prediction import ChunkPrediction, ChunkValidationError
 from chunk_adapters.hosts.base import ABSENT as _ABSENT
-from chunk_adapters.hosts.base import PairHookAdapter, first_missing_attribute, resolve_torch_model, set_wrapper
+from chunk_adapters.hosts.base import (PairHookAdapter, first_missing_attribute, resolve_torch_model, restore_saved,
+                                       set_wrapper)
 from chunk_adapters.hosts.loop_lock import install_loop_seam
 from chunk_adapters.io.chunk_io import MemoryChunkStore
 
@@ -203,12 +204,7 @@ class SwiftVGGTAdapter(PairHookAdapter):
         else:
             self.pipeline.run_single_temporal_chunk = self._saved
         self._saved = _ABSENT
-        for name, value in self._saved_loops.items():
-            if value is _ABSENT:
-                vars(self.pipeline).pop(name, None)
-            else:
-                setattr(self.pipeline, name, value)
-        self._saved_loops = {}
+        restore_saved(self.pipeline, self._saved_loops)
         self._store = None
         self._installed = False
 
