@@ -179,6 +179,20 @@ class PairHookAdapter:
         self.pipeline = pipeline
         self.att = attachment
         self._dropped: set[int] = set()
+        self._saved: Any = {}          # the pipeline's instance attributes replaced at install
+        self._installed = False
+
+    def uninstall(self) -> None:
+        """Put the attributes saved at install back (:func:`restore_saved`), then
+        :meth:`after_uninstall`; a no-op when not installed."""
+        if not self._installed:
+            return
+        restore_saved(self.pipeline, self._saved)
+        self.after_uninstall()
+        self._installed = False
+
+    def after_uninstall(self) -> None:
+        """What an adapter undoes beyond its saved attributes (nothing by default)."""
 
     @property
     def ledger(self) -> Ledger:

@@ -32,7 +32,7 @@ from chunk_adapters.core.guards import Attachment
 from chunk_adapters.core.overlap import Overlap
 from chunk_adapters.hosts.base import ABSENT as _ABSENT
 from chunk_adapters.hosts.base import (PairHookAdapter, first_missing_attribute, hooked_list, resolve_torch_model,
-                                       restore_saved, set_wrapper)
+                                       set_wrapper)
 from chunk_adapters.hosts.loop_lock import install_loop_seam
 from chunk_adapters.io.chunk_io import MemoryChunkStore, chunk_path
 from chunk_adapters.io.da3_cache import load_da3_chunk_file
@@ -60,8 +60,6 @@ class DA3StreamingAdapter(PairHookAdapter):
     def __init__(self, pipeline: Any, attachment: Attachment):
         super().__init__(pipeline, attachment)
         self.settings = da3_config_from_host(getattr(pipeline, "config", None))   # refuses unknown options
-        self._saved: dict[str, Any] = {}
-        self._installed = False
         self._kept: "OrderedDict[int, Any]" = OrderedDict()
         self._store: MemoryChunkStore | None = None
         self._finished = False
@@ -118,13 +116,8 @@ class DA3StreamingAdapter(PairHookAdapter):
         install_loop_seam(self, self._saved)
         self._installed = True
 
-    def uninstall(self) -> None:
-        if not self._installed:
-            return
-        p = self.pipeline
-        restore_saved(p, self._saved)
+    def after_uninstall(self) -> None:
         self._kept.clear()
-        self._installed = False
 
     # ---------------------------------------------------------------- seams
     def before_chunk(self, range_1, chunk_idx: int) -> None:

@@ -21,7 +21,7 @@ from chunk_adapters.core.prediction import ChunkPrediction
 from chunk_adapters.hosts.backbones import vggt_long_backbone
 from chunk_adapters.hosts.base import ABSENT as _ABSENT
 from chunk_adapters.hosts.base import (HookedSim3List, PairHookAdapter, first_missing_attribute, hooked_list,
-                                       resolve_torch_model, restore_saved, set_wrapper)
+                                       resolve_torch_model, set_wrapper)
 from chunk_adapters.hosts.loop_lock import install_loop_seam
 from chunk_adapters.io.chunk_io import ChunkStore, MemoryChunkStore
 
@@ -52,8 +52,6 @@ class VGGTLongAdapter(PairHookAdapter):
 
     def __init__(self, pipeline: Any, attachment: Attachment):
         super().__init__(pipeline, attachment)
-        self._saved: dict[str, Any] = {}
-        self._installed = False
         self._store: ChunkStore | None = None
         self._finished = False
         self._deferred = False
@@ -116,15 +114,10 @@ class VGGTLongAdapter(PairHookAdapter):
         install_loop_seam(self, self._saved)
         self._installed = True
 
-    def uninstall(self) -> None:
-        if not self._installed:
-            return
+    def after_uninstall(self) -> None:
         p = self.pipeline
-        restore_saved(p, self._saved)
         if isinstance(getattr(p, "loop_sim3_list", None), _HookedLoopList):
             p.loop_sim3_list = list(p.loop_sim3_list)
-        self._saved.clear()
-        self._installed = False
 
     # ---------------------------------------------------------------- seams
     def before_chunk(self, range_1, chunk_idx, range_2, is_loop) -> None:
