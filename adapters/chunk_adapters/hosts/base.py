@@ -194,6 +194,15 @@ class PairHookAdapter:
     def after_uninstall(self) -> None:
         """What an adapter undoes beyond its saved attributes (nothing by default)."""
 
+    def announce_chunk(self, chunk_idx: int, start: int, end: int) -> None:
+        """``pre_chunk_inference`` for sequential chunk ``chunk_idx`` (frames ``[start, end)`` of the
+        host's ``img_list``), with the torch model behind the host's ``model``."""
+        p = self.pipeline
+        img_list = getattr(p, "img_list", None) or []
+        self.att.guarded("pre_chunk_inference", chunk_idx, pipeline=p, chunk_index=int(chunk_idx),
+                         frame_indices=list(range(start, end)), images=list(img_list[start:end]),
+                         model=resolve_torch_model(getattr(p, "model", None)))
+
     @property
     def ledger(self) -> Ledger:
         return self.att.ledger

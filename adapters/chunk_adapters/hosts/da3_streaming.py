@@ -31,8 +31,7 @@ from chunk_adapters.align.irls import conf_threshold_rule
 from chunk_adapters.core.guards import Attachment
 from chunk_adapters.core.overlap import Overlap
 from chunk_adapters.hosts.base import ABSENT as _ABSENT
-from chunk_adapters.hosts.base import (PairHookAdapter, first_missing_attribute, hooked_list, resolve_torch_model,
-                                       set_wrapper)
+from chunk_adapters.hosts.base import PairHookAdapter, first_missing_attribute, hooked_list, set_wrapper
 from chunk_adapters.hosts.loop_lock import install_loop_seam
 from chunk_adapters.io.chunk_io import MemoryChunkStore, chunk_path
 from chunk_adapters.io.da3_cache import load_da3_chunk_file
@@ -121,12 +120,7 @@ class DA3StreamingAdapter(PairHookAdapter):
 
     # ---------------------------------------------------------------- seams
     def before_chunk(self, range_1, chunk_idx: int) -> None:
-        p = self.pipeline
-        start, end = int(range_1[0]), int(range_1[1])
-        img_list = getattr(p, "img_list", None) or []
-        self.att.guarded("pre_chunk_inference", chunk_idx, pipeline=p, chunk_index=int(chunk_idx),
-                         frame_indices=list(range(start, end)), images=list(img_list[start:end]),
-                         model=resolve_torch_model(getattr(p, "model", None)))
+        self.announce_chunk(chunk_idx, int(range_1[0]), int(range_1[1]))
 
     def _keep(self, chunk_idx: int, predictions: Any) -> None:
         if predictions is None:

@@ -20,14 +20,13 @@ from chunk_adapters.core.overlap import Overlap
 from chunk_adapters.core.prediction import ChunkPrediction
 from chunk_adapters.hosts.backbones import vggt_long_backbone
 from chunk_adapters.hosts.base import ABSENT as _ABSENT
-from chunk_adapters.hosts.base import (HookedSim3List, PairHookAdapter, first_missing_attribute, hooked_list,
-                                       resolve_torch_model, set_wrapper)
+from chunk_adapters.hosts.base import HookedSim3List, PairHookAdapter, first_missing_attribute, hooked_list, set_wrapper
 from chunk_adapters.hosts.loop_lock import install_loop_seam
 from chunk_adapters.io.chunk_io import ChunkStore, MemoryChunkStore
 
 log = logging.getLogger(__name__)
 
-__all__ = ["VGGTLongAdapter", "missing_vggt_long_attribute", "resolve_torch_model"]
+__all__ = ["VGGTLongAdapter", "missing_vggt_long_attribute"]
 
 _REQUIRED = ("process_long_sequence", "process_single_chunk", "sim3_list", "overlap", "result_unaligned_dir")
 
@@ -123,12 +122,7 @@ class VGGTLongAdapter(PairHookAdapter):
     def before_chunk(self, range_1, chunk_idx, range_2, is_loop) -> None:
         if is_loop or range_2 is not None or chunk_idx is None or range_1 is None:
             return
-        p = self.pipeline
-        start, end = int(range_1[0]), int(range_1[1])
-        img_list = getattr(p, "img_list", None) or []
-        self.att.guarded("pre_chunk_inference", chunk_idx, pipeline=p, chunk_index=int(chunk_idx),
-                         frame_indices=list(range(start, end)), images=list(img_list[start:end]),
-                         model=resolve_torch_model(getattr(p, "model", None)))
+        self.announce_chunk(chunk_idx, int(range_1[0]), int(range_1[1]))
 
     def chunk_store(self) -> ChunkStore | MemoryChunkStore:
         """Chunk files of the run, or VGGT-Long's in-memory ``temp_storage`` when the host
