@@ -194,6 +194,17 @@ def main(argv=None) -> int:
     return 0
 
 
+def _per_seed_change(sub: list[dict], variant: str, against: str) -> list[float]:
+    """ATE(variant) / ATE(against) - 1 for every seed that ran both (first run of each)."""
+    ch = []
+    for seed in sorted({r["seed"] for r in sub}):
+        a = [r["ate"] for r in sub if r["variant"] == against and r["seed"] == seed]
+        b = [r["ate"] for r in sub if r["variant"] == variant and r["seed"] == seed]
+        if a and b:
+            ch.append(b[0] / a[0] - 1.0)
+    return ch
+
+
 def summarise(rows: list[dict]) -> dict:
     out: dict = {}
     keys = sorted({(r["host"], r["seq"]) for r in rows})
@@ -205,24 +216,14 @@ def summarise(rows: list[dict]) -> dict:
             if v:
                 cell[name] = {"mean": float(np.mean(v)), "std": float(np.std(v)), "n": len(v)}
         for clean, false in (("host+LC", "host+LC false loop"), ("SGIA+LC SGIA edges", "SGIA+LC false loop")):
-            ch = []
-            for seed in sorted({r["seed"] for r in sub}):
-                a = [r["ate"] for r in sub if r["variant"] == clean and r["seed"] == seed]
-                b = [r["ate"] for r in sub if r["variant"] == false and r["seed"] == seed]
-                if a and b:
-                    ch.append(b[0] / a[0] - 1.0)
+            ch = _per_seed_change(sub, false, clean)
             if ch:
                 cell[f"false loop change {clean}"] = {"mean": float(np.mean(ch)), "max_abs": float(np.max(np.abs(ch)))}
         for key in ("host_loop_align_ms_per_edge", "sgia_loop_ms_per_edge", "pose_graph_ms_per_edge"):
             v = [r[key] for r in sub if r.get(key) is not None]
             cell[key] = float(np.median(v)) if v else None
         for with_lc, alone in AGAINST_ALONE:
-            ch = []
-            for seed in sorted({r["seed"] for r in sub}):
-                a = [r["ate"] for r in sub if r["variant"] == alone and r["seed"] == seed]
-                b = [r["ate"] for r in sub if r["variant"] == with_lc and r["seed"] == seed]
-                if a and b:
-                    ch.append(b[0] / a[0] - 1.0)
+            ch = _per_seed_change(sub, with_lc, alone)
             if ch:
                 cell[f"vs alone {with_lc}"] = {"mean": float(np.mean(ch)), "worst": float(np.max(ch))}
         locked = [r for r in sub if (r.get("loop_graph") or {}).get("optimizer") == "locked"]
