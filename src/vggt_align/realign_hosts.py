@@ -32,8 +32,10 @@ from typing import Any, Callable, Iterator, Sequence
 import numpy as np
 from tqdm import tqdm
 
+from chunk_adapters.align.irls import prime_overlap_medians
 from chunk_adapters.align.loop_closure import parse_loop_chunk_filename
 from chunk_adapters.core.hookspecs import hookimpl
+from chunk_adapters.core.prediction import ChunkPrediction
 from chunk_adapters.core.records import Ledger
 from chunk_adapters.core.sim3 import Sim3
 from chunk_adapters.core.trajectory import Trajectory
@@ -247,8 +249,12 @@ def run_vggt_long(run: ChunkRun, work_dir: Path, options: HostOptions, session: 
     pipeline.temp_storage = run.storage
     if loop_dir is not None:
         pipeline.result_loop_dir = str(loop_dir)
-    with session.attached(pipeline):
-        pipeline.run()
+    run.warm_with(_overlap_medians(run))
+    try:
+        with session.attached(pipeline):
+            pipeline.run()
+    finally:
+        run.warm_with(None)
     fallbacks = {int(f["pair"]): f for f in pipeline.align_fallbacks}
     for rec in session.ledger.pair_list():
         fb = fallbacks.get(rec.index)
@@ -256,6 +262,18 @@ def run_vggt_long(run: ChunkRun, work_dir: Path, options: HostOptions, session: 
         rec.host_note = None if fb is None else fb["reason"]
     return HostRun(trajectory=Trajectory(pipeline.camera_poses()), intrinsics=pipeline.frame_intrinsics(),
                    pose_layout="vggt_long", chunk_transforms=_chunk_transforms(pipeline.sim3_list), pipeline=pipeline)
+
+
+def _overlap_medians(run: ChunkRun) -> Callable[[int, dict], None]:
+    """For the read-ahead thread: chunk i's overlap medians (VGGT-Long's pair threshold takes
+    them of the first and last ``overlap`` frames) while the pair before it is aligned."""
+    last = run.n_chunks - 1
+
+    def warm(i: int, d: dict) -> None:
+        conf = ChunkPrediction.from_vggt_long(d, validate=False).conf   # the view the host's loop cuts
+        prime_overlap_medians(conf, run.overlap, head=i > 0, tail=i < last)
+
+    return warm
 
 
 def _chunk_transforms(accumulated: Sequence) -> list[Sim3]:

@@ -48,14 +48,17 @@ host's and not the default.
 from __future__ import annotations
 
 import logging
+import threading
 import weakref
 from collections import OrderedDict
 
 import numpy as np
 
+from chunk_adapters.align import irls_split
 from chunk_adapters.align.irls_seq32 import SequentialFloat32Engine, finish_fit, gather_rows
 from chunk_adapters.align.irls_config import (ALIGN_METHODS, IRLS_DEFAULTS, SCALE_RULES, IRLSConfig,  # noqa: F401
                                               irls_config_from_host)
+from chunk_adapters.core.pixel_kernels import count_and_gather
 from chunk_adapters.core.prediction import finite_points
 from chunk_adapters.core.sim3 import Sim3
 
@@ -72,6 +75,7 @@ __all__ = [
 #: view starts, shape, strides) -> median.  The host's alignment and the hook adapter cut the
 #: same overlap of the same pair; the second pays nothing.
 _MEDIANS: "OrderedDict[tuple, tuple]" = OrderedDict()
+_MEDIANS_LOCK = threading.Lock()            # the read-ahead thread primes it (prime_overlap_medians)
 
 
 def exact_median(a: np.ndarray):
@@ -100,8 +104,12 @@ def exact_median(a: np.ndarray):
     hi = sample[min(m - 1, ks[-1] * m // n + margin)]
     if lo <= 0 <= hi:
         return np.median(a)
-    below = int(np.count_nonzero(v < lo))
-    inside = v[(v >= lo) & (v <= hi)]
+    got = count_and_gather(v, lo, hi)          # one compiled pass where numba is installed
+    if got is None:
+        below = int(np.count_nonzero(v < lo))
+        inside = v[(v >= lo) & (v <= hi)]
+    else:
+        below, inside = got
     if not (below <= ks[0] and ks[-1] < below + inside.size):
         return np.median(a)
     part = np.partition(inside, [k - below for k in ks])
@@ -116,14 +124,32 @@ def _median(a: np.ndarray):
     if not (isinstance(base, np.ndarray) and base.base is None and not base.flags.writeable):
         return exact_median(a)
     key = (id(base), a.__array_interface__["data"][0] - base.__array_interface__["data"][0], a.shape, a.strides)
-    hit = _MEDIANS.get(key)
+    with _MEDIANS_LOCK:
+        hit = _MEDIANS.get(key)
     if hit is not None and hit[0]() is base:
         return hit[1]
     value = exact_median(a)                  # a numpy scalar of a's precision, as the host's
-    _MEDIANS[key] = (weakref.ref(base), value)
-    while len(_MEDIANS) > 8:
-        _MEDIANS.popitem(last=False)
+    with _MEDIANS_LOCK:
+        _MEDIANS[key] = (weakref.ref(base), value)
+        while len(_MEDIANS) > 8:
+            _MEDIANS.popitem(last=False)
     return value
+
+
+def prime_overlap_medians(conf: np.ndarray, overlap: int, head: bool = True, tail: bool = True) -> None:
+    """Take (and remember) the medians :func:`conf_threshold_rule` will ask of a read-only
+    chunk's confidences: its first ``overlap`` frames (``head``, the pair before it) and its
+    last ``overlap`` frames (``tail``, the pair after it).  Meant for a thread reading chunks
+    ahead of the alignment (see :meth:`chunk_adapters.io.chunk_run.ChunkRun.warm_with`); the
+    values are those ``np.median`` gives.  ``conf``: (F,H,W), F > ``overlap``."""
+    c = np.asarray(conf)
+    n = int(overlap)
+    if c.ndim < 1 or not 1 <= n <= c.shape[0]:
+        return
+    if head:
+        _median(c[:n])
+    if tail:
+        _median(c[c.shape[0] - n:])
 
 
 def conf_threshold_rule(conf1: np.ndarray, conf2: np.ndarray) -> float:
@@ -549,10 +575,18 @@ def _rows_alignment(point_map1, conf1, point_map2, conf2, conf_threshold, mask, 
         return None                     # unequal frame counts, odd shapes: the general path (and its errors)
     if mask is not None and np.asarray(mask).size != c1.size:
         return None
-    got = gather_rows(p1, c1, p2, c2, conf_threshold, mask)
-    if got is None:
-        return None
-    rows, w0 = got
+    split = None
+    if irls_split.available():
+        ws = irls_split.workspace()
+        split = irls_split.gather_split(p1, c1, p2, c2, conf_threshold, mask, out=ws.rows(c1.size))
+    if split is not None:
+        src, dst, w0 = split
+    else:
+        got = gather_rows(p1, c1, p2, c2, conf_threshold, mask)
+        if got is None:
+            return None
+        rows, w0 = got
+        src, dst = rows[3:], rows[:3]   # src: chunk b, dst: chunk a
     n = w0.shape[0]
     if n <= EXACT_SUM_MAX:
         return None                     # small: the exact reference engine on (N,3) arrays
@@ -560,6 +594,9 @@ def _rows_alignment(point_map1, conf1, point_map2, conf2, conf_threshold, mask, 
               "sim3" if cfg.using_sim3 else "se3")
     if not w0.sum() >= 1e-6:
         raise ValueError("Total weight too small for meaningful estimation")
-    E = SequentialFloat32Engine(None, None, w0, rows=rows[3:] + rows[:3])   # src: chunk b, dst: chunk a
+    if split is not None:
+        E = irls_split.SplitFloat32Engine(src, dst, w0, workspace=ws)
+    else:
+        E = SequentialFloat32Engine(None, None, w0, rows=src + dst)
     s, R, t = _irls(E, cfg.delta, cfg.max_iters, cfg.tol, cfg.using_sim3, cfg.scale_rule)
     return Sim3(s, R, t)

@@ -16,6 +16,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
+from chunk_adapters.core.pixel_kernels import weighted_point_sums
 from chunk_adapters.core.prediction import ChunkPrediction, finite_points
 
 __all__ = ["Overlap", "ThresholdRule", "MaskRule", "no_threshold"]
@@ -128,8 +129,13 @@ class Overlap:
         if side not in ("a", "b"):
             raise ValueError(f"side must be 'a' or 'b', got {side!r}")
         n = self.num_frames
-        m = self.valid_mask()
         points = self.points_a if side == "a" else self.points_b
+        mask = None if self.mask is None else np.asarray(self.mask, dtype=bool)[:n]
+        got = weighted_point_sums(self.points_a[:n], self.points_b[:n], self.conf_a[:n], self.conf_b[:n],
+                                  self.conf_threshold, mask, side)   # one compiled pass, no gathers
+        if got is not None and got[0] > 0 and np.isfinite(got[1]) and got[1] > 0:
+            return got[2] / got[1]
+        m = self.valid_mask()
         idx = np.flatnonzero(m)               # gathers by flat index: the same points, in order, ~10x faster
         pts = np.take(np.asarray(points[:n]).reshape(-1, 3), idx, axis=0).astype(np.float64)
         if pts.shape[0] == 0:

@@ -20,6 +20,7 @@ import numpy as np
 __all__ = [
     "ChunkValidationError",
     "ChunkPrediction",
+    "all_finite",
     "finite_ratio",
     "finite_points",
     "is_absent",
@@ -30,10 +31,26 @@ class ChunkValidationError(ValueError):
     """A chunk's arrays are malformed; the message names the field and the value."""
 
 
+def all_finite(a: np.ndarray) -> bool:
+    """Whether every entry of ``a`` is finite (True for an empty or integer array).
+
+    One pass: a NaN or an infinity makes the sum non-finite, so a finite sum proves every
+    entry finite; only a non-finite sum (a NaN/inf, or an overflow) looks at each entry."""
+    a = np.asarray(a)
+    if a.size == 0 or a.dtype.kind not in "fc":
+        return True
+    with np.errstate(all="ignore"):
+        if np.isfinite(np.sum(a)):
+            return True
+    return bool(np.isfinite(a).all())
+
+
 def finite_ratio(a: np.ndarray) -> float:
     """Fraction of finite entries of ``a`` (1.0 for an empty array)."""
     a = np.asarray(a)
-    return float(np.isfinite(a).mean()) if a.size else 1.0
+    if all_finite(a):
+        return 1.0
+    return float(np.isfinite(a).mean())
 
 
 def finite_points(points: np.ndarray) -> np.ndarray:
@@ -182,17 +199,19 @@ class ChunkPrediction:
             if bad_c > max_nonfinite_ratio:
                 raise ChunkValidationError(
                     f"conf: {bad_c:.1%} of values are NaN/inf (limit {max_nonfinite_ratio:.0%})")
-        with np.errstate(invalid="ignore"):
-            neg = conf < 0
-        n_neg = int(np.count_nonzero(neg))
-        if n_neg:
-            raise ChunkValidationError(
-                f"conf: {n_neg} of {conf.size} values are negative (min {float(np.min(conf[neg])):.6g}); "
-                f"confidences must be >= 0 (VGGT's are >= 1)"
-            )
+        conf_finite = all_finite(conf)       # the usual case: min and max answer both checks below
+        if not (conf_finite and (conf.size == 0 or conf.min() >= 0)):
+            with np.errstate(invalid="ignore"):
+                neg = conf < 0
+            n_neg = int(np.count_nonzero(neg))
+            if n_neg:
+                raise ChunkValidationError(
+                    f"conf: {n_neg} of {conf.size} values are negative (min {float(np.min(conf[neg])):.6g}); "
+                    f"confidences must be >= 0 (VGGT's are >= 1)"
+                )
         if require_usable:
-            finite_c = conf[np.isfinite(conf)]
-            if finite_c.size and not np.any(finite_c > 0):
+            finite_c = conf if conf_finite else conf[np.isfinite(conf)]
+            if finite_c.size and not finite_c.max() > 0:
                 raise ChunkValidationError(
                     f"conf: no pixel has a positive confidence (all {finite_c.size} finite values are 0)")
         finite_pose = np.isfinite(poses).all(axis=(1, 2))

@@ -128,6 +128,14 @@ class ChunkRun:
         if errors:
             raise errors[min(errors)]
 
+    def warm_with(self, fn: Callable[[int, dict], None] | None) -> None:
+        """Streaming: call ``fn(i, chunk dict)`` for every chunk read from now on, in the
+        read-ahead thread, right after the chunk's checks (e.g. to take medians the next pair
+        will need while the current pair is aligned).  ``fn`` may only fill caches keyed by
+        the arrays' values: a failure is logged and ignored.  No effect on a run held in memory."""
+        if self._reader is not None:
+            self._reader.warm = fn
+
     def keys_set(self, index: int) -> tuple[str, ...]:
         """The keys of chunk ``index``'s dict whose value is not None (known from the scan)."""
         return self.storage[f"chunk_{index}"].keys_set()
@@ -165,6 +173,7 @@ class _Reader:
         self.index: dict[int, dict | None] = {}
         self.errors: dict[int, ChunkFileError] = {}
         self.check = None                      # check(i, d): raises ChunkFileError (streaming)
+        self.warm = None                       # warm(i, d): fills caches of the chunk's values (streaming)
         self.checked: set[int] = set()
         self.lru: "OrderedDict[int, dict]" = OrderedDict()
         self._pending: dict[int, Future] = {}
@@ -216,6 +225,12 @@ class _Reader:
                 self.errors.setdefault(i, exc)
                 raise
             self.checked.add(i)
+            if self.warm is not None:
+                try:
+                    self.warm(i, d)
+                except Exception as exc:  # noqa: BLE001 - a cache left cold costs time, never the run
+                    log.warning("warming chunk %d's caches failed (%s: %s); they are computed when used",
+                                i, type(exc).__name__, exc)
         return d
 
     def _prefetch(self, i: int) -> None:
@@ -343,9 +358,17 @@ def infer_overlap(per_pair: list[set[int] | None], files: list[Path]) -> tuple[i
 
 
 # --------------------------------------------------------------------------- consistency
+#: At most this many confidences (a fixed stride through the array) decide a chunk's confidence scale.
+CONF_SAMPLE = 1 << 16
+
+
 def _conf_scale(conf: np.ndarray) -> tuple[float, bool] | None:
-    """(median of the positive finite confidences, whether they are VGGT-style >= 1), or None."""
-    c = np.asarray(conf, dtype=np.float32).ravel()
+    """(median of the positive finite confidences, whether they are VGGT-style >= 1: their 1st
+    percentile at least 0.999), or None; both taken on a fixed-stride sample of at most
+    :data:`CONF_SAMPLE` values (a 10x factor and a 1 % tail need no more; every value would
+    cost two partitions of the whole chunk per file)."""
+    c = np.asarray(conf).reshape(-1)
+    c = np.asarray(c[::max(1, c.size // CONF_SAMPLE)], dtype=np.float32)
     with np.errstate(invalid="ignore"):
         c = c[np.isfinite(c) & (c > 0)]
     if c.size == 0:
@@ -468,6 +491,34 @@ def _images(reader: _Reader, i: int, frames: slice | None = None) -> np.ndarray 
     return value if frames is None else value[frames]
 
 
+#: The streamed overlap check compares, per frame, one in :data:`IMAGE_SAMPLE_EVERY` blocks of
+#: :data:`IMAGE_SAMPLE_BLOCK` values of the cached images (a quarter of the file's pages).
+IMAGE_SAMPLE_BLOCK = 1024
+IMAGE_SAMPLE_EVERY = 4
+
+
+def _sampled_images(reader: _Reader, i: int, frames: slice) -> np.ndarray | None:
+    """``frames`` of chunk i's cached ``images``, each frame's values in blocks of
+    :data:`IMAGE_SAMPLE_BLOCK` of which every :data:`IMAGE_SAMPLE_EVERY`-th is kept, copied
+    from the file's mapping (only those pages are read); (frames, kept values) float32."""
+    idx = reader.index.get(i)
+    value = reader.loader(reader.files[i]).get("images") if idx is None else idx.get("images")
+    if value is None or is_absent(value):
+        return None
+    mapped = value.memmap() if isinstance(value, ArrayRef) else np.asarray(value)
+    try:
+        sel = mapped[frames]
+        nf = sel.shape[0]
+        flat = sel.reshape(nf, -1)
+        b = IMAGE_SAMPLE_BLOCK
+        usable = flat.shape[1] // b * b
+        if usable == 0:
+            return np.array(flat, dtype=np.float32)
+        return np.array(flat[:, :usable].reshape(nf, -1, b)[:, ::IMAGE_SAMPLE_EVERY], dtype=np.float32)
+    finally:
+        del mapped
+
+
 def _scan_streamed(files: list[Path], reader: _Reader) -> tuple[list[int], list, dict]:
     """Index every file (structure, shapes, camera poses, intrinsics: a few kB each) and
     infer the overlap from the first pair's images; the values of each chunk are checked when
@@ -525,10 +576,13 @@ def _stream_check(files: list[Path], reader: _Reader, ref: dict, overlap: int, p
                 reader.full_dict(0)
             _check_same_run(p, files[0], chunk, ref)
         if i > 0 and (i - 1) not in pair_checked and chunk.images is not None:
-            prev = _images(reader, i - 1, slice(-overlap, None))
-            if prev is not None:   # read copies of both overlaps (touching the mapped images would keep them resident)
-                cur = np.asarray(_images(reader, i, slice(0, overlap)), dtype=np.float32)
-                if prev.shape != cur.shape or not np.abs(prev - cur).max() <= IMAGE_ATOL:
+            # a sample of both overlaps (a mixed folder differs nearly everywhere), copied from
+            # short-lived mappings: the images are neither read whole nor kept resident
+            prev = _sampled_images(reader, i - 1, slice(-overlap, None))
+            if prev is not None:
+                cur = _sampled_images(reader, i, slice(0, overlap))
+                if cur is None or prev.shape != cur.shape or not (np.array_equal(prev, cur)
+                                                                  or np.abs(prev - cur).max() <= IMAGE_ATOL):
                     raise ChunkFileError(
                         f"chunk file {p}: its first {overlap} frames are not the last {overlap} of {files[i - 1].name} "
                         f"(cached 'images'), while the first chunks of the folder overlap by {overlap}: the chunk "

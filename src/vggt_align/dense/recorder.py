@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 
 from chunk_adapters.core.hookspecs import hookimpl
+from chunk_adapters.core.pixel_kernels import confident_pair_pixels
 from chunk_adapters.core.prediction import ChunkPrediction, finite_points
 from vggt_align.dense.host_rules import confidence_threshold, confident_mask
 
@@ -102,20 +103,25 @@ class DenseRecorder:
     def add_seam(self, pair: int, chunk_a: ChunkPrediction, chunk_b: ChunkPrediction, overlap) -> SeamSample:
         """Sample the pixels of the pair's shared frames that both chunks keep by the rule's
         confidence test (each chunk's own ``mean(conf) * conf_coef``), finite in both."""
-        keep = (confident_mask(overlap.conf_a, self._threshold(chunk_a.conf))
-                & confident_mask(overlap.conf_b, self._threshold(chunk_b.conf)))
-        flat = np.flatnonzero(keep.reshape(-1))
-        # gathered in the maps' own dtype (np.take: one pass), widened only once sampled
-        pa = np.take(np.asarray(overlap.points_a).reshape(-1, 3), flat, axis=0)
-        pb = np.take(np.asarray(overlap.points_b).reshape(-1, 3), flat, axis=0)
-        finite = finite_points(pa) & finite_points(pb)
-        if not finite.all():
-            flat, pa, pb = flat[finite], pa[finite], pb[finite]
+        th_a, th_b = self._threshold(chunk_a.conf), self._threshold(chunk_b.conf)
+        flat_a = np.asarray(overlap.points_a).reshape(-1, 3)
+        flat_b = np.asarray(overlap.points_b).reshape(-1, 3)
+        flat = confident_pair_pixels(overlap.conf_a, overlap.conf_b, th_a, th_b, overlap.points_a, overlap.points_b)
+        if flat is None:            # numpy: the confident pixels, then the finite ones among them
+            keep = confident_mask(overlap.conf_a, th_a) & confident_mask(overlap.conf_b, th_b)
+            flat = np.flatnonzero(keep.reshape(-1))
+            # gathered in the maps' own dtype (np.take: one pass), widened only once sampled
+            pa = np.take(flat_a, flat, axis=0)
+            pb = np.take(flat_b, flat, axis=0)
+            finite = finite_points(pa) & finite_points(pb)
+            if not finite.all():
+                flat = flat[finite]
         n = flat.size
         if n > self.seam_samples:
             rng = np.random.default_rng([self.seed, int(pair), 1])
-            sel = np.sort(rng.choice(n, size=self.seam_samples, replace=False))
-            pa, pb = pa[sel], pb[sel]
+            flat = flat[np.sort(rng.choice(n, size=self.seam_samples, replace=False))]
+        pa = np.take(flat_a, flat, axis=0)       # only the sampled pixels are gathered
+        pb = np.take(flat_b, flat, axis=0)
         # kept in the maps' dtype (float32: half the memory of float64 per seam, for every seam of
         # a long run); widened where they are mapped (dense.seams)
         pa = np.ascontiguousarray(pa)

@@ -1,0 +1,118 @@
+"""One-pass selections over a pair's overlap pixels, compiled with numba where it is installed.
+
+numba is an optional accelerator (the ``accel`` and ``dev`` extras), never a requirement: each
+function here returns None when the compiled kernels are not available (numba missing, failing
+to compile, or ``VGGT_ALIGN_NO_NUMBA=1``), and its caller then takes its numpy path, which
+gives the same answer.  The kernels themselves are in :mod:`chunk_adapters.core.pixel_kernels_numba`.
+
+* :func:`count_and_gather`: how many values lie below ``lo`` and those in ``[lo, hi]``, in
+  order (the bracket pass of an exact median);
+* :func:`confident_pair_pixels`: the flat indices of the pixels both chunks keep by the hosts'
+  point rule (``conf >= threshold`` and ``conf > 1e-5`` in each) whose points are finite in both;
+* :func:`weighted_point_sums`: over the pixels above a confidence threshold in both chunks and
+  finite in both (a host's alignment pixels), ``sum w`` and ``sum w x`` of one side's points with
+  ``w = sqrt(conf_a * conf_b)``, in float64.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+__all__ = ["kernels_enabled", "count_and_gather", "confident_pair_pixels", "weighted_point_sums"]
+
+_MODULE = None      # the compiled module once imported, False when it cannot be used
+
+
+def numba_disabled() -> bool:
+    """Whether ``VGGT_ALIGN_NO_NUMBA`` asks for the numpy paths (any value but '' and '0')."""
+    return os.environ.get("VGGT_ALIGN_NO_NUMBA", "").strip() not in ("", "0")
+
+
+def _kernels():
+    global _MODULE
+    if _MODULE is None:
+        _MODULE = False
+        if numba_disabled():
+            return None
+        try:
+            from chunk_adapters.core import pixel_kernels_numba
+            _MODULE = pixel_kernels_numba
+        except Exception as exc:  # ImportError, or numba failing on this machine
+            if not isinstance(exc, ImportError):
+                log.warning("numba pixel kernels unavailable (%s: %s); the numpy paths are used",
+                            type(exc).__name__, exc)
+    return _MODULE or None
+
+
+def kernels_enabled() -> bool:
+    """Whether the compiled kernels are used."""
+    return _kernels() is not None
+
+
+def _flat(a: np.ndarray, dtype=None) -> np.ndarray:
+    a = np.asarray(a)
+    return np.ascontiguousarray(a.reshape(-1) if dtype is None else a.reshape(-1).astype(dtype, copy=False))
+
+
+def count_and_gather(values: np.ndarray, lo, hi) -> tuple[int, np.ndarray] | None:
+    """``(count(values < lo), values[(values >= lo) & (values <= hi)])`` in one pass, the
+    gathered values in the array's order and dtype; None without the kernels or for a
+    non-float array.  ``values``: any shape (read flat, C order)."""
+    k = _kernels()
+    v = np.asarray(values)
+    if k is None or v.dtype not in (np.float32, np.float64):
+        return None
+    v = _flat(v)
+    out = np.empty(v.shape[0], dtype=v.dtype)
+    below, n = k.count_and_gather(v, v.dtype.type(lo), v.dtype.type(hi), out)
+    return int(below), out[:n].copy() if n < out.shape[0] // 2 else out[:n]
+
+
+def _float32_pair(*arrays: np.ndarray) -> bool:
+    return all(np.asarray(a).dtype == np.float32 for a in arrays)
+
+
+def confident_pair_pixels(conf_a: np.ndarray, conf_b: np.ndarray, threshold_a, threshold_b,
+                          points_a: np.ndarray, points_b: np.ndarray) -> np.ndarray | None:
+    """Flat indices (C order, int64) of the pixels with ``conf_a >= threshold_a``,
+    ``conf_a > 1e-5``, ``conf_b >= threshold_b``, ``conf_b > 1e-5`` (float32 comparisons) and
+    both points finite (``isfinite((x + y) + z)``); None without the kernels or for inputs other
+    than float32.  ``conf_*``: (O,H,W); ``points_*``: (O,H,W,3), pixel for pixel."""
+    k = _kernels()
+    if k is None or not _float32_pair(conf_a, conf_b, points_a, points_b):
+        return None
+    ca, cb = _flat(conf_a), _flat(conf_b)
+    pa = np.ascontiguousarray(np.asarray(points_a).reshape(-1, 3))
+    pb = np.ascontiguousarray(np.asarray(points_b).reshape(-1, 3))
+    if not (ca.shape[0] == cb.shape[0] == pa.shape[0] == pb.shape[0]):
+        return None
+    out = np.empty(ca.shape[0], dtype=np.int64)
+    n = k.confident_pair_pixels(ca, cb, np.float32(threshold_a), np.float32(threshold_b), pa, pb, out)
+    return out[:n].copy()
+
+
+def weighted_point_sums(points_a: np.ndarray, points_b: np.ndarray, conf_a: np.ndarray, conf_b: np.ndarray,
+                        threshold: float, mask: np.ndarray | None, side: str) -> tuple[int, float, np.ndarray] | None:
+    """Over the pixels with ``conf_a > threshold`` and ``conf_b > threshold`` (float32
+    comparisons: numpy 2 rounds a Python float threshold to the array's float32), ``mask`` where given, and both points finite: ``(count, sum w, sum w p)``
+    with ``w = float64(sqrt(max(conf_a, 0) * max(conf_b, 0)))`` (the product and root in
+    float32) and ``p`` the float64 points of ``side`` ('a' or 'b'), summed in pixel order;
+    None without the kernels or for inputs other than float32.  Shapes as
+    :func:`confident_pair_pixels`; ``mask``: (O,H,W) bool."""
+    k = _kernels()
+    if k is None or not _float32_pair(conf_a, conf_b, points_a, points_b):
+        return None
+    ca, cb = _flat(conf_a), _flat(conf_b)
+    pa = np.ascontiguousarray(np.asarray(points_a).reshape(-1, 3))
+    pb = np.ascontiguousarray(np.asarray(points_b).reshape(-1, 3))
+    m = np.ones(1, dtype=np.bool_) if mask is None else _flat(mask, np.bool_)
+    if not (ca.shape[0] == cb.shape[0] == pa.shape[0] == pb.shape[0]) or (mask is not None and m.shape[0] != ca.shape[0]):
+        return None
+    out = np.zeros(4, dtype=np.float64)
+    n = k.weighted_point_sums(pa, pb, ca, cb, np.float32(threshold), m, mask is not None, side == "a", out)
+    return int(n), float(out[0]), out[1:].copy()

@@ -1,0 +1,84 @@
+"""Compiled kernels of :mod:`chunk_adapters.core.pixel_kernels` (imported only with numba installed).
+
+No ``fastmath``: every comparison and float32 product rounds as numpy's does, so each kernel
+selects exactly the pixels (and, for the float32 values it returns, exactly the values) of the
+numpy expression it replaces.
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+__all__ = ["count_and_gather", "confident_pair_pixels", "weighted_point_sums"]
+
+_F = dict(cache=True, nogil=True, error_model="numpy")
+
+
+@numba.njit(**_F)
+def count_and_gather(v, lo, hi, out):  # pragma: no cover - compiled
+    """``below = count(v < lo)``; ``out[:k] = v[lo <= v <= hi]`` in order.  Returns (below, k)."""
+    below = 0
+    k = 0
+    for i in range(v.shape[0]):     # branch-free: the comparisons are data-dependent coin flips
+        x = v[i]
+        below += x < lo
+        out[k] = x
+        k += (x >= lo) & (x <= hi)
+    return below, k
+
+
+@numba.njit(**_F)
+def confident_pair_pixels(ca, cb, ta, tb, pa, pb, out):  # pragma: no cover - compiled
+    """Indices i with ``ca[i] >= ta``, ``ca[i] > 1e-5``, the same for ``cb``/``tb``, and
+    ``(x + y) + z`` finite for ``pa[i]`` and ``pb[i]`` (float32), written to ``out``; returns how many."""
+    eps = np.float32(1e-5)
+    k = 0
+    for i in range(ca.shape[0]):
+        a = ca[i]
+        b = cb[i]
+        keep = (a >= ta) & (a > eps) & (b >= tb) & (b > eps)
+        keep &= np.isfinite((pa[i, 0] + pa[i, 1]) + pa[i, 2]) & np.isfinite((pb[i, 0] + pb[i, 1]) + pb[i, 2])
+        out[k] = i                  # branch-free: written always, kept by advancing k
+        k += keep
+    return k
+
+
+@numba.njit(**_F)
+def weighted_point_sums(pa, pb, ca, cb, thr, mask, use_mask, side_a, out):  # pragma: no cover - compiled
+    """Over i with ``ca[i] > thr``, ``cb[i] > thr``, ``mask[i]`` (with ``use_mask``) and both
+    points finite: ``out = [sum w, sum w x, sum w y, sum w z]`` (float64, in order) of side a's
+    points (``side_a``) or b's, ``w = float64(sqrt(max(ca, 0) * max(cb, 0)))`` (float32 product
+    and root).  Returns the number of pixels."""
+    zero = np.float32(0.0)
+    n = 0
+    sw = 0.0
+    sx = 0.0
+    sy = 0.0
+    sz = 0.0
+    for i in range(ca.shape[0]):
+        a = ca[i]
+        b = cb[i]
+        ax = pa[i, 0]
+        ay = pa[i, 1]
+        az = pa[i, 2]
+        bx = pb[i, 0]
+        by = pb[i, 1]
+        bz = pb[i, 2]
+        keep = (a > thr) & (b > thr) & (mask[i] | (not use_mask))
+        keep &= np.isfinite((ax + ay) + az) & np.isfinite((bx + by) + bz)
+        # branch-free: a pixel not kept adds +0.0 (a sum plus 0.0 is the same sum)
+        w = np.float64(np.sqrt(max(a, zero) * max(b, zero))) if keep else 0.0
+        x = np.float64(ax if side_a else bx) if keep else 0.0
+        y = np.float64(ay if side_a else by) if keep else 0.0
+        z = np.float64(az if side_a else bz) if keep else 0.0
+        sx += w * x
+        sy += w * y
+        sz += w * z
+        sw += w
+        n += keep
+    out[0] = sw
+    out[1] = sx
+    out[2] = sy
+    out[3] = sz
+    return n
