@@ -7,6 +7,8 @@ read floor of the same run:
 * **read floor**: ``np.load`` of every chunk file once, nothing else;
 * **realign host**: ``vggt-align realign DIR --no-sgia`` (VGGT-Long's IRLS, numba path);
 * **realign SGIA**: ``vggt-align realign DIR --sgia`` (the global solve);
+* **realign host, one IRLS core**: the host row with ``VGGT_ALIGN_IRLS_THREADS=1`` (the
+  float32 IRLS on the calling thread only: what the second core adds, side by side);
 * **realign writing PLYs**: ``--no-sgia`` with the host's point clouds (``pcd/{i}_pcd.ply``,
   ``combined_pcd.ply``); only when realign can write them (``--no-pcd`` in its options,
   issue #19), else the row is skipped with the reason;
@@ -55,6 +57,7 @@ GiB = 1024 ** 3
 # --------------------------------------------------------------------------- child side
 def _child(spec: dict) -> dict:
     """Run one measurement in this process; return seconds and peak RSS (bytes)."""
+    os.environ.update(spec.get("env", {}))
     t0 = time.perf_counter()
     if spec["kind"] == "read":
         files = sorted(Path(spec["cache"]).glob("chunk_*.npy"), key=lambda p: int(p.stem.split("_")[1]))
@@ -119,7 +122,9 @@ def _rows(pcd: bool) -> dict[str, dict]:
     no_pcd = ["--no-pcd"] if pcd else []
     rows = {"read floor": {"kind": "read"},
             "realign host (--no-sgia)": {"kind": "realign", "args": ["--no-sgia", *no_pcd]},
-            "realign SGIA (--sgia, global)": {"kind": "realign", "args": ["--sgia", *no_pcd]}}
+            "realign SGIA (--sgia, global)": {"kind": "realign", "args": ["--sgia", *no_pcd]},
+            "realign host, one IRLS core (VGGT_ALIGN_IRLS_THREADS=1)": {
+                "kind": "realign", "args": ["--no-sgia", *no_pcd], "env": {"VGGT_ALIGN_IRLS_THREADS": "1"}}}
     if pcd:
         rows["realign writing PLYs (--no-sgia, point clouds)"] = {"kind": "realign", "args": ["--no-sgia"]}
     return rows

@@ -134,3 +134,38 @@ def test_alignment_of_point_maps_is_the_single_core_one(monkeypatch):
     s1, R1, t1 = irls.weighted_align_point_maps(p1, c1, p2, c2, conf_threshold=0.5, config=cfg)
     assert s1 == s2 and np.array_equal(R1, R2) and np.array_equal(t1, t2)
     assert abs(s2 - 1 / 1.3) < 1e-3
+
+
+def test_the_loop_skips_the_fit_it_would_discard_and_returns_the_same(monkeypatch):
+    """The host stops on an unchanged Huber error whatever the new fit: asking the engine for
+    the error first (step_error) and the fit only when the loop goes on gives the same result."""
+    src, dst, w = _problem(irls.EXACT_SUM_MAX * 2 + 11, seed=4)
+
+    class Eager:                        # the engine seen through the one-call protocol only
+        def __init__(self, inner):
+            self.inner = inner
+
+        def first_fit(self, *a):
+            return self.inner.first_fit(*a)
+
+        def step(self, *a):
+            return self.inner.step(*a)
+
+        raw = staticmethod(irls_split.SplitFloat32Engine.raw)
+
+    fits = {"lazy": 0, "eager": 0}
+    results = {}
+    for mode in ("lazy", "eager"):
+        E = irls_split.SplitFloat32Engine(_rows(src), _rows(dst), w)
+        real = E._fit
+
+        def counting(*a, _mode=mode, _real=real):
+            fits[_mode] += 1
+            return _real(*a)
+
+        monkeypatch.setattr(E, "_fit", counting)
+        results[mode] = irls._irls(E if mode == "lazy" else Eager(E), 0.1, 30, 1e-7, True, "spread")
+    assert results["lazy"][0] == results["eager"][0]
+    assert np.array_equal(results["lazy"][1], results["eager"][1])
+    assert np.array_equal(results["lazy"][2], results["eager"][2])
+    assert fits["lazy"] == fits["eager"] - 1          # it stopped on the error: one fit fewer

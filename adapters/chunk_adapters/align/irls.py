@@ -513,8 +513,15 @@ def _irls(E, delta: float, max_iters: int, tol: float, using_sim3: bool, scale_r
     fit = E.first_fit(using_sim3, scale_rule)
     raw = E.raw(fit)
     prev_error = float("inf")
+    lazy = hasattr(E, "step_error")      # the engine can give a step's error before its fit
     for _ in range(int(max_iters)):
-        new, error = E.step(fit, delta, iterate_sim3, scale_rule)
+        if lazy:
+            error = E.step_error(fit, delta)
+            if abs(prev_error - error) < tol * prev_error:
+                break                    # the host stops here whatever the new fit: it is not computed
+            new = E.step_fit(iterate_sim3, scale_rule)
+        else:
+            new, error = E.step(fit, delta, iterate_sim3, scale_rule)
         raw_new = E.raw(new)
         change = abs(raw_new[0] - raw[0]) + float(np.linalg.norm(raw_new[2] - raw[2]))
         angle = _rotation_angle(raw_new[1], raw[1])

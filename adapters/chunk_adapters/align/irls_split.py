@@ -221,6 +221,13 @@ class SplitFloat32Engine:
 
     def step(self, fit, delta: float, using_sim3: bool, scale_rule: str):
         """(the next fit, the Huber error of ``fit``), as the host's loop computes them."""
+        error = self.step_error(fit, delta)
+        return self.step_fit(using_sim3, scale_rule), error
+
+    def step_error(self, fit, delta: float) -> float:
+        """The first half of :meth:`step`: the residuals of ``fit``, the Huber weights of the
+        next fit (kept for :meth:`step_fit`) and the Huber error of ``fit`` (returned).  The
+        host's loop may stop on that error alone, and then never needs the next fit."""
         s, R, t = fit
         R = np.ascontiguousarray(R, dtype=np.float32)
         t = np.ascontiguousarray(t, dtype=np.float32)
@@ -228,9 +235,14 @@ class SplitFloat32Engine:
         args = (*self.src, *self.dst, self.w0, float(s), R, t, float(delta), C, L)
         h = self.n // 2
         _both(lambda: k.step_range(*args, 0, h), lambda: k.step_range(*args, h, self.n))
-        denom = C.sum() + np.float32(1e-12)          # numpy's sum of the whole array, as the host's
-        total, error = _both(lambda: k.total_chain(C, denom, True), lambda: float(L.sum()))
-        return self._fit(C, total, using_sim3, scale_rule), error
+        self._denom = C.sum() + np.float32(1e-12)     # numpy's sums of the whole arrays, as the host's
+        return float(L.sum())
+
+    def step_fit(self, using_sim3: bool, scale_rule: str):
+        """The second half of :meth:`step`: the fit on the weights of the last :meth:`step_error`."""
+        C = self._combined
+        total = self.k.total_chain(C, self._denom, True)
+        return self._fit(C, total, using_sim3, scale_rule)
 
     @staticmethod
     def raw(fit):
