@@ -146,3 +146,26 @@ def test_a_failing_warm_up_is_logged_and_the_run_goes_on(tmp_path, caplog):
         chunk_run.ChunkRun.warm_with = real
     assert seen and "warming chunk" in caplog.text and "boom" in caplog.text
     assert np.array_equal(got.poses, ref.poses)
+
+
+def test_a_broadcast_array_is_checked_on_its_stored_values():
+    from chunk_adapters.core.prediction import distinct_view
+
+    row = np.array([1.0, 2.0, np.nan], np.float32)
+    wide = np.broadcast_to(row, (1000, 3))
+    view = distinct_view(wide)
+    assert view.shape == (1, 3) and np.shares_memory(view, row)
+    assert not all_finite(wide) and all_finite(np.broadcast_to(np.zeros((), np.float32), (50, 60)))
+    plain = np.arange(6.0).reshape(2, 3)
+    assert distinct_view(plain) is plain
+
+
+def test_image_overlap_inference_confirms_on_every_value():
+    from chunk_adapters.io.chunk_run import _image_overlaps
+
+    rng = np.random.default_rng(7)
+    frames = rng.random((50, 3, 8, 40)).astype(np.float32)
+    prev, cur = frames[:30], frames[20:50].copy()
+    assert _image_overlaps(prev, cur) == {10}
+    cur[0, 1, 5, 3] += 0.5          # a value the sparse sample does not see: the candidate is refused
+    assert _image_overlaps(prev, cur) == set()

@@ -21,6 +21,7 @@ __all__ = [
     "ChunkValidationError",
     "ChunkPrediction",
     "all_finite",
+    "distinct_view",
     "finite_ratio",
     "finite_points",
     "is_absent",
@@ -31,12 +32,22 @@ class ChunkValidationError(ValueError):
     """A chunk's arrays are malformed; the message names the field and the value."""
 
 
+def distinct_view(a: np.ndarray) -> np.ndarray:
+    """``a`` without its broadcast axes (stride 0: every index holds the same values), which
+    have length 1 in the view; the same set of values, each stored entry once."""
+    a = np.asarray(a)
+    if a.ndim == 0 or all(st != 0 for st in a.strides):
+        return a
+    return a[tuple(slice(0, 1) if st == 0 else slice(None) for st in a.strides)]
+
+
 def all_finite(a: np.ndarray) -> bool:
     """Whether every entry of ``a`` is finite (True for an empty or integer array).
 
     One pass: a NaN or an infinity makes the sum non-finite, so a finite sum proves every
-    entry finite; only a non-finite sum (a NaN/inf, or an overflow) looks at each entry."""
-    a = np.asarray(a)
+    entry finite; only a non-finite sum (a NaN/inf, or an overflow) looks at each entry.
+    A broadcast array is checked on its stored entries only (:func:`distinct_view`)."""
+    a = distinct_view(a)
     if a.size == 0 or a.dtype.kind not in "fc":
         return True
     with np.errstate(all="ignore"):
@@ -200,7 +211,7 @@ class ChunkPrediction:
                 raise ChunkValidationError(
                     f"conf: {bad_c:.1%} of values are NaN/inf (limit {max_nonfinite_ratio:.0%})")
         conf_finite = all_finite(conf)       # the usual case: min and max answer both checks below
-        if not (conf_finite and (conf.size == 0 or conf.min() >= 0)):
+        if not (conf_finite and (conf.size == 0 or distinct_view(conf).min() >= 0)):
             with np.errstate(invalid="ignore"):
                 neg = conf < 0
             n_neg = int(np.count_nonzero(neg))
@@ -210,7 +221,7 @@ class ChunkPrediction:
                     f"confidences must be >= 0 (VGGT's are >= 1)"
                 )
         if require_usable:
-            finite_c = conf if conf_finite else conf[np.isfinite(conf)]
+            finite_c = distinct_view(conf) if conf_finite else conf[np.isfinite(conf)]
             if finite_c.size and not finite_c.max() > 0:
                 raise ChunkValidationError(
                     f"conf: no pixel has a positive confidence (all {finite_c.size} finite values are 0)")

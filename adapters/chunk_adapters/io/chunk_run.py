@@ -312,11 +312,12 @@ def _image_overlaps(prev: np.ndarray, cur: np.ndarray) -> set[int]:
     b = np.asarray(cur, dtype=np.float32).reshape(len(cur), -1)
     if a.shape[1] != b.shape[1]:
         return set()
-    first = b[0]
+    cols = slice(None, None, 97)          # a sparse sample of each frame: a necessary condition, cheap
     out = set()
-    for j in np.flatnonzero(np.abs(a - first).max(axis=1) <= IMAGE_ATOL):
-        k = len(a) - int(j)
-        if 1 <= k < len(a) and k <= len(b) and np.abs(a[-k:] - b[:k]).max() <= IMAGE_ATOL:
+    for j in np.flatnonzero(np.abs(a[:, cols] - b[0, cols]).max(axis=1) <= IMAGE_ATOL):
+        k = len(a) - int(j)               # a candidate, confirmed on every value
+        if 1 <= k < len(a) and k <= len(b) and (np.array_equal(a[-k:], b[:k])
+                                                 or np.abs(a[-k:] - b[:k]).max() <= IMAGE_ATOL):
             out.add(k)
     return out
 
