@@ -60,6 +60,19 @@ def test_confident_pair_pixels_is_the_numpy_selection(kernels):
     assert pk.confident_pair_pixels(ca.astype(np.float64), cb, ta, tb, pa, pb) is None
 
 
+def test_confident_chunk_pixels_is_the_numpy_selection(kernels, monkeypatch):
+    from vggt_align.dense.host_rules import confident_pixels
+
+    pa, ca, _, _ = _pair(6)
+    t = np.float32(1.7)
+    expect = np.flatnonzero((confident_mask(ca, t) & np.isfinite(pa.sum(-1))).reshape(-1))
+    got = pk.confident_chunk_pixels(ca, t, pa)
+    assert np.array_equal(got, expect) and 0 < got.size < ca.size
+    assert np.array_equal(confident_pixels(ca, t, pa), expect)
+    monkeypatch.setattr(pk, "_MODULE", False)
+    assert np.array_equal(confident_pixels(ca, t, pa), expect)          # numpy's path: the same pixels
+
+
 @pytest.mark.parametrize("side", ["a", "b"])
 @pytest.mark.parametrize("with_mask", [False, True])
 def test_centroid_with_and_without_the_kernel_agree(kernels, monkeypatch, side, with_mask):

@@ -7,6 +7,8 @@ gives the same answer.  The kernels themselves are in :mod:`chunk_adapters.core.
 
 * :func:`count_and_gather`: how many values lie below ``lo`` and those in ``[lo, hi]``, in
   order (the bracket pass of an exact median);
+* :func:`confident_chunk_pixels`: the flat indices of a chunk's pixels the hosts export
+  (confident, finite point);
 * :func:`confident_pair_pixels`: the flat indices of the pixels both chunks keep by the hosts'
   point rule (``conf >= threshold`` and ``conf > 1e-5`` in each) whose points are finite in both;
 * :func:`weighted_point_sums`: over the pixels above a confidence threshold in both chunks and
@@ -23,7 +25,7 @@ import numpy as np
 
 log = logging.getLogger(__name__)
 
-__all__ = ["kernels_enabled", "count_and_gather", "confident_pair_pixels", "weighted_point_sums"]
+__all__ = ["kernels_enabled", "count_and_gather", "confident_chunk_pixels", "confident_pair_pixels", "weighted_point_sums"]
 
 _MODULE = None      # the compiled module once imported, False when it cannot be used
 
@@ -75,6 +77,23 @@ def count_and_gather(values: np.ndarray, lo, hi) -> tuple[int, np.ndarray] | Non
 
 def _float32_pair(*arrays: np.ndarray) -> bool:
     return all(np.asarray(a).dtype == np.float32 for a in arrays)
+
+
+def confident_chunk_pixels(conf: np.ndarray, threshold, points: np.ndarray) -> np.ndarray | None:
+    """Flat indices (C order; int32 below 2**31 pixels, else int64) of the pixels with
+    ``conf >= threshold``, ``conf > 1e-5`` (float32 comparisons) and a finite point
+    (``isfinite((x + y) + z)``): the hosts' exported points of one chunk.  None without the
+    kernels or for inputs other than float32.  ``conf``: (F,H,W); ``points``: (F,H,W,3)."""
+    k = _kernels()
+    if k is None or not _float32_pair(conf, points):
+        return None
+    c = _flat(conf)
+    p = np.ascontiguousarray(np.asarray(points).reshape(-1, 3))
+    if p.shape[0] != c.shape[0]:
+        return None
+    out = np.empty(c.shape[0], dtype=np.int32 if c.shape[0] < 2 ** 31 else np.int64)
+    n = k.confident_pixels(c, np.float32(threshold), p, out)
+    return out[:n].copy()
 
 
 def confident_pair_pixels(conf_a: np.ndarray, conf_b: np.ndarray, threshold_a, threshold_b,

@@ -10,7 +10,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-__all__ = ["count_and_gather", "confident_pair_pixels", "weighted_point_sums"]
+__all__ = ["count_and_gather", "confident_pixels", "confident_pair_pixels", "weighted_point_sums"]
 
 _F = dict(cache=True, nogil=True, error_model="numpy")
 
@@ -39,6 +39,20 @@ def confident_pair_pixels(ca, cb, ta, tb, pa, pb, out):  # pragma: no cover - co
         b = cb[i]
         keep = (a >= ta) & (a > eps) & (b >= tb) & (b > eps)
         keep &= np.isfinite((pa[i, 0] + pa[i, 1]) + pa[i, 2]) & np.isfinite((pb[i, 0] + pb[i, 1]) + pb[i, 2])
+        out[k] = i                  # branch-free: written always, kept by advancing k
+        k += keep
+    return k
+
+
+@numba.njit(**_F)
+def confident_pixels(c, t, p, out):  # pragma: no cover - compiled
+    """Indices i with ``c[i] >= t``, ``c[i] > 1e-5`` and ``(x + y) + z`` of ``p[i]`` finite
+    (float32), written to ``out``; returns how many."""
+    eps = np.float32(1e-5)
+    k = 0
+    for i in range(c.shape[0]):
+        a = c[i]
+        keep = (a >= t) & (a > eps) & np.isfinite((p[i, 0] + p[i, 1]) + p[i, 2])
         out[k] = i                  # branch-free: written always, kept by advancing k
         k += keep
     return k

@@ -27,6 +27,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from chunk_adapters.core.pixel_kernels import confident_chunk_pixels
+
 __all__ = ["PointRule", "HOST_POINT_RULES", "point_rule", "confidence_threshold", "confident_mask",
            "confident_pixels", "sample_indices", "host_colours"]
 
@@ -109,7 +111,10 @@ def confident_mask(conf: np.ndarray, threshold, points: np.ndarray | None = None
 
 def confident_pixels(conf: np.ndarray, threshold, points: np.ndarray) -> np.ndarray:
     """Flat indices (C order) of :func:`confident_mask`'s pixels; the points are checked for
-    finiteness only where the confidence passes."""
+    finiteness only where the confidence passes (one compiled pass where numba is installed)."""
+    fast = confident_chunk_pixels(conf, threshold, points)
+    if fast is not None:
+        return fast
     flat = np.flatnonzero(confident_mask(conf, threshold).reshape(-1))
     p = np.asarray(points).reshape(-1, 3)[flat]
     with np.errstate(invalid="ignore", over="ignore"):
