@@ -88,9 +88,10 @@ def test_exact_median_is_numpys_median(n):
     assert np.isnan(exact_median(a))
 
 
-def test_compiled_gather_equals_the_numpy_correspondences():
+def test_compiled_gather_equals_the_numpy_correspondences(monkeypatch):
     pytest.importorskip("numba")
-    irls_seq32._KERNELS = None
+    monkeypatch.delenv("VGGT_ALIGN_NO_NUMBA", raising=False)    # the compiled kernel, whatever the caller's setting
+    monkeypatch.setattr(irls_seq32, "_KERNELS", None)
     rng = np.random.default_rng(3)
     shape = (4, 40, 50)
     p1 = rng.normal(size=shape + (3,)).astype(np.float32)
@@ -107,3 +108,101 @@ def test_compiled_gather_equals_the_numpy_correspondences():
         assert np.array_equal(np.stack(rows[3:], axis=1), pts2)
         assert np.array_equal(w_rows, w)
         assert 0 < w.shape[0] < c1.size
+
+
+# ---------------------------------------------------------------- numpy's pairwise sum, compiled
+_SUM_SIZES = (list(range(0, 21)) + list(range(120, 137)) + [255, 256, 257, 1000, 1001, 1023, 1024, 1025, 4095,
+              4096, 4097, 8191, 8192, 8193, 65535, 65537, 100_003, 1_000_003, 2_213_812])
+
+
+def _sum_cases(n: int, rng):
+    return [rng.uniform(0, 1, n).astype(np.float32),                 # weights
+            (rng.normal(size=n) * 1e3).astype(np.float32),           # signed: cancellation
+            np.exp(rng.normal(size=n) * 6).astype(np.float32),       # 1e-16 .. 1e16: every ulp shows
+            -np.zeros(n, dtype=np.float32)]                          # -0.0 only: the sign of zero
+
+
+def test_compiled_pairwise_sum_is_numpys_sum_bit_for_bit():
+    """The step's in-pass sums (numpy's pairwise tree, leaf by leaf) equal ``np.sum`` at every
+    size: below 8, one leaf, the halving split (multiples of 8), odd tails, millions."""
+    K = pytest.importorskip("chunk_adapters.align.irls_seq32_numba")
+    rng = np.random.default_rng(11)
+    for n in _SUM_SIZES:
+        lens, ops = K.pairwise_plan(n)
+        assert lens.sum() == n and lens.max(initial=0) <= K.PW_LEAF
+        assert (ops == 1).sum() == lens.size and (ops == 0).sum() == lens.size - 1
+        if n > K.PW_LEAF:
+            assert lens.min() >= 64 and (np.cumsum(lens)[:-1] % 8 == 0).all()   # leaves start at multiples of 8
+        for a in _sum_cases(n, rng):
+            got = np.float32(K.pairwise_sum(a, lens, ops))
+            assert got.tobytes() == np.sum(a).tobytes(), (n, a[:3])
+    assert irls_seq32._sums_match_numpy(K)                   # this numpy: the steps take the in-pass sums
+
+
+@pytest.mark.parametrize("n", [1, 7, 129, 5000, 3 * 4096 + 77])
+def test_step_kernel_sums_are_np_sum_of_its_weights_and_losses(n):
+    """``step_weights`` returns ``np.sum(C)`` and ``np.sum(L)`` of the arrays it computes (with
+    ``L`` stored to check), and without storing ``L`` the same ``C`` and sums."""
+    K = pytest.importorskip("chunk_adapters.align.irls_seq32_numba")
+    src, dst, w = _problem(max(n, 200), seed=n)
+    s, R, t = irls._Float32Fits(src, dst).fit(w, True, "spread")      # the fit: inliers and outliers
+    src, dst, w = src[:n], dst[:n], w[:n]
+    rows = [np.ascontiguousarray(r) for r in (*src.T, *dst.T)]
+    lens, ops = K.pairwise_plan(n)
+    C, L, sums = np.empty(n, np.float32), np.empty(n, np.float32), np.empty(2, np.float32)
+    K.step_weights(*rows, w, s, R, t, 0.1, C, L, lens, ops, sums)
+    assert sums[0].tobytes() == C.sum().tobytes() and sums[1].tobytes() == L.sum().tobytes()
+    assert 0 < (C < w).sum() < n or n < 60                   # points beyond delta and within: both branches
+    C2, sums2 = np.empty(n, np.float32), np.empty(2, np.float32)
+    K.step_weights(*rows, w, s, R, t, 0.1, C2, np.empty(0, np.float32), lens, ops, sums2)
+    assert C2.tobytes() == C.tobytes() and sums2.tobytes() == sums.tobytes()
+
+
+def test_fit_sums_chains_are_the_sequential_float32_sums(engine_mode):
+    """The fit's float32 sums (weights divided in place first) are the element-by-element chains
+    of the whole arrays (``np.cumsum``), bit for bit; ``H`` within float32 rounding."""
+    if engine_mode != "numba":
+        pytest.skip("the compiled kernel")
+    K = irls_seq32._compile()
+    n = 5 * 256 + 77
+    src, dst, w = _problem(n, seed=4)
+    rows = [np.ascontiguousarray(r) for r in (*src.T, *dst.T)]
+    denom = np.float32(w.sum() + np.float32(1e-12))
+    seq = lambda v: np.cumsum(v, dtype=np.float32)[-1]       # noqa: E731
+    for divide in (False, True):
+        ww, out = w.copy(), np.empty(9, np.float32)
+        H = K[0](*rows, ww, denom, divide, out)
+        wd = w / denom if divide else w
+        assert ww.tobytes() == wd.tobytes()                   # the host's in-place ``combined /= ...``
+        total = seq(wd)
+        wn = wd / total
+        mu = np.array([seq(wn * r) for r in rows], dtype=np.float32)
+        c = [rows[j] - mu[j] for j in range(6)]
+        var = [seq(wn * ((c[o] * c[o] + c[o + 1] * c[o + 1]) + c[o + 2] * c[o + 2])) for o in (0, 3)]
+        assert out.tobytes() == np.array([total, *mu, *var], dtype=np.float32).tobytes()
+        H_ref = (np.stack(c[:3]).astype(np.float64) * wn) @ np.stack(c[3:]).astype(np.float64).T
+        assert np.abs(H - H_ref).max() < 1e-6 * np.abs(H_ref).max()
+
+
+def test_steps_fall_back_to_np_sum_with_another_numpy(monkeypatch):
+    """Where the compiled pairwise sum is not this numpy's (the self-check fails), the steps
+    store the losses and take ``np.sum``: the same fits and errors."""
+    pytest.importorskip("numba")
+    monkeypatch.delenv("VGGT_ALIGN_NO_NUMBA", raising=False)
+    monkeypatch.setattr(irls_seq32, "_KERNELS", None)
+    src, dst, w = _problem(3 * 4096 + 5, seed=7)
+    runs = []
+    for match in (True, False):
+        monkeypatch.setattr(irls_seq32, "_sums_match_numpy", lambda kernels, m=match: m)
+        irls_seq32._KERNELS = None
+        E = irls_seq32.SequentialFloat32Engine(src, dst, w)
+        assert E._sums_in_pass is match and E._loss.shape[0] == (0 if match else w.shape[0])
+        fit = E.first_fit(True, "spread")
+        out = [fit]
+        for _ in range(3):
+            fit, err = E.step(fit, 0.1, True, "spread")
+            out.append((fit, err))
+        runs.append(out)
+    irls_seq32._KERNELS = None
+    assert repr(runs[0]) == repr(runs[1])
+    assert all(np.array_equal(a[0][1], b[0][1]) and a[1] == b[1] for a, b in zip(runs[0][1:], runs[1][1:]))

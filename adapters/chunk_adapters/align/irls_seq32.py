@@ -20,7 +20,10 @@ float32 chain, bit for bit, as ``chunk_adapters.align.irls._ExactFloat32Engine``
 over the whole array) in a few passes per IRLS step, block by block in the CPU cache:
 
 * with numba importable (optional, never required): one compiled loop per pass, the six (or
-  two) independent chains of a pass interleaved; ``H`` accumulated in float64;
+  two) independent chains of a pass interleaved; ``H`` accumulated in float64; the step's two
+  numpy sums computed in its residual pass as numpy's pairwise sum, bit for bit (checked
+  against this numpy's ``np.sum`` once per process; ``np.sum`` of stored arrays where they
+  differ);
 * without it: numpy, :data:`BLOCK` points at a time, each chain an ``np.add.accumulate`` of the
   block whose first element carries the previous blocks' float32 sum (the same chain);
   ``H`` from one BLAS product per block, accumulated in float64.
@@ -58,11 +61,28 @@ def _compile():
         try:
             from chunk_adapters.align import irls_seq32_numba
             _KERNELS = (irls_seq32_numba.fit_sums, irls_seq32_numba.step_weights, irls_seq32_numba.rows_of,
-                        irls_seq32_numba.gather_rows)
+                        irls_seq32_numba.gather_rows, irls_seq32_numba.pairwise_plan,
+                        _sums_match_numpy(irls_seq32_numba))
         except Exception as exc:  # ImportError, or numba failing to compile on this machine
             if not isinstance(exc, ImportError):
                 log.warning("numba kernels unavailable (%s: %s); the numpy path is used", type(exc).__name__, exc)
     return _KERNELS or None
+
+
+def _sums_match_numpy(kernels) -> bool:
+    """Whether the compiled pairwise sum (``irls_seq32_numba.pairwise_sum``, numpy 2.x's
+    algorithm) equals this numpy's ``np.sum`` of float32 vectors, on a few seeded arrays whose
+    sizes exercise every branch of numpy's recursion.  Where it does not (another numpy), the
+    steps take ``np.sum`` of stored arrays instead (the same numbers, two more passes)."""
+    rng = np.random.default_rng(20261222)
+    for n in (0, 1, 7, 8, 9, 127, 128, 129, 1000, 8193, 65537, 300_007):
+        a = np.exp(rng.normal(size=n) * 4).astype(np.float32)
+        lens, ops = kernels.pairwise_plan(n)
+        if np.float32(kernels.pairwise_sum(a, lens, ops)).tobytes() != np.sum(a).tobytes():
+            log.warning("numpy %s sums float32 vectors in another order than the compiled pairwise sum; "
+                        "the IRLS steps use np.sum (same results, slower)", np.__version__)
+            return False
+    return True
 
 
 def numba_available() -> bool:
@@ -140,9 +160,14 @@ class SequentialFloat32Engine:
         self.block = int(block)
         n = self.w0.shape[0]
         self._combined = np.empty(n, dtype=np.float32)
-        self._loss = np.empty(n, dtype=np.float32)
+        self._loss = np.empty(0 if self.kernels is not None and self.kernels[5] else n, dtype=np.float32)
         b = min(self.block, max(n, 1))
         self._t = [np.empty(b, dtype=np.float32) for _ in range(4)]
+        # the compiled step sums C and L in its own pass as np.sum does (numpy's pairwise tree,
+        # leaf by leaf) where that is this numpy's order; L is then never stored
+        self._plan = self.kernels[4](n) if self.kernels is not None else None
+        self._sums_in_pass = self.kernels is not None and self.kernels[5]
+        self._step_sums = np.empty(2, dtype=np.float32)
 
     def _rows(self, points: np.ndarray) -> np.ndarray:
         p = np.asarray(points, dtype=np.float32)
@@ -236,12 +261,17 @@ class SequentialFloat32Engine:
         t = np.ascontiguousarray(t, dtype=np.float32)
         C, L = self._combined, self._loss
         if self.kernels is not None:
-            self.kernels[1](*self.src, *self.dst, self.w0, float(s), R, t, float(delta), C, L)
+            sums = self._step_sums
+            self.kernels[1](*self.src, *self.dst, self.w0, float(s), R, t, float(delta), C, L, *self._plan, sums)
         else:
             self._step_numpy(float(s), R, t, float(delta), C, L)
-        denom = C.sum() + np.float32(1e-12)          # numpy's sum of the whole array, as the host's
+        if self._sums_in_pass:                       # np.sum(C), np.sum(L), computed in the same pass
+            c_sum, l_sum = sums[0], sums[1]
+        else:
+            c_sum, l_sum = C.sum(), L.sum()
+        denom = c_sum + np.float32(1e-12)            # numpy's sum of the whole array, as the host's
         new = self._fit(C, denom, using_sim3, scale_rule)
-        return new, float(L.sum())
+        return new, float(l_sum)
 
     def _step_numpy(self, s: float, R: np.ndarray, t: np.ndarray, delta: float, C: np.ndarray, L: np.ndarray):
         n = self.w0.shape[0]

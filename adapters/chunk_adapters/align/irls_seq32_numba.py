@@ -4,10 +4,19 @@ No ``fastmath`` where it matters: every float32 operation of a sum the host adds
 element rounds as written (no reassociation, no fused multiply-add), so each of those sums is
 the host's float32 chain bit for bit.  Per block of :data:`BLOCK` points, the element-wise
 parts (weights, products, squared norms, residuals) are loops without a reduction, which LLVM
-vectorises; the chains then run over the block's products, all chains of a pass in one loop
-(the CPU runs them side by side).  Only ``H`` (a BLAS product in the host, with an order of its
-own) is summed with reassociation allowed (:func:`_cross`), in float32 within a block and
-float64 across blocks.
+vectorises; the chains then run over the block's values, all chains of a pass in one loop
+(the CPU runs them side by side), the products of the means computed in that loop (the six
+chains wait on their adds, not on the multiplications).  The weights' division by the step's
+denominator runs block by block right before the total's chain (one pass, not two).  Only
+``H`` (a BLAS product in the host, with an order of its own) is summed with reassociation
+allowed (:func:`_cross`), in float32 within a block and float64 across blocks.
+
+The two numpy sums of a step (``np.sum(C)`` of the combined weights, ``np.sum(L)`` of the
+losses) are computed inside :func:`step_weights` as numpy 2.x does them (``+0.0`` plus its
+pairwise sum over the whole array: leaves of at most 128 elements summed with 8 accumulators,
+a halving split rounded down to a multiple of 8; :func:`pairwise_plan`), leaf by leaf over the
+block just computed, so the losses are never stored.  :func:`pairwise_sum` is the same sum of
+a stored vector (the self-check of :mod:`~chunk_adapters.align.irls_seq32`).
 """
 
 from __future__ import annotations
@@ -15,7 +24,8 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-__all__ = ["fit_sums", "step_weights", "rows_of", "gather_rows", "BLOCK"]
+__all__ = ["fit_sums", "step_weights", "rows_of", "gather_rows", "pairwise_plan", "pairwise_sum", "BLOCK",
+           "PW_LEAF"]
 
 #: Points per block (its float32 temporaries stay in the CPU cache).
 BLOCK = 256
@@ -55,11 +65,16 @@ def fit_sums(sx, sy, sz, dx, dy, dz, w, denom, divide, out):  # pragma: no cover
     p0, p1, p2 = P[0], P[1], P[2]
     q0, q1, q2 = Q[0], Q[1], Q[2]
     total = np.float32(0.0)
-    if divide:
+    if divide:                              # w /= denom block by block, the chain right behind it
+        for a in range(0, n, blk):
+            wb = w[a:a + min(blk, n - a)]
+            for i in range(wb.shape[0]):
+                wb[i] = wb[i] / denom
+            for i in range(wb.shape[0]):
+                total += wb[i]
+    else:
         for i in range(n):
-            w[i] = w[i] / denom
-    for i in range(n):
-        total += w[i]
+            total += w[i]
     m0 = np.float32(0.0)
     m1 = np.float32(0.0)
     m2 = np.float32(0.0)
@@ -71,21 +86,16 @@ def fit_sums(sx, sy, sz, dx, dy, dz, w, denom, divide, out):  # pragma: no cover
         wb = w[a:a + k]
         x, y, z = sx[a:a + k], sy[a:a + k], sz[a:a + k]
         u, v, q = dx[a:a + k], dy[a:a + k], dz[a:a + k]
-        for i in range(k):
-            wn = wb[i] / total
-            e0[i] = wn * x[i]
-            e1[i] = wn * y[i]
-            e2[i] = wn * z[i]
-            e3[i] = wn * u[i]
-            e4[i] = wn * v[i]
-            e5[i] = wn * q[i]
-        for i in range(k):
-            m0 += e0[i]
-            m1 += e1[i]
-            m2 += e2[i]
-            m3 += e3[i]
-            m4 += e4[i]
-            m5 += e5[i]
+        for i in range(k):                  # the block's normalised weights (vectorised division)
+            e0[i] = wb[i] / total
+        for i in range(k):                  # six chains side by side, the products alongside
+            wn = e0[i]
+            m0 += wn * x[i]
+            m1 += wn * y[i]
+            m2 += wn * z[i]
+            m3 += wn * u[i]
+            m4 += wn * v[i]
+            m5 += wn * q[i]
     vs = np.float32(0.0)
     vd = np.float32(0.0)
     H = np.zeros((3, 3))
@@ -126,32 +136,187 @@ def fit_sums(sx, sy, sz, dx, dy, dz, w, denom, divide, out):  # pragma: no cover
     return H
 
 
+#: numpy's pairwise-sum leaf (``PW_BLOCKSIZE`` in ``numpy/_core/src/umath/loops_utils.h.src``).
+PW_LEAF = 128
+
+
 @numba.njit(**_F)
-def step_weights(sx, sy, sz, dx, dy, dz, w0, s, R, t, delta, C, L):  # pragma: no cover - compiled
-    """Residuals of ``s R x + t`` (float32 rotation products, ``s`` float64, rounded to float32),
-    ``C = w0 * huber`` (``float32(delta) / r`` where ``r > float32(delta)``, else 1) and
-    ``L = float32(huber_loss(r)) * w0`` (the loss in float64 with ``delta`` as given)."""
-    n = w0.shape[0]
+def pairwise_plan(n):  # pragma: no cover - compiled
+    """numpy's pairwise-sum tree over ``n`` elements, in its evaluation order: ``(lens, ops)``,
+    the leaves' lengths (consecutive, from element 0) and a postfix program over them (1: the
+    next leaf's sum, 0: add the last two values).  numpy's recursion: ``n <= 128`` is a leaf,
+    else the first ``n2 = n // 2 - (n // 2) % 8`` elements, then the rest."""
+    cap = n // 64 + 2                       # leaves of a split range hold >= 64 elements
+    lens = np.empty(cap, dtype=np.int64)
+    ops = np.empty(2 * cap, dtype=np.int8)
+    stack_n = np.empty(256, dtype=np.int64)
+    stack_done = np.zeros(256, dtype=np.bool_)
+    stack_n[0] = n
+    sp = 1
+    nl = 0
+    no = 0
+    while sp > 0:
+        sp -= 1
+        m = stack_n[sp]
+        if stack_done[sp]:                  # both halves summed: their sum
+            ops[no] = 0
+            no += 1
+        elif m <= PW_LEAF:
+            lens[nl] = m
+            nl += 1
+            ops[no] = 1
+            no += 1
+        else:
+            m2 = m // 2
+            m2 -= m2 % 8
+            stack_n[sp] = m
+            stack_done[sp] = True
+            stack_n[sp + 1] = m - m2
+            stack_done[sp + 1] = False
+            stack_n[sp + 2] = m2
+            stack_done[sp + 2] = False
+            sp += 3
+    return lens[:nl].copy(), ops[:no].copy()
+
+
+_U = np.uint64
+
+
+@numba.njit(**_F)
+def _leaf_sum(v, start, length):  # pragma: no cover - compiled
+    """numpy's pairwise-sum leaf over ``v[start:start + length]`` (``length <= 128``), in
+    float32: under 8 elements a chain from -0.0; else 8 accumulators over the multiples of 8,
+    combined as ``((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))``, then the rest one by one.
+    (Unsigned indices: no negative-index wraparound code in the loop.)"""
+    p = _U(start)
+    k = _U(length)
+    if k < _U(8):
+        res = np.float32(-0.0)
+        for i in range(k):
+            res += v[p + _U(i)]
+        return res
+    r0 = v[p]
+    r1 = v[p + _U(1)]
+    r2 = v[p + _U(2)]
+    r3 = v[p + _U(3)]
+    r4 = v[p + _U(4)]
+    r5 = v[p + _U(5)]
+    r6 = v[p + _U(6)]
+    r7 = v[p + _U(7)]
+    end = p + k
+    m = end - k % _U(8)
+    i = p + _U(8)
+    while i < m:
+        r0 += v[i]
+        r1 += v[i + _U(1)]
+        r2 += v[i + _U(2)]
+        r3 += v[i + _U(3)]
+        r4 += v[i + _U(4)]
+        r5 += v[i + _U(5)]
+        r6 += v[i + _U(6)]
+        r7 += v[i + _U(7)]
+        i += _U(8)
+    res = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
+    while i < end:
+        res += v[i]
+        i += _U(1)
+    return res
+
+
+@numba.njit(**_F)
+def pairwise_sum(a, lens, ops):  # pragma: no cover - compiled
+    """``np.sum(a)`` of a contiguous float32 vector as numpy 2.x computes it (``+0.0`` plus the
+    pairwise sum of the whole array, one tree: :func:`pairwise_plan` of ``a.shape[0]``)."""
+    stack = np.empty(64, dtype=np.float32)
+    sp = 0
+    li = 0
+    pos = 0
+    for o in range(ops.shape[0]):
+        if ops[o] == 1:
+            k = lens[li]
+            li += 1
+            stack[sp] = _leaf_sum(a, pos, k)
+            sp += 1
+            pos += k
+        else:
+            sp -= 1
+            stack[sp - 1] = stack[sp - 1] + stack[sp]
+    return np.float32(0.0) + stack[0]
+
+
+#: Points per block of :func:`step_weights` (its loss temporary stays in the CPU cache).
+STEP_BLOCK = 4096
+
+
+@numba.njit(**_F)
+def _residual_weights(sx, sy, sz, dx, dy, dz, w0, s, R, t, delta, C, lb, a, b):  # pragma: no cover - compiled
+    """:func:`step_weights`'s element-wise part over points ``a:b``: ``C[a:b]`` and the loss in
+    ``lb[:b - a]`` (one loop without a reduction: LLVM vectorises it)."""
     d32 = np.float32(delta)
     half = 0.5 * delta
     r00, r01, r02 = R[0, 0], R[0, 1], R[0, 2]
     r10, r11, r12 = R[1, 0], R[1, 1], R[1, 2]
     r20, r21, r22 = R[2, 0], R[2, 1], R[2, 2]
     t0, t1, t2 = np.float64(t[0]), np.float64(t[1]), np.float64(t[2])
-    for i in range(n):
-        x = sx[i]
-        y = sy[i]
-        z = sz[i]
-        d0 = dx[i] - np.float32(s * np.float64((r00 * x + r01 * y) + r02 * z) + t0)
-        d1 = dy[i] - np.float32(s * np.float64((r10 * x + r11 * y) + r12 * z) + t1)
-        d2 = dz[i] - np.float32(s * np.float64((r20 * x + r21 * y) + r22 * z) + t2)
+    x_, y_, z_ = sx[a:b], sy[a:b], sz[a:b]
+    u_, v_, q_ = dx[a:b], dy[a:b], dz[a:b]
+    wb = w0[a:b]
+    cb = C[a:b]
+    for i in range(b - a):
+        x = x_[i]
+        y = y_[i]
+        z = z_[i]
+        d0 = u_[i] - np.float32(s * np.float64((r00 * x + r01 * y) + r02 * z) + t0)
+        d1 = v_[i] - np.float32(s * np.float64((r10 * x + r11 * y) + r12 * z) + t1)
+        d2 = q_[i] - np.float32(s * np.float64((r20 * x + r21 * y) + r22 * z) + t2)
         r = np.sqrt((d0 * d0 + d1 * d1) + d2 * d2)
-        wi = w0[i]
+        wi = wb[i]
         r64 = np.float64(r)
         big = r > d32
         h = d32 / r
-        C[i] = wi * h if big else wi
-        L[i] = np.float32(delta * (r64 - half)) * wi if big else np.float32(0.5 * r64 * r64) * wi
+        cb[i] = wi * h if big else wi
+        lb[i] = np.float32(delta * (r64 - half)) * wi if big else np.float32(0.5 * r64 * r64) * wi
+
+
+@numba.njit(**_F)
+def step_weights(sx, sy, sz, dx, dy, dz, w0, s, R, t, delta, C, L, lens, ops, sums):  # pragma: no cover - compiled
+    """Residuals of ``s R x + t`` (float32 rotation products, ``s`` float64, rounded to float32),
+    ``C = w0 * huber`` (``float32(delta) / r`` where ``r > float32(delta)``, else 1) and the
+    loss ``L = float32(huber_loss(r)) * w0`` (in float64 with ``delta`` as given), and in the
+    same pass ``sums = [np.sum(C), np.sum(L)]`` bit for bit: numpy's pairwise tree (``lens``,
+    ``ops``: :func:`pairwise_plan` of N) leaf by leaf over the block just computed (each block
+    of :data:`STEP_BLOCK` points starts at the first leaf it must hold).  ``L`` is stored only
+    where the array ``L`` given has N elements (pass an empty one otherwise)."""
+    n = w0.shape[0]
+    lb = np.empty(STEP_BLOCK, dtype=np.float32)
+    stack_c = np.empty(64, dtype=np.float32)
+    stack_l = np.empty(64, dtype=np.float32)
+    store_l = L.shape[0] == n
+    sp = 0
+    li = 0
+    pos = 0
+    b0 = 0
+    b1 = 0
+    for o in range(ops.shape[0]):
+        if ops[o] == 0:
+            sp -= 1
+            stack_c[sp - 1] = stack_c[sp - 1] + stack_c[sp]
+            stack_l[sp - 1] = stack_l[sp - 1] + stack_l[sp]
+            continue
+        k = lens[li]
+        li += 1
+        if pos + k > b1:                    # the next block, from this leaf on (k <= 128 < STEP_BLOCK)
+            b0 = pos
+            b1 = min(pos + STEP_BLOCK, n)
+            _residual_weights(sx, sy, sz, dx, dy, dz, w0, s, R, t, delta, C, lb, b0, b1)
+            if store_l:
+                L[b0:b1] = lb[:b1 - b0]
+        stack_c[sp] = _leaf_sum(C, pos, k)
+        stack_l[sp] = _leaf_sum(lb, pos - b0, k)
+        sp += 1
+        pos += k
+    sums[0] = np.float32(0.0) + stack_c[0]
+    sums[1] = np.float32(0.0) + stack_l[0]
 
 
 @numba.njit(**_F)
