@@ -33,6 +33,52 @@ BLOCK = 256
 _F = dict(cache=True, error_model="numpy", nogil=True)
 
 
+def _make_prefetch():
+    """A compiled ``prefetch(array, i)``: a hint to load the cache line of ``array[i]`` (LLVM's
+    ``llvm.prefetch``, read, keep in all cache levels), which never waits for the memory and
+    changes no value; a no-op where this numba / llvmlite cannot emit it."""
+    try:
+        from llvmlite import ir
+        from numba.core import cgutils, types
+        from numba.extending import intrinsic
+
+        @intrinsic
+        def prefetch(typingctx, arr, idx):
+            def codegen(context, builder, signature, args):
+                aryty = signature.args[0]
+                ary = context.make_array(aryty)(context, builder, args[0])
+                ptr = cgutils.get_item_pointer(context, builder, aryty, ary, [args[1]], wraparound=False)
+                i8p = builder.bitcast(ptr, ir.IntType(8).as_pointer())
+                name = "llvm.prefetch.p0" if getattr(i8p.type, "is_opaque", True) else "llvm.prefetch.p0i8"
+                i32 = ir.IntType(32)
+                fn = cgutils.get_or_insert_function(builder.module, ir.FunctionType(ir.VoidType(), [i8p.type, i32, i32, i32]),
+                                                    name)
+                builder.call(fn, [i8p, i32(0), i32(3), i32(1)])
+                return context.get_dummy_value()
+
+            return types.void(arr, idx), codegen
+
+        @numba.njit(**_F)
+        def _probe(a):  # pragma: no cover - compiled
+            prefetch(a, 0)
+            return a[0]
+
+        _probe(np.ones(1, dtype=np.float32))
+        return prefetch
+    except Exception:  # pragma: no cover - another numba / llvmlite: no hint, the same numbers
+        @numba.njit(**_F)
+        def prefetch(arr, idx):
+            pass
+
+        return prefetch
+
+
+prefetch = _make_prefetch()
+
+#: How far ahead (points) the spreads' pass asks for the rows: the next block.
+PREFETCH_AHEAD = 256
+
+
 @numba.njit(fastmath={"reassoc", "nsz"}, **_F)
 def _cross(P, Q, k, H):  # pragma: no cover - compiled
     """``H[a, b] += sum_i P[a, i] Q[b, i]`` over the first ``k`` columns (any order)."""
@@ -48,10 +94,11 @@ def _cross(P, Q, k, H):  # pragma: no cover - compiled
 
 @numba.njit(**_F)
 def fit_sums(sx, sy, sz, dx, dy, dz, w, denom, divide, out):  # pragma: no cover - compiled
-    """(The points: six contiguous float32 rows, x, y, z of src then of dst.)  The float32 sums of one fit (see irls_seq32): ``out[:9] = [total, mu_s(3), mu_d(3), var_s,
-    var_d]`` (float32 chains) and ``H = sum (wn x_c) y_c^T`` (float64, returned).  With
-    ``divide``, ``w /= denom`` in place first (float32 division, as the host's ``combined /= ...``).
-    One-dimensional views throughout (LLVM vectorises the element-wise loops over them)."""
+    """The float32 sums of one fit (see irls_seq32) of the points (six contiguous float32 rows,
+    x, y, z of src then of dst): ``out[:9] = [total, mu_s(3), mu_d(3), var_s, var_d]`` (float32
+    chains) and ``H = sum (wn x_c) y_c^T`` (float64, returned).  With ``divide``, ``w /= denom``
+    in place first (float32 division, as the host's ``combined /= ...``).  One-dimensional
+    views throughout (LLVM vectorises the element-wise loops over them)."""
     n = w.shape[0]
     blk = min(BLOCK, max(n, 1))
     e0 = np.empty(blk, dtype=np.float32)
@@ -120,9 +167,19 @@ def fit_sums(sx, sy, sz, dx, dy, dz, w, denom, divide, out):  # pragma: no cover
             q0[i] = b0
             q1[i] = b1
             q2[i] = b2
-        for i in range(k):
-            vs += e0[i]
-            vd += e1[i]
+        nxt = a + PREFETCH_AHEAD             # while the two chains wait on their adds: the next block's rows
+        for c in range(0, k, 16):           # (16 floats: one 64-byte line of each row)
+            j = min(nxt + c, n - 1)
+            prefetch(sx, j)
+            prefetch(sy, j)
+            prefetch(sz, j)
+            prefetch(dx, j)
+            prefetch(dy, j)
+            prefetch(dz, j)
+            prefetch(w, j)
+            for i in range(c, min(c + 16, k)):
+                vs += e0[i]
+                vd += e1[i]
         _cross(P, Q, k, H)
     out[0] = total
     out[1] = m0
