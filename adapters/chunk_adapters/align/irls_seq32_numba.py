@@ -23,6 +23,9 @@ from __future__ import annotations
 
 import numba
 import numpy as np
+from llvmlite import ir
+from numba.core import cgutils, types
+from numba.extending import intrinsic
 
 __all__ = ["fit_sums", "step_weights", "rows_of", "gather_rows", "pairwise_plan", "pairwise_sum", "BLOCK",
            "PW_LEAF"]
@@ -33,47 +36,46 @@ BLOCK = 256
 _F = dict(cache=True, error_model="numpy", nogil=True)
 
 
-def _make_prefetch():
-    """A compiled ``prefetch(array, i)``: a hint to load the cache line of ``array[i]`` (LLVM's
-    ``llvm.prefetch``, read, keep in all cache levels), which never waits for the memory and
-    changes no value; a no-op where this numba / llvmlite cannot emit it."""
+@intrinsic
+def _prefetch_hint(typingctx, arr, idx):
+    """``llvm.prefetch`` of ``arr[idx]``'s cache line (read, keep in all cache levels)."""
+    def codegen(context, builder, signature, args):
+        aryty = signature.args[0]
+        ary = context.make_array(aryty)(context, builder, args[0])
+        ptr = cgutils.get_item_pointer(context, builder, aryty, ary, [args[1]], wraparound=False)
+        i8p = builder.bitcast(ptr, ir.IntType(8).as_pointer())
+        name = "llvm.prefetch.p0" if getattr(i8p.type, "is_opaque", True) else "llvm.prefetch.p0i8"
+        i32 = ir.IntType(32)
+        fnty = ir.FunctionType(ir.VoidType(), [i8p.type, i32, i32, i32])
+        builder.call(cgutils.get_or_insert_function(builder.module, fnty, name), [i8p, i32(0), i32(3), i32(1)])
+        return context.get_dummy_value()
+
+    return types.void(arr, idx), codegen
+
+
+@numba.njit(**_F)
+def _prefetch_probe(a):  # pragma: no cover - compiled
+    _prefetch_hint(a, 0)
+    return a[0]
+
+
+@numba.njit(**_F)
+def _no_prefetch(arr, idx):  # pragma: no cover - compiled
+    pass
+
+
+def _pick_prefetch():
+    """The compiled ``prefetch(array, i)``: a hint to load the cache line of ``array[i]``, which
+    never waits for the memory and changes no value; a no-op where this numba / llvmlite cannot
+    emit ``llvm.prefetch`` (the probe compiles once, then comes from numba's cache)."""
     try:
-        from llvmlite import ir
-        from numba.core import cgutils, types
-        from numba.extending import intrinsic
-
-        @intrinsic
-        def prefetch(typingctx, arr, idx):
-            def codegen(context, builder, signature, args):
-                aryty = signature.args[0]
-                ary = context.make_array(aryty)(context, builder, args[0])
-                ptr = cgutils.get_item_pointer(context, builder, aryty, ary, [args[1]], wraparound=False)
-                i8p = builder.bitcast(ptr, ir.IntType(8).as_pointer())
-                name = "llvm.prefetch.p0" if getattr(i8p.type, "is_opaque", True) else "llvm.prefetch.p0i8"
-                i32 = ir.IntType(32)
-                fn = cgutils.get_or_insert_function(builder.module, ir.FunctionType(ir.VoidType(), [i8p.type, i32, i32, i32]),
-                                                    name)
-                builder.call(fn, [i8p, i32(0), i32(3), i32(1)])
-                return context.get_dummy_value()
-
-            return types.void(arr, idx), codegen
-
-        @numba.njit(**_F)
-        def _probe(a):  # pragma: no cover - compiled
-            prefetch(a, 0)
-            return a[0]
-
-        _probe(np.ones(1, dtype=np.float32))
-        return prefetch
+        _prefetch_probe(np.ones(1, dtype=np.float32))
+        return _prefetch_hint
     except Exception:  # pragma: no cover - another numba / llvmlite: no hint, the same numbers
-        @numba.njit(**_F)
-        def prefetch(arr, idx):
-            pass
-
-        return prefetch
+        return _no_prefetch
 
 
-prefetch = _make_prefetch()
+prefetch = _pick_prefetch()
 
 #: How far ahead (points) the spreads' pass asks for the rows: the next block.
 PREFETCH_AHEAD = 256
@@ -103,10 +105,6 @@ def fit_sums(sx, sy, sz, dx, dy, dz, w, denom, divide, out):  # pragma: no cover
     blk = min(BLOCK, max(n, 1))
     e0 = np.empty(blk, dtype=np.float32)
     e1 = np.empty(blk, dtype=np.float32)
-    e2 = np.empty(blk, dtype=np.float32)
-    e3 = np.empty(blk, dtype=np.float32)
-    e4 = np.empty(blk, dtype=np.float32)
-    e5 = np.empty(blk, dtype=np.float32)
     P = np.empty((3, blk), dtype=np.float32)
     Q = np.empty((3, blk), dtype=np.float32)
     p0, p1, p2 = P[0], P[1], P[2]
