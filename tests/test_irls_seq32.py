@@ -158,12 +158,11 @@ def test_step_kernel_sums_are_np_sum_of_its_weights_and_losses(n):
     assert C2.tobytes() == C.tobytes() and sums2.tobytes() == sums.tobytes()
 
 
-def test_fit_sums_chains_are_the_sequential_float32_sums(engine_mode):
+def test_fit_sums_chains_are_the_sequential_float32_sums():
     """The fit's float32 sums (weights divided in place first) are the element-by-element chains
     of the whole arrays (``np.cumsum``), bit for bit; ``H`` within float32 rounding."""
-    if engine_mode != "numba":
-        pytest.skip("the compiled kernel")
-    K = irls_seq32._compile()
+    K = pytest.importorskip("chunk_adapters.align.irls_seq32_numba")
+    K = (K.fit_sums,)
     n = 5 * 256 + 77
     src, dst, w = _problem(n, seed=4)
     rows = [np.ascontiguousarray(r) for r in (*src.T, *dst.T)]
@@ -206,3 +205,13 @@ def test_steps_fall_back_to_np_sum_with_another_numpy(monkeypatch):
     irls_seq32._KERNELS = None
     assert repr(runs[0]) == repr(runs[1])
     assert all(np.array_equal(a[0][1], b[0][1]) and a[1] == b[1] for a, b in zip(runs[0][1:], runs[1][1:]))
+
+
+def test_prefetch_hint_changes_no_value():
+    """The spreads' pass's cache hint (``llvm.prefetch`` where it can be emitted, else a no-op)
+    reads nothing into any value: the probe returns its array's first element."""
+    K = pytest.importorskip("chunk_adapters.align.irls_seq32_numba")
+    assert K.prefetch in (K._prefetch_hint, K._no_prefetch)
+    a = np.array([2.5, -1.0], dtype=np.float32)
+    assert K._prefetch_probe(a) == np.float32(2.5)
+    assert np.array_equal(a, [2.5, -1.0])
