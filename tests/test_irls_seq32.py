@@ -215,3 +215,19 @@ def test_prefetch_hint_changes_no_value():
     a = np.array([2.5, -1.0], dtype=np.float32)
     assert K._prefetch_probe(a) == np.float32(2.5)
     assert np.array_equal(a, [2.5, -1.0])
+
+
+def test_leaf_sums_are_numpys_at_every_length_and_offset():
+    """numpy's pairwise leaf (at most 128 elements), scalar and as one 8-lane vector, equals
+    ``np.sum`` of the slice at every length and at unaligned starts."""
+    K = pytest.importorskip("chunk_adapters.align.irls_seq32_numba")
+    rng = np.random.default_rng(12)
+    a = np.exp(rng.normal(size=400) * 6).astype(np.float32)
+    a[::7] *= -1
+    for start in range(9):
+        for k in range(K.PW_LEAF + 1):
+            ref = np.sum(a[start:start + k])
+            simd, scalar = K._leaf_probe(a, start, k)
+            assert np.float32(np.float32(0.0) + simd).tobytes() == ref.tobytes(), (start, k)
+            assert np.float32(np.float32(0.0) + scalar).tobytes() == ref.tobytes(), (start, k)
+    assert K.leaf_sum in (K._leaf_sum_simd, K._leaf_sum)

@@ -15,7 +15,9 @@ The two numpy sums of a step (``np.sum(C)`` of the combined weights, ``np.sum(L)
 losses) are computed inside :func:`step_weights` as numpy 2.x does them (``+0.0`` plus its
 pairwise sum over the whole array: leaves of at most 128 elements summed with 8 accumulators,
 a halving split rounded down to a multiple of 8; :func:`pairwise_plan`), leaf by leaf over the
-block just computed, so the losses are never stored.  :func:`pairwise_sum` is the same sum of
+block just computed, so the losses are never stored; a leaf's 8 accumulators are the 8 lanes
+of one float32 vector (:func:`_leaf_sum_simd`, the same additions in the same order; the
+scalar :func:`_leaf_sum` where it cannot be compiled).  :func:`pairwise_sum` is the same sum of
 a stored vector (the self-check of :mod:`~chunk_adapters.align.irls_seq32`).
 """
 
@@ -278,6 +280,66 @@ def _leaf_sum(v, start, length):  # pragma: no cover - compiled
     return res
 
 
+@intrinsic
+def _leaf_sum_simd(typingctx, arr, start, length):
+    """:func:`_leaf_sum` with numpy's 8 accumulators as the 8 lanes of one float32 vector (the
+    same additions in the same order: lane j adds elements j, j + 8, ... of the leaf)."""
+    def codegen(context, builder, signature, args):
+        aryty = signature.args[0]
+        ary = context.make_array(aryty)(context, builder, args[0])
+        f32 = ir.FloatType()
+        i64 = ir.IntType(64)
+        v8 = ir.VectorType(f32, 8)
+        base = builder.gep(ary.data, [args[1]])
+        n = args[2]
+        res = cgutils.alloca_once(builder, f32)
+        builder.store(ir.Constant(f32, -0.0), res)
+        with builder.if_else(builder.icmp_signed("<", n, i64(8))) as (short, full):
+            with short:                     # under 8 elements: a chain from -0.0
+                with cgutils.for_range(builder, n) as loop:
+                    builder.store(builder.fadd(builder.load(res), builder.load(builder.gep(base, [loop.index]))), res)
+            with full:
+                acc = cgutils.alloca_once(builder, v8)
+                builder.store(builder.load(builder.bitcast(base, v8.as_pointer()), align=4), acc)
+                m = builder.sub(n, builder.srem(n, i64(8)))
+                with cgutils.for_range_slice(builder, i64(1), builder.sdiv(m, i64(8)), i64(1)) as (row, _):
+                    vp = builder.bitcast(builder.gep(base, [builder.mul(row, i64(8))]), v8.as_pointer())
+                    builder.store(builder.fadd(builder.load(acc), builder.load(vp, align=4)), acc)
+                a = builder.load(acc)
+                r = [builder.extract_element(a, i64(j)) for j in range(8)]
+                left = builder.fadd(builder.fadd(r[0], r[1]), builder.fadd(r[2], r[3]))
+                right = builder.fadd(builder.fadd(r[4], r[5]), builder.fadd(r[6], r[7]))
+                builder.store(builder.fadd(left, right), res)
+                with cgutils.for_range_slice(builder, m, n, i64(1)) as (i, _):
+                    builder.store(builder.fadd(builder.load(res), builder.load(builder.gep(base, [i]))), res)
+        return builder.load(res)
+
+    return types.float32(arr, start, length), codegen
+
+
+@numba.njit(**_F)
+def _leaf_probe(a, start, length):  # pragma: no cover - compiled
+    return _leaf_sum_simd(a, start, length), _leaf_sum(a, start, length)
+
+
+def _pick_leaf():
+    """The leaf sum the kernels use: the vector one where it compiles and equals the scalar one
+    bit for bit on a few seeded leaves (every length up to 128), else the scalar one."""
+    try:
+        rng = np.random.default_rng(5)
+        a = np.exp(rng.normal(size=300) * 6).astype(np.float32)
+        for k in range(PW_LEAF + 1):
+            v, ref = _leaf_probe(a, 3, k)
+            if np.float32(v).tobytes() != np.float32(ref).tobytes():
+                return _leaf_sum
+        return _leaf_sum_simd
+    except Exception:  # pragma: no cover - another numba / llvmlite
+        return _leaf_sum
+
+
+leaf_sum = _pick_leaf()
+
+
 @numba.njit(**_F)
 def pairwise_sum(a, lens, ops):  # pragma: no cover - compiled
     """``np.sum(a)`` of a contiguous float32 vector as numpy 2.x computes it (``+0.0`` plus the
@@ -290,7 +352,7 @@ def pairwise_sum(a, lens, ops):  # pragma: no cover - compiled
         if ops[o] == 1:
             k = lens[li]
             li += 1
-            stack[sp] = _leaf_sum(a, pos, k)
+            stack[sp] = leaf_sum(a, pos, k)
             sp += 1
             pos += k
         else:
@@ -366,8 +428,8 @@ def step_weights(sx, sy, sz, dx, dy, dz, w0, s, R, t, delta, C, L, lens, ops, su
             _residual_weights(sx, sy, sz, dx, dy, dz, w0, s, R, t, delta, C, lb, b0, b1)
             if store_l:
                 L[b0:b1] = lb[:b1 - b0]
-        stack_c[sp] = _leaf_sum(C, pos, k)
-        stack_l[sp] = _leaf_sum(lb, pos - b0, k)
+        stack_c[sp] = leaf_sum(C, pos, k)
+        stack_l[sp] = leaf_sum(lb, pos - b0, k)
         sp += 1
         pos += k
     sums[0] = np.float32(0.0) + stack_c[0]
