@@ -231,3 +231,22 @@ def test_leaf_sums_are_numpys_at_every_length_and_offset():
             assert np.float32(np.float32(0.0) + simd).tobytes() == ref.tobytes(), (start, k)
             assert np.float32(np.float32(0.0) + scalar).tobytes() == ref.tobytes(), (start, k)
     assert K.leaf_sum in (K._leaf_sum_simd, K._leaf_sum)
+
+
+@pytest.mark.parametrize("n", [0, 1, 7, 8, 15, 256, 1001, 70_003])
+def test_vector_lane_means_are_the_six_scalar_chains(n):
+    """The means' six chains as lanes of one float32 vector equal the six scalar chains (and so
+    ``np.cumsum`` of the products) bit for bit, tails of every length included."""
+    K = pytest.importorskip("chunk_adapters.align.irls_seq32_numba")
+    assert K.means_chains in (K._means_vector, K._means_scalar)
+    src, dst, w = _problem(max(n, 1), seed=n + 3)
+    rows = [np.ascontiguousarray(r[:n]) for r in (*src.T, *dst.T)]
+    w = w[:n].copy()
+    total = np.float32(700.5)
+    a, b = np.zeros(8, dtype=np.float32), np.zeros(8, dtype=np.float32)
+    K._means_vector(*rows, w, total, n, a)
+    K._means_scalar(*rows, w, total, n, b)
+    assert a[:6].tobytes() == b[:6].tobytes()
+    wn = w / total
+    ref = [np.cumsum(wn * r, dtype=np.float32)[-1] if n else np.float32(0.0) for r in rows]
+    assert a[:6].tobytes() == np.array(ref, dtype=np.float32).tobytes()

@@ -5,8 +5,10 @@ element rounds as written (no reassociation, no fused multiply-add), so each of 
 the host's float32 chain bit for bit.  Per block of :data:`BLOCK` points, the element-wise
 parts (weights, products, squared norms, residuals) are loops without a reduction, which LLVM
 vectorises; the chains then run over the block's values, all chains of a pass in one loop
-(the CPU runs them side by side), the products of the means computed in that loop (the six
-chains wait on their adds, not on the multiplications).  The weights' division by the step's
+(the CPU runs them side by side).  The six means' chains are the lanes of one float32 vector
+(:func:`_means_lanes`: per group of 8 points, vector divisions and products, an 8x8 transpose,
+then 8 vector additions in point order; each lane adds exactly its scalar chain's values),
+probed against the scalar chains at import (:func:`_means_scalar` otherwise).  The weights' division by the step's
 denominator runs block by block right before the total's chain (one pass, not two).  Only
 ``H`` (a BLAS product in the host, with an order of its own) is summed with reassociation
 allowed (:func:`_cross`), in float32 within a block and float64 across blocks.
@@ -83,6 +85,120 @@ prefetch = _pick_prefetch()
 PREFETCH_AHEAD = 256
 
 
+#: Shuffle masks of an 8x8 float32 transpose (pairs, then pairs of pairs, then halves).
+_LO, _HI = [0, 8, 1, 9, 4, 12, 5, 13], [2, 10, 3, 11, 6, 14, 7, 15]
+_L2, _H2 = [0, 1, 8, 9, 4, 5, 12, 13], [2, 3, 10, 11, 6, 7, 14, 15]
+_L4, _H4 = [0, 1, 2, 3, 8, 9, 10, 11], [4, 5, 6, 7, 12, 13, 14, 15]
+
+
+def _mask(m):
+    return ir.Constant(ir.VectorType(ir.IntType(32), 8), m)
+
+
+def _load8(builder, data, off, v8):
+    """Eight float32 from ``data + off`` (unaligned)."""
+    return builder.load(builder.bitcast(builder.gep(data, [off]), v8.as_pointer()), align=4)
+
+
+
+@intrinsic
+def _means_lanes(typingctx, sx, sy, sz, dx, dy, dz, w, total, count, acc):
+    """``acc[j] += float32(w[i] / total) * row_j[i]`` for ``i`` in ``[0, count)`` (``count`` a
+    multiple of 8), in order: the six means' chains as lanes 0-5 of one float32 vector (lanes 6
+    and 7 add zeros), so each point costs one vector addition.  Per group of 8 points: the
+    weights' division and the products as vectors, an 8x8 transpose (three shuffle stages),
+    then the group's 8 additions in point order: every lane's additions are its scalar chain's."""
+    def codegen(context, builder, sig, args):
+        f32 = ir.FloatType(); i64 = ir.IntType(64); i32 = ir.IntType(32)
+        v8 = ir.VectorType(f32, 8)
+        datas = [context.make_array(sig.args[j])(context, builder, args[j]).data for j in range(7)]
+        accd = context.make_array(sig.args[9])(context, builder, args[9]).data
+        accp = builder.bitcast(accd, v8.as_pointer())
+        accv = cgutils.alloca_once(builder, v8)
+        builder.store(builder.load(accp, align=4), accv)
+        tot = args[7]
+        splat = builder.insert_element(ir.Constant(v8, ir.Undefined), tot, i32(0))
+        splat = builder.shuffle_vector(splat, ir.Constant(v8, ir.Undefined), _mask([0] * 8))
+        zero = ir.Constant(v8, [0.0] * 8)
+        groups = builder.sdiv(args[8], i64(8))
+        with cgutils.for_range(builder, groups) as loop:
+            off = builder.mul(loop.index, i64(8))
+            wn = builder.fdiv(_load8(builder, datas[6], off, v8), splat)
+            p = [builder.fmul(wn, _load8(builder, datas[j], off, v8)) for j in range(6)] + [zero, zero]
+            a = []
+            for j in range(0, 8, 2):
+                a.append(builder.shuffle_vector(p[j], p[j + 1], _mask(_LO)))
+                a.append(builder.shuffle_vector(p[j], p[j + 1], _mask(_HI)))
+            # a = [a0(p0p1 lo), a1(p0p1 hi), a2(p2p3 lo), a3, a4, a5, a6, a7]
+            b = [builder.shuffle_vector(a[0], a[2], _mask(_L2)), builder.shuffle_vector(a[0], a[2], _mask(_H2)),
+                 builder.shuffle_vector(a[1], a[3], _mask(_L2)), builder.shuffle_vector(a[1], a[3], _mask(_H2)),
+                 builder.shuffle_vector(a[4], a[6], _mask(_L2)), builder.shuffle_vector(a[4], a[6], _mask(_H2)),
+                 builder.shuffle_vector(a[5], a[7], _mask(_L2)), builder.shuffle_vector(a[5], a[7], _mask(_H2))]
+            t = [None] * 8
+            for j in range(4):
+                t[j] = builder.shuffle_vector(b[j], b[j + 4], _mask(_L4))
+                t[j + 4] = builder.shuffle_vector(b[j], b[j + 4], _mask(_H4))
+            s = builder.load(accv)
+            for j in range(8):
+                s = builder.fadd(s, t[j])
+            builder.store(s, accv)
+        builder.store(builder.load(accv), accp, align=4)
+        return context.get_dummy_value()
+    return types.void(sx, sy, sz, dx, dy, dz, w, total, count, acc), codegen
+
+
+@numba.njit(**_F)
+def _means_scalar(sx, sy, sz, dx, dy, dz, w, total, count, acc):  # pragma: no cover - compiled
+    """:func:`_means_lanes` as six scalar chains (the reference of the probe; the fallback)."""
+    blk = BLOCK
+    e0 = np.empty(blk, dtype=np.float32)
+    m0, m1, m2, m3, m4, m5 = acc[0], acc[1], acc[2], acc[3], acc[4], acc[5]
+    for a in range(0, count, blk):
+        k = min(blk, count - a)
+        wb = w[a:a + k]
+        x, y, z = sx[a:a + k], sy[a:a + k], sz[a:a + k]
+        u, v, q = dx[a:a + k], dy[a:a + k], dz[a:a + k]
+        for i in range(k):                  # the block's normalised weights (vectorised division)
+            e0[i] = wb[i] / total
+        for i in range(k):                  # six chains side by side, the products alongside
+            wn = e0[i]
+            m0 += wn * x[i]
+            m1 += wn * y[i]
+            m2 += wn * z[i]
+            m3 += wn * u[i]
+            m4 += wn * v[i]
+            m5 += wn * q[i]
+    acc[0], acc[1], acc[2], acc[3], acc[4], acc[5] = m0, m1, m2, m3, m4, m5
+
+
+@numba.njit(**_F)
+def _means_vector(sx, sy, sz, dx, dy, dz, w, total, count, acc):  # pragma: no cover - compiled
+    _means_lanes(sx, sy, sz, dx, dy, dz, w, total, count - count % 8, acc)
+    _means_scalar(sx[count - count % 8:], sy[count - count % 8:], sz[count - count % 8:], dx[count - count % 8:],
+                  dy[count - count % 8:], dz[count - count % 8:], w[count - count % 8:], total, count % 8, acc)
+
+
+def _pick_means():
+    """The means' chains the fit uses: the vector lanes where they compile and equal the six
+    scalar chains bit for bit on a seeded problem (all tails 0-7), else the scalar chains."""
+    try:
+        rng = np.random.default_rng(6)
+        rows = [(rng.normal(size=1000) * 10 + 30).astype(np.float32) for _ in range(6)]
+        w = rng.uniform(0.1, 2, 1000).astype(np.float32)
+        for count in (0, 7, 8, 9, 256, 257, 999, 1000):
+            a, b = np.zeros(8, dtype=np.float32), np.zeros(8, dtype=np.float32)
+            _means_vector(*rows, w, np.float32(700.0), count, a)
+            _means_scalar(*rows, w, np.float32(700.0), count, b)
+            if a[:6].tobytes() != b[:6].tobytes():
+                return _means_scalar
+        return _means_vector
+    except Exception:  # pragma: no cover - another numba / llvmlite
+        return _means_scalar
+
+
+means_chains = _pick_means()
+
+
 @numba.njit(fastmath={"reassoc", "nsz"}, **_F)
 def _cross(P, Q, k, H):  # pragma: no cover - compiled
     """``H[a, b] += sum_i P[a, i] Q[b, i]`` over the first ``k`` columns (any order)."""
@@ -122,27 +238,9 @@ def fit_sums(sx, sy, sz, dx, dy, dz, w, denom, divide, out):  # pragma: no cover
     else:
         for i in range(n):
             total += w[i]
-    m0 = np.float32(0.0)
-    m1 = np.float32(0.0)
-    m2 = np.float32(0.0)
-    m3 = np.float32(0.0)
-    m4 = np.float32(0.0)
-    m5 = np.float32(0.0)
-    for a in range(0, n, blk):
-        k = min(blk, n - a)
-        wb = w[a:a + k]
-        x, y, z = sx[a:a + k], sy[a:a + k], sz[a:a + k]
-        u, v, q = dx[a:a + k], dy[a:a + k], dz[a:a + k]
-        for i in range(k):                  # the block's normalised weights (vectorised division)
-            e0[i] = wb[i] / total
-        for i in range(k):                  # six chains side by side, the products alongside
-            wn = e0[i]
-            m0 += wn * x[i]
-            m1 += wn * y[i]
-            m2 += wn * z[i]
-            m3 += wn * u[i]
-            m4 += wn * v[i]
-            m5 += wn * q[i]
+    acc = np.zeros(8, dtype=np.float32)       # the six means' float32 chains
+    means_chains(sx, sy, sz, dx, dy, dz, w, total, n, acc)
+    m0, m1, m2, m3, m4, m5 = acc[0], acc[1], acc[2], acc[3], acc[4], acc[5]
     vs = np.float32(0.0)
     vd = np.float32(0.0)
     H = np.zeros((3, 3))
