@@ -5,11 +5,13 @@ element rounds as written (no reassociation, no fused multiply-add), so each of 
 the host's float32 chain bit for bit.  Per block of :data:`BLOCK` points, the element-wise
 parts (weights, products, squared norms, residuals) are loops without a reduction, which LLVM
 vectorises; the chains then run over the block's values, all chains of a pass in one loop
-(the CPU runs them side by side).  The six means' chains are the lanes of one float32 vector
-(:func:`_means_lanes`: per group of 8 points, vector divisions and products, an 8x8 transpose,
-then 8 vector additions in point order; each lane adds exactly its scalar chain's values),
-probed against the scalar chains at import (:func:`_means_scalar` otherwise).  The weights' division by the step's
-denominator runs block by block right before the total's chain (one pass, not two).  Only
+(the CPU runs them side by side).  The six means' chains are the lanes of one float32
+vector (:func:`_means_lanes`: per group of 8 points, vector divisions and products, an 8x8
+transpose, then 8 vector additions in point order; each lane adds exactly its scalar chain's
+values), probed against the scalar chains at import (:func:`_means_scalar` otherwise).  The
+weights' division by the step's denominator runs block by block right before the total's
+chain (one pass, not two); the spreads' pass asks for the next block's rows (``prefetch``)
+while its two chains wait on their additions.  Only
 ``H`` (a BLAS product in the host, with an order of its own) is summed with reassociation
 allowed (:func:`_cross`), in float32 within a block and float64 across blocks.
 
