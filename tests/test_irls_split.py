@@ -1,6 +1,6 @@
-"""The two-core float32 IRLS engine (align/irls_split.py): every fit and Huber error equal the
-single-core engine's (irls_seq32) bit for bit, on one thread or two, and the split gather
-equals the host's correspondences."""
+"""Two cores for the float32 IRLS (align/irls_split.py): the step's halves on two threads give
+every fit and Huber error of one thread bit for bit, the split gather equals the host's
+correspondences, and the loop skips only the fit the host would discard."""
 
 from __future__ import annotations
 
@@ -37,38 +37,50 @@ def _numba_on(monkeypatch):
     irls_split._KERNELS = None
 
 
-@pytest.mark.parametrize("threads", ["1", "2"])
+def _engine(src, dst, w, workspace=None):
+    return irls_seq32.SequentialFloat32Engine(None, None, w, rows=_rows(src) + _rows(dst), workspace=workspace)
+
+
 @pytest.mark.parametrize("using_sim3,scale_rule", [(True, "spread"), (False, "spread"), (True, "umeyama")])
-def test_every_fit_and_error_equal_the_single_core_engine_bit_for_bit(monkeypatch, threads, using_sim3, scale_rule):
-    monkeypatch.setenv("VGGT_ALIGN_IRLS_THREADS", threads)
-    n = 40 * irls_split._kernels().BLOCK + 77                # many blocks, a partial one, an odd half
+def test_two_threads_give_every_fit_and_error_of_one_bit_for_bit(monkeypatch, using_sim3, scale_rule):
+    n = 40 * irls_seq32.BLOCK + 77                # many blocks, a partial one, an odd half
     src, dst, w = _problem(n)
-    ref = irls_seq32.SequentialFloat32Engine(src, dst, w)
-    assert ref.kernels is not None
-    E = irls_split.SplitFloat32Engine(_rows(src), _rows(dst), w, workspace=irls_split.Workspace())
-    f_ref, f = ref.first_fit(using_sim3, scale_rule), E.first_fit(using_sim3, scale_rule)
-    for a, b in zip(f_ref, f):
-        assert np.array_equal(a, b)
-    fit = f_ref
-    for _ in range(4):
-        new_ref, err_ref = ref.step(fit, 0.1, using_sim3, scale_rule)
-        new, err = E.step(fit, 0.1, using_sim3, scale_rule)
-        assert err == err_ref                                  # numpy's sum of the whole loss array
-        for a, b in zip(new_ref, new):
-            assert np.array_equal(a, b)                        # s, R, t: the same float32 values
-        fit = new_ref
-    assert abs(float(fit[0]) - (0.7 if using_sim3 else 1.0)) < 2e-3      # and it is the right answer
-
-
-def test_one_and_two_threads_give_the_same_alignment(monkeypatch):
-    src, dst, w = _problem(irls.EXACT_SUM_MAX * 3 + 5, seed=2)
-    got = {}
+    runs = {}
     for threads in ("1", "2"):
         monkeypatch.setenv("VGGT_ALIGN_IRLS_THREADS", threads)
-        E = irls_split.SplitFloat32Engine(_rows(src), _rows(dst), w)
-        got[threads] = irls._irls(E, 0.1, 5, 1e-9, True, "spread")
-    assert got["1"][0] == got["2"][0]
-    assert np.array_equal(got["1"][1], got["2"][1]) and np.array_equal(got["1"][2], got["2"][2])
+        E = _engine(src, dst, w, workspace=irls_split.Workspace())
+        assert E.kernels is not None and E._halves is not None
+        fit = E.first_fit(using_sim3, scale_rule)
+        seq = [fit]
+        for _ in range(4):
+            fit, err = E.step(fit, 0.1, using_sim3, scale_rule)
+            seq.append((fit, err))
+        runs[threads] = seq
+    ref = irls._ExactFloat32Engine(src, dst, w)        # the element-by-element reference
+    if scale_rule == "spread":                         # (umeyama's scale comes from H's SVD: not bit-matched)
+        assert runs["1"][0][0] == ref.first_fit(using_sim3, scale_rule)[0]
+    for one, two in zip(runs["1"], runs["2"]):
+        one_fit, two_fit = (one, two) if len(one) == 3 else (one[0], two[0])
+        for a, b in zip(one_fit, two_fit):
+            assert np.array_equal(a, b)                # s, R, t: the same float32 values
+        if len(one) == 2:
+            assert one[1] == two[1]                    # numpy's sum of the whole loss array
+    final = runs["2"][-1][0]
+    assert abs(float(final[0]) - (0.7 if using_sim3 else 1.0)) < 2e-3      # and it is the right answer
+
+
+def test_the_halves_sum_to_numpys_sum(monkeypatch):
+    monkeypatch.setenv("VGGT_ALIGN_IRLS_THREADS", "2")
+    for n in (129, 1000, 4097, 100_003):
+        src, dst, w = _problem(n, seed=n)
+        E = _engine(src, dst, w)
+        fit = E.first_fit(True, "spread")
+        err = E.step_error(fit, 0.1)
+        E1 = irls._ExactFloat32Engine(src, dst, w)            # stores C and L whole: np.sum of both
+        _, err_ref = E1.step(fit, 0.1, True, "spread")
+        assert err == err_ref
+        assert E._denom == np.float32(np.sum(E._combined)) + np.float32(1e-12)
+    assert irls_split.pairwise_cut(128) == 0 and irls_split.pairwise_cut(1000) == 496
 
 
 def test_a_bad_thread_count_is_named(monkeypatch):
@@ -79,9 +91,8 @@ def test_a_bad_thread_count_is_named(monkeypatch):
 
 def test_zero_weights_raise_the_hosts_error():
     src, dst, w = _problem(5000)
-    E = irls_split.SplitFloat32Engine(_rows(src), _rows(dst), np.zeros_like(w))
     with pytest.raises(ValueError, match="Total weight too small"):
-        E.first_fit(True, "spread")
+        _engine(src, dst, np.zeros_like(w)).first_fit(True, "spread")
 
 
 def _maps(seed: int, shape=(6, 40, 50)):
@@ -124,13 +135,14 @@ def test_workspace_buffers_are_reused_and_grow():
     assert irls_split.workspace() is irls_split.workspace()
 
 
-def test_alignment_of_point_maps_is_the_single_core_one(monkeypatch):
-    """weighted_align_point_maps above EXACT_SUM_MAX: the two-core engine and the former one
-    give the same (s, R, t), to the bit."""
+def test_alignment_of_point_maps_on_one_or_two_cores_is_the_same(monkeypatch):
+    """weighted_align_point_maps above EXACT_SUM_MAX: the split gather and step, or one thread
+    and the former gather, give the same (s, R, t), to the bit."""
     p1, c1, p2, c2, _ = _maps(5, shape=(8, 120, 100))
     cfg = {"Model": {"IRLS": {"delta": 0.1, "max_iters": 5, "tol": 1e-9}, "align_method": "numba"}}
     s2, R2, t2 = irls.weighted_align_point_maps(p1, c1, p2, c2, conf_threshold=0.5, config=cfg)
     monkeypatch.setattr(irls_split, "available", lambda: False)
+    monkeypatch.setenv("VGGT_ALIGN_IRLS_THREADS", "1")
     s1, R1, t1 = irls.weighted_align_point_maps(p1, c1, p2, c2, conf_threshold=0.5, config=cfg)
     assert s1 == s2 and np.array_equal(R1, R2) and np.array_equal(t1, t2)
     assert abs(s2 - 1 / 1.3) < 1e-3
@@ -151,12 +163,12 @@ def test_the_loop_skips_the_fit_it_would_discard_and_returns_the_same(monkeypatc
         def step(self, *a):
             return self.inner.step(*a)
 
-        raw = staticmethod(irls_split.SplitFloat32Engine.raw)
+        raw = staticmethod(irls_seq32.SequentialFloat32Engine.raw)
 
     fits = {"lazy": 0, "eager": 0}
     results = {}
     for mode in ("lazy", "eager"):
-        E = irls_split.SplitFloat32Engine(_rows(src), _rows(dst), w)
+        E = _engine(src, dst, w)
         real = E._fit
 
         def counting(*a, _mode=mode, _real=real):

@@ -601,9 +601,6 @@ def _rows_alignment(point_map1, conf1, point_map2, conf2, conf_threshold, mask, 
               "sim3" if cfg.using_sim3 else "se3")
     if not w0.sum() >= 1e-6:
         raise ValueError("Total weight too small for meaningful estimation")
-    if split is not None:
-        E = irls_split.SplitFloat32Engine(src, dst, w0, workspace=ws)
-    else:
-        E = SequentialFloat32Engine(None, None, w0, rows=src + dst)
+    E = SequentialFloat32Engine(None, None, w0, rows=src + dst, workspace=ws if split is not None else None)
     s, R, t = _irls(E, cfg.delta, cfg.max_iters, cfg.tol, cfg.using_sim3, cfg.scale_rule)
     return Sim3(s, R, t)

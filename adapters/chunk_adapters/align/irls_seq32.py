@@ -41,6 +41,8 @@ import os
 
 import numpy as np
 
+from chunk_adapters.align import irls_split
+
 log = logging.getLogger(__name__)
 
 __all__ = ["SequentialFloat32Engine", "BLOCK", "numba_available", "finish_fit", "gather_rows"]
@@ -149,7 +151,7 @@ class SequentialFloat32Engine:
     """
 
     def __init__(self, src: np.ndarray | None, dst: np.ndarray | None, w0: np.ndarray, block: int = BLOCK,
-                 rows: tuple | None = None):
+                 rows: tuple | None = None, workspace: "irls_split.Workspace | None" = None):
         self.kernels = _compile()
         if rows is not None:            # six contiguous float32 rows (:func:`gather_rows`), kernels only
             self.src, self.dst = rows[:3], rows[3:]
@@ -159,7 +161,7 @@ class SequentialFloat32Engine:
         self.w0 = np.ascontiguousarray(np.asarray(w0, dtype=np.float32).reshape(-1))
         self.block = int(block)
         n = self.w0.shape[0]
-        self._combined = np.empty(n, dtype=np.float32)
+        self._combined = np.empty(n, dtype=np.float32) if workspace is None else workspace.weights(n)[0]
         self._loss = np.empty(0 if self.kernels is not None and self.kernels[5] else n, dtype=np.float32)
         b = min(self.block, max(n, 1))
         self._t = [np.empty(b, dtype=np.float32) for _ in range(4)]
@@ -168,6 +170,16 @@ class SequentialFloat32Engine:
         self._plan = self.kernels[4](n) if self.kernels is not None else None
         self._sums_in_pass = self.kernels is not None and self.kernels[5]
         self._step_sums = np.empty(2, dtype=np.float32)
+        # two cores for the step: the halves where numpy's pairwise sum of C (and L) cuts first,
+        # each with its own tree, so the two sums add up to np.sum of the whole (irls_split)
+        self._halves = None
+        cut = irls_split.pairwise_cut(n)
+        if self._sums_in_pass and cut:
+            self._halves = tuple(
+                (tuple(r[a:b] for r in self.src) + tuple(r[a:b] for r in self.dst), self.w0[a:b],
+                 self._combined[a:b], self.kernels[4](b - a), np.empty(2, dtype=np.float32))
+                for a, b in ((0, cut), (cut, n)))
+        self._denom = None
 
     def _rows(self, points: np.ndarray) -> np.ndarray:
         p = np.asarray(points, dtype=np.float32)
@@ -256,22 +268,42 @@ class SequentialFloat32Engine:
 
     def step(self, fit, delta: float, using_sim3: bool, scale_rule: str):
         """(the next fit, the Huber error of ``fit``), as the host's loop computes them."""
+        error = self.step_error(fit, delta)
+        return self.step_fit(using_sim3, scale_rule), error
+
+    def step_error(self, fit, delta: float) -> float:
+        """The first half of :meth:`step`: the residuals of ``fit``, the Huber weights of the
+        next fit (kept for :meth:`step_fit`) and the Huber error of ``fit`` (returned).  The
+        host's loop may stop on that error alone; it then never needs the next fit."""
         s, R, t = fit
         R = np.ascontiguousarray(R, dtype=np.float32)
         t = np.ascontiguousarray(t, dtype=np.float32)
         C, L = self._combined, self._loss
-        if self.kernels is not None:
+        if self._halves is not None and irls_split.threads() > 1:
+            k = self.kernels[1]
+            (ra, wa, ca, pa, sa), (rb, wb, cb, pb, sb) = self._halves
+            irls_split.both(lambda: k(*ra, wa, float(s), R, t, float(delta), ca, L, *pa, sa),
+                            lambda: k(*rb, wb, float(s), R, t, float(delta), cb, L, *pb, sb))
+            c_sum, l_sum = sa[0] + sb[0], sa[1] + sb[1]   # the two subtrees of numpy's sum, added
+        elif self.kernels is not None:
             sums = self._step_sums
             self.kernels[1](*self.src, *self.dst, self.w0, float(s), R, t, float(delta), C, L, *self._plan, sums)
+            if self._sums_in_pass:                   # np.sum(C), np.sum(L), computed in the same pass
+                c_sum, l_sum = sums[0], sums[1]
+            else:
+                c_sum, l_sum = C.sum(), L.sum()
         else:
             self._step_numpy(float(s), R, t, float(delta), C, L)
-        if self._sums_in_pass:                       # np.sum(C), np.sum(L), computed in the same pass
-            c_sum, l_sum = sums[0], sums[1]
-        else:
             c_sum, l_sum = C.sum(), L.sum()
-        denom = c_sum + np.float32(1e-12)            # numpy's sum of the whole array, as the host's
-        new = self._fit(C, denom, using_sim3, scale_rule)
-        return new, float(l_sum)
+        self._denom = c_sum + np.float32(1e-12)      # numpy's sum of the whole array, as the host's
+        return float(l_sum)
+
+    def step_fit(self, using_sim3: bool, scale_rule: str):
+        """The second half of :meth:`step`: the fit on the weights of the last :meth:`step_error`."""
+        if self._denom is None:
+            raise RuntimeError("step_fit needs a step_error first")
+        denom, self._denom = self._denom, None
+        return self._fit(self._combined, denom, using_sim3, scale_rule)
 
     def _step_numpy(self, s: float, R: np.ndarray, t: np.ndarray, delta: float, C: np.ndarray, L: np.ndarray):
         n = self.w0.shape[0]
