@@ -39,9 +39,6 @@ import time
 from typing import Sequence
 
 import numpy as np
-from scipy.sparse import coo_matrix, diags
-from scipy.sparse.linalg import spsolve
-from scipy.spatial.transform import Rotation
 
 from chunk_adapters.core.sim3 import Sim3, accumulate
 
@@ -64,6 +61,12 @@ class PoseGraphResult:
         self.hold = hold
 
 
+def _rotation():
+    """scipy's ``Rotation``, imported on first use (a run without loop closure never pays it)."""
+    from scipy.spatial.transform import Rotation
+    return Rotation
+
+
 def _retract(base: tuple[np.ndarray, np.ndarray, np.ndarray], delta: np.ndarray
              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """All chunks' (R (n,3,3), t (n,3), s (n,)) with chunk 0 fixed and chunk k >= 1 moved by
@@ -72,7 +75,7 @@ def _retract(base: tuple[np.ndarray, np.ndarray, np.ndarray], delta: np.ndarray
     rotation-vector singularity whatever the absolute headings."""
     R0, t0, s0 = base
     D = delta.reshape(-1, 7)
-    dR = Rotation.from_rotvec(D[:, :3]).as_matrix()
+    dR = _rotation().from_rotvec(D[:, :3]).as_matrix()
     R = R0.copy()
     t = t0.copy()
     s = s0.copy()
@@ -122,7 +125,7 @@ def _edge_residuals(R: np.ndarray, t: np.ndarray, s: np.ndarray, ii: np.ndarray,
     RD = MR @ R_ij
     tD = Ms_[:, None] * np.einsum("eab,eb->ea", MR, t_ij) + Mt
     sD = Ms_ * s_ij
-    return np.concatenate([Rotation.from_matrix(RD).as_rotvec(), tD, np.log(sD)[:, None]], axis=1)
+    return np.concatenate([_rotation().from_matrix(RD).as_rotvec(), tD, np.log(sD)[:, None]], axis=1)
 
 
 def _inverse_stack(Ms: list[Sim3]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -161,6 +164,9 @@ def optimize_pose_graph(sequential: Sequence, loops: Sequence, max_nfev: int = 3
     Raises:
         ValueError: an unknown ``hold``, or ``'scale+attitude'`` without a finite, non-zero ``up``.
     """
+    from scipy.sparse import coo_matrix, diags
+    from scipy.sparse.linalg import spsolve
+
     if hold not in HOLDS:
         raise ValueError(f"hold must be one of {HOLDS}, got {hold!r}")
     u = None

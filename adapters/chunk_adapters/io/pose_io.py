@@ -14,7 +14,6 @@ from pathlib import Path
 from typing import Sequence
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from chunk_adapters.io.atomic import atomic_write_text
 
@@ -116,6 +115,7 @@ def read_poses(path: str | os.PathLike, fmt: str | None = None, with_timestamps:
             bad = int(np.argmax(norms < 1e-12))
             raise PoseFileError(f"{path}:{linenos[bad]}: the quaternion (qx qy qz qw) is zero; expected {layout} "
                                 f"with a unit quaternion")
+        from scipy.spatial.transform import Rotation   # TUM files only: the others never import it
         T[:, :3, :3] = Rotation.from_quat(a[:, 4:8]).as_matrix()
         stamps = a[:, 0]
     # VGGT-Long writes S @ c2w, so its rotation blocks may carry the chunk scale: remove it.
@@ -143,6 +143,7 @@ def write_poses(path: str | os.PathLike, poses: np.ndarray, fmt: str = "kitti",
         lines = [" ".join(repr(float(v)) for v in T[i].reshape(-1)) for i in range(N)]
     elif fmt == "tum":
         ts = np.arange(N, dtype=np.float64) if timestamps is None else np.asarray(timestamps, dtype=np.float64)
+        from scipy.spatial.transform import Rotation
         q = Rotation.from_matrix(T[:, :3, :3]).as_quat()
         lines = [" ".join(f"{v:.9f}" for v in (ts[i], *T[i, :3, 3], *q[i])) for i in range(N)]
     else:

@@ -23,6 +23,7 @@ from typing import Any
 
 import numpy as np
 
+from chunk_adapters.align.irls_split import both
 from chunk_adapters.core.hookspecs import hookimpl
 from chunk_adapters.core.pixel_kernels import confident_pair_pixels
 from chunk_adapters.core.prediction import ChunkPrediction, finite_points
@@ -49,6 +50,22 @@ class SeamSample:
     n_pixels: int
     points_a: np.ndarray
     points_b: np.ndarray
+
+
+def _seam_pixels(conf_a, conf_b, th_a, th_b, points_a, points_b) -> np.ndarray | None:
+    """:func:`~chunk_adapters.core.pixel_kernels.confident_pair_pixels` of a seam, the two
+    halves of its pixels on two cores (:func:`chunk_adapters.align.irls_split.both`): the same
+    indices, in order.  None without the compiled kernels."""
+    ca, cb = np.asarray(conf_a).reshape(-1), np.asarray(conf_b).reshape(-1)
+    qa, qb = np.asarray(points_a).reshape(-1, 3), np.asarray(points_b).reshape(-1, 3)
+    h = ca.shape[0] // 2
+    if h < (1 << 16) or cb.shape[0] != ca.shape[0]:
+        return confident_pair_pixels(ca, cb, th_a, th_b, qa, qb)
+    first, second = both(lambda: confident_pair_pixels(ca[:h], cb[:h], th_a, th_b, qa[:h], qb[:h]),
+                         lambda: confident_pair_pixels(ca[h:], cb[h:], th_a, th_b, qa[h:], qb[h:]))
+    if first is None or second is None:
+        return None
+    return np.concatenate([first.astype(np.int64), second.astype(np.int64) + h])
 
 
 class DenseRecorder:
@@ -106,7 +123,7 @@ class DenseRecorder:
         th_a, th_b = self._threshold(chunk_a.conf), self._threshold(chunk_b.conf)
         flat_a = np.asarray(overlap.points_a).reshape(-1, 3)
         flat_b = np.asarray(overlap.points_b).reshape(-1, 3)
-        flat = confident_pair_pixels(overlap.conf_a, overlap.conf_b, th_a, th_b, overlap.points_a, overlap.points_b)
+        flat = _seam_pixels(overlap.conf_a, overlap.conf_b, th_a, th_b, overlap.points_a, overlap.points_b)
         if flat is None:            # numpy: the confident pixels, then the finite ones among them
             keep = confident_mask(overlap.conf_a, th_a) & confident_mask(overlap.conf_b, th_b)
             flat = np.flatnonzero(keep.reshape(-1))
