@@ -12,6 +12,8 @@ read floor of the same run:
 * **realign writing PLYs**: ``--no-sgia`` with the host's point clouds (``pcd/{i}_pcd.ply``,
   ``combined_pcd.ply``); only when realign can write them (``--no-pcd`` in its options,
   issue #19), else the row is skipped with the reason;
+* with ``--baseline CHECKOUT``: the host and SGIA rows run by another checkout of the project
+  (the code before a change, put first on ``PYTHONPATH``), in the same shuffled order;
 * with ``--long DIR`` once each: the read floor and ``realign --no-sgia`` of a long cache
   (KITTI 00's length: 4,541 frames, 151 chunks, ~24 GB at 154x518);
 * with ``--fidelity N``: the first N chunks realigned by the element-by-element reference
@@ -146,22 +148,43 @@ def _subset(cache: Path, n_chunks: int, folder: Path) -> Path:
     return folder
 
 
-def _warm_kernels(cache: Path, work: Path) -> dict:
+def _warm_kernels(cache: Path, work: Path, env: dict | None = None) -> dict:
     """realign (SGIA, so every kernel and solve runs) on the first 3 chunks, untimed: numba's
     on-disk cache of the compiled kernels is then filled, and no timed run pays a compilation."""
     t0 = time.perf_counter()
     _run_child({"kind": "realign", "cache": str(_subset(cache, 3, work / "warm_chunks")), "out": str(work / "warm"),
-                "args": ["--sgia", "--no-pcd"]})
+                "args": ["--sgia", "--no-pcd"], "env": dict(env or {})})
     return {"seconds": time.perf_counter() - t0}
 
 
-def measure(cache: Path, repeats: int, seed: int, work: Path) -> dict:
+def _baseline_rows(source: Path) -> dict[str, dict]:
+    """The host and SGIA rows run by another checkout of this project (``source``: its root,
+    holding ``src/`` and ``adapters/``), imported first through ``PYTHONPATH``: the code before
+    a change, side by side with it in the same shuffled run."""
+    env = {"PYTHONPATH": os.pathsep.join(str(source / d) for d in ("src", "adapters"))}
+    name = _checkout_name(source)
+    return {f"before ({name}): realign host (--no-sgia)": {"kind": "realign", "args": ["--no-sgia", "--no-pcd"],
+                                                           "env": env},
+            f"before ({name}): realign SGIA (--sgia, global)": {"kind": "realign", "args": ["--sgia", "--no-pcd"],
+                                                                "env": env}}
+
+
+def _checkout_name(source: Path) -> str:
+    r = subprocess.run(["git", "-C", str(source), "rev-parse", "--short", "HEAD"], capture_output=True, text=True)
+    return r.stdout.strip() or source.name
+
+
+def measure(cache: Path, repeats: int, seed: int, work: Path, baseline: Path | None = None) -> dict:
     pcd = _pcd_supported()
     rows = _rows(pcd)
+    if baseline is not None:
+        rows.update(_baseline_rows(baseline))
     plan = [name for name in rows for _ in range(repeats)]
     random.Random(seed).shuffle(plan)
     runs: dict[str, list[dict]] = {name: [] for name in rows}
     warm = _warm_kernels(cache, work)
+    if baseline is not None:                    # the other checkout's kernels compiled and cached too
+        warm["baseline"] = _warm_kernels(cache, work / "baseline", env=rows[next(iter(_baseline_rows(baseline)))]["env"])
     _warm(cache)
     for k, name in enumerate(plan):
         spec = dict(rows[name], cache=str(cache), out=str(work / f"out_{k}"))
@@ -224,6 +247,10 @@ def table(result: dict) -> str:
                      f"{long['read floor']['peak_rss_bytes'] / GiB:.2f} |")
         lines.append(f"| KITTI-00 length: realign host (--no-sgia) | {long['realign host (--no-sgia)']['seconds']:.1f} | "
                      f"{long['ratio']:.2f} | {long['realign host (--no-sgia)']['peak_rss_bytes'] / GiB:.2f} |")
+    cache = result.get("cache") or {}
+    if cache.get("files"):
+        budget = 3 * cache["bytes"] / cache["files"] + 300e6
+        lines.append(f"\nMemory budget (three chunk files plus 300 MB): {budget / GiB:.2f} GiB.")
     return "\n".join(lines)
 
 
@@ -248,6 +275,9 @@ def main(argv=None) -> dict:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--long", type=Path, default=None, help="a long chunk folder (KITTI 00's length), run once")
     ap.add_argument("--fidelity", type=int, default=0, metavar="N", help="exact-sum comparison on the first N chunks")
+    ap.add_argument("--baseline", type=Path, default=None, metavar="CHECKOUT",
+                    help="another checkout of this project (e.g. git worktree add ../before COMMIT): its host and "
+                         "SGIA rows in the same shuffled run")
     args, out = cli_options.parse_run_args(ap, argv, QUICK, quick_help="a small simulated cache, 2 repeats (CI)")
     if args.child is not None:
         print(json.dumps(_child(json.loads(args.child))))
@@ -266,7 +296,9 @@ def main(argv=None) -> dict:
                   "machine": {"platform": platform.platform(), "cpus": os.cpu_count(),
                               "loadavg_start": list(os.getloadavg())},
                   "cache": _cache_facts(cache), "repeats": repeats, "seed": args.seed, "numba": _numba_used()}
-        result.update(measure(cache, repeats, args.seed, work))
+        if args.baseline is not None and not (args.baseline / "adapters" / "chunk_adapters").is_dir():
+            ap.error(f"--baseline {args.baseline}: not a checkout of this project (no adapters/chunk_adapters)")
+        result.update(measure(cache, repeats, args.seed, work, args.baseline))
         if args.long is not None:
             result["long"] = measure_long(args.long, work)
         if args.fidelity:
