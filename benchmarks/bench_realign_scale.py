@@ -59,8 +59,13 @@ GiB = 1024 ** 3
 # --------------------------------------------------------------------------- child side
 def _child(spec: dict) -> dict:
     """Run one measurement in this process; return seconds and peak RSS (bytes)."""
-    os.environ.update(spec.get("env", {}))
     t0 = time.perf_counter()
+    if spec.get("env", {}).get("PYTHONPATH"):     # the checkout asked for is the one imported
+        import vggt_align
+
+        root = Path(spec["env"]["PYTHONPATH"].split(os.pathsep)[0]).resolve()
+        if root not in Path(vggt_align.__file__).resolve().parents:
+            raise SystemExit(f"child imported {vggt_align.__file__}, not the checkout under {root}")
     if spec["kind"] == "read":
         files = sorted(Path(spec["cache"]).glob("chunk_*.npy"), key=lambda p: int(p.stem.split("_")[1]))
         for f in files:
@@ -84,7 +89,11 @@ def _child(spec: dict) -> dict:
 
 
 def _run_child(spec: dict) -> dict:
-    r = subprocess.run([sys.executable, str(HERE), "--child", json.dumps(spec)], capture_output=True, text=True)
+    """``spec`` run by a fresh interpreter (its ``env`` entries set before it starts: ``PYTHONPATH``
+    must be, to choose which checkout it imports)."""
+    env = {**os.environ, **spec.get("env", {})}
+    r = subprocess.run([sys.executable, str(HERE), "--child", json.dumps(spec)], capture_output=True, text=True,
+                       env=env)
     if r.returncode != 0:
         raise RuntimeError(f"{spec['kind']} failed: {r.stderr[-2000:]}")
     return json.loads(r.stdout.strip().splitlines()[-1])
