@@ -4,7 +4,10 @@ Rows, each run in a fresh child process (its peak RSS is the child's own ``ru_ma
 rows' repeats in one seeded shuffled order, medians reported with each row's ratio to the
 read floor of the same run:
 
-* **read floor**: ``np.load`` of every chunk file once, nothing else;
+* **read floor**: ``np.load`` of every chunk file once, nothing else, each dict freed before
+  the next file is read; **read floor, overlapped**: the same with each dict freed only once the
+  next one is read (the allocator then reuses its memory: the faster of the two here, and the
+  second ratio column is to the faster one);
 * **realign host**: ``vggt-align realign DIR --no-sgia`` (VGGT-Long's IRLS, numba path);
 * **realign SGIA**: ``vggt-align realign DIR --sgia`` (the global solve);
 * **realign host, one IRLS core**: the host row with ``VGGT_ALIGN_IRLS_THREADS=1`` (the
@@ -66,11 +69,15 @@ def _child(spec: dict) -> dict:
         root = Path(spec["env"]["PYTHONPATH"].split(os.pathsep)[0]).resolve()
         if root not in Path(vggt_align.__file__).resolve().parents:
             raise SystemExit(f"child imported {vggt_align.__file__}, not the checkout under {root}")
-    if spec["kind"] == "read":
+    if spec["kind"] in ("read", "read-overlapped"):
         files = sorted(Path(spec["cache"]).glob("chunk_*.npy"), key=lambda p: int(p.stem.split("_")[1]))
+        d = None
         for f in files:
-            d = np.load(f, allow_pickle=True)
-            del d
+            if spec["kind"] == "read":
+                del d                  # each dict freed before the next file is read
+                d = None
+            d = np.load(f, allow_pickle=True)   # read-overlapped: freed once the next one is read
+        del d
     else:
         import logging
 
@@ -132,6 +139,7 @@ def _warm(cache: Path) -> None:
 def _rows(pcd: bool) -> dict[str, dict]:
     no_pcd = ["--no-pcd"] if pcd else []
     rows = {"read floor": {"kind": "read"},
+            "read floor, overlapped (each dict freed after the next is read)": {"kind": "read-overlapped"},
             "realign host (--no-sgia)": {"kind": "realign", "args": ["--no-sgia", *no_pcd]},
             "realign SGIA (--sgia, global)": {"kind": "realign", "args": ["--sgia", *no_pcd]},
             "realign host, one IRLS core (VGGT_ALIGN_IRLS_THREADS=1)": {
@@ -213,12 +221,15 @@ def measure(cache: Path, repeats: int, seed: int, work: Path, baseline: Path | N
 def measure_long(cache: Path, work: Path) -> dict:
     _warm(cache)
     read = _run_child({"kind": "read", "cache": str(cache)})
+    overlapped = _run_child({"kind": "read-overlapped", "cache": str(cache)})
     args = ["--no-sgia"] + (["--no-pcd"] if _pcd_supported() else [])
     t0 = time.perf_counter()
     real = _run_child({"kind": "realign", "cache": str(cache), "out": str(work / "long"), "args": args})
     diag = json.loads((work / "long" / "diagnostics.json").read_text())
-    return {"cache": _cache_facts(cache), "read floor": read, "realign host (--no-sgia)": real,
-            "ratio": real["seconds"] / read["seconds"], "wall_with_start": time.perf_counter() - t0,
+    return {"cache": _cache_facts(cache), "read floor": read, "read floor, overlapped": overlapped,
+            "realign host (--no-sgia)": real, "ratio": real["seconds"] / read["seconds"],
+            "ratio_to_faster_floor": real["seconds"] / min(read["seconds"], overlapped["seconds"]),
+            "wall_with_start": time.perf_counter() - t0,
             "n_frames": diag["n_frames"], "n_chunks": diag["n_chunks"], "chunk_reads": sorted(set(diag["chunk_reads"]))}
 
 
@@ -241,21 +252,28 @@ def measure_fidelity(cache: Path, n_chunks: int, work: Path) -> dict:
 def table(result: dict) -> str:
     rows = result["rows"]
     floor = rows["read floor"]["seconds"]["median"]
-    lines = ["| run | wall [s] median [IQR] | ratio to the read floor | peak RSS [GiB] |", "|---|---|---|---|"]
+    fast = min(r["seconds"]["median"] for name, r in rows.items() if name.startswith("read floor"))
+    lines = ["| run | wall [s] median [IQR] | ratio to the read floor | ratio to the faster read floor | "
+             "peak RSS [GiB] |", "|---|---|---|---|---|"]
     for name, r in rows.items():
         if "skipped" in r:
-            lines.append(f"| {name} | skipped: {r['skipped']} | | |")
+            lines.append(f"| {name} | skipped: {r['skipped']} | | | |")
             continue
         s = r["seconds"]
         lines.append(f"| {name} | {s['median']:.1f} [{s['q1']:.1f}-{s['q3']:.1f}] | {s['median'] / floor:.2f} | "
-                     f"{r['peak_rss_bytes']['median'] / GiB:.2f} |")
+                     f"{s['median'] / fast:.2f} | {r['peak_rss_bytes']['median'] / GiB:.2f} |")
     long = result.get("long")
     if long:
         lines.append(f"| KITTI-00 length ({long['n_frames']} frames, {long['n_chunks']} chunks, "
                      f"{long['cache']['bytes'] / 1e9:.1f} GB): read floor | {long['read floor']['seconds']:.1f} | 1.00 | "
-                     f"{long['read floor']['peak_rss_bytes'] / GiB:.2f} |")
+                     f"| {long['read floor']['peak_rss_bytes'] / GiB:.2f} |")
         lines.append(f"| KITTI-00 length: realign host (--no-sgia) | {long['realign host (--no-sgia)']['seconds']:.1f} | "
-                     f"{long['ratio']:.2f} | {long['realign host (--no-sgia)']['peak_rss_bytes'] / GiB:.2f} |")
+                     f"{long['ratio']:.2f} | {long.get('ratio_to_faster_floor', float('nan')):.2f} | "
+                     f"{long['realign host (--no-sgia)']['peak_rss_bytes'] / GiB:.2f} |")
+        if "read floor, overlapped" in long:
+            lines.insert(-1, f"| KITTI-00 length: read floor, overlapped | {long['read floor, overlapped']['seconds']:.1f} "
+                             f"| {long['read floor, overlapped']['seconds'] / long['read floor']['seconds']:.2f} | | "
+                             f"{long['read floor, overlapped']['peak_rss_bytes'] / GiB:.2f} |")
     cache = result.get("cache") or {}
     if cache.get("files"):
         budget = 3 * cache["bytes"] / cache["files"] + 300e6
