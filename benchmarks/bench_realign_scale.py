@@ -71,13 +71,12 @@ def _child(spec: dict) -> dict:
             raise SystemExit(f"child imported {vggt_align.__file__}, not the checkout under {root}")
     if spec["kind"] in ("read", "read-overlapped"):
         files = sorted(Path(spec["cache"]).glob("chunk_*.npy"), key=lambda p: int(p.stem.split("_")[1]))
-        d = None
+        held = [None]
         for f in files:
             if spec["kind"] == "read":
-                del d                  # each dict freed before the next file is read
-                d = None
-            d = np.load(f, allow_pickle=True)   # read-overlapped: freed once the next one is read
-        del d
+                held[0] = None         # each dict freed before the next file is read
+            held[0] = np.load(f, allow_pickle=True)   # read-overlapped: freed once the next one is read
+        held.clear()
     else:
         import logging
 

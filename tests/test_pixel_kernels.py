@@ -131,9 +131,9 @@ def test_overlap_medians_taken_ahead_are_the_ones_the_rule_uses(monkeypatch):
 
 
 def test_a_failing_warm_up_is_logged_and_the_run_goes_on(tmp_path, caplog):
+    from chunk_adapters.io import chunk_run
     from vggt_align.cli import main
     from vggt_align.realign import realign
-    from chunk_adapters.io import chunk_run
 
     d = tmp_path / "chunks"
     assert main(["-q", "simulate", "--out", str(d), "--max-frames", "90", "--chunk-size", "30", "--overlap", "10",

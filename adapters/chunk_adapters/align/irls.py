@@ -23,7 +23,9 @@ copies (compiled kernels only as an optional accelerator of the float32 path, nu
   numba's compiled ``np.sum`` does, at any size: up to :data:`EXACT_SUM_MAX` (65,536)
   correspondences over the whole arrays (``np.cumsum``), above it block by block with the
   running float32 sum carried from block to block (:mod:`chunk_adapters.align.irls_seq32`:
-  the same chain bit for bit, compiled with numba where it is installed, numpy otherwise).
+  the same chain bit for bit, compiled with numba where it is installed, numpy otherwise;
+  with numba the correspondences and each step's residual pass run on two cores,
+  :mod:`chunk_adapters.align.irls_split`, the same values).
   The fitted scale of a step is then the host's to the last bit; the cross-covariance ``H``
   (one BLAS product in the host, whose order is its BLAS's) is summed in float64 per block
   above 65,536, which moves the rotation by ~1e-7 rad (``benchmarks/bench_realign_scale.py
@@ -55,9 +57,9 @@ from collections import OrderedDict
 import numpy as np
 
 from chunk_adapters.align import irls_split
-from chunk_adapters.align.irls_seq32 import SequentialFloat32Engine, finish_fit, gather_rows
 from chunk_adapters.align.irls_config import (ALIGN_METHODS, IRLS_DEFAULTS, SCALE_RULES, IRLSConfig,  # noqa: F401
                                               irls_config_from_host)
+from chunk_adapters.align.irls_seq32 import SequentialFloat32Engine, finish_fit, gather_rows
 from chunk_adapters.core.pixel_kernels import count_and_gather
 from chunk_adapters.core.prediction import finite_points
 from chunk_adapters.core.sim3 import Sim3

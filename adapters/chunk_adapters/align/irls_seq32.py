@@ -24,6 +24,10 @@ over the whole array) in a few passes per IRLS step, block by block in the CPU c
   numpy sums computed in its residual pass as numpy's pairwise sum, bit for bit (checked
   against this numpy's ``np.sum`` once per process; ``np.sum`` of stored arrays where they
   differ);
+* with numba and two CPUs, each step's residual pass as the two halves where numpy's pairwise
+  sum cuts first, at once (:mod:`chunk_adapters.align.irls_split`: the same values);
+  :meth:`SequentialFloat32Engine.step_error` gives a step's Huber error before its fit
+  (:meth:`~SequentialFloat32Engine.step_fit`), which the host's loop may not need;
 * without it: numpy, :data:`BLOCK` points at a time, each chain an ``np.add.accumulate`` of the
   block whose first element carries the previous blocks' float32 sum (the same chain);
   ``H`` from one BLAS product per block, accumulated in float64.
@@ -37,11 +41,11 @@ path with numba installed.
 from __future__ import annotations
 
 import logging
-import os
 
 import numpy as np
 
 from chunk_adapters.align import irls_split
+from chunk_adapters.core.pixel_kernels import numba_disabled
 
 log = logging.getLogger(__name__)
 
@@ -58,7 +62,7 @@ def _compile():
     global _KERNELS
     if _KERNELS is None:
         _KERNELS = False
-        if os.environ.get("VGGT_ALIGN_NO_NUMBA", "").strip() not in ("", "0"):
+        if numba_disabled():
             return None
         try:
             from chunk_adapters.align import irls_seq32_numba
