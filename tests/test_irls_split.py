@@ -133,6 +133,9 @@ def test_workspace_buffers_are_reused_and_grow():
     c, l_ = ws.weights(300)
     assert c.shape == l_.shape == (300,) and c.flags.c_contiguous and not np.shares_memory(c, l_)
     assert irls_split.workspace() is irls_split.workspace()
+    first = irls_split.workspace()
+    irls_split.release_workspace()
+    assert irls_split.workspace() is not first
 
 
 def test_alignment_of_point_maps_on_one_or_two_cores_is_the_same(monkeypatch):

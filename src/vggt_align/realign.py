@@ -47,6 +47,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from chunk_adapters.align.irls_split import release_workspace
 from chunk_adapters.core.trajectory import Trajectory
 from chunk_adapters.io.atomic import atomic_write_json
 from chunk_adapters.io.chunk_run import DEFAULT_CACHE_BYTES, HOT_KEYS, SWIFT_HOT_KEYS, ChunkRun, scan_chunk_run
@@ -233,6 +234,7 @@ def realign(chunk_dir: str | os.PathLike, out_dir: str | os.PathLike, overlap: i
         # which Python would free only at some later garbage collection; a caller running
         # realign in a loop would hold one run's chunks per call until then.
         run.release()
+        release_workspace()            # the alignment's reused buffers (~90 MB at 154x518)
         gc.collect()
 
 

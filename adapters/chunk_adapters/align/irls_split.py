@@ -34,7 +34,8 @@ from chunk_adapters.core.pixel_kernels import numba_disabled
 
 log = logging.getLogger(__name__)
 
-__all__ = ["Workspace", "available", "both", "gather_split", "pairwise_cut", "threads", "workspace"]
+__all__ = ["Workspace", "available", "both", "gather_split", "pairwise_cut", "release_workspace", "threads",
+           "workspace"]
 
 _KERNELS = None        # the compiled module once imported, False when it cannot be used
 _POOL: ThreadPoolExecutor | None = None
@@ -123,6 +124,12 @@ def workspace() -> Workspace:
     if ws is None:
         ws = _LOCAL.ws = Workspace()
     return ws
+
+
+def release_workspace() -> None:
+    """Free this thread's :class:`Workspace` (its buffers are ~90 MB at real size); the next
+    alignment on this thread makes a new one."""
+    _LOCAL.ws = None
 
 
 def pairwise_cut(n: int) -> int:
