@@ -6,8 +6,7 @@ read floor of the same run:
 
 * **read floor**: ``np.load`` of every chunk file once, nothing else, each dict freed before
   the next file is read; **read floor, overlapped**: the same with each dict freed only once the
-  next one is read (the allocator then reuses its memory: the faster of the two here, and the
-  second ratio column is to the faster one);
+  next one is read (the faster of the two here; the second ratio column is to the faster one);
 * **realign host**: ``vggt-align realign DIR --no-sgia`` (VGGT-Long's IRLS, numba path);
 * **realign SGIA**: ``vggt-align realign DIR --sgia`` (the global solve);
 * **realign host, one IRLS core**: the host row with ``VGGT_ALIGN_IRLS_THREADS=1`` (the
