@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from chunk_adapters.align import irls, irls_seq32
+from chunk_adapters.align import irls, irls_seq32, irls_split
 from chunk_adapters.align.irls import exact_median
 
 
@@ -91,7 +91,7 @@ def test_exact_median_is_numpys_median(n):
 def test_compiled_gather_equals_the_numpy_correspondences(monkeypatch):
     pytest.importorskip("numba")
     monkeypatch.delenv("VGGT_ALIGN_NO_NUMBA", raising=False)    # the compiled kernel, whatever the caller's setting
-    monkeypatch.setattr(irls_seq32, "_KERNELS", None)
+    monkeypatch.setattr(irls_split, "_KERNELS", None)
     rng = np.random.default_rng(3)
     shape = (4, 40, 50)
     p1 = rng.normal(size=shape + (3,)).astype(np.float32)
@@ -103,9 +103,9 @@ def test_compiled_gather_equals_the_numpy_correspondences(monkeypatch):
     mask = rng.uniform(size=shape) > 0.2
     for m in (None, mask):
         pts1, pts2, w = irls.overlap_correspondences(p1, c1, p2, c2, 1.0, m)
-        rows, w_rows = irls_seq32.gather_rows(p1, c1, p2, c2, 1.0, m)
-        assert np.array_equal(np.stack(rows[:3], axis=1), pts1)
-        assert np.array_equal(np.stack(rows[3:], axis=1), pts2)
+        src, dst, w_rows = irls_split.gather_split(p1, c1, p2, c2, 1.0, m)
+        assert np.array_equal(np.stack(dst, axis=1), pts1)
+        assert np.array_equal(np.stack(src, axis=1), pts2)
         assert np.array_equal(w_rows, w)
         assert 0 < w.shape[0] < c1.size
 

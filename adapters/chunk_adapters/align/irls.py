@@ -59,7 +59,7 @@ import numpy as np
 from chunk_adapters.align import irls_split
 from chunk_adapters.align.irls_config import (ALIGN_METHODS, IRLS_DEFAULTS, SCALE_RULES, IRLSConfig,  # noqa: F401
                                               irls_config_from_host)
-from chunk_adapters.align.irls_seq32 import SequentialFloat32Engine, finish_fit, gather_rows
+from chunk_adapters.align.irls_seq32 import SequentialFloat32Engine, finish_fit
 from chunk_adapters.core.pixel_kernels import count_and_gather
 from chunk_adapters.core.prediction import finite_points
 from chunk_adapters.core.sim3 import Sim3
@@ -584,18 +584,13 @@ def _rows_alignment(point_map1, conf1, point_map2, conf2, conf_threshold, mask, 
         return None                     # unequal frame counts, odd shapes: the general path (and its errors)
     if mask is not None and np.asarray(mask).size != c1.size:
         return None
-    split = None
-    if irls_split.available():
-        ws = irls_split.workspace()
-        split = irls_split.gather_split(p1, c1, p2, c2, conf_threshold, mask, out=ws.rows(c1.size))
-    if split is not None:
-        src, dst, w0 = split
-    else:
-        got = gather_rows(p1, c1, p2, c2, conf_threshold, mask)
-        if got is None:
-            return None
-        rows, w0 = got
-        src, dst = rows[3:], rows[:3]   # src: chunk b, dst: chunk a
+    if not irls_split.available():
+        return None
+    ws = irls_split.workspace()
+    split = irls_split.gather_split(p1, c1, p2, c2, conf_threshold, mask, out=ws.rows(c1.size))
+    if split is None:
+        return None
+    src, dst, w0 = split                # src: chunk b, dst: chunk a
     n = w0.shape[0]
     if n <= EXACT_SUM_MAX:
         return None                     # small: the exact reference engine on (N,3) arrays
@@ -603,6 +598,6 @@ def _rows_alignment(point_map1, conf1, point_map2, conf2, conf_threshold, mask, 
               "sim3" if cfg.using_sim3 else "se3")
     if not w0.sum() >= 1e-6:
         raise ValueError("Total weight too small for meaningful estimation")
-    E = SequentialFloat32Engine(None, None, w0, rows=src + dst, workspace=ws if split is not None else None)
+    E = SequentialFloat32Engine(None, None, w0, rows=src + dst, workspace=ws)
     s, R, t = _irls(E, cfg.delta, cfg.max_iters, cfg.tol, cfg.using_sim3, cfg.scale_rule)
     return Sim3(s, R, t)

@@ -45,33 +45,25 @@ import logging
 import numpy as np
 
 from chunk_adapters.align import irls_split
-from chunk_adapters.core.pixel_kernels import numba_disabled
+from chunk_adapters.core.compiled import import_compiled
 
 log = logging.getLogger(__name__)
 
-__all__ = ["SequentialFloat32Engine", "BLOCK", "numba_available", "finish_fit", "gather_rows"]
+__all__ = ["SequentialFloat32Engine", "BLOCK", "numba_available", "finish_fit"]
 
 #: Points per block of the numpy path (the block's temporaries stay in the CPU cache).
 BLOCK = 1 << 14
 
-_KERNELS = None     # (fit_kernel, residual_kernel) once compiled, False when numba is unusable
+_KERNELS = None     # (fit, step, rows, pairwise plan, sums-in-pass ok) once compiled, False when numba is unusable
 
 
 def _compile():
     """The numba kernels, or None (numba missing, disabled by ``VGGT_ALIGN_NO_NUMBA`` or failing)."""
     global _KERNELS
     if _KERNELS is None:
-        _KERNELS = False
-        if numba_disabled():
-            return None
-        try:
-            from chunk_adapters.align import irls_seq32_numba
-            _KERNELS = (irls_seq32_numba.fit_sums, irls_seq32_numba.step_weights, irls_seq32_numba.rows_of,
-                        irls_seq32_numba.gather_rows, irls_seq32_numba.pairwise_plan,
-                        _sums_match_numpy(irls_seq32_numba))
-        except Exception as exc:  # ImportError, or numba failing to compile on this machine
-            if not isinstance(exc, ImportError):
-                log.warning("numba kernels unavailable (%s: %s); the numpy path is used", type(exc).__name__, exc)
+        _KERNELS = import_compiled(
+            "chunk_adapters.align.irls_seq32_numba", "the numpy path is used",
+            lambda k: (k.fit_sums, k.step_weights, k.rows_of, k.pairwise_plan, _sums_match_numpy(k))) or False
     return _KERNELS or None
 
 
@@ -126,27 +118,6 @@ def finish_fit(total, mu_s, mu_d, var_s, var_d, H, using_sim3: bool, scale_rule:
     return s, R.astype(np.float32), t.astype(np.float32)
 
 
-def gather_rows(p1: np.ndarray, c1: np.ndarray, p2: np.ndarray, c2: np.ndarray, threshold: float,
-                mask: np.ndarray | None):
-    """The correspondences of :func:`chunk_adapters.align.irls.overlap_correspondences` in one
-    compiled pass, as rows: ``(rows (x1, y1, z1, x2, y2, z2), w)``, each a contiguous (N,)
-    float32 view, or None where the kernels are not available or the inputs are not float32
-    (the caller then takes the numpy path).  ``p1``, ``p2``: (B,H,W,3); ``c1``, ``c2``: (B,H,W);
-    ``mask``: (B,H,W) bool or None.
-    """
-    kernels = _compile()
-    if kernels is None or any(np.asarray(a).dtype != np.float32 for a in (p1, c1, p2, c2)):
-        return None
-    n = int(np.asarray(c1).size)
-    flat = [np.ascontiguousarray(np.asarray(a).reshape(shape))
-            for a, shape in ((p1, (n, 3)), (c1, (n,)), (p2, (n, 3)), (c2, (n,)))]
-    m = np.ones(1, dtype=np.bool_) if mask is None else np.ascontiguousarray(np.asarray(mask, dtype=bool).reshape(n))
-    out = np.empty((7, n), dtype=np.float32)
-    k = int(kernels[3](flat[0], flat[1], flat[2], flat[3], np.float32(threshold), m, mask is not None, out))
-    rows = tuple(out[j, :k] for j in range(7))
-    return rows[:6], rows[6]
-
-
 class SequentialFloat32Engine:
     """The IRLS steps of the host's float32 path (see the module docstring), any N.
 
@@ -157,7 +128,7 @@ class SequentialFloat32Engine:
     def __init__(self, src: np.ndarray | None, dst: np.ndarray | None, w0: np.ndarray, block: int = BLOCK,
                  rows: tuple | None = None, workspace: "irls_split.Workspace | None" = None):
         self.kernels = _compile()
-        if rows is not None:            # six contiguous float32 rows (:func:`gather_rows`), kernels only
+        if rows is not None:            # six contiguous float32 rows (:func:`~chunk_adapters.align.irls_split.gather_split`), kernels only
             self.src, self.dst = rows[:3], rows[3:]
         else:
             self.src = self._rows(src)  # (3,N): every per-point loop runs over contiguous rows
@@ -166,13 +137,13 @@ class SequentialFloat32Engine:
         self.block = int(block)
         n = self.w0.shape[0]
         self._combined = np.empty(n, dtype=np.float32) if workspace is None else workspace.weights(n)[0]
-        self._loss = np.empty(0 if self.kernels is not None and self.kernels[5] else n, dtype=np.float32)
+        self._loss = np.empty(0 if self.kernels is not None and self.kernels[4] else n, dtype=np.float32)
         b = min(self.block, max(n, 1))
         self._t = [np.empty(b, dtype=np.float32) for _ in range(4)]
         # the compiled step sums C and L in its own pass as np.sum does (numpy's pairwise tree,
         # leaf by leaf) where that is this numpy's order; L is then never stored
-        self._plan = self.kernels[4](n) if self.kernels is not None else None
-        self._sums_in_pass = self.kernels is not None and self.kernels[5]
+        self._plan = self.kernels[3](n) if self.kernels is not None else None
+        self._sums_in_pass = self.kernels is not None and self.kernels[4]
         self._step_sums = np.empty(2, dtype=np.float32)
         # two cores for the step: the halves where numpy's pairwise sum of C (and L) cuts first,
         # each with its own tree, so the two sums add up to np.sum of the whole (irls_split)
@@ -181,7 +152,7 @@ class SequentialFloat32Engine:
         if self._sums_in_pass and cut:
             self._halves = tuple(
                 (tuple(r[a:b] for r in self.src) + tuple(r[a:b] for r in self.dst), self.w0[a:b],
-                 self._combined[a:b], self.kernels[4](b - a), np.empty(2, dtype=np.float32))
+                 self._combined[a:b], self.kernels[3](b - a), np.empty(2, dtype=np.float32))
                 for a, b in ((0, cut), (cut, n)))
         self._denom = None
 

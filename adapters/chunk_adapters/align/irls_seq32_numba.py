@@ -33,7 +33,7 @@ from llvmlite import ir
 from numba.core import cgutils, types
 from numba.extending import intrinsic
 
-__all__ = ["fit_sums", "step_weights", "rows_of", "gather_rows", "pairwise_plan", "pairwise_sum", "BLOCK",
+__all__ = ["fit_sums", "step_weights", "rows_of", "pairwise_plan", "pairwise_sum", "BLOCK",
            "PW_LEAF"]
 
 #: Points per block (its float32 temporaries stay in the CPU cache).
@@ -543,34 +543,3 @@ def rows_of(points, out):  # pragma: no cover - compiled
         out[0, i] = points[i, 0]
         out[1, i] = points[i, 1]
         out[2, i] = points[i, 2]
-
-
-@numba.njit(**_F)
-def gather_rows(p1, c1, p2, c2, thr, mask, use_mask, out):  # pragma: no cover - compiled
-    """The host's correspondences in one pass: pixel i (flat, the host's order) is kept when
-    ``c1[i] > thr`` and ``c2[i] > thr`` (float32 comparisons), ``mask[i]`` (with ``use_mask``)
-    and both points are finite (``isfinite((x + y) + z)`` in float32, as
-    ``core.prediction.finite_points``).  Writes rows ``out[0:3]`` = point 1, ``out[3:6]`` =
-    point 2, ``out[6]`` = ``sqrt(c1 * c2)`` (float32) for the kept pixels, in order; returns
-    how many.  ``p1``, ``p2``: (n,3) float32; ``c1``, ``c2``: (n,) float32; ``out``: (7, n)."""
-    k = 0
-    for i in range(c1.shape[0]):
-        a = c1[i]
-        b = c2[i]
-        if a > thr and b > thr and (mask[i] or not use_mask):
-            x1 = p1[i, 0]
-            y1 = p1[i, 1]
-            z1 = p1[i, 2]
-            x2 = p2[i, 0]
-            y2 = p2[i, 1]
-            z2 = p2[i, 2]
-            if np.isfinite((x1 + y1) + z1) and np.isfinite((x2 + y2) + z2):
-                out[0, k] = x1
-                out[1, k] = y1
-                out[2, k] = z1
-                out[3, k] = x2
-                out[4, k] = y2
-                out[5, k] = z2
-                out[6, k] = np.sqrt(a * b)
-                k += 1
-    return k

@@ -30,7 +30,7 @@ from typing import Callable
 
 import numpy as np
 
-from chunk_adapters.core.pixel_kernels import numba_disabled
+from chunk_adapters.core.compiled import import_compiled
 
 log = logging.getLogger(__name__)
 
@@ -45,16 +45,7 @@ _POOL_LOCK = threading.Lock()
 def _kernels():
     global _KERNELS
     if _KERNELS is None:
-        _KERNELS = False
-        if numba_disabled():
-            return None
-        try:
-            from chunk_adapters.align import irls_split_numba
-            _KERNELS = irls_split_numba
-        except Exception as exc:  # ImportError, or numba failing to compile here
-            if not isinstance(exc, ImportError):
-                log.warning("numba IRLS kernels unavailable (%s: %s); the single-core engine runs",
-                            type(exc).__name__, exc)
+        _KERNELS = import_compiled("chunk_adapters.align.irls_split_numba", "one core gathers") or False
     return _KERNELS or None
 
 

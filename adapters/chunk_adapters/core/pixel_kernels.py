@@ -18,36 +18,19 @@ gives the same answer.  The kernels themselves are in :mod:`chunk_adapters.core.
 
 from __future__ import annotations
 
-import logging
-import os
-
 import numpy as np
 
-log = logging.getLogger(__name__)
+from chunk_adapters.core.compiled import import_compiled
 
 __all__ = ["kernels_enabled", "count_and_gather", "confident_chunk_pixels", "confident_pair_pixels", "weighted_point_sums"]
 
 _MODULE = None      # the compiled module once imported, False when it cannot be used
 
 
-def numba_disabled() -> bool:
-    """Whether ``VGGT_ALIGN_NO_NUMBA`` asks for the numpy paths (any value but '' and '0')."""
-    return os.environ.get("VGGT_ALIGN_NO_NUMBA", "").strip() not in ("", "0")
-
-
 def _kernels():
     global _MODULE
     if _MODULE is None:
-        _MODULE = False
-        if numba_disabled():
-            return None
-        try:
-            from chunk_adapters.core import pixel_kernels_numba
-            _MODULE = pixel_kernels_numba
-        except Exception as exc:  # ImportError, or numba failing on this machine
-            if not isinstance(exc, ImportError):
-                log.warning("numba pixel kernels unavailable (%s: %s); the numpy paths are used",
-                            type(exc).__name__, exc)
+        _MODULE = import_compiled("chunk_adapters.core.pixel_kernels_numba", "the numpy paths are used") or False
     return _MODULE or None
 
 
