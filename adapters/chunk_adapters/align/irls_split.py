@@ -31,6 +31,7 @@ from typing import Callable
 import numpy as np
 
 from chunk_adapters.core.compiled import import_compiled
+from chunk_adapters.core.pixel_kernels import flat_pair
 
 log = logging.getLogger(__name__)
 
@@ -142,14 +143,11 @@ def gather_split(p1: np.ndarray, c1: np.ndarray, p2: np.ndarray, c2: np.ndarray,
     ``c2``: (B,H,W); ``mask``: (B,H,W) bool or None; ``out``: a (7, >= B*H*W) float32
     buffer the rows are written to (e.g. :meth:`Workspace.rows`; None: a new one)."""
     k = _kernels()
-    if k is None or any(np.asarray(a).dtype != np.float32 for a in (p1, c1, p2, c2)):
+    flat = None if k is None else flat_pair(c1, c2, p1, p2, mask)
+    if flat is None:
         return None
-    n = int(np.asarray(c1).size)
-    P1 = np.ascontiguousarray(np.asarray(p1).reshape(n, 3))
-    P2 = np.ascontiguousarray(np.asarray(p2).reshape(n, 3))
-    C1 = np.ascontiguousarray(np.asarray(c1).reshape(n))
-    C2 = np.ascontiguousarray(np.asarray(c2).reshape(n))
-    m = np.ones(1, dtype=np.bool_) if mask is None else np.ascontiguousarray(np.asarray(mask, dtype=bool).reshape(n))
+    C1, C2, P1, P2, m = flat
+    n = C1.shape[0]
     if out is None:
         out = np.empty((7, n), dtype=np.float32)
     if out.dtype != np.float32 or out.ndim != 2 or out.shape[0] != 7 or out.shape[1] < n:

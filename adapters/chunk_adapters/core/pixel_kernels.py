@@ -22,7 +22,7 @@ import numpy as np
 
 from chunk_adapters.core.compiled import import_compiled
 
-__all__ = ["kernels_enabled", "count_and_gather", "confident_chunk_pixels", "confident_pair_pixels", "weighted_point_sums"]
+__all__ = ["kernels_enabled", "flat_pair", "count_and_gather", "confident_chunk_pixels", "confident_pair_pixels", "weighted_point_sums"]
 
 _MODULE = None      # the compiled module once imported, False when it cannot be used
 
@@ -62,6 +62,23 @@ def _float32_pair(*arrays: np.ndarray) -> bool:
     return all(np.asarray(a).dtype == np.float32 for a in arrays)
 
 
+def flat_pair(conf_a: np.ndarray, conf_b: np.ndarray, points_a: np.ndarray, points_b: np.ndarray,
+              mask: np.ndarray | None = None) -> tuple | None:
+    """A pair's overlap as the kernels read it: ``(conf_a (N,), conf_b (N,), points_a (N,3),
+    points_b (N,3), mask)``, C-contiguous (views where the inputs are), ``mask`` (N,) bool or a
+    one-element placeholder when None; None when not all four arrays are float32 or their pixel
+    counts differ.  ``conf_*``: (O,H,W); ``points_*``: (O,H,W,3); ``mask``: (O,H,W[,1]) bool."""
+    if not _float32_pair(conf_a, conf_b, points_a, points_b):
+        return None
+    ca, cb = _flat(conf_a), _flat(conf_b)
+    pa = np.ascontiguousarray(np.asarray(points_a).reshape(-1, 3))
+    pb = np.ascontiguousarray(np.asarray(points_b).reshape(-1, 3))
+    m = np.ones(1, dtype=np.bool_) if mask is None else _flat(mask, np.bool_)
+    if not (ca.shape[0] == cb.shape[0] == pa.shape[0] == pb.shape[0]) or (mask is not None and m.shape[0] != ca.shape[0]):
+        return None
+    return ca, cb, pa, pb, m
+
+
 def confident_chunk_pixels(conf: np.ndarray, threshold, points: np.ndarray) -> np.ndarray | None:
     """Flat indices (C order; int32 below 2**31 pixels, else int64) of the pixels with
     ``conf >= threshold``, ``conf > 1e-5`` (float32 comparisons) and a finite point
@@ -86,13 +103,10 @@ def confident_pair_pixels(conf_a: np.ndarray, conf_b: np.ndarray, threshold_a, t
     both points finite (``isfinite((x + y) + z)``); None without the kernels or for inputs other
     than float32.  ``conf_*``: (O,H,W); ``points_*``: (O,H,W,3), pixel for pixel."""
     k = _kernels()
-    if k is None or not _float32_pair(conf_a, conf_b, points_a, points_b):
+    flat = None if k is None else flat_pair(conf_a, conf_b, points_a, points_b)
+    if flat is None:
         return None
-    ca, cb = _flat(conf_a), _flat(conf_b)
-    pa = np.ascontiguousarray(np.asarray(points_a).reshape(-1, 3))
-    pb = np.ascontiguousarray(np.asarray(points_b).reshape(-1, 3))
-    if not (ca.shape[0] == cb.shape[0] == pa.shape[0] == pb.shape[0]):
-        return None
+    ca, cb, pa, pb, _ = flat
     out = np.empty(ca.shape[0], dtype=np.int64)
     n = k.confident_pair_pixels(ca, cb, np.float32(threshold_a), np.float32(threshold_b), pa, pb, out)
     return out[:n].copy()
@@ -107,14 +121,10 @@ def weighted_point_sums(points_a: np.ndarray, points_b: np.ndarray, conf_a: np.n
     None without the kernels or for inputs other than float32.  Shapes as
     :func:`confident_pair_pixels`; ``mask``: (O,H,W) bool."""
     k = _kernels()
-    if k is None or not _float32_pair(conf_a, conf_b, points_a, points_b):
+    flat = None if k is None else flat_pair(conf_a, conf_b, points_a, points_b, mask)
+    if flat is None:
         return None
-    ca, cb = _flat(conf_a), _flat(conf_b)
-    pa = np.ascontiguousarray(np.asarray(points_a).reshape(-1, 3))
-    pb = np.ascontiguousarray(np.asarray(points_b).reshape(-1, 3))
-    m = np.ones(1, dtype=np.bool_) if mask is None else _flat(mask, np.bool_)
-    if not (ca.shape[0] == cb.shape[0] == pa.shape[0] == pb.shape[0]) or (mask is not None and m.shape[0] != ca.shape[0]):
-        return None
+    ca, cb, pa, pb, m = flat
     out = np.zeros(4, dtype=np.float64)
     n = k.weighted_point_sums(pa, pb, ca, cb, np.float32(threshold), m, mask is not None, side == "a", out)
     return int(n), float(out[0]), out[1:].copy()
