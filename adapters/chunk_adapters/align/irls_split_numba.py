@@ -9,6 +9,8 @@ from __future__ import annotations
 import numba
 import numpy as np
 
+from chunk_adapters.core.pixel_kernels_numba import aligned_pixel
+
 __all__ = ["gather_range", "move_columns"]
 
 _F = dict(cache=True, nogil=True, error_model="numpy")
@@ -34,8 +36,7 @@ def gather_range(p1, c1, p2, c2, thr, mask, use_mask, lo, hi, out, k0):  # pragm
         x2 = q2[i, 0]
         y2 = q2[i, 1]
         z2 = q2[i, 2]
-        keep = (a > thr) & (b > thr) & (m[i] if use_mask else True)
-        keep &= np.isfinite((x1 + y1) + z1) & np.isfinite((x2 + y2) + z2)
+        keep = aligned_pixel(a, b, thr, m[i] if use_mask else True, x1, y1, z1, x2, y2, z2)
         o0[k] = x2                  # branch-free: written always, kept by advancing k
         o1[k] = y2
         o2[k] = z2

@@ -10,9 +10,22 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-__all__ = ["count_and_gather", "confident_pixels", "confident_pair_pixels", "weighted_point_sums"]
+__all__ = ["finite_point", "aligned_pixel", "count_and_gather", "confident_pixels", "confident_pair_pixels", "weighted_point_sums"]
 
 _F = dict(cache=True, nogil=True, error_model="numpy")
+
+
+@numba.njit(inline="always", **_F)
+def finite_point(x, y, z):  # pragma: no cover - compiled
+    """A point is finite when ``(x + y) + z`` is (float32), as ``core.prediction.finite_points``."""
+    return np.isfinite((x + y) + z)
+
+
+@numba.njit(inline="always", **_F)
+def aligned_pixel(a, b, thr, in_mask, x1, y1, z1, x2, y2, z2):  # pragma: no cover - compiled
+    """The hosts' alignment pixel (``Overlap.valid_mask``): both confidences above ``thr``
+    (float32), in the mask, both points finite."""
+    return (a > thr) & (b > thr) & in_mask & finite_point(x1, y1, z1) & finite_point(x2, y2, z2)
 
 
 @numba.njit(**_F)
@@ -38,7 +51,7 @@ def confident_pair_pixels(ca, cb, ta, tb, pa, pb, out):  # pragma: no cover - co
         a = ca[i]
         b = cb[i]
         keep = (a >= ta) & (a > eps) & (b >= tb) & (b > eps)
-        keep &= np.isfinite((pa[i, 0] + pa[i, 1]) + pa[i, 2]) & np.isfinite((pb[i, 0] + pb[i, 1]) + pb[i, 2])
+        keep &= finite_point(pa[i, 0], pa[i, 1], pa[i, 2]) & finite_point(pb[i, 0], pb[i, 1], pb[i, 2])
         out[k] = i                  # branch-free: written always, kept by advancing k
         k += keep
     return k
@@ -52,7 +65,7 @@ def confident_pixels(c, t, p, out):  # pragma: no cover - compiled
     k = 0
     for i in range(c.shape[0]):
         a = c[i]
-        keep = (a >= t) & (a > eps) & np.isfinite((p[i, 0] + p[i, 1]) + p[i, 2])
+        keep = (a >= t) & (a > eps) & finite_point(p[i, 0], p[i, 1], p[i, 2])
         out[k] = i                  # branch-free: written always, kept by advancing k
         k += keep
     return k
@@ -79,8 +92,7 @@ def weighted_point_sums(pa, pb, ca, cb, thr, mask, use_mask, side_a, out):  # pr
         bx = pb[i, 0]
         by = pb[i, 1]
         bz = pb[i, 2]
-        keep = (a > thr) & (b > thr) & (mask[i] | (not use_mask))
-        keep &= np.isfinite((ax + ay) + az) & np.isfinite((bx + by) + bz)
+        keep = aligned_pixel(a, b, thr, mask[i] | (not use_mask), ax, ay, az, bx, by, bz)
         # branch-free: a pixel not kept adds +0.0 (a sum plus 0.0 is the same sum)
         w = np.float64(np.sqrt(max(a, zero) * max(b, zero))) if keep else 0.0
         x = np.float64(ax if side_a else bx) if keep else 0.0
