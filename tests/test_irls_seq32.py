@@ -5,20 +5,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from irls_problems import similarity_problem as _problem
 
 from chunk_adapters.align import irls, irls_seq32, irls_split
 from chunk_adapters.align.irls import exact_median
-
-
-def _problem(n: int, seed: int = 0):
-    rng = np.random.default_rng(seed)
-    src = (rng.normal(size=(n, 3)) * [5, 1, 20] + [3, -1, 30]).astype(np.float32)
-    q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
-    q *= np.sign(np.linalg.det(q))
-    dst = (0.7 * src @ q.T + [1, 2, 3] + rng.normal(scale=0.05, size=(n, 3))).astype(np.float32)
-    dst[::50] += 3.0                                   # outliers: the Huber weights matter
-    w = rng.uniform(0.5, 3, n).astype(np.float32)
-    return src, dst, w
 
 
 @pytest.fixture(params=["numpy", "numba"])
