@@ -121,8 +121,9 @@ def test_workspace_buffers_are_reused_and_grow():
     a = ws.rows(1000)
     assert a.shape == (7, 1000) and ws.rows(500) is a
     assert ws.rows(2000).shape == (7, 2000)
-    c, l_ = ws.weights(300)
-    assert c.shape == l_.shape == (300,) and c.flags.c_contiguous and not np.shares_memory(c, l_)
+    c = ws.weights(300)
+    assert c.shape == (300,) and c.flags.c_contiguous and not np.shares_memory(c, ws.rows(10))
+    assert np.shares_memory(ws.weights(200), c) and ws.weights(400).shape == (400,)
     assert irls_split.workspace() is irls_split.workspace()
     first = irls_split.workspace()
     irls_split.release_workspace()

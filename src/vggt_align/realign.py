@@ -234,7 +234,7 @@ def realign(chunk_dir: str | os.PathLike, out_dir: str | os.PathLike, overlap: i
         # which Python would free only at some later garbage collection; a caller running
         # realign in a loop would hold one run's chunks per call until then.
         run.release()
-        release_workspace()            # the alignment's reused buffers (~90 MB at 154x518)
+        release_workspace()            # the alignment's reused buffers (~75 MB at 154x518)
         gc.collect()
 
 

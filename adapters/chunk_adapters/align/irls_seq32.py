@@ -136,7 +136,7 @@ class SequentialFloat32Engine:
         self.w0 = np.ascontiguousarray(np.asarray(w0, dtype=np.float32).reshape(-1))
         self.block = int(block)
         n = self.w0.shape[0]
-        self._combined = np.empty(n, dtype=np.float32) if workspace is None else workspace.weights(n)[0]
+        self._combined = np.empty(n, dtype=np.float32) if workspace is None else workspace.weights(n)
         self._loss = np.empty(0 if self.kernels is not None and self.kernels[4] else n, dtype=np.float32)
         b = min(self.block, max(n, 1))
         self._t = [np.empty(b, dtype=np.float32) for _ in range(4)]

@@ -83,16 +83,17 @@ def both(first: Callable, second: Callable):
 
 
 class Workspace:
-    """Buffers reused from pair to pair: the gathered rows and the step's weights and losses.
+    """Buffers reused from pair to pair: the gathered rows and the step's weights (the compiled
+    step keeps no losses).
 
     Fresh memory costs a page fault per 4 KiB on its first write, and two threads faulting
-    in the same process wait for each other; a pair at real size would fault ~90 MB each
+    in the same process wait for each other; a pair at real size would fault ~75 MB each
     time.  One workspace serves one alignment at a time (the rows and weights of the pair
     being aligned); :func:`workspace` gives each thread its own."""
 
     def __init__(self):
         self._rows = np.empty((7, 0), dtype=np.float32)
-        self._weights = np.empty((2, 0), dtype=np.float32)
+        self._weights = np.empty(0, dtype=np.float32)
 
     def rows(self, n: int) -> np.ndarray:
         """A (7, >= n) float32 buffer (its contents undefined)."""
@@ -100,11 +101,11 @@ class Workspace:
             self._rows = np.empty((7, n), dtype=np.float32)
         return self._rows
 
-    def weights(self, n: int) -> tuple[np.ndarray, np.ndarray]:
-        """Two contiguous (n,) float32 buffers (contents undefined)."""
-        if self._weights.shape[1] < n:
-            self._weights = np.empty((2, n), dtype=np.float32)
-        return self._weights[0, :n], self._weights[1, :n]
+    def weights(self, n: int) -> np.ndarray:
+        """A contiguous (n,) float32 buffer (its contents undefined)."""
+        if self._weights.shape[0] < n:
+            self._weights = np.empty(n, dtype=np.float32)
+        return self._weights[:n]
 
 
 _LOCAL = threading.local()
@@ -119,7 +120,7 @@ def workspace() -> Workspace:
 
 
 def release_workspace() -> None:
-    """Free this thread's :class:`Workspace` (its buffers are ~90 MB at real size); the next
+    """Free this thread's :class:`Workspace` (its buffers are ~75 MB at real size); the next
     alignment on this thread makes a new one."""
     _LOCAL.ws = None
 

@@ -480,10 +480,17 @@ def _placeholder(value: Any) -> Any:
     return value
 
 
-def _images(reader: _Reader, i: int, frames: slice | None = None) -> np.ndarray | None:
-    """Chunk i's cached ``images`` (or ``frames`` of them), read from its index."""
+def _images_entry(reader: _Reader, i: int) -> Any:
+    """Chunk i's ``images`` entry as stored: an :class:`ArrayRef` (from its index), an array,
+    or None where it has none."""
     idx = reader.index.get(i)
     value = reader.loader(reader.files[i]).get("images") if idx is None else idx.get("images")
+    return None if value is None or is_absent(value) else value
+
+
+def _images(reader: _Reader, i: int, frames: slice | None = None) -> np.ndarray | None:
+    """Chunk i's cached ``images`` (or ``frames`` of them), read from its index."""
+    value = _images_entry(reader, i)
     if isinstance(value, ArrayRef):
         return value.read(frames)
     if value is None:
@@ -502,9 +509,8 @@ def _sampled_images(reader: _Reader, i: int, frames: slice) -> np.ndarray | None
     """``frames`` of chunk i's cached ``images``, each frame's values in blocks of
     :data:`IMAGE_SAMPLE_BLOCK` of which every :data:`IMAGE_SAMPLE_EVERY`-th is kept, copied
     from the file's mapping (only those pages are read); (frames, kept values) float32."""
-    idx = reader.index.get(i)
-    value = reader.loader(reader.files[i]).get("images") if idx is None else idx.get("images")
-    if value is None or is_absent(value):
+    value = _images_entry(reader, i)
+    if value is None:
         return None
     mapped = value.memmap() if isinstance(value, ArrayRef) else np.asarray(value)
     try:

@@ -65,7 +65,7 @@ def _seam_pixels(conf_a, conf_b, th_a, th_b, points_a, points_b) -> np.ndarray |
                          lambda: confident_pair_pixels(ca[h:], cb[h:], th_a, th_b, qa[h:], qb[h:]))
     if first is None or second is None:
         return None
-    return np.concatenate([first.astype(np.int64), second.astype(np.int64) + h])
+    return np.concatenate([first, second + h])
 
 
 class DenseRecorder:
