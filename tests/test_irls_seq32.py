@@ -240,3 +240,38 @@ def test_vector_lane_means_are_the_six_scalar_chains(n):
     wn = w / total
     ref = [np.cumsum(wn * r, dtype=np.float32)[-1] if n else np.float32(0.0) for r in rows]
     assert a[:6].tobytes() == np.array(ref, dtype=np.float32).tobytes()
+
+
+def _cross_in_its_order(P: np.ndarray, Q: np.ndarray) -> np.ndarray:
+    """``P Q^T`` summed in the order ``_cross`` documents: per entry 8 float32 lanes over the
+    groups of 8 columns, the tail added to lane 0, the lanes as a tree, widened to float64."""
+    k = P.shape[1]
+    k8 = k - k % 8
+    H = np.zeros((3, 3))
+    for a in range(3):
+        for b in range(3):
+            lanes = np.zeros(8, dtype=np.float32)
+            for g in range(0, k8, 8):
+                lanes = lanes + P[a, g:g + 8] * Q[b, g:g + 8]
+            for i in range(k8, k):
+                lanes[0] = np.float32(lanes[0] + np.float32(P[a, i] * Q[b, i]))
+            r = lanes
+            H[a, b] = np.float64(((r[0] + r[1]) + (r[2] + r[3])) + ((r[4] + r[5]) + (r[6] + r[7])))
+    return H
+
+
+@pytest.mark.parametrize("k", [0, 1, 7, 8, 13, 256])
+def test_cross_products_have_the_order_written_in_the_code(k):
+    """``H``'s block sums are the documented lanes and tree bit for bit (no reassociation left
+    to the compiler: a kernel compiled in the process and one loaded from numba's cache give
+    the same ``H``), and within float32 rounding of the float64 product."""
+    K = pytest.importorskip("chunk_adapters.align.irls_seq32_numba")
+    rng = np.random.default_rng(k + 11)
+    P = rng.normal(size=(3, 256)).astype(np.float32)
+    Q = rng.normal(size=(3, 256)).astype(np.float32)
+    H = np.zeros((3, 3))
+    K._cross(P, Q, k, H)
+    ref = _cross_in_its_order(P[:, :k], Q[:, :k])
+    assert H.tobytes() == ref.tobytes()
+    exact = P[:, :k].astype(np.float64) @ Q[:, :k].astype(np.float64).T
+    assert np.abs(H - exact).max() <= 1e-5 * max(1.0, np.abs(exact).max())

@@ -146,7 +146,7 @@ def test_alignment_of_point_maps_on_one_or_two_cores_is_the_same(monkeypatch):
 def test_the_loop_skips_the_fit_it_would_discard_and_returns_the_same(monkeypatch):
     """The host stops on an unchanged Huber error whatever the new fit: asking the engine for
     the error first (step_error) and the fit only when the loop goes on gives the same result."""
-    src, dst, w = _problem(irls.EXACT_SUM_MAX * 2 + 11, seed=4)
+    src, dst, w = _problem(irls.EXACT_SUM_MAX * 2 + 11, seed=5)   # a problem whose loop stops on its error
 
     class Eager:                        # the engine seen through the one-call protocol only
         def __init__(self, inner):
@@ -175,4 +175,5 @@ def test_the_loop_skips_the_fit_it_would_discard_and_returns_the_same(monkeypatc
     assert results["lazy"][0] == results["eager"][0]
     assert np.array_equal(results["lazy"][1], results["eager"][1])
     assert np.array_equal(results["lazy"][2], results["eager"][2])
-    assert fits["lazy"] == fits["eager"] - 1          # it stopped on the error: one fit fewer
+    assert fits["eager"] < 31                          # the loop stopped on the error, before its 30 steps
+    assert fits["lazy"] == fits["eager"] - 1          # ... and then asked for one fit fewer

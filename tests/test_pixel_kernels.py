@@ -182,3 +182,35 @@ def test_image_overlap_inference_confirms_on_every_value():
     assert _image_overlaps(prev, cur) == {10}
     cur[0, 1, 5, 3] += 0.5          # a value the sparse sample does not see: the candidate is refused
     assert _image_overlaps(prev, cur) == set()
+
+
+@pytest.mark.parametrize("values", [[1.0, -0.0, 0.0], [0.0, -0.0], [1.0, np.nan], [1.0, -np.inf], [np.inf],
+                                    [1.0, -1e-30], [-0.0, 2.0], [], [3.0] * 1000 + [-2.0]])
+def test_float32_signs_are_numpys_tests(kernels, values):
+    """(all finite, none negative, some positive) from the bits, as numpy's comparisons say
+    (the last two only of a finite array); -0.0 is neither negative nor positive."""
+    v = np.array(values, dtype=np.float32)
+    finite = bool(np.isfinite(v).all())
+    want = (finite, finite and bool((v >= 0).all()), finite and bool((v > 0).any()))
+    assert pk.float32_signs(v) == want
+    assert pk.float32_signs(v.astype(np.float64)) is None                # another dtype: numpy's checks
+    if v.size >= 3:
+        assert pk.float32_signs(v[::2]) is None                           # not contiguous: numpy's checks
+
+
+def test_centroid_halves_on_two_cores_are_one_pass_within_rounding(kernels, monkeypatch):
+    """At real size the centroid sums the two halves of the frames at once; their sum is the
+    single pass's within float64 rounding, and the same with one thread or two."""
+    import chunk_adapters.core.overlap as overlap_mod
+
+    pa, ca, pb, cb = _pair(5, shape=(6, 120, 200))
+    ov = Overlap(pa, ca, pb, cb, conf_threshold=1.4)
+    got = {}
+    for threads in ("1", "2"):
+        monkeypatch.setenv("VGGT_ALIGN_IRLS_THREADS", threads)
+        got[threads] = ov.centroid("b")
+    assert got["1"].tobytes() == got["2"].tobytes()
+    monkeypatch.setattr(overlap_mod, "SPLIT_PIXELS", 1 << 40)          # one pass
+    whole = ov.centroid("b")
+    assert np.abs(got["2"] - whole).max() <= 1e-13 * (1 + np.abs(whole).max())
+    assert got["2"].tobytes() != np.zeros(3).tobytes()

@@ -68,3 +68,36 @@ def test_overlap_centroid_is_confidence_weighted():
     pb = np.array([[[[0, 0, 0], [4, 0, 0]]]], float)
     ov = Overlap(pa, np.array([[[1.0, 9.0]]]), pb, np.array([[[1.0, 1.0]]]), conf_threshold=0.5)
     assert np.allclose(ov.centroid_b(), [3.0, 0, 0])  # weights sqrt(1*1)=1 and sqrt(9*1)=3
+
+
+def test_the_compiled_value_checks_take_the_same_decisions_as_numpys():
+    """validate's one-pass check of the usual chunk answers as the numpy checks: a clean chunk
+    passes either way, and each defect is named with the numpy path's message."""
+    pytest.importorskip("numba")
+    from chunk_adapters.core.prediction import ChunkPrediction, ChunkValidationError
+
+    rng = np.random.default_rng(7)
+    pts = rng.normal(size=(3, 8, 9, 3)).astype(np.float32)
+    conf = (1 + rng.uniform(size=(3, 8, 9))).astype(np.float32)
+    poses = np.tile(np.eye(4), (3, 1, 1))
+
+    def chunk(p, c):
+        return ChunkPrediction(world_points=p, conf=c, cam_to_world=poses, frame_indices=np.arange(3))
+
+    assert ChunkPrediction._values_plainly_valid(pts, conf, True)
+    chunk(pts, conf).validate()
+    bad = conf.copy()
+    bad[1, 2, 3] = -0.5
+    assert not ChunkPrediction._values_plainly_valid(pts, bad, True)
+    with pytest.raises(ChunkValidationError, match="conf: 1 of 216 values are negative"):
+        chunk(pts, bad).validate()
+    with pytest.raises(ChunkValidationError, match="no pixel has a positive confidence"):
+        chunk(pts, np.zeros_like(conf)).validate()
+    chunk(pts, np.zeros_like(conf)).validate(require_usable=False)
+    nan = pts.copy()
+    nan[0] = np.nan
+    assert not ChunkPrediction._values_plainly_valid(nan, conf, True)
+    chunk(nan, conf).validate()                                     # a third NaN: under the 50 % limit
+    nan[1] = np.nan
+    with pytest.raises(ChunkValidationError, match="world_points: 66.7% of values are NaN/inf"):
+        chunk(nan, conf).validate()

@@ -32,6 +32,7 @@ from sgia_plugin.pivots import pair_pivot
 from sgia_plugin.run_state import RunState
 from sgia_plugin.solve.loop_gate import loop_pivot
 from sgia_plugin.solve.pairwise import ScaleDecision, bridge_scale, decide_scale, inject_scale
+from sgia_plugin.solve.preload import preload_solver_modules
 from sgia_plugin.solve.solution import GlobalSolution
 from sgia_plugin.solve.solution import num_or_none as _num
 from sgia_plugin.status import Decision, SolveStatus
@@ -140,6 +141,8 @@ class SGIAPlugin:
         self.global_diagnostics: dict[str, Any] | None = None
         #: SGIA's answer to ``loop_optimizer_locks`` this run: ``{"locks", "reason"}``, None before
         self.loop_lock_diagnostics: dict[str, Any] | None = None
+        if self.config.mode in ("global", "online") or self.config.attitude.enabled:
+            preload_solver_modules(self.config.attitude.enabled)   # imported while the host aligns
 
     # ------------------------------------------------------------------ invariants
     def invariants_for(self, chunk: Any, index: int) -> Invariants:

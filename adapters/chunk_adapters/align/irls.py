@@ -83,7 +83,7 @@ _MEDIANS_LOCK = threading.Lock()            # the read-ahead thread primes it (p
 def exact_median(a: np.ndarray):
     """``np.median(a)``, the same numpy scalar, without partitioning the whole array.
 
-    A strided sample of ~16k values brackets the middle element(s) between two sample values
+    A strided sample of ~32k values brackets the middle element(s) between two sample values
     ``lo <= hi``; one pass counts the values below ``lo`` and gathers those in ``[lo, hi]``,
     and only those are partitioned.  The counts prove the middle ranks lie in the bracket
     (else ``np.median`` runs instead), so the result is exact whatever the sample.  The middle
@@ -97,16 +97,16 @@ def exact_median(a: np.ndarray):
     v = a.reshape(-1)
     if np.isnan(v.min()):
         return np.median(a)
-    step = max(1, n >> 14)
+    step = max(1, n >> 15)
     sample = np.sort(v[::step])
     m = sample.size
     ks = (n // 2,) if n % 2 else (n // 2 - 1, n // 2)
-    margin = 4 * int(np.sqrt(m)) + 8
+    margin = 3 * int(np.sqrt(m)) + 8          # ~6 standard deviations of the middle's rank in the sample
     lo = sample[max(0, ks[0] * m // n - margin)]
     hi = sample[min(m - 1, ks[-1] * m // n + margin)]
     if lo <= 0 <= hi:
         return np.median(a)
-    got = count_and_gather(v, lo, hi)          # one compiled pass where numba is installed
+    got = count_and_gather(v, lo, hi)          # compiled passes where numba is installed
     if got is None:
         below = int(np.count_nonzero(v < lo))
         inside = v[(v >= lo) & (v <= hi)]

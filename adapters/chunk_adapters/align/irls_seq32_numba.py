@@ -11,9 +11,12 @@ transpose, then 8 vector additions in point order; each lane adds exactly its sc
 values), probed against the scalar chains at import (:func:`_means_scalar` otherwise).  The
 weights' division by the step's denominator runs block by block right before the total's
 chain (one pass, not two); the spreads' pass asks for the next block's rows (``prefetch``)
-while its two chains wait on their additions.  Only
-``H`` (a BLAS product in the host, with an order of its own) is summed with reassociation
-allowed (:func:`_cross`), in float32 within a block and float64 across blocks.
+while its two chains wait on their additions.  ``H`` (a BLAS product in the host, with an
+order of its own) has an order of its own here too, fixed in the code (:func:`_cross`): per
+entry 8 float32 lanes over a block's groups of 8 points (explicit vector operations, no
+``fastmath``), the tail in lane 0, the lanes added as a tree, float64 across blocks.  With
+``fastmath`` reassociation LLVM chose the order, and a kernel compiled in the running process
+summed in another order than the same kernel loaded from numba's cache (poses ~1e-8 apart).
 
 The two numpy sums of a step (``np.sum(C)`` of the combined weights, ``np.sum(L)`` of the
 losses) are computed inside :func:`step_weights` as numpy 2.x does them (``+0.0`` plus its
@@ -201,17 +204,54 @@ def _pick_means():
 means_chains = _pick_means()
 
 
-@numba.njit(fastmath={"reassoc", "nsz"}, **_F)
+@intrinsic
+def _cross_lanes(typingctx, p0, p1, p2, q0, q1, q2, count, acc):
+    """``acc[8 (3a + b) + l] += p_a[i] * q_b[i]`` for ``i = 8 g + l`` in ``[0, count)`` (``count``
+    a multiple of 8): the nine entries' lanes as nine float32 vectors, one vector product and
+    one vector addition per entry and group of 8 points, groups in order.  Strict IEEE
+    operations (no reassociation, no fused multiply-add): any compilation gives the same bits."""
+    def codegen(context, builder, sig, args):
+        i64 = ir.IntType(64)
+        v8 = ir.VectorType(ir.FloatType(), 8)
+        datas = [context.make_array(sig.args[j])(context, builder, args[j]).data for j in range(6)]
+        accd = builder.bitcast(context.make_array(sig.args[7])(context, builder, args[7]).data, v8.as_pointer())
+        slots = []
+        for j in range(9):
+            slot = cgutils.alloca_once(builder, v8)
+            builder.store(builder.load(builder.gep(accd, [i64(j)]), align=4), slot)
+            slots.append(slot)
+        with cgutils.for_range(builder, builder.sdiv(args[6], i64(8))) as loop:
+            off = builder.mul(loop.index, i64(8))
+            v = [_load8(builder, d, off, v8) for d in datas]
+            for a in range(3):
+                for b in range(3):
+                    slot = slots[3 * a + b]
+                    builder.store(builder.fadd(builder.load(slot), builder.fmul(v[a], v[3 + b])), slot)
+        for j in range(9):
+            builder.store(builder.load(slots[j]), builder.gep(accd, [i64(j)]), align=4)
+        return context.get_dummy_value()
+    return types.void(p0, p1, p2, q0, q1, q2, count, acc), codegen
+
+
+@numba.njit(**_F)
 def _cross(P, Q, k, H):  # pragma: no cover - compiled
-    """``H[a, b] += sum_i P[a, i] Q[b, i]`` over the first ``k`` columns (any order)."""
-    for a in range(3):
-        for b in range(3):
-            acc = np.float32(0.0)
-            pa = P[a]
-            qb = Q[b]
-            for i in range(k):
-                acc += pa[i] * qb[i]
-            H[a, b] += np.float64(acc)
+    """``H[a, b] += sum_i P[a, i] Q[b, i]`` over the first ``k`` columns, in the fixed order of
+    :func:`_cross_lanes` (the tail's products added to lane 0, then per entry the lanes as
+    ``((l0 + l1) + (l2 + l3)) + ((l4 + l5) + (l6 + l7))`` in float32, widened to float64)."""
+    acc = np.zeros(72, dtype=np.float32)
+    p0, p1, p2 = P[0], P[1], P[2]
+    q0, q1, q2 = Q[0], Q[1], Q[2]
+    k8 = k - k % 8
+    _cross_lanes(p0, p1, p2, q0, q1, q2, k8, acc)
+    for i in range(k8, k):
+        x = (p0[i], p1[i], p2[i])
+        y = (q0[i], q1[i], q2[i])
+        for a in range(3):
+            for b in range(3):
+                acc[8 * (3 * a + b)] += x[a] * y[b]
+    for j in range(9):
+        r = acc[8 * j:8 * j + 8]
+        H[j // 3, j % 3] += np.float64(((r[0] + r[1]) + (r[2] + r[3])) + ((r[4] + r[5]) + (r[6] + r[7])))
 
 
 @numba.njit(**_F)

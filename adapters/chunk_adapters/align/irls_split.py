@@ -23,15 +23,13 @@ a fixed order (tests/test_irls_split.py: one thread and two give the same bits).
 from __future__ import annotations
 
 import logging
-import os
 import threading
-from concurrent.futures import ThreadPoolExecutor
-from typing import Callable
 
 import numpy as np
 
 from chunk_adapters.core.compiled import import_compiled
 from chunk_adapters.core.pixel_kernels import flat_pair
+from chunk_adapters.core.two_cores import both, threads
 
 log = logging.getLogger(__name__)
 
@@ -39,8 +37,6 @@ __all__ = ["Workspace", "available", "both", "gather_split", "pairwise_cut", "re
            "workspace"]
 
 _KERNELS = None        # the compiled module once imported, False when it cannot be used
-_POOL: ThreadPoolExecutor | None = None
-_POOL_LOCK = threading.Lock()
 
 
 def _kernels():
@@ -53,33 +49,6 @@ def _kernels():
 def available() -> bool:
     """Whether the compiled kernels can be used (numba installed, not disabled)."""
     return _kernels() is not None
-
-
-def threads() -> int:
-    """Kernels run at once per pass: 2, or 1 with ``VGGT_ALIGN_IRLS_THREADS=1`` (or a one-CPU machine)."""
-    raw = os.environ.get("VGGT_ALIGN_IRLS_THREADS", "").strip()
-    if raw:
-        try:
-            return 1 if int(raw) <= 1 else 2
-        except ValueError:
-            raise ValueError(f"VGGT_ALIGN_IRLS_THREADS must be an integer, got {raw!r}") from None
-    return 2 if (os.cpu_count() or 1) > 1 else 1
-
-
-def both(first: Callable, second: Callable):
-    """``(first(), second())``, ``second`` on the worker thread while ``first`` runs here."""
-    if threads() < 2:
-        return first(), second()
-    global _POOL
-    with _POOL_LOCK:
-        if _POOL is None:
-            _POOL = ThreadPoolExecutor(max_workers=1, thread_name_prefix="irls-split")
-        fut = _POOL.submit(second)
-    try:
-        a = first()
-    finally:
-        b = fut.result()
-    return a, b
 
 
 class Workspace:

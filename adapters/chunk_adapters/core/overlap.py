@@ -16,15 +16,39 @@ from typing import Callable, Sequence
 
 import numpy as np
 
+from chunk_adapters.core.two_cores import both
 from chunk_adapters.core.pixel_kernels import weighted_point_sums
 from chunk_adapters.core.prediction import ChunkPrediction, finite_points
 
 __all__ = ["Overlap", "ThresholdRule", "MaskRule", "no_threshold"]
 
+#: Pixels from which :meth:`Overlap.centroid` sums the two halves of the frames on two cores.
+SPLIT_PIXELS = 1 << 17
+
 #: ``rule(conf_a (O,H,W), conf_b (O,H,W)) -> threshold``: pixels with both confidences above it are used.
 ThresholdRule = Callable[[np.ndarray, np.ndarray], float]
 #: ``rule(overlap) -> (O,H,W) bool`` or None: the host's own pixel selection on the cut overlap.
 MaskRule = Callable[["Overlap"], "np.ndarray | None"]
+
+
+def _point_sums(points_a, points_b, conf_a, conf_b, threshold, mask, side):
+    """:func:`~chunk_adapters.core.pixel_kernels.weighted_point_sums` over (O,...) frames; at
+    real size the first and second half of the frames at once
+    (:func:`chunk_adapters.core.two_cores.both`), their counts and float64 sums added
+    (first half + second half: the same value whatever the threads)."""
+    o = int(np.asarray(conf_a).shape[0]) if np.ndim(conf_a) else 0
+    if o < 2 or np.asarray(conf_a).size < SPLIT_PIXELS:
+        return weighted_point_sums(points_a, points_b, conf_a, conf_b, threshold, mask, side)
+    h = o // 2
+
+    def half(a: int, b: int):
+        return weighted_point_sums(points_a[a:b], points_b[a:b], conf_a[a:b], conf_b[a:b], threshold,
+                                   None if mask is None else mask[a:b], side)
+
+    first, second = both(lambda: half(0, h), lambda: half(h, o))
+    if first is None or second is None:
+        return None
+    return first[0] + second[0], first[1] + second[1], first[2] + second[2]
 
 
 def no_threshold(conf_a: np.ndarray, conf_b: np.ndarray) -> float:
@@ -131,8 +155,8 @@ class Overlap:
         n = self.num_frames
         points = self.points_a if side == "a" else self.points_b
         mask = None if self.mask is None else np.asarray(self.mask, dtype=bool)[:n]
-        got = weighted_point_sums(self.points_a[:n], self.points_b[:n], self.conf_a[:n], self.conf_b[:n],
-                                  self.conf_threshold, mask, side)   # one compiled pass, no gathers
+        got = _point_sums(self.points_a[:n], self.points_b[:n], self.conf_a[:n], self.conf_b[:n],
+                          self.conf_threshold, mask, side)   # compiled passes, no gathers
         if got is not None and got[0] > 0 and np.isfinite(got[1]) and got[1] > 0:
             return got[2] / got[1]
         m = self.valid_mask()

@@ -11,6 +11,8 @@ gives the same answer.  The kernels themselves are in :mod:`chunk_adapters.core.
   (confident, finite point);
 * :func:`confident_pair_pixels`: the flat indices of the pixels both chunks keep by the hosts'
   point rule (``conf >= threshold`` and ``conf > 1e-5`` in each) whose points are finite in both;
+* :func:`float32_signs`: whether a float32 array is all finite, has no negative and has a
+  positive value (a chunk's value checks in one pass);
 * :func:`weighted_point_sums`: over the pixels above a confidence threshold in both chunks and
   finite in both (a host's alignment pixels), ``sum w`` and ``sum w x`` of one side's points with
   ``w = sqrt(conf_a * conf_b)``, in float64.
@@ -22,7 +24,8 @@ import numpy as np
 
 from chunk_adapters.core.compiled import import_compiled
 
-__all__ = ["kernels_enabled", "flat_pair", "count_and_gather", "confident_chunk_pixels", "confident_pair_pixels", "weighted_point_sums"]
+__all__ = ["kernels_enabled", "flat_pair", "count_and_gather", "confident_chunk_pixels", "confident_pair_pixels", "weighted_point_sums",
+           "float32_signs"]
 
 _MODULE = None      # the compiled module once imported, False when it cannot be used
 
@@ -45,7 +48,8 @@ def _flat(a: np.ndarray, dtype=None) -> np.ndarray:
 
 
 def count_and_gather(values: np.ndarray, lo, hi) -> tuple[int, np.ndarray] | None:
-    """``(count(values < lo), values[(values >= lo) & (values <= hi)])`` in one pass, the
+    """``(count(values < lo), values[(values >= lo) & (values <= hi)])`` in two compiled passes
+    (a vectorised count, then a gather into a buffer of that size), the
     gathered values in the array's order and dtype; None without the kernels or for a
     non-float array.  ``values``: any shape (read flat, C order)."""
     k = _kernels()
@@ -53,9 +57,28 @@ def count_and_gather(values: np.ndarray, lo, hi) -> tuple[int, np.ndarray] | Non
     if k is None or v.dtype not in (np.float32, np.float64):
         return None
     v = _flat(v)
-    out = np.empty(v.shape[0], dtype=v.dtype)
-    below, n = k.count_and_gather(v, v.dtype.type(lo), v.dtype.type(hi), out)
-    return int(below), out[:n].copy() if n < out.shape[0] // 2 else out[:n]
+    lo, hi = v.dtype.type(lo), v.dtype.type(hi)
+    below, inside = k.count_bracket(v, lo, hi)      # a counting pass, then a gather into a buffer of that size
+    out = np.empty(int(inside) + 1, dtype=v.dtype)
+    n = k.gather_bracket(v, lo, hi, out)
+    return int(below), out[:n]
+
+
+def float32_signs(values: np.ndarray) -> tuple[bool, bool, bool] | None:
+    """``(all finite, none negative, some positive)`` of a C-contiguous float32 array of any
+    shape, in one pass; the last two only when all are finite (else both False).  -0.0 counts
+    as neither negative nor positive, as ``v < 0`` and ``v > 0`` say.  None without the
+    kernels, for another dtype or a non-contiguous array."""
+    k = _kernels()
+    v = np.asarray(values)
+    if k is None or v.dtype != np.float32 or not v.flags.c_contiguous:
+        return None
+    if v.size == 0:
+        return True, True, False
+    top_abs, top = k.float32_bits_max(v.reshape(-1).view(np.uint32))
+    if int(top_abs) >= 0x7F800000:          # an exponent of all ones: inf or NaN
+        return False, False, False
+    return True, int(top) <= 0x80000000, int(top_abs) > 0     # finite: a set sign bit with more is < 0
 
 
 def _float32_pair(*arrays: np.ndarray) -> bool:

@@ -10,9 +10,28 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-__all__ = ["finite_point", "aligned_pixel", "count_and_gather", "confident_pixels", "confident_pair_pixels", "weighted_point_sums"]
+__all__ = ["finite_point", "aligned_pixel", "count_bracket", "gather_bracket", "confident_pixels", "confident_pair_pixels", "weighted_point_sums",
+           "float32_bits_max"]
 
 _F = dict(cache=True, nogil=True, error_model="numpy")
+
+
+_EXP = np.uint32(0x7F800000)      # a float32's exponent bits: all set for inf / NaN
+_ABS = np.uint32(0x7FFFFFFF)      # all but the sign bit
+
+
+@numba.njit(**_F)
+def float32_bits_max(bits):  # pragma: no cover - compiled
+    """Of float32 values given as their bits (uint32, 1-D): ``(max(bits & 0x7FFFFFFF),
+    max(bits))``.  Two unsigned maxima (no comparison of floats), which LLVM vectorises: one
+    pass at memory speed.  See :func:`chunk_adapters.core.pixel_kernels.float32_signs`."""
+    top_abs = np.uint32(0)
+    top = np.uint32(0)
+    for i in range(bits.shape[0]):
+        u = bits[i]
+        top_abs = max(top_abs, u & _ABS)
+        top = max(top, u)
+    return top_abs, top
 
 
 @numba.njit(inline="always", **_F)
@@ -29,16 +48,30 @@ def aligned_pixel(a, b, thr, in_mask, x1, y1, z1, x2, y2, z2):  # pragma: no cov
 
 
 @numba.njit(**_F)
-def count_and_gather(v, lo, hi, out):  # pragma: no cover - compiled
-    """``below = count(v < lo)``; ``out[:k] = v[lo <= v <= hi]`` in order.  Returns (below, k)."""
+def count_bracket(v, lo, hi):  # pragma: no cover - compiled
+    """``(count(v < lo), count(lo <= v <= hi))``: comparisons and integer sums only, which LLVM
+    vectorises (one pass at memory speed)."""
     below = 0
-    k = 0
-    for i in range(v.shape[0]):     # branch-free: the comparisons are data-dependent coin flips
+    inside = 0
+    for i in range(v.shape[0]):
         x = v[i]
         below += x < lo
+        inside += (x >= lo) & (x <= hi)
+    return below, inside
+
+
+@numba.njit(**_F)
+def gather_bracket(v, lo, hi, out):  # pragma: no cover - compiled
+    """``out[:k] = v[lo <= v <= hi]`` in order; returns k.  ``out`` needs one element more than
+    the values gathered (:func:`count_bracket` tells how many): every value is written at
+    ``out[k]`` and kept by advancing ``k`` (no branch on a data-dependent coin flip), so the
+    writes stay in a buffer that fits the CPU cache."""
+    k = 0
+    for i in range(v.shape[0]):
+        x = v[i]
         out[k] = x
         k += (x >= lo) & (x <= hi)
-    return below, k
+    return k
 
 
 @numba.njit(**_F)

@@ -17,6 +17,8 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
+from chunk_adapters.core.pixel_kernels import float32_signs
+
 __all__ = [
     "ChunkValidationError",
     "ChunkPrediction",
@@ -184,22 +186,21 @@ class ChunkPrediction:
         self._structure()
         return self
 
-    def validate(self, max_nonfinite_ratio: float = 0.5, check_rigid: bool = True,
-                 require_usable: bool = True) -> "ChunkPrediction":
-        """Check shapes, dtypes, finiteness, confidences and pose rigidity; return ``self``.
+    @staticmethod
+    def _values_plainly_valid(pts: np.ndarray, conf: np.ndarray, require_usable: bool) -> bool:
+        """The usual chunk in one compiled pass per array
+        (:func:`~chunk_adapters.core.pixel_kernels.float32_signs`): every point and confidence
+        finite, no confidence negative and (``require_usable``) one positive.  False when that
+        is not so or cannot be told that way: :meth:`_check_values` then checks (and names
+        what is wrong)."""
+        p, c = float32_signs(pts), float32_signs(conf)
+        if p is None or c is None:
+            return False
+        return p[0] and c[0] and c[1] and (c[2] or not require_usable or conf.size == 0)
 
-        :param max_nonfinite_ratio: largest tolerated fraction of NaN/inf values in
-            ``world_points`` and in ``conf``.
-        :param check_rigid: camera rotations must be orthonormal with det +1 (1e-3) and
-            the last row [0, 0, 0, 1].
-        :param require_usable: False accepts a chunk without a usable pixel (any NaN/inf
-            ratio, every confidence 0): its pairs then fall back.  Camera poses must still
-            be finite and confidences non-negative.
-
-        Raises:
-            ChunkValidationError: naming the field, the expected and the actual value.
-        """
-        pts, conf, poses = self._structure()
+    @staticmethod
+    def _check_values(pts: np.ndarray, conf: np.ndarray, max_nonfinite_ratio: float, require_usable: bool) -> None:
+        """The value checks of :meth:`validate` on points and confidences, with numpy."""
         if require_usable:
             bad = 1.0 - finite_ratio(pts)
             if bad > max_nonfinite_ratio:
@@ -225,6 +226,25 @@ class ChunkPrediction:
             if finite_c.size and not finite_c.max() > 0:
                 raise ChunkValidationError(
                     f"conf: no pixel has a positive confidence (all {finite_c.size} finite values are 0)")
+
+    def validate(self, max_nonfinite_ratio: float = 0.5, check_rigid: bool = True,
+                 require_usable: bool = True) -> "ChunkPrediction":
+        """Check shapes, dtypes, finiteness, confidences and pose rigidity; return ``self``.
+
+        :param max_nonfinite_ratio: largest tolerated fraction of NaN/inf values in
+            ``world_points`` and in ``conf``.
+        :param check_rigid: camera rotations must be orthonormal with det +1 (1e-3) and
+            the last row [0, 0, 0, 1].
+        :param require_usable: False accepts a chunk without a usable pixel (any NaN/inf
+            ratio, every confidence 0): its pairs then fall back.  Camera poses must still
+            be finite and confidences non-negative.
+
+        Raises:
+            ChunkValidationError: naming the field, the expected and the actual value.
+        """
+        pts, conf, poses = self._structure()
+        if not self._values_plainly_valid(pts, conf, require_usable):
+            self._check_values(pts, conf, max_nonfinite_ratio, require_usable)
         finite_pose = np.isfinite(poses).all(axis=(1, 2))
         if not finite_pose.all():
             first = int(np.argmin(finite_pose))

@@ -43,8 +43,6 @@ from dataclasses import dataclass, field
 from typing import Sequence
 
 import numpy as np
-from scipy.linalg import cho_factor, cho_solve
-from scipy.spatial.transform import Rotation
 
 from chunk_adapters.core.sim3 import Sim3
 from sgia_plugin.solve.attitude_settings import AttitudeSettings
@@ -92,6 +90,8 @@ class AttitudeSolution:
 
     def max_correction_deg(self) -> float:
         """The largest correction angle over the chunks."""
+        from scipy.spatial.transform import Rotation   # on first use (sgia_plugin.solve.preload)
+
         ang = np.linalg.norm(Rotation.from_matrix(self.corrections).as_rotvec(), axis=1)
         return float(np.degrees(ang.max())) if ang.size else 0.0
 
@@ -137,6 +137,8 @@ def _tilt(u: np.ndarray, basis: np.ndarray) -> np.ndarray:
 def _tilt_rotation(tilt: np.ndarray, basis: np.ndarray) -> np.ndarray:
     """(3,3) the rotation about an axis perpendicular to z0 that tilts z0 by ``tilt`` (radians)."""
     d = tilt[0] * basis[1] + tilt[1] * basis[2]
+    from scipy.spatial.transform import Rotation
+
     return Rotation.from_rotvec(np.cross(basis[0], d)).as_matrix()
 
 
@@ -149,6 +151,8 @@ class _Problem:
     def solve(self, weights: np.ndarray):
         A = self.A
         M = A.T @ (weights[:, None] * A) + self.prior
+        from scipy.linalg import cho_factor, cho_solve
+
         c = cho_factor(M, lower=False, check_finite=True)
         x = cho_solve(c, A.T @ (weights * self.y))
         res = self.y - A @ x
@@ -164,6 +168,8 @@ class _Fit:
     _c: tuple
 
     def leverages(self) -> np.ndarray:
+        from scipy.linalg import cho_solve
+
         MiAt = cho_solve(self._c, self._A.T)
         return self._w * np.einsum("ij,ji->i", self._A, MiAt)
 

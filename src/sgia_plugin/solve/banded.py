@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import numpy as np
-from scipy.linalg import cholesky_banded
 
 __all__ = ["tridiagonal_inverse_bands", "upper_band"]
 
@@ -18,6 +17,8 @@ def tridiagonal_inverse_bands(d: np.ndarray, e: np.ndarray, chol_upper: np.ndarr
     pivots beta (the same from the other end): ``inv_ii = 1 / (alpha_i + beta_i - d_i)``
     and ``inv_{i,i+1} = -e_i inv_{i+1,i+1} / alpha_i``.
     """
+    from scipy.linalg import cholesky_banded   # on first use (sgia_plugin.solve.preload)
+
     m = d.shape[0]
     if chol_upper is None:
         chol_upper = cholesky_banded(upper_band(d, e), lower=False, check_finite=False)

@@ -16,7 +16,6 @@ from dataclasses import dataclass, replace
 from typing import Any, Sequence
 
 import numpy as np
-from scipy.linalg import cho_solve_banded, cholesky_banded
 
 from sgia_plugin.solve.banded import tridiagonal_inverse_bands, upper_band
 from sgia_plugin.solve.inputs import chain_inputs, log_inputs
@@ -242,6 +241,8 @@ class _ChainProblem:
     def _factor_solve(self, d: np.ndarray, e: np.ndarray, ry: np.ndarray, B: np.ndarray, C: np.ndarray,
                       rp: np.ndarray) -> tuple[np.ndarray, np.ndarray, tuple]:
         """``(y (n,), pv (p,), factors)``: banded Cholesky of T and a Schur complement on the border."""
+        from scipy.linalg import cho_solve_banded, cholesky_banded   # on first use (sgia_plugin.solve.preload)
+
         U = cholesky_banded(upper_band(d, e), lower=False, check_finite=False)
         sol = cho_solve_banded((U, False), np.concatenate([ry[:, None], B], axis=1), check_finite=False)
         ty, Gm = sol[:, 0], sol[:, 1:]

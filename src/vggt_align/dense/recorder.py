@@ -9,6 +9,10 @@ hosts, every sequential pair, with both chunks in memory) it
 * samples the seam: pixels of the pair's shared frames that both chunks keep by the
   confidence rule (up to ``seam_samples`` of them, seeded), as points of chunk a and of chunk
   b in their own frames (:mod:`vggt_align.dense.seams` maps them once the transforms are final).
+  On two cores the sample is taken on a background thread while the host aligns the next
+  pair (at most :data:`SEAMS_IN_FLIGHT` pairs ahead, so their chunks' memory is bounded);
+  :attr:`DenseRecorder.seams` waits for them.  The samples are the same either way (each is
+  seeded by its pair, computed from the pair's own arrays).
 
 Chunks the hook never saw (a run of one chunk, a pair whose chunk data could not be read) are
 given to the collector afterwards (:mod:`vggt_align.dense.outputs`).
@@ -18,12 +22,14 @@ from __future__ import annotations
 
 import logging
 import weakref
+from collections import deque
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-from chunk_adapters.align.irls_split import both
+from chunk_adapters.core.two_cores import both, threads
 from chunk_adapters.core.hookspecs import hookimpl
 from chunk_adapters.core.pixel_kernels import confident_pair_pixels
 from chunk_adapters.core.prediction import ChunkPrediction, finite_points
@@ -31,7 +37,11 @@ from vggt_align.dense.host_rules import confidence_threshold, confident_mask
 
 log = logging.getLogger(__name__)
 
-__all__ = ["DenseRecorder", "SeamSample"]
+__all__ = ["DenseRecorder", "SeamSample", "SEAMS_IN_FLIGHT"]
+
+#: Seams sampled on the background thread at most this many pairs behind the host (each holds
+#: its two chunks' confidences and overlap points until it is done).
+SEAMS_IN_FLIGHT = 2
 
 
 @dataclass
@@ -52,14 +62,14 @@ class SeamSample:
     points_b: np.ndarray
 
 
-def _seam_pixels(conf_a, conf_b, th_a, th_b, points_a, points_b) -> np.ndarray | None:
-    """:func:`~chunk_adapters.core.pixel_kernels.confident_pair_pixels` of a seam, the two
-    halves of its pixels on two cores (:func:`chunk_adapters.align.irls_split.both`): the same
-    indices, in order.  None without the compiled kernels."""
+def _seam_pixels(conf_a, conf_b, th_a, th_b, points_a, points_b, split: bool = True) -> np.ndarray | None:
+    """:func:`~chunk_adapters.core.pixel_kernels.confident_pair_pixels` of a seam, with ``split``
+    the two halves of its pixels on two cores (:func:`chunk_adapters.core.two_cores.both`):
+    the same indices, in order.  None without the compiled kernels."""
     ca, cb = np.asarray(conf_a).reshape(-1), np.asarray(conf_b).reshape(-1)
     qa, qb = np.asarray(points_a).reshape(-1, 3), np.asarray(points_b).reshape(-1, 3)
     h = ca.shape[0] // 2
-    if h < (1 << 16) or cb.shape[0] != ca.shape[0]:
+    if not split or h < (1 << 16) or cb.shape[0] != ca.shape[0]:
         return confident_pair_pixels(ca, cb, th_a, th_b, qa, qb)
     first, second = both(lambda: confident_pair_pixels(ca[:h], cb[:h], th_a, th_b, qa[:h], qb[:h]),
                          lambda: confident_pair_pixels(ca[h:], cb[h:], th_a, th_b, qa[h:], qb[h:]))
@@ -77,17 +87,30 @@ class DenseRecorder:
     :param conf_coef: the host rule's confidence factor (which seam pixels count).
     :param seed: seeds seam i's sample (``[seed, i, 1]``).
     :param seam_samples: at most this many pixels per seam.
+    :param background: sample the seams on a background thread (None: where there are two
+        cores, :func:`chunk_adapters.core.two_cores.threads`); False: in the hook.
     """
 
     plugin_key = "dense"
 
-    def __init__(self, points: Any = None, conf_coef: float = 0.75, seed: int = 0, seam_samples: int = 20_000):
+    def __init__(self, points: Any = None, conf_coef: float = 0.75, seed: int = 0, seam_samples: int = 20_000,
+                 background: bool | None = None):
         self.points = points
         self.conf_coef = float(conf_coef)
         self.seed = int(seed)
         self.seam_samples = int(seam_samples)
-        self.seams: dict[int, SeamSample] = {}
+        self.background = threads() > 1 if background is None else bool(background)
+        self._seams: dict[int, SeamSample] = {}
         self._last_threshold: tuple | None = None
+        self._pending: deque[tuple[int, Future]] = deque()
+        self._pool: ThreadPoolExecutor | None = None
+
+    @property
+    def seams(self) -> dict[int, SeamSample]:
+        """pair -> its :class:`SeamSample`, every pending background sample waited for first
+        (a sample that failed is left out, with a warning)."""
+        self.finish()
+        return self._seams
 
     @hookimpl(tryfirst=True)
     def post_irls_alignment(self, pair_index, chunk_a, chunk_b, overlap):
@@ -97,8 +120,33 @@ class DenseRecorder:
             if pair_index == 0:
                 self.points.add_chunk(0, chunk_a)
             self.points.add_chunk(int(pair_index) + 1, chunk_b)
-        self.add_seam(int(pair_index), chunk_a, chunk_b, overlap)
+        if not self.background:
+            self.add_seam(int(pair_index), chunk_a, chunk_b, overlap)
+            return None
+        while len(self._pending) >= SEAMS_IN_FLIGHT:
+            self._collect_one()
+        if self._pool is None:
+            self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="dense-seams")
+        self._pending.append((int(pair_index), self._pool.submit(self._sample_seam, int(pair_index), chunk_a,
+                                                                 chunk_b, overlap, False)))
         return None
+
+    def _collect_one(self) -> None:
+        pair, fut = self._pending.popleft()
+        try:
+            fut.result()
+        except Exception as exc:  # noqa: BLE001 - a seam statistic lost, never the run
+            log.warning("seam %d not sampled (%s: %s): the seam statistics leave it out", pair,
+                        type(exc).__name__, exc)
+
+    def finish(self) -> None:
+        """Wait for the seams sampled in the background and stop the thread (a later pair
+        starts it again)."""
+        while self._pending:
+            self._collect_one()
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+            self._pool = None
 
     def _threshold(self, conf: np.ndarray):
         """:func:`confidence_threshold` of a chunk's confidences; the last chunk's is kept (chunk
@@ -119,11 +167,16 @@ class DenseRecorder:
 
     def add_seam(self, pair: int, chunk_a: ChunkPrediction, chunk_b: ChunkPrediction, overlap) -> SeamSample:
         """Sample the pixels of the pair's shared frames that both chunks keep by the rule's
-        confidence test (each chunk's own ``mean(conf) * conf_coef``), finite in both."""
+        confidence test (each chunk's own ``mean(conf) * conf_coef``), finite in both; here,
+        now (the pixel pass on two cores)."""
+        return self._sample_seam(pair, chunk_a, chunk_b, overlap, True)
+
+    def _sample_seam(self, pair: int, chunk_a: ChunkPrediction, chunk_b: ChunkPrediction, overlap,
+                     split: bool) -> SeamSample:
         th_a, th_b = self._threshold(chunk_a.conf), self._threshold(chunk_b.conf)
         flat_a = np.asarray(overlap.points_a).reshape(-1, 3)
         flat_b = np.asarray(overlap.points_b).reshape(-1, 3)
-        flat = _seam_pixels(overlap.conf_a, overlap.conf_b, th_a, th_b, overlap.points_a, overlap.points_b)
+        flat = _seam_pixels(overlap.conf_a, overlap.conf_b, th_a, th_b, overlap.points_a, overlap.points_b, split)
         if flat is None:            # numpy: the confident pixels, then the finite ones among them
             keep = confident_mask(overlap.conf_a, th_a) & confident_mask(overlap.conf_b, th_b)
             flat = np.flatnonzero(keep.reshape(-1))
@@ -145,5 +198,5 @@ class DenseRecorder:
         pb = np.ascontiguousarray(pb)
         idx = overlap.frame_indices
         frames = (int(idx[0]), int(idx[-1]) + 1) if idx is not None and len(idx) else (-1, -1)
-        self.seams[int(pair)] = SeamSample(int(pair), frames, int(n), pa, pb)
-        return self.seams[int(pair)]
+        sample = self._seams[int(pair)] = SeamSample(int(pair), frames, int(n), pa, pb)
+        return sample
