@@ -5,6 +5,7 @@ refuses the run), the remembered overlap medians and the progress bar."""
 from __future__ import annotations
 
 import io
+import logging
 
 import numpy as np
 import pytest
@@ -146,3 +147,21 @@ def test_progress_bar_on_a_terminal_only(monkeypatch):
         plugin.close()
         text = stream.getvalue()
         assert ("aligning" in text and "/4" in text and "pair/s" in text) if shown else text == ""
+
+
+def test_progress_logs_each_pair_once_when_its_wrapper_runs_per_plugin(monkeypatch, caplog):
+    """The guards call hook wrappers around each plugin's answer (SGIA and the dense recorder:
+    twice per pair); the log line comes once per pair all the same."""
+    class Alignment:
+        s = 1.0
+    monkeypatch.setattr("sys.stderr", io.StringIO())
+    plugin = ProgressPlugin(4, every=2)
+    with caplog.at_level(logging.INFO, logger="vggt_align.realign_hosts"):
+        for i in range(4):
+            for _ in range(2):                       # two plugins answered this pair
+                gen = plugin.post_irls_alignment(None, i, Alignment())
+                next(gen)
+                with pytest.raises(StopIteration):
+                    gen.send(None)
+    lines = [r.getMessage() for r in caplog.records if r.getMessage().startswith("aligned pair")]
+    assert [ln.split(" (")[0] for ln in lines] == ["aligned pair 2/4", "aligned pair 4/4"]

@@ -160,6 +160,7 @@ class ProgressPlugin:
         self.total = total_pairs
         self.every = max(1, every)
         self.t0 = time.perf_counter()
+        self._last = 0
         show = sys.stderr.isatty() if bar is None else bool(bar)
         self.bar = tqdm(total=total_pairs, unit="pair", desc="aligning", file=sys.stderr, dynamic_ncols=True,
                         leave=False) if show else None
@@ -168,6 +169,9 @@ class ProgressPlugin:
     def post_irls_alignment(self, pipeline, pair_index, alignment):
         result = yield
         done = pair_index + 1
+        if done == self._last:              # the guards call wrappers around each plugin's answer: once per pair here
+            return result
+        self._last = done
         if self.bar is not None:
             self.bar.update(done - self.bar.n)
         elif done % self.every == 0 or done == self.total:
