@@ -49,15 +49,25 @@ def test_count_and_gather_is_the_numpy_bracket(kernels):
     assert pk.count_and_gather(np.arange(10), 1, 3) is None          # not a float array: numpy's path
 
 
-def test_confident_pair_pixels_is_the_numpy_selection(kernels):
+def test_seam_pixel_count_and_ranks_are_the_numpy_selection(kernels):
+    """count_pair_pixels is the size of the numpy selection and pair_pixels_at its entries at
+    the given ranks (any subset, the first and the last included); a rank past the end is named."""
     pa, ca, pb, cb = _pair()
     ta, tb = np.float32(1.6), np.float32(1.3)
     keep = confident_mask(ca, ta) & confident_mask(cb, tb)
     pts_ok = np.isfinite(pa.sum(-1)) & np.isfinite(pb.sum(-1))
     expect = np.flatnonzero((keep & pts_ok).reshape(-1))
-    got = pk.confident_pair_pixels(ca, cb, ta, tb, pa, pb)
-    assert got.dtype == np.int64 and np.array_equal(got, expect) and 0 < got.size < ca.size
-    assert pk.confident_pair_pixels(ca.astype(np.float64), cb, ta, tb, pa, pb) is None
+    n = pk.count_pair_pixels(ca, cb, ta, tb, pa, pb)
+    assert n == expect.size and 0 < n < ca.size
+    ranks = np.sort(np.random.default_rng(1).choice(n, size=n // 3, replace=False))
+    ranks[0], ranks[-1] = 0, n - 1
+    got = pk.pair_pixels_at(ca, cb, ta, tb, pa, pb, ranks)
+    assert got.dtype == np.int64 and np.array_equal(got, expect[ranks])
+    assert np.array_equal(pk.pair_pixels_at(ca, cb, ta, tb, pa, pb, np.arange(n)), expect)
+    assert pk.pair_pixels_at(ca, cb, ta, tb, pa, pb, np.zeros(0, dtype=np.int64)).size == 0
+    with pytest.raises(ValueError, match="1 of 2 ranks are past the selected pixels"):
+        pk.pair_pixels_at(ca, cb, ta, tb, pa, pb, np.array([0, n]))
+    assert pk.count_pair_pixels(ca.astype(np.float64), cb, ta, tb, pa, pb) is None
 
 
 def test_confident_chunk_pixels_is_the_numpy_selection(kernels, monkeypatch):
@@ -98,7 +108,8 @@ def test_numba_can_be_switched_off(monkeypatch):
     monkeypatch.setattr(pk, "_MODULE", None)
     assert not pk.kernels_enabled()
     pa, ca, pb, cb = _pair()
-    assert pk.confident_pair_pixels(ca, cb, 1.0, 1.0, pa, pb) is None
+    assert pk.count_pair_pixels(ca, cb, 1.0, 1.0, pa, pb) is None
+    assert pk.pair_pixels_at(ca, cb, 1.0, 1.0, pa, pb, np.arange(3)) is None
     assert pk.weighted_point_sums(pa, pb, ca, cb, 1.0, None, "b") is None
     monkeypatch.setattr(pk, "_MODULE", None)
 

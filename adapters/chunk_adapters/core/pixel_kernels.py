@@ -9,8 +9,10 @@ gives the same answer.  The kernels themselves are in :mod:`chunk_adapters.core.
   order (the bracket pass of an exact median);
 * :func:`confident_chunk_pixels`: the flat indices of a chunk's pixels the hosts export
   (confident, finite point);
-* :func:`confident_pair_pixels`: the flat indices of the pixels both chunks keep by the hosts'
-  point rule (``conf >= threshold`` and ``conf > 1e-5`` in each) whose points are finite in both;
+* :func:`count_pair_pixels` / :func:`pair_pixels_at`: of the pixels both chunks keep by the
+  hosts' point rule (``conf >= threshold`` and ``conf > 1e-5`` in each) whose points are finite
+  in both, how many there are, and the flat indices of those at given ranks (a seam's sample
+  without an index array of every pixel);
 * :func:`float32_signs`: whether a float32 array is all finite, has no negative and has a
   positive value (a chunk's value checks in one pass);
 * :func:`weighted_point_sums`: over the pixels above a confidence threshold in both chunks and
@@ -24,7 +26,8 @@ import numpy as np
 
 from chunk_adapters.core.compiled import import_compiled
 
-__all__ = ["kernels_enabled", "flat_pair", "count_and_gather", "confident_chunk_pixels", "confident_pair_pixels", "weighted_point_sums",
+__all__ = ["kernels_enabled", "flat_pair", "count_and_gather", "confident_chunk_pixels", "count_pair_pixels",
+           "pair_pixels_at", "weighted_point_sums",
            "float32_signs"]
 
 _MODULE = None      # the compiled module once imported, False when it cannot be used
@@ -119,20 +122,37 @@ def confident_chunk_pixels(conf: np.ndarray, threshold, points: np.ndarray) -> n
     return out[:n].copy()
 
 
-def confident_pair_pixels(conf_a: np.ndarray, conf_b: np.ndarray, threshold_a, threshold_b,
-                          points_a: np.ndarray, points_b: np.ndarray) -> np.ndarray | None:
-    """Flat indices (C order, int64) of the pixels with ``conf_a >= threshold_a``,
-    ``conf_a > 1e-5``, ``conf_b >= threshold_b``, ``conf_b > 1e-5`` (float32 comparisons) and
-    both points finite (``isfinite((x + y) + z)``); None without the kernels or for inputs other
-    than float32.  ``conf_*``: (O,H,W); ``points_*``: (O,H,W,3), pixel for pixel."""
+def count_pair_pixels(conf_a: np.ndarray, conf_b: np.ndarray, threshold_a, threshold_b,
+                      points_a: np.ndarray, points_b: np.ndarray) -> int | None:
+    """How many pixels have ``conf_a >= threshold_a``, ``conf_a > 1e-5``, ``conf_b >= threshold_b``,
+    ``conf_b > 1e-5`` (float32 comparisons) and both points finite (``isfinite((x + y) + z)``),
+    in one pass that stores nothing; None without the kernels or for inputs other than float32.
+    ``conf_*``: (O,H,W); ``points_*``: (O,H,W,3), pixel for pixel."""
     k = _kernels()
     flat = None if k is None else flat_pair(conf_a, conf_b, points_a, points_b)
     if flat is None:
         return None
     ca, cb, pa, pb, _ = flat
-    out = np.empty(ca.shape[0], dtype=np.int64)
-    n = k.confident_pair_pixels(ca, cb, np.float32(threshold_a), np.float32(threshold_b), pa, pb, out)
-    return out[:n].copy()
+    return int(k.count_pair_pixels(ca, cb, np.float32(threshold_a), np.float32(threshold_b), pa, pb))
+
+
+def pair_pixels_at(conf_a: np.ndarray, conf_b: np.ndarray, threshold_a, threshold_b, points_a: np.ndarray,
+                   points_b: np.ndarray, ranks: np.ndarray) -> np.ndarray | None:
+    """The flat indices (C order, int64) of the :func:`count_pair_pixels` pixels at ``ranks``
+    (increasing, each below their count), in one pass that keeps only those.  None without the kernels or for inputs other than float32.
+
+    :raises ValueError: a rank at or above the number of selected pixels."""
+    k = _kernels()
+    flat = None if k is None else flat_pair(conf_a, conf_b, points_a, points_b)
+    if flat is None:
+        return None
+    ca, cb, pa, pb, _ = flat
+    r = np.ascontiguousarray(ranks, dtype=np.int64)
+    out = np.empty(r.shape[0], dtype=np.int64)
+    got = k.pair_pixels_at(ca, cb, np.float32(threshold_a), np.float32(threshold_b), pa, pb, r, out)
+    if got != r.shape[0]:
+        raise ValueError(f"pair_pixels_at: {r.shape[0] - got} of {r.shape[0]} ranks are past the selected pixels")
+    return out
 
 
 def weighted_point_sums(points_a: np.ndarray, points_b: np.ndarray, conf_a: np.ndarray, conf_b: np.ndarray,
@@ -142,7 +162,7 @@ def weighted_point_sums(points_a: np.ndarray, points_b: np.ndarray, conf_a: np.n
     with ``w = float64(sqrt(max(conf_a, 0) * max(conf_b, 0)))`` (the product and root in
     float32) and ``p`` the float64 points of ``side`` ('a' or 'b'), summed in pixel order;
     None without the kernels or for inputs other than float32.  Shapes as
-    :func:`confident_pair_pixels`; ``mask``: (O,H,W) bool."""
+    :func:`count_pair_pixels`; ``mask``: (O,H,W) bool."""
     k = _kernels()
     flat = None if k is None else flat_pair(conf_a, conf_b, points_a, points_b, mask)
     if flat is None:

@@ -10,7 +10,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-__all__ = ["finite_point", "aligned_pixel", "count_bracket", "gather_bracket", "confident_pixels", "confident_pair_pixels", "weighted_point_sums",
+__all__ = ["finite_point", "aligned_pixel", "count_bracket", "gather_bracket", "confident_pixels", "count_pair_pixels", "pair_pixels_at", "seam_pixel", "weighted_point_sums",
            "float32_bits_max"]
 
 _F = dict(cache=True, nogil=True, error_model="numpy")
@@ -74,20 +74,45 @@ def gather_bracket(v, lo, hi, out):  # pragma: no cover - compiled
     return k
 
 
-@numba.njit(**_F)
-def confident_pair_pixels(ca, cb, ta, tb, pa, pb, out):  # pragma: no cover - compiled
-    """Indices i with ``ca[i] >= ta``, ``ca[i] > 1e-5``, the same for ``cb``/``tb``, and
-    ``(x + y) + z`` finite for ``pa[i]`` and ``pb[i]`` (float32), written to ``out``; returns how many."""
+@numba.njit(inline="always", **_F)
+def seam_pixel(a, b, ta, tb, x1, y1, z1, x2, y2, z2):  # pragma: no cover - compiled
+    """The hosts' point rule in both chunks: ``a >= ta``, ``a > 1e-5``, ``b >= tb``, ``b > 1e-5``
+    (float32) and both points finite."""
     eps = np.float32(1e-5)
+    return ((a >= ta) & (a > eps) & (b >= tb) & (b > eps)
+            & finite_point(x1, y1, z1) & finite_point(x2, y2, z2))
+
+
+@numba.njit(**_F)
+def count_pair_pixels(ca, cb, ta, tb, pa, pb):  # pragma: no cover - compiled
+    """How many pixels are :func:`seam_pixel` pixels (nothing stored)."""
     k = 0
     for i in range(ca.shape[0]):
-        a = ca[i]
-        b = cb[i]
-        keep = (a >= ta) & (a > eps) & (b >= tb) & (b > eps)
-        keep &= finite_point(pa[i, 0], pa[i, 1], pa[i, 2]) & finite_point(pb[i, 0], pb[i, 1], pb[i, 2])
-        out[k] = i                  # branch-free: written always, kept by advancing k
-        k += keep
+        k += seam_pixel(ca[i], cb[i], ta, tb, pa[i, 0], pa[i, 1], pa[i, 2], pb[i, 0], pb[i, 1], pb[i, 2])
     return k
+
+
+@numba.njit(**_F)
+def pair_pixels_at(ca, cb, ta, tb, pa, pb, ranks, out):  # pragma: no cover - compiled
+    """``out[j]`` = the index of the ``ranks[j]``-th :func:`seam_pixel` pixel (counting from 0;
+    ``ranks`` increasing); returns how many were found (``len(ranks)`` when each rank is below
+    the pixels' count)."""
+    m = ranks.shape[0]
+    if m == 0:
+        return 0
+    j = 0
+    r = 0
+    want = ranks[0]
+    for i in range(ca.shape[0]):
+        if seam_pixel(ca[i], cb[i], ta, tb, pa[i, 0], pa[i, 1], pa[i, 2], pb[i, 0], pb[i, 1], pb[i, 2]):
+            if r == want:
+                out[j] = i
+                j += 1
+                if j == m:
+                    return j
+                want = ranks[j]
+            r += 1
+    return j
 
 
 @numba.njit(**_F)

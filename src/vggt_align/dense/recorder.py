@@ -31,7 +31,7 @@ import numpy as np
 
 from chunk_adapters.core.two_cores import both, threads
 from chunk_adapters.core.hookspecs import hookimpl
-from chunk_adapters.core.pixel_kernels import confident_pair_pixels
+from chunk_adapters.core.pixel_kernels import count_pair_pixels, pair_pixels_at
 from chunk_adapters.core.prediction import ChunkPrediction, finite_points
 from vggt_align.dense.host_rules import confidence_threshold, confident_mask
 
@@ -62,20 +62,41 @@ class SeamSample:
     points_b: np.ndarray
 
 
-def _seam_pixels(conf_a, conf_b, th_a, th_b, points_a, points_b, split: bool = True) -> np.ndarray | None:
-    """:func:`~chunk_adapters.core.pixel_kernels.confident_pair_pixels` of a seam, with ``split``
-    the two halves of its pixels on two cores (:func:`chunk_adapters.core.two_cores.both`):
-    the same indices, in order.  None without the compiled kernels."""
+def _halves(n: int, split: bool) -> list[tuple[int, int]]:
+    """The pixel ranges a seam's passes take: two halves at once with ``split`` (at real size),
+    else one."""
+    h = n // 2
+    return [(0, h), (h, n)] if split and h >= (1 << 16) else [(0, n)]
+
+
+def _sampled_seam_pixels(conf_a, conf_b, th_a, th_b, points_a, points_b, ranks_of, split: bool
+                         ) -> tuple[int, np.ndarray] | None:
+    """``(n, flat)``: the number n of the seam's pixels (both chunks' point rule, both points
+    finite: :func:`~chunk_adapters.core.pixel_kernels.count_pair_pixels`) and the flat indices of those at ``ranks_of(n)`` (increasing; None: every pixel), in order,
+    from two compiled passes (a count, then the kept ranks: no index array of every pixel);
+    with ``split`` each pass as two halves on two cores
+    (:func:`chunk_adapters.core.two_cores.both`), the same indices.  None without the kernels."""
     ca, cb = np.asarray(conf_a).reshape(-1), np.asarray(conf_b).reshape(-1)
     qa, qb = np.asarray(points_a).reshape(-1, 3), np.asarray(points_b).reshape(-1, 3)
-    h = ca.shape[0] // 2
-    if not split or h < (1 << 16) or cb.shape[0] != ca.shape[0]:
-        return confident_pair_pixels(ca, cb, th_a, th_b, qa, qb)
-    first, second = both(lambda: confident_pair_pixels(ca[:h], cb[:h], th_a, th_b, qa[:h], qb[:h]),
-                         lambda: confident_pair_pixels(ca[h:], cb[h:], th_a, th_b, qa[h:], qb[h:]))
-    if first is None or second is None:
+    if cb.shape[0] != ca.shape[0]:
         return None
-    return np.concatenate([first, second + h])
+    parts = _halves(ca.shape[0], split)
+
+    def run(fn):                     # fn(k, a, b) for each part k = [a, b), the two at once where split
+        calls = [lambda k=k, a=a, b=b: fn(k, a, b) for k, (a, b) in enumerate(parts)]
+        return list(both(*calls)) if len(calls) == 2 else [calls[0]()]
+
+    counts = run(lambda k, a, b: count_pair_pixels(ca[a:b], cb[a:b], th_a, th_b, qa[a:b], qb[a:b]))
+    if any(c is None for c in counts):
+        return None
+    n = int(sum(counts))
+    ranks = ranks_of(n)
+    ranks = np.arange(n, dtype=np.int64) if ranks is None else np.asarray(ranks, dtype=np.int64)
+    first = np.cumsum([0] + counts)                     # the first rank in each part
+    cut = np.searchsorted(ranks, first)                 # the ranks each part holds
+    found = run(lambda k, a, b: pair_pixels_at(ca[a:b], cb[a:b], th_a, th_b, qa[a:b], qb[a:b],
+                                               ranks[cut[k]:cut[k + 1]] - first[k]) + a)
+    return n, np.concatenate(found) if len(found) > 1 else found[0]
 
 
 class DenseRecorder:
@@ -165,6 +186,15 @@ class DenseRecorder:
             self._last_threshold = None
         return value
 
+    def _sample_ranks(self, pair: int, n: int) -> np.ndarray | None:
+        """Which of a seam's ``n`` pixels (by rank, increasing) its sample keeps: ``seam_samples``
+        of them drawn without replacement, seeded by ``[seed, pair, 1]``; None (all) when
+        ``n <= seam_samples``."""
+        if n <= self.seam_samples:
+            return None
+        rng = np.random.default_rng([self.seed, int(pair), 1])
+        return np.sort(rng.choice(n, size=self.seam_samples, replace=False))
+
     def add_seam(self, pair: int, chunk_a: ChunkPrediction, chunk_b: ChunkPrediction, overlap) -> SeamSample:
         """Sample the pixels of the pair's shared frames that both chunks keep by the rule's
         confidence test (each chunk's own ``mean(conf) * conf_coef``), finite in both; here,
@@ -176,8 +206,11 @@ class DenseRecorder:
         th_a, th_b = self._threshold(chunk_a.conf), self._threshold(chunk_b.conf)
         flat_a = np.asarray(overlap.points_a).reshape(-1, 3)
         flat_b = np.asarray(overlap.points_b).reshape(-1, 3)
-        flat = _seam_pixels(overlap.conf_a, overlap.conf_b, th_a, th_b, overlap.points_a, overlap.points_b, split)
-        if flat is None:            # numpy: the confident pixels, then the finite ones among them
+        fast = _sampled_seam_pixels(overlap.conf_a, overlap.conf_b, th_a, th_b, overlap.points_a, overlap.points_b,
+                                    lambda n: self._sample_ranks(pair, n), split)
+        if fast is not None:
+            n, flat = fast
+        else:                       # numpy: the confident pixels, then the finite ones among them
             keep = confident_mask(overlap.conf_a, th_a) & confident_mask(overlap.conf_b, th_b)
             flat = np.flatnonzero(keep.reshape(-1))
             # gathered in the maps' own dtype (np.take: one pass), widened only once sampled
@@ -186,10 +219,10 @@ class DenseRecorder:
             finite = finite_points(pa) & finite_points(pb)
             if not finite.all():
                 flat = flat[finite]
-        n = flat.size
-        if n > self.seam_samples:
-            rng = np.random.default_rng([self.seed, int(pair), 1])
-            flat = flat[np.sort(rng.choice(n, size=self.seam_samples, replace=False))]
+            n = flat.size
+            ranks = self._sample_ranks(pair, n)
+            if ranks is not None:
+                flat = flat[ranks]
         pa = np.take(flat_a, flat, axis=0)       # only the sampled pixels are gathered
         pb = np.take(flat_b, flat, axis=0)
         # kept in the maps' dtype (float32: half the memory of float64 per seam, for every seam of
