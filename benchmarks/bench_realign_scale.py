@@ -1,12 +1,14 @@
 """realign at real size: wall time and peak RSS against the floor of reading every chunk file once.
 
-Rows, each run in a fresh child process (its peak RSS is the child's own ``ru_maxrss``), all
+Rows, each run in a fresh child process (its peak RSS is the child's own ``ru_maxrss``; its
+user and system CPU seconds and minor page faults are the child's ``getrusage`` too, over its whole life: the interpreter's start included), all
 rows' repeats in one seeded shuffled order, medians reported with each row's ratio to the
 read floor of the same run:
 
 * **read floor**: ``np.load`` of every chunk file once, nothing else, each dict freed before
   the next file is read; **read floor, overlapped**: the same with each dict freed only once the
-  next one is read (the faster of the two here; the second ratio column is to the faster one);
+  next one is read (the faster of the two here, with fewer page faults; the second ratio
+  column is to the faster one);
 * **realign host**: ``vggt-align realign DIR --no-sgia`` (VGGT-Long's IRLS, numba path);
 * **realign SGIA**: ``vggt-align realign DIR --sgia`` (the global solve);
 * **realign host, one IRLS core**: the host row with ``VGGT_ALIGN_IRLS_THREADS=1`` (the
@@ -90,7 +92,9 @@ def _child(spec: dict) -> dict:
         if rc:
             raise SystemExit(f"realign exited {rc}")
     seconds = time.perf_counter() - t0
-    return {"seconds": seconds, "peak_rss_bytes": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024}
+    use = resource.getrusage(resource.RUSAGE_SELF)
+    return {"seconds": seconds, "peak_rss_bytes": use.ru_maxrss * 1024, "user_seconds": use.ru_utime,
+            "system_seconds": use.ru_stime, "minor_faults": use.ru_minflt}
 
 
 def _run_child(spec: dict) -> dict:
@@ -207,7 +211,8 @@ def measure(cache: Path, repeats: int, seed: int, work: Path, baseline: Path | N
         runs[name].append(res)
         print(f"  [{k + 1}/{len(plan)}] {name}: {res['seconds']:.1f} s, {res['peak_rss_bytes'] / GiB:.2f} GiB",
               file=sys.stderr)
-    out = {name: {"seconds": _stats(r, "seconds"), "peak_rss_bytes": _stats(r, "peak_rss_bytes"), "runs": r}
+    out = {name: {"seconds": _stats(r, "seconds"), "peak_rss_bytes": _stats(r, "peak_rss_bytes"),
+                  **{k: _stats(r, k) for k in ("user_seconds", "system_seconds", "minor_faults")}, "runs": r}
            for name, r in runs.items()}
     if not pcd:
         out["realign writing PLYs (--no-sgia, point clouds)"] = {
@@ -252,26 +257,28 @@ def table(result: dict) -> str:
     floor = rows["read floor"]["seconds"]["median"]
     fast = min(r["seconds"]["median"] for name, r in rows.items() if name.startswith("read floor"))
     lines = ["| run | wall [s] median [IQR] | ratio to the read floor | ratio to the faster read floor | "
-             "peak RSS [GiB] |", "|---|---|---|---|---|"]
+             "peak RSS [GiB] | CPU user + system [s] | minor page faults [M] |", "|---|---|---|---|---|---|---|"]
     for name, r in rows.items():
         if "skipped" in r:
-            lines.append(f"| {name} | skipped: {r['skipped']} | | | |")
+            lines.append(f"| {name} | skipped: {r['skipped']} | | | | | |")
             continue
         s = r["seconds"]
+        cpu = (f"{r['user_seconds']['median']:.1f} + {r['system_seconds']['median']:.1f} | "
+               f"{r['minor_faults']['median'] / 1e6:.2f}") if "minor_faults" in r else " | "
         lines.append(f"| {name} | {s['median']:.1f} [{s['q1']:.1f}-{s['q3']:.1f}] | {s['median'] / floor:.2f} | "
-                     f"{s['median'] / fast:.2f} | {r['peak_rss_bytes']['median'] / GiB:.2f} |")
+                     f"{s['median'] / fast:.2f} | {r['peak_rss_bytes']['median'] / GiB:.2f} | {cpu} |")
     long = result.get("long")
     if long:
         lines.append(f"| KITTI-00 length ({long['n_frames']} frames, {long['n_chunks']} chunks, "
                      f"{long['cache']['bytes'] / 1e9:.1f} GB): read floor | {long['read floor']['seconds']:.1f} | 1.00 | "
-                     f"| {long['read floor']['peak_rss_bytes'] / GiB:.2f} |")
+                     f"| {long['read floor']['peak_rss_bytes'] / GiB:.2f} | | |")
         lines.append(f"| KITTI-00 length: realign host (--no-sgia) | {long['realign host (--no-sgia)']['seconds']:.1f} | "
                      f"{long['ratio']:.2f} | {long.get('ratio_to_faster_floor', float('nan')):.2f} | "
-                     f"{long['realign host (--no-sgia)']['peak_rss_bytes'] / GiB:.2f} |")
+                     f"{long['realign host (--no-sgia)']['peak_rss_bytes'] / GiB:.2f} | | |")
         if "read floor, overlapped" in long:
             lines.insert(-1, f"| KITTI-00 length: read floor, overlapped | {long['read floor, overlapped']['seconds']:.1f} "
                              f"| {long['read floor, overlapped']['seconds'] / long['read floor']['seconds']:.2f} | | "
-                             f"{long['read floor, overlapped']['peak_rss_bytes'] / GiB:.2f} |")
+                             f"{long['read floor, overlapped']['peak_rss_bytes'] / GiB:.2f} | | |")
     cache = result.get("cache") or {}
     if cache.get("files"):
         budget = 3 * cache["bytes"] / cache["files"] + 300e6
