@@ -1,9 +1,9 @@
 """realign at real size: wall time and peak RSS against the floor of reading every chunk file once.
 
 Rows, each run in a fresh child process (its peak RSS is the child's own ``ru_maxrss``; its
-user and system CPU seconds and minor page faults are the child's ``getrusage`` too, over its whole life: the interpreter's start included), all
-rows' repeats in one seeded shuffled order, medians reported with each row's ratio to the
-read floor of the same run:
+user and system CPU seconds and minor page faults are the child's ``getrusage`` too, over its
+whole life: the interpreter's start included), all rows' repeats in one seeded shuffled order,
+medians reported with each row's ratio to the read floor of the same run:
 
 * **read floor**: ``np.load`` of every chunk file once, nothing else, each dict freed before
   the next file is read; **read floor, overlapped**: the same with each dict freed only once the

@@ -16,9 +16,9 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from chunk_adapters.core.two_cores import both
 from chunk_adapters.core.pixel_kernels import weighted_point_sums
 from chunk_adapters.core.prediction import ChunkPrediction, finite_points
+from chunk_adapters.core.two_cores import both
 
 __all__ = ["Overlap", "ThresholdRule", "MaskRule", "no_threshold"]
 

@@ -139,7 +139,8 @@ def count_pair_pixels(conf_a: np.ndarray, conf_b: np.ndarray, threshold_a, thres
 def pair_pixels_at(conf_a: np.ndarray, conf_b: np.ndarray, threshold_a, threshold_b, points_a: np.ndarray,
                    points_b: np.ndarray, ranks: np.ndarray) -> np.ndarray | None:
     """The flat indices (C order, int64) of the :func:`count_pair_pixels` pixels at ``ranks``
-    (increasing, each below their count), in one pass that keeps only those.  None without the kernels or for inputs other than float32.
+    (increasing, each below their count), in one pass that keeps only those.  None without the
+    kernels or for inputs other than float32.
 
     :raises ValueError: a rank at or above the number of selected pixels."""
     k = _kernels()

@@ -10,8 +10,8 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-__all__ = ["finite_point", "aligned_pixel", "count_bracket", "gather_bracket", "confident_pixels", "count_pair_pixels", "pair_pixels_at", "seam_pixel", "weighted_point_sums",
-           "float32_bits_max"]
+__all__ = ["finite_point", "aligned_pixel", "count_bracket", "gather_bracket", "confident_pixels", "count_pair_pixels",
+           "pair_pixels_at", "seam_pixel", "weighted_point_sums", "float32_bits_max"]
 
 _F = dict(cache=True, nogil=True, error_model="numpy")
 

@@ -90,7 +90,7 @@ class AttitudeSolution:
 
     def max_correction_deg(self) -> float:
         """The largest correction angle over the chunks."""
-        from scipy.spatial.transform import Rotation   # on first use (sgia_plugin.solve.preload)
+        from scipy.spatial.transform import Rotation  # on first use (sgia_plugin.solve.preload)
 
         ang = np.linalg.norm(Rotation.from_matrix(self.corrections).as_rotvec(), axis=1)
         return float(np.degrees(ang.max())) if ang.size else 0.0

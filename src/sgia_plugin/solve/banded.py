@@ -17,7 +17,7 @@ def tridiagonal_inverse_bands(d: np.ndarray, e: np.ndarray, chol_upper: np.ndarr
     pivots beta (the same from the other end): ``inv_ii = 1 / (alpha_i + beta_i - d_i)``
     and ``inv_{i,i+1} = -e_i inv_{i+1,i+1} / alpha_i``.
     """
-    from scipy.linalg import cholesky_banded   # on first use (sgia_plugin.solve.preload)
+    from scipy.linalg import cholesky_banded  # on first use (sgia_plugin.solve.preload)
 
     m = d.shape[0]
     if chol_upper is None:

@@ -241,7 +241,7 @@ class _ChainProblem:
     def _factor_solve(self, d: np.ndarray, e: np.ndarray, ry: np.ndarray, B: np.ndarray, C: np.ndarray,
                       rp: np.ndarray) -> tuple[np.ndarray, np.ndarray, tuple]:
         """``(y (n,), pv (p,), factors)``: banded Cholesky of T and a Schur complement on the border."""
-        from scipy.linalg import cho_solve_banded, cholesky_banded   # on first use (sgia_plugin.solve.preload)
+        from scipy.linalg import cho_solve_banded, cholesky_banded  # on first use (sgia_plugin.solve.preload)
 
         U = cholesky_banded(upper_band(d, e), lower=False, check_finite=False)
         sol = cho_solve_banded((U, False), np.concatenate([ry[:, None], B], axis=1), check_finite=False)

@@ -29,10 +29,10 @@ from typing import Any
 
 import numpy as np
 
-from chunk_adapters.core.two_cores import both, threads
 from chunk_adapters.core.hookspecs import hookimpl
 from chunk_adapters.core.pixel_kernels import count_pair_pixels, pair_pixels_at
 from chunk_adapters.core.prediction import ChunkPrediction, finite_points
+from chunk_adapters.core.two_cores import both, threads
 from vggt_align.dense.host_rules import confidence_threshold, confident_mask
 
 log = logging.getLogger(__name__)
@@ -72,10 +72,11 @@ def _halves(n: int, split: bool) -> list[tuple[int, int]]:
 def _sampled_seam_pixels(conf_a, conf_b, th_a, th_b, points_a, points_b, ranks_of, split: bool
                          ) -> tuple[int, np.ndarray] | None:
     """``(n, flat)``: the number n of the seam's pixels (both chunks' point rule, both points
-    finite: :func:`~chunk_adapters.core.pixel_kernels.count_pair_pixels`) and the flat indices of those at ``ranks_of(n)`` (increasing; None: every pixel), in order,
-    from two compiled passes (a count, then the kept ranks: no index array of every pixel);
-    with ``split`` each pass as two halves on two cores
-    (:func:`chunk_adapters.core.two_cores.both`), the same indices.  None without the kernels."""
+    finite: :func:`~chunk_adapters.core.pixel_kernels.count_pair_pixels`) and the flat indices
+    of those at ``ranks_of(n)`` (increasing; None: every pixel), in order, from two compiled
+    passes (a count, then the kept ranks: no index array of every pixel); with ``split`` each
+    pass as two halves on two cores (:func:`chunk_adapters.core.two_cores.both`), the same
+    indices.  None without the kernels."""
     ca, cb = np.asarray(conf_a).reshape(-1), np.asarray(conf_b).reshape(-1)
     qa, qb = np.asarray(points_a).reshape(-1, 3), np.asarray(points_b).reshape(-1, 3)
     if cb.shape[0] != ca.shape[0]:
