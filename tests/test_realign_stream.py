@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import io
 import logging
+import threading
 
 import numpy as np
 import pytest
@@ -90,6 +91,7 @@ def test_a_streamed_chunk_with_bad_values_refuses_the_run_naming_it(cache, tmp_p
     with pytest.raises(ChunkFileError, match=r"chunk_4\.npy: conf: 1 of .* values are negative"):
         realign(bad, tmp_path / "out", max_cache_bytes=STREAM)
     assert not (tmp_path / "out" / "camera_poses.txt").exists()
+    assert not [t for t in threading.enumerate() if t.name.startswith("dense-seams")]   # no seam thread left
     with pytest.raises(ChunkFileError, match=r"chunk_4\.npy: conf: 1 of"):      # in memory: refused up front
         scan_chunk_run(bad)
 

@@ -219,6 +219,7 @@ def realign(chunk_dir: str | os.PathLike, out_dir: str | os.PathLike, overlap: i
     # the host loop writes its own files as the host does; they go to a private folder, so
     # out_dir only ever gets realign's files (taken from the pipeline, not from those files)
     work_dir = Path(tempfile.mkdtemp(prefix=".realign-", dir=out_dir))
+    dense = None
     try:
         dense = DenseOutputs(host, run, work_dir, pcd=pcd, sample_ratio=pcd_sample_ratio, conf_coef=pcd_conf_coef,
                              seed=seed, every_chunk=pcd_every_chunk)
@@ -228,6 +229,8 @@ def realign(chunk_dir: str | os.PathLike, out_dir: str | os.PathLike, overlap: i
         run.raise_deferred()   # a streamed chunk that failed its checks refuses the run, as the scan would have
         return _write_outputs(run, out_dir, host, options, session, host_run, camera_height, t0, dense)
     finally:
+        if dense is not None:
+            dense.recorder.finish()    # a run that failed leaves no seam thread behind
         shutil.rmtree(work_dir, ignore_errors=True)
         # The chunks held in memory (up to max_cache_bytes) go now: the host objects that
         # referred to them form reference cycles (patched lists point back to the pipeline),
