@@ -20,6 +20,8 @@ medians reported with each row's ratio to the read floor of the same run:
   (the code before a change, put first on ``PYTHONPATH``), in the same shuffled order;
 * with ``--long DIR`` once each: the read floor and ``realign --no-sgia`` of a long cache
   (KITTI 00's length: 4,541 frames, 151 chunks, ~24 GB at 154x518);
+* with ``--thread-cpu``: one host and one SGIA run, each thread's CPU seconds by name (read
+  from ``/proc/self/task/TID/stat`` every 20 ms): where the work runs;
 * with ``--fidelity N``: the first N chunks realigned by the element-by-element reference
   (``irls.EXACT_SUM_MAX`` raised: ``np.cumsum`` over the whole arrays and one BLAS product
   for ``H``, at every size) against the default (the same float32 chains block by block,
@@ -38,6 +40,7 @@ alike).  BLAS runs single-threaded (``OPENBLAS_NUM_THREADS=1`` unless set).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import platform
@@ -47,6 +50,7 @@ import statistics
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -61,9 +65,45 @@ GiB = 1024 ** 3
 
 
 # --------------------------------------------------------------------------- child side
+class _ThreadCPU:
+    """CPU seconds (user + system) of each Python thread of this process, by thread name: every
+    20 ms each live thread's ``/proc/self/task/TID/stat`` is read, and a thread's last reading
+    kept (a thread pool's threads are gone by the end of the run).  Linux only."""
+
+    def __init__(self):
+        self.seconds: dict[str, float] = {}
+        self._stop = threading.Event()
+        self._tick = os.sysconf("SC_CLK_TCK")
+        self._thread = threading.Thread(target=self._run, name="bench-thread-cpu", daemon=True)
+
+    def _read(self) -> None:
+        for t in threading.enumerate():
+            if t is self._thread or t.native_id is None:
+                continue
+            try:
+                fields = Path(f"/proc/self/task/{t.native_id}/stat").read_text().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            self.seconds[t.name] = (int(fields[11]) + int(fields[12])) / self._tick   # utime + stime
+
+    def _run(self) -> None:
+        while not self._stop.wait(0.02):
+            self._read()
+
+    def __enter__(self) -> "_ThreadCPU":
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._thread.join()
+        self._read()
+
+
 def _child(spec: dict) -> dict:
     """Run one measurement in this process; return seconds and peak RSS (bytes)."""
     t0 = time.perf_counter()
+    sampler = _ThreadCPU() if spec.get("thread_cpu") else None
     if spec.get("env", {}).get("PYTHONPATH"):     # the checkout asked for is the one imported
         import vggt_align
 
@@ -88,13 +128,17 @@ def _child(spec: dict) -> dict:
         from vggt_align.cli import main
 
         logging.disable(logging.INFO)
-        rc = main(["realign", spec["cache"], "--out", spec["out"], *spec["args"]])
+        with sampler or contextlib.nullcontext():
+            rc = main(["realign", spec["cache"], "--out", spec["out"], *spec["args"]])
         if rc:
             raise SystemExit(f"realign exited {rc}")
     seconds = time.perf_counter() - t0
     use = resource.getrusage(resource.RUSAGE_SELF)
-    return {"seconds": seconds, "peak_rss_bytes": use.ru_maxrss * 1024, "user_seconds": use.ru_utime,
-            "system_seconds": use.ru_stime, "minor_faults": use.ru_minflt}
+    out = {"seconds": seconds, "peak_rss_bytes": use.ru_maxrss * 1024, "user_seconds": use.ru_utime,
+           "system_seconds": use.ru_stime, "minor_faults": use.ru_minflt}
+    if sampler is not None:
+        out["thread_cpu_seconds"] = dict(sorted(sampler.seconds.items(), key=lambda kv: -kv[1]))
+    return out
 
 
 def _run_child(spec: dict) -> dict:
@@ -236,6 +280,16 @@ def measure_long(cache: Path, work: Path) -> dict:
             "n_frames": diag["n_frames"], "n_chunks": diag["n_chunks"], "chunk_reads": sorted(set(diag["chunk_reads"]))}
 
 
+def measure_threads(cache: Path, work: Path) -> dict:
+    """One ``realign --no-sgia`` (and one ``--sgia``) with each thread's CPU seconds: where the
+    work runs (the main thread, the read-ahead, the IRLS worker, the seams)."""
+    no_pcd = ["--no-pcd"] if _pcd_supported() else []
+    return {name: _run_child({"kind": "realign", "cache": str(cache), "out": str(work / f"threads_{k}"),
+                              "args": [flag, *no_pcd], "thread_cpu": True})
+            for k, (name, flag) in enumerate((("realign host (--no-sgia)", "--no-sgia"),
+                                              ("realign SGIA (--sgia, global)", "--sgia")))}
+
+
 def measure_fidelity(cache: Path, n_chunks: int, work: Path) -> dict:
     sub = _subset(cache, n_chunks, work / "fidelity_chunks")
     res = {}
@@ -295,8 +349,9 @@ def _quick_cache(work: Path) -> Path:
     return cache
 
 
-#: What ``--quick`` changes (CI): a small simulated cache is made in a temporary folder.
-QUICK = {"repeats": 2}
+#: What ``--quick`` changes (CI): a small simulated cache is made in a temporary folder; the
+#: per-thread CPU runs too, so CI exercises it (without ``/proc`` its dicts stay empty).
+QUICK = {"repeats": 2, "thread_cpu": True}
 
 
 def main(argv=None) -> dict:
@@ -307,10 +362,13 @@ def main(argv=None) -> dict:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--long", type=Path, default=None, help="a long chunk folder (KITTI 00's length), run once")
     ap.add_argument("--fidelity", type=int, default=0, metavar="N", help="exact-sum comparison on the first N chunks")
+    ap.add_argument("--thread-cpu", action="store_true",
+                    help="also one host and one SGIA run with each thread's CPU seconds (Linux)")
     ap.add_argument("--baseline", type=Path, default=None, metavar="CHECKOUT",
                     help="another checkout of this project (e.g. git worktree add ../before COMMIT): its host and "
                          "SGIA rows in the same shuffled run")
-    args, out = cli_options.parse_run_args(ap, argv, QUICK, quick_help="a small simulated cache, 2 repeats (CI)")
+    args, out = cli_options.parse_run_args(ap, argv, QUICK, quick_help="a small simulated cache, 2 repeats, the "
+                                                                      "per-thread CPU (CI)")
     if args.child is not None:
         print(json.dumps(_child(json.loads(args.child))))
         return {}
@@ -335,6 +393,8 @@ def main(argv=None) -> dict:
             result["long"] = measure_long(args.long, work)
         if args.fidelity:
             result["fidelity"] = measure_fidelity(cache, args.fidelity, work)
+        if args.thread_cpu:
+            result["thread_cpu"] = measure_threads(cache, work)
         result["seconds"] = time.perf_counter() - t0
         result["machine"]["loadavg_end"] = list(os.getloadavg())
         result["markdown"] = table(result)
@@ -344,6 +404,9 @@ def main(argv=None) -> dict:
         f = result["fidelity"]
         print(f"\nfidelity, first {f['chunks']} chunks: element-by-element reference vs the default float32 path: "
               f"max camera-position difference {f['max_position_difference_over_path_length']:.2e} of the path length")
+    for name, run in result.get("thread_cpu", {}).items():
+        per = ", ".join(f"{t} {sec:.2f}" for t, sec in run["thread_cpu_seconds"].items())
+        print(f"\n{name}: {run['seconds']:.1f} s wall; CPU seconds by thread: {per}")
     print(f"\nwritten {json_path}")
     return result
 

@@ -22,7 +22,7 @@ EXPECTED = {
     "bench_irls.py": ("irls.json", {"correspondences", "median_s", "speedup_numpy", "scale_error", "quick"}),
     "bench_loop_closure.py": ("loop_closure.json", {"rows", "summary", "sim", "quick"}),
     "bench_pcd_write.py": ("pcd_write.json", {"sim", "repeats", "runs", "table", "quick"}),
-    "bench_realign_scale.py": ("realign_scale.json", {"cache", "repeats", "rows", "markdown", "quick"}),
+    "bench_realign_scale.py": ("realign_scale.json", {"cache", "repeats", "rows", "markdown", "quick", "thread_cpu"}),
     "bench_sgia_accuracy.py": ("sgia_accuracy.json", {"benchmark", "sequences", "sgia_config", "quick"}),
     "bench_sgia_global.py": ("sgia_global.json", {"benchmark", "runs", "summary", "quick"}),
     "bench_sgia_speed.py": ("sgia_speed.json", {"benchmark", "chunk", "rows", "quick"}),
