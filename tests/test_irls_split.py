@@ -177,3 +177,13 @@ def test_the_loop_skips_the_fit_it_would_discard_and_returns_the_same(monkeypatc
     assert np.array_equal(results["lazy"][2], results["eager"][2])
     assert fits["eager"] < 31                          # the loop stopped on the error, before its 30 steps
     assert fits["lazy"] == fits["eager"] - 1          # ... and then asked for one fit fewer
+
+
+def test_halves_run_the_two_ranges_in_order_or_one_range(monkeypatch):
+    from chunk_adapters.core.two_cores import halves
+
+    for threads in ("1", "2"):
+        monkeypatch.setenv("VGGT_ALIGN_IRLS_THREADS", threads)
+        assert halves(lambda a, b: (a, b), 7) == [(0, 3), (3, 7)]
+    assert halves(lambda a, b: (a, b), 7, split=False) == [(0, 7)]
+    assert halves(lambda a, b: (a, b), 1) == [(0, 1)]

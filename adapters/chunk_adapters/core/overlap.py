@@ -18,7 +18,7 @@ import numpy as np
 
 from chunk_adapters.core.pixel_kernels import weighted_point_sums
 from chunk_adapters.core.prediction import ChunkPrediction, finite_points
-from chunk_adapters.core.two_cores import both
+from chunk_adapters.core.two_cores import halves
 
 __all__ = ["Overlap", "ThresholdRule", "MaskRule", "no_threshold"]
 
@@ -34,21 +34,18 @@ MaskRule = Callable[["Overlap"], "np.ndarray | None"]
 def _point_sums(points_a, points_b, conf_a, conf_b, threshold, mask, side):
     """:func:`~chunk_adapters.core.pixel_kernels.weighted_point_sums` over (O,...) frames; at
     real size the first and second half of the frames at once
-    (:func:`chunk_adapters.core.two_cores.both`), their counts and float64 sums added
+    (:func:`chunk_adapters.core.two_cores.halves`), their counts and float64 sums added
     (first half + second half: the same value whatever the threads)."""
     o = int(np.asarray(conf_a).shape[0]) if np.ndim(conf_a) else 0
-    if o < 2 or np.asarray(conf_a).size < SPLIT_PIXELS:
-        return weighted_point_sums(points_a, points_b, conf_a, conf_b, threshold, mask, side)
-    h = o // 2
-
-    def half(a: int, b: int):
-        return weighted_point_sums(points_a[a:b], points_b[a:b], conf_a[a:b], conf_b[a:b], threshold,
-                                   None if mask is None else mask[a:b], side)
-
-    first, second = both(lambda: half(0, h), lambda: half(h, o))
-    if first is None or second is None:
+    parts = halves(lambda a, b: weighted_point_sums(points_a[a:b], points_b[a:b], conf_a[a:b], conf_b[a:b],
+                                                    threshold, None if mask is None else mask[a:b], side),
+                   o, split=np.asarray(conf_a).size >= SPLIT_PIXELS)
+    if any(p is None for p in parts):
         return None
-    return first[0] + second[0], first[1] + second[1], first[2] + second[2]
+    if len(parts) == 1:
+        return parts[0]
+    (n1, w1, s1), (n2, w2, s2) = parts
+    return n1 + n2, w1 + w2, s1 + s2
 
 
 def no_threshold(conf_a: np.ndarray, conf_b: np.ndarray) -> float:

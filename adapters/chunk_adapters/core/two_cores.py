@@ -12,9 +12,9 @@ from __future__ import annotations
 import os
 import threading
 from concurrent.futures import ThreadPoolExecutor
-from typing import Callable
+from typing import Any, Callable
 
-__all__ = ["both", "threads"]
+__all__ = ["both", "halves", "threads"]
 
 _POOL: ThreadPoolExecutor | None = None
 _POOL_LOCK = threading.Lock()
@@ -45,3 +45,13 @@ def both(first: Callable, second: Callable):
     finally:
         b = fut.result()
     return a, b
+
+
+def halves(fn: Callable[[int, int], Any], n: int, split: bool = True) -> list:
+    """``[fn(0, h), fn(h, n)]`` with ``h = n // 2``, the two at once (:func:`both`), or
+    ``[fn(0, n)]`` when not ``split`` or ``n < 2``: a pass over ``n`` items (pixels, frames) as
+    two ranges whose results the caller combines, first range first."""
+    if not split or n < 2:
+        return [fn(0, n)]
+    h = n // 2
+    return list(both(lambda: fn(0, h), lambda: fn(h, n)))

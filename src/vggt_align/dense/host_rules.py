@@ -28,7 +28,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from chunk_adapters.core.pixel_kernels import confident_chunk_pixels
-from chunk_adapters.core.prediction import all_finite
 
 __all__ = ["PointRule", "HOST_POINT_RULES", "point_rule", "confidence_threshold", "confident_mask",
            "confident_pixels", "sample_indices", "host_colours"]
@@ -92,9 +91,9 @@ def confidence_threshold(conf: np.ndarray, coef: float):
     c = np.asarray(conf).reshape(-1)
     if not np.issubdtype(c.dtype, np.floating):
         c = c.astype(np.float32)
-    if all_finite(c):                     # one pass, no mask (the usual chunk)
-        mean = np.mean(c)
-    else:
+    with np.errstate(invalid="ignore", over="ignore"):
+        mean = np.mean(c)                 # one pass: a finite mean means every value is finite
+    if not np.isfinite(mean):             # a NaN/inf (or an overflow): the finite values' mean
         finite = np.isfinite(c)
         mean = np.mean(c[finite]) if finite.any() else c.dtype.type(np.inf)
     return mean * c.dtype.type(coef) if c.dtype != np.float64 else mean * float(coef)

@@ -32,7 +32,7 @@ import numpy as np
 from chunk_adapters.core.hookspecs import hookimpl
 from chunk_adapters.core.pixel_kernels import count_pair_pixels, pair_pixels_at
 from chunk_adapters.core.prediction import ChunkPrediction, finite_points
-from chunk_adapters.core.two_cores import both, threads
+from chunk_adapters.core.two_cores import halves, threads
 from vggt_align.dense.host_rules import confidence_threshold, confident_mask
 
 log = logging.getLogger(__name__)
@@ -62,41 +62,35 @@ class SeamSample:
     points_b: np.ndarray
 
 
-def _halves(n: int, split: bool) -> list[tuple[int, int]]:
-    """The pixel ranges a seam's passes take: two halves at once with ``split`` (at real size),
-    else one."""
-    h = n // 2
-    return [(0, h), (h, n)] if split and h >= (1 << 16) else [(0, n)]
-
-
 def _sampled_seam_pixels(conf_a, conf_b, th_a, th_b, points_a, points_b, ranks_of, split: bool
                          ) -> tuple[int, np.ndarray] | None:
     """``(n, flat)``: the number n of the seam's pixels (both chunks' point rule, both points
     finite: :func:`~chunk_adapters.core.pixel_kernels.count_pair_pixels`) and the flat indices
     of those at ``ranks_of(n)`` (increasing; None: every pixel), in order, from two compiled
     passes (a count, then the kept ranks: no index array of every pixel); with ``split`` each
-    pass as two halves on two cores (:func:`chunk_adapters.core.two_cores.both`), the same
+    pass as two halves on two cores (:func:`chunk_adapters.core.two_cores.halves`), the same
     indices.  None without the kernels."""
     ca, cb = np.asarray(conf_a).reshape(-1), np.asarray(conf_b).reshape(-1)
     qa, qb = np.asarray(points_a).reshape(-1, 3), np.asarray(points_b).reshape(-1, 3)
     if cb.shape[0] != ca.shape[0]:
         return None
-    parts = _halves(ca.shape[0], split)
+    n_pix = ca.shape[0]
+    split = split and n_pix // 2 >= (1 << 16)          # two halves at once at real size
 
-    def run(fn):                     # fn(k, a, b) for each part k = [a, b), the two at once where split
-        calls = [lambda k=k, a=a, b=b: fn(k, a, b) for k, (a, b) in enumerate(parts)]
-        return list(both(*calls)) if len(calls) == 2 else [calls[0]()]
-
-    counts = run(lambda k, a, b: count_pair_pixels(ca[a:b], cb[a:b], th_a, th_b, qa[a:b], qb[a:b]))
+    counts = halves(lambda a, b: count_pair_pixels(ca[a:b], cb[a:b], th_a, th_b, qa[a:b], qb[a:b]), n_pix, split)
     if any(c is None for c in counts):
         return None
     n = int(sum(counts))
     ranks = ranks_of(n)
     ranks = np.arange(n, dtype=np.int64) if ranks is None else np.asarray(ranks, dtype=np.int64)
-    first = np.cumsum([0] + counts)                     # the first rank in each part
-    cut = np.searchsorted(ranks, first)                 # the ranks each part holds
-    found = run(lambda k, a, b: pair_pixels_at(ca[a:b], cb[a:b], th_a, th_b, qa[a:b], qb[a:b],
-                                               ranks[cut[k]:cut[k + 1]] - first[k]) + a)
+    first = np.cumsum([0] + counts)                     # the first rank in each range
+    cut = np.searchsorted(ranks, first)                 # the ranks each range holds
+
+    def kept(a: int, b: int) -> np.ndarray:            # range k (0 from 0, 1 from the half) keeps its ranks
+        k = int(a > 0)
+        return pair_pixels_at(ca[a:b], cb[a:b], th_a, th_b, qa[a:b], qb[a:b], ranks[cut[k]:cut[k + 1]] - first[k]) + a
+
+    found = halves(kept, n_pix, split)
     return n, np.concatenate(found) if len(found) > 1 else found[0]
 
 
