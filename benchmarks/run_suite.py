@@ -423,9 +423,14 @@ def main(argv: list[str] | None = None) -> int:
                     help="worker processes, each single-threaded (default: 2 for the full and quick suites "
                     "on a machine with 2 or more cores, 1 for --tiny)")
     ap.add_argument("--update-readme", action="store_true",
-                    help="copy the generated table into README.md between its results markers")
+                    help="copy the generated table into README.md between its results markers (the full suite "
+                    "only: refused with --quick, --tiny, --sequences or --loops)")
     ap.add_argument("-v", "--verbose", action="store_true")
     args = ap.parse_args(argv)
+    if args.update_readme and (args.quick or args.tiny or args.sequences or args.loops):
+        part = "--quick" if args.quick else "--tiny" if args.tiny else "--sequences" if args.sequences else "--loops"
+        ap.error(f"--update-readme with {part}: the README's results are the full suite's (every sequence, loop "
+                 f"and seed); a partial run would replace them")
     args.out = output_dir(ap, args, quick=args.quick or args.tiny, flag="--tiny" if args.tiny else "--quick")
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     quiet = {} if args.verbose else {name: logging.getLogger(name) for name in ("chunk_adapters", "sgia_plugin")}

@@ -11,7 +11,6 @@ import pytest
 
 from vggt_align.batch import ManifestError, read_manifest, run_batch
 from vggt_align.batch.table import to_markdown
-from vggt_align.batch.task import CHAMFER_MISSING
 from vggt_align.cli import main
 
 SIM = ["--max-frames", "120", "--chunk-size", "60", "--overlap", "30", "--height", "14", "--width", "46"]
@@ -28,7 +27,7 @@ def sequences(tmp_path_factory):
     (root / "m.toml").write_text(
         'methods = ["host"]\n'
         '[[sequence]]\nname = "s1"\nchunks = "s1"\ngt = "s1/gt_poses_kitti.txt"\nmethods = ["host", "sgia-global"]\n'
-        '[[sequence]]\nname = "s2"\nchunks = "s2"\ngt = "s2/gt_poses_kitti.txt"\ngt_cloud = "s2/cloud.ply"\n'
+        '[[sequence]]\nname = "s2"\nchunks = "s2"\ngt = "s2/gt_poses_kitti.txt"\ngt_cloud = "s2/gt_cloud.ply"\n'
         '[[sequence]]\nname = "bad"\nchunks = "bad"\ngt = "bad/gt_poses_kitti.txt"\n')
     return root
 
@@ -72,7 +71,8 @@ def test_batch_on_a_local_ray_reports_the_corrupted_sequence_and_resumes(sequenc
         assert r["status"] == "ok" and r["n_frames"] == 120 and 0 < r["ate_rmse"] < 5 and r["scale_ratio_std"] > 0
         assert [p.rsplit("/", 1)[1] for p in r["plots"]] == ["trajectory.png", "scale_ratios.png"]
     assert by[("s1", "sgia-global")]["ate_rmse"] < by[("s1", "host")]["ate_rmse"]   # SGIA helps on the simulator
-    assert by[("s2", "host")]["chamfer"] is None and by[("s2", "host")]["chamfer_note"] == CHAMFER_MISSING
+    assert by[("s1", "host")]["chamfer"] is None                                   # no GT cloud named
+    assert 0 < by[("s2", "host")]["chamfer"] < 10 and by[("s2", "host")]["dense"]["n_gt"] > 0   # metres
     csv_text = (out / "results.csv").read_text().splitlines()
     assert csv_text[0].startswith("sequence,method,status,ATE RMSE [m]") and len(csv_text) == 5
     md = (out / "results.md").read_text()

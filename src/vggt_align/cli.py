@@ -142,7 +142,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="largest depth disagreement of an overlap pixel, chunk units (0.2)")
     g.add_argument("--conf-threshold", type=_nonneg_float, default=None,
                    help="depth confidence above this times the frame's mean (0.5)")
-    p.add_argument("--alpha", type=_unit_float, default=None, help="SGIA blend weight, 1 = invariant scale only")
+    p.add_argument("--alpha", type=_unit_float, default=None, help="SGIA blend weight of the pairwise rule (needs --sgia-mode sequential; "
+                   "the global and online solves weigh the scales themselves), 1 = invariant scale only")
     p.add_argument("--camera-height", type=_positive_float, default=None,
                    help="known camera height in metres (KITTI 1.65): output in metres")
     p.add_argument("--attitude", action="store_true",
@@ -159,9 +160,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--gt", type=Path, required=True)
     p.add_argument("--est", type=Path, required=True)
     p.add_argument("--json", type=Path, default=None, help="write the metrics here")
-    p.add_argument("--plot", type=Path, default=None, help="write trajectory.png and scale_ratio.png here")
-    p.add_argument("--chunk-size", type=_positive_int, default=DEFAULT_CHUNK_SIZE, help="for the per-chunk scale ratio")
-    p.add_argument("--overlap", type=_nonneg_int, default=DEFAULT_OVERLAP)
+    p.add_argument("--plot", type=Path, default=None, help="write trajectory.png and scale_ratios.png here")
+    p.add_argument("--chunk-size", type=_positive_int, default=None,
+                   help="for the per-chunk scale ratio; default: the run's, from realign's diagnostics.json beside "
+                   f"--est, else {DEFAULT_CHUNK_SIZE} (a given value must match that file)")
+    p.add_argument("--overlap", type=_nonneg_int, default=None,
+                   help=f"frames shared by neighbouring chunks; default: the run's, as --chunk-size, else "
+                   f"{DEFAULT_OVERLAP} (a given value must match that file)")
     p.add_argument("--se3", action="store_true", help="align with SE(3) instead of Sim(3) before the ATE")
     p.add_argument("--scale-method", choices=("path", "displacement"), default="path",
                    help="per-chunk scale ratio: path-length ratio (the paper's) or least-squares displacement fit")
@@ -176,7 +181,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--gt", type=Path, required=True, help="ground-truth pose file")
     p.add_argument("--labels", nargs="+", default=None, help="one label per run (default: the folder names)")
     p.add_argument("--seam", type=_nonneg_int, default=None, help="the seam drawn from above (default: the middle one)")
-    p.add_argument("--out", type=Path, default=Path("seams.png"))
+    p.add_argument("--out", default="seams.png",
+                   help="the PNG (default seams.png); a folder (an existing one, or a path ending in /) gets "
+                   "seams.png inside")
 
     p = sub.add_parser("demo", help="simulated drive on a real KITTI trajectory, with and without SGIA",
                        description="Simulate a drive on a real KITTI trajectory (default: shipped sequence 07, "
@@ -199,6 +206,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("manifest", type=Path)
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--address", default=None, help="an existing Ray cluster (default: a local Ray on this machine)")
+    p.add_argument("--connect-timeout", type=_positive_float, default=None, metavar="S",
+                   help="seconds --address has to accept a connection before the batch gives up (default 20)")
     p.add_argument("--num-cpus", type=_positive_int, default=None, help="CPUs of the local Ray (default: all)")
     p.add_argument("--cpus-per-task", type=_positive_float, default=1.0)
     p.add_argument("--no-plots", action="store_true")
@@ -247,7 +256,7 @@ def _eval_dense(args, res: dict) -> dict:
 
     from chunk_adapters.core.sim3 import Sim3
     from chunk_adapters.io.pose_io import read_poses
-    from vggt_align.dense.evaluate import DenseEvalConfig, evaluate_clouds, load_gt_cloud, seams_in_metres
+    from vggt_align.dense.evaluate import DenseEvalConfig, evaluate_cloud_files, seams_in_metres
 
     out: dict = {}
     S = Sim3(res["alignment"]["s"], np.asarray(res["alignment"]["R"]), np.asarray(res["alignment"]["t"]))
@@ -257,16 +266,11 @@ def _eval_dense(args, res: dict) -> dict:
     if (args.cloud is None) != (args.gt_cloud is None):
         raise ValueError("--cloud and --gt-cloud go together (the estimate's cloud and the GT cloud)")
     if args.cloud is not None:
-        from vggt_align.dense.clouds import read_cloud
-
-        gt_poses = read_poses(args.gt)
         cfg = DenseEvalConfig(fscore_threshold=args.fscore_threshold, max_range=args.max_range,
                               crop_to_gt=args.crop_to_gt, voxel=args.voxel, frame_check=args.frame_check,
                               engine=args.kd_engine)
-        gt = load_gt_cloud(args.gt_cloud, gt_poses, args.calib, voxel=args.voxel, stride=args.velo_stride,
-                           max_range=args.max_range)
-        out.update(evaluate_clouds(read_cloud(args.cloud), gt, S, cfg, gt_centres=gt_poses[:, :3, 3]))
-        out.update(cloud_path=str(args.cloud), gt_cloud_path=str(args.gt_cloud))
+        out.update(evaluate_cloud_files(args.cloud, args.gt_cloud, read_poses(args.gt), S, cfg, calib=args.calib,
+                                        stride=args.velo_stride))
     return out
 
 
@@ -318,14 +322,15 @@ def cmd_simulate(args) -> int:
 def _loop_graph_text(graph: dict) -> str:
     """One line on the loop pose graph that ran (``Ledger.loop_graph``)."""
     n = graph.get("edges")
+    edges = f"{n} edge{'' if n == 1 else 's'}"
     if graph["optimizer"] == "locked":
-        return (f"pose graph with {'+'.join(graph['held'])} held ({graph.get('by')}: {graph.get('reason')}), {n} "
-                f"edges, loop residual {graph['loop_rotation_deg_before']:.3g} deg / "
+        return (f"pose graph with {'+'.join(graph['held'])} held ({graph.get('by')}: {graph.get('reason')}), "
+                f"{edges}, loop residual {graph['loop_rotation_deg_before']:.3g} deg / "
                 f"{graph['loop_translation_before']:.3g} -> {graph['loop_rotation_deg_after']:.3g} deg / "
                 f"{graph['loop_translation_after']:.3g} chunk units")
     if graph["optimizer"] == "fallback":
-        return f"the host's Sim(3) pose graph, {n} edges (the scale-locked solve failed: {graph.get('reason')})"
-    return f"the host's Sim(3) pose graph, {n} edges"
+        return f"the host's Sim(3) pose graph, {edges} (the scale-locked solve failed: {graph.get('reason')})"
+    return f"the host's Sim(3) pose graph, {edges}"
 
 
 def cmd_realign(args) -> int:
@@ -366,7 +371,7 @@ def cmd_realign(args) -> int:
     print(f"fallbacks: hooks {res.n_hook_fallbacks} ({hooks}); host alignment {len(res.host_fallbacks)} of "
           f"{len(res.pairs)} pairs{': ' + host if host else ''}; details in {res.out_dir / 'diagnostics.json'}")
     graph = res.loop_graph
-    if graph is not None:
+    if graph is not None and (graph.get("edges") or args.loops is not None):   # SwiftVGGT records an empty graph
         print(f"loop closure: {_loop_graph_text(graph)}")
     pcd, seams = res.dense.get("pcd"), res.dense.get("seams") or {}
     if pcd:
@@ -377,10 +382,43 @@ def cmd_realign(args) -> int:
     return 0
 
 
+def _run_chunking(args) -> tuple[int, int, str]:
+    """(chunk size, overlap, where from) for ``vggt-align eval``: realign's diagnostics.json
+    (``--diagnostics`` or the one beside ``--est``) knows the run's; a given ``--chunk-size`` or
+    ``--overlap`` that contradicts it is refused (the scale ratios would cut the wrong chunks)."""
+    import json
+
+    diag = args.diagnostics or (Path(args.est).parent / "diagnostics.json")
+    run = None
+    try:
+        data = json.loads(diag.read_text())
+        if isinstance(data, dict) and "hook_stats" in data and isinstance(data.get("chunk_size"), int) \
+                and isinstance(data.get("overlap"), int):
+            run = data
+    except (OSError, ValueError):
+        run = None
+    if run is None:
+        return (DEFAULT_CHUNK_SIZE if args.chunk_size is None else args.chunk_size,
+                DEFAULT_OVERLAP if args.overlap is None else args.overlap, "")
+    for flag, given, key in (("--chunk-size", args.chunk_size, "chunk_size"), ("--overlap", args.overlap, "overlap")):
+        if given is not None and given != run[key]:
+            raise ValueError(f"{flag} {given} does not match the run: {diag} says chunk size {run['chunk_size']}, "
+                             f"overlap {run['overlap']}; leave {flag} out to use the run's")
+    return run["chunk_size"], run["overlap"], str(diag)
+
+
 def cmd_eval(args) -> int:
     from vggt_align import evaluation
     from vggt_align.dense.evaluate import format_dense
 
+    for flag, path in (("--gt", Path(args.gt)), ("--est", Path(args.est))):
+        if path.is_dir():
+            inside = [n for n in ("poses_kitti.txt", "camera_poses.txt", "gt_poses_kitti.txt") if (path / n).is_file()]
+            hint = f" (it holds {' and '.join(inside)}: {flag} {path / inside[0]})" if inside else ""
+            raise ValueError(f"{flag} {path} is a folder, not a pose file{hint}")
+    args.chunk_size, args.overlap, chunking = _run_chunking(args)
+    if chunking:
+        print(f"chunks: {args.chunk_size} frames, overlap {args.overlap} (the run's, from {chunking})")
     res = evaluation.evaluate_files(args.gt, args.est, chunk_size=args.chunk_size, overlap=args.overlap,
                                     with_scale=not args.se3, scale_ratio_method=args.scale_method)
     res.update(_eval_dense(args, res))
@@ -413,7 +451,11 @@ def cmd_seams(args) -> int:
         raise ValueError(f"--labels: {len(labels)} labels for {len(args.runs)} runs")
     gt = read_poses(args.gt)
     runs = {label: load_run_seams(r, gt) for label, r in zip(labels, args.runs)}
-    path = plot_seams(runs, args.out, seam=args.seam)
+    out = Path(args.out)
+    if args.out.endswith(("/", "\\")) or out.is_dir():
+        out.mkdir(parents=True, exist_ok=True)
+        out = out / "seams.png"
+    path = plot_seams(runs, out, seam=args.seam)
     for label, r in runs.items():
         ok = [v for v in r.medians if v is not None]
         print(f"{label}: per-seam median distance {np.median(ok):.4f} m (worst {max(ok):.4f} m) over {len(ok)} seams"
@@ -434,6 +476,9 @@ def cmd_demo(args) -> int:
     for name, path in res.get("plots", {}).items():
         print(f"{name} plot: {path}")
     print(f"results: {Path(args.out) / 'demo_results.json'}")
+    size = res["disk_bytes"]
+    print(f"{args.out} holds {size['total'] / 1e6:.0f} MB ({size['chunks'] / 1e6:.0f} MB of it the simulated chunk "
+          f"files in {Path(args.out) / 'chunks'}, which realign can read again); delete the folder when done")
     return 0
 
 
@@ -441,8 +486,11 @@ def cmd_batch(args) -> int:
     from vggt_align.batch import run_batch
     from vggt_align.batch.table import to_markdown
 
+    from vggt_align.batch.runner import CONNECT_TIMEOUT
+
     res = run_batch(args.manifest, args.out, address=args.address, num_cpus=args.num_cpus,
-                    cpus_per_task=args.cpus_per_task, plots=not args.no_plots, force=args.force)
+                    cpus_per_task=args.cpus_per_task, plots=not args.no_plots, force=args.force,
+                    connect_timeout=CONNECT_TIMEOUT if args.connect_timeout is None else args.connect_timeout)
     print(to_markdown(res))
     print(f"\n{len(res)} tasks: {len(res) - len(res.failed)} ok ({len(res.skipped)} finished before), "
           f"{len(res.failed)} failed; wrote {args.out / 'results.csv'} and {args.out / 'results.md'}")

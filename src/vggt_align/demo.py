@@ -72,5 +72,12 @@ def run_demo(out_dir: str | os.PathLike = "demo_out", gt_path: str | os.PathLike
             "scale_ratio": str(plotting.plot_scale_ratios(ratios, out / "scale_ratios.png")),
         }
     result["total_seconds"] = time.perf_counter() - t0
+    # what the demo leaves on disk: the simulated chunk cache is most of it
+    result["disk_bytes"] = {"total": folder_bytes(out), "chunks": folder_bytes(out / "chunks")}
     atomic_write_json(out / "demo_results.json", result)
     return result
+
+
+def folder_bytes(folder: str | os.PathLike) -> int:
+    """Bytes of the files under ``folder`` (recursively; 0 for a missing folder)."""
+    return sum(p.stat().st_size for p in Path(folder).rglob("*") if p.is_file())

@@ -145,6 +145,22 @@ def _check_out_dir(chunk_dir: Path, out_dir: Path) -> None:
                              f"folder or move that file away")
 
 
+def _check_alpha(alpha, sgia: bool, sgia_options: dict | None) -> None:
+    """Refuse ``alpha`` where nothing reads it: it is the pairwise rule's blend weight
+    (``mode='sequential'``); the global and online solves weigh the host's scales themselves."""
+    if alpha is None:
+        return
+    if not sgia:
+        raise ValueError("--alpha needs --sgia (it is SGIA's blend weight)")
+    from sgia_plugin.config import SGIAConfig
+
+    mode = (sgia_options or {}).get("mode") or SGIAConfig.mode
+    if mode != "sequential":
+        raise ValueError(f"--alpha {alpha:g} has no effect in SGIA's {mode} mode (its solve weighs the host's "
+                         f"scales and the invariants by their estimated noise); alpha is the pairwise rule's blend "
+                         f"weight: add --sgia-mode sequential")
+
+
 def _check_arguments(overlap, alpha, camera_height, sgia) -> None:
     if camera_height is not None and (isinstance(camera_height, bool) or not np.isfinite(camera_height)
                                       or camera_height <= 0):
@@ -174,7 +190,9 @@ def realign(chunk_dir: str | os.PathLike, out_dir: str | os.PathLike, overlap: i
     :param sgia: install the SGIA plugin (scale from scene invariants).
     :param se3: VGGT-Long alignment in SE(3) (``using_sim3: False``; same as
         ``host_options.using_sim3 = False``).
-    :param alpha: SGIA blending weight (1 = pure invariant scale).
+    :param alpha: SGIA's blend weight of the pairwise rule (1 = pure invariant scale); only
+        with ``sgia`` and ``sgia_options={"mode": "sequential"}`` (the other modes ignore it, so
+        it is refused there).
     :param camera_height: known camera height in metres: output in metres (needs ``sgia``).
     :param plugins: more ``vggt_align`` plugin objects to attach for the run (registered
         before SGIA; pluggy asks the last registered first, so SGIA answers first).
@@ -196,6 +214,7 @@ def realign(chunk_dir: str | os.PathLike, out_dir: str | os.PathLike, overlap: i
     chunk_dir = Path(chunk_dir)
     out_dir = Path(out_dir)
     _check_arguments(overlap, alpha, camera_height, sgia)
+    _check_alpha(alpha, sgia, sgia_options)
     if isinstance(host_options, dict):
         host_options = HostOptions(**host_options)
     options = host_options or HostOptions()

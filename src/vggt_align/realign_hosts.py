@@ -94,6 +94,11 @@ class HostOptions:
                              "chunks in memory, so a cached run has none to read)")
         if self.loop_dir is not None and self.loops is None:
             raise ValueError("--loop-dir needs --loops (the frame pairs)")
+        if self.loops is not None and not Path(self.loops).is_file():
+            what = "is a folder" if Path(self.loops).is_dir() else "not found"
+            raise FileNotFoundError(f"--loops {self.loops}: {what}; it is the run's loop_closures.txt (VGGT-Long "
+                                    f"writes it beside _tmp_results_unaligned: one 'i, j[, similarity]' frame pair "
+                                    f"a line)")
         for other, keys in _HOST_KEYS.items():
             for key in keys:
                 if key not in _HOST_KEYS[host] and getattr(self, key) is not None:

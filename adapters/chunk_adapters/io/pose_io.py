@@ -40,7 +40,7 @@ def detect_format(path: str | os.PathLike) -> str:
         n = len(s.split())
         if n in _FMT_BY_NCOL:
             return _FMT_BY_NCOL[n]
-        raise PoseFileError(f"{path}:{lineno}: {n} numbers on the line; expected {LAYOUTS}")
+        raise PoseFileError(f"{path}:{lineno}: {n} number{'' if n == 1 else 's'} on the line; expected {LAYOUTS}")
     raise PoseFileError(f"{path}: no poses in file; expected {LAYOUTS}")
 
 
@@ -86,7 +86,7 @@ def read_poses(path: str | os.PathLike, fmt: str | None = None, with_timestamps:
     for lineno, s in _data_lines(path):
         words = s.split()
         if len(words) != ncol:
-            raise PoseFileError(f"{path}:{lineno}: {len(words)} numbers on the line, expected {layout} (the first "
+            raise PoseFileError(f"{path}:{lineno}: {len(words)} number{'' if len(words) == 1 else 's'} on the line, expected {layout} (the first "
                                 f"pose line sets it; the accepted layouts are {LAYOUTS})")
         try:
             vals = [float(x) for x in words]

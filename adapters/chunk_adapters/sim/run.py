@@ -33,7 +33,8 @@ def simulate_chunks(out_dir: str | os.PathLike, gt_path: str | os.PathLike | Non
     pickled ``Prediction``).
 
     Writes ``chunk_{i}.npy`` for each chunk, ``gt_poses_kitti.txt`` (the ground truth used,
-    camera-to-world, metres) and ``sim_truth.json`` (windows, true chunk scales and biases);
+    camera-to-world, metres) and ``sim_truth.json`` (windows, true chunk scales and biases;
+    written first with ``complete: false``, so an interrupted simulation can be rerun in place);
     with ``lidar``, also ``gt_cloud.ply``: the scene's true surfaces seen by a simulated 64-beam
     LiDAR along the path (:mod:`chunk_adapters.sim.lidar`; metres, the GT pose file's frame).
 
@@ -54,6 +55,10 @@ def simulate_chunks(out_dir: str | os.PathLike, gt_path: str | os.PathLike | Non
         raise ValueError(f"{out} already holds {len(existing)} chunk files that are not a simulation (no "
                          f"sim_truth.json): refusing to overwrite them (a real run's cache?); choose another folder")
     out.mkdir(parents=True, exist_ok=True)
+    info = {"gt_path": str(gt_path) if gt_path else "kitti_07 (shipped)", "n_frames": len(gt),
+            "chunk_size": chunk_size, "overlap": overlap, "format": fmt, "windows": windows}
+    # written first, so a simulation interrupted half-way is still known as one and can be rerun in place
+    atomic_write_json(out / "sim_truth.json", {**info, "complete": False})
     for p in existing:  # stale chunks of an earlier, longer simulation
         m = p.stem.split("_")[-1]
         if m.isdigit() and int(m) >= len(windows):
@@ -74,8 +79,6 @@ def simulate_chunks(out_dir: str | os.PathLike, gt_path: str | os.PathLike | Non
     if lidar is not None:
         cloud = write_gt_cloud(out / GT_CLOUD_FILE, model, lidar)
         cloud["path"] = GT_CLOUD_FILE
-    info = {"gt_path": str(gt_path) if gt_path else "kitti_07 (shipped)", "n_frames": len(gt),
-            "chunk_size": chunk_size, "overlap": overlap, "format": fmt, "windows": windows, "chunks": truth,
-            "config": model.describe(), "gt_cloud": cloud}
+    info.update(chunks=truth, config=model.describe(), gt_cloud=cloud, complete=True)
     atomic_write_json(out / "sim_truth.json", info)
     return info

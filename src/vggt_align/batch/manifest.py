@@ -76,8 +76,19 @@ class Manifest:
         return [(job, m) for job in self.sequences for m in job.methods]
 
 
-def _typed(where: str, key: str, value: Any) -> Any:
+def _typed(where: str, key: str, value: Any, typed: bool = False) -> Any:
+    """``value`` as option ``key``'s type.  ``typed`` (TOML, whose values carry a type): the
+    value must already be of it (an int is a number too), so ``overlap = "30"`` is refused
+    rather than read as 30; CSV cells are text and are converted."""
     kind = OPTIONS[key]
+    if typed:
+        ok = (isinstance(value, kind) and not (kind is not bool and isinstance(value, bool))) or \
+            (kind is float and isinstance(value, int) and not isinstance(value, bool))
+        if not ok:
+            noun = {bool: "true or false", int: "an integer", float: "a number", str: "text"}[kind]
+            raise ManifestError(f"{where}: {key} must be {noun}, got {value!r} ({type(value).__name__}"
+                                f"{'; write it without quotes' if isinstance(value, str) else ''})")
+        return float(value) if kind is float else value
     if kind is bool:
         if isinstance(value, bool):
             return value
@@ -92,7 +103,8 @@ def _typed(where: str, key: str, value: Any) -> Any:
     return v
 
 
-def _job(where: str, row: dict, base: Path, methods: tuple[str, ...], defaults: dict) -> SequenceJob:
+def _job(where: str, row: dict, base: Path, methods: tuple[str, ...], defaults: dict,
+         typed: bool = False) -> SequenceJob:
     for key in ("name", "chunks", "gt"):
         if not str(row.get(key) or "").strip():
             raise ManifestError(f"{where}: missing '{key}'")
@@ -113,7 +125,7 @@ def _job(where: str, row: dict, base: Path, methods: tuple[str, ...], defaults: 
     options = dict(defaults)
     for key in OPTIONS:
         if row.get(key) not in (None, ""):
-            options[key] = _typed(where, key, row[key])
+            options[key] = _typed(where, key, row[key], typed)
     cloud = row.get("gt_cloud")
     return SequenceJob(name=name, chunks=(base / str(row["chunks"])).resolve(), gt=(base / str(row["gt"])).resolve(),
                        gt_cloud=(base / str(cloud)).resolve() if cloud not in (None, "") else None,
@@ -155,11 +167,12 @@ def read_manifest(path: str | os.PathLike) -> Manifest:
         for k, v in defaults_raw.items():
             if k not in OPTIONS:
                 raise ManifestError(f"{path}: [defaults]: unknown option {k!r}; known: {', '.join(OPTIONS)}")
-            defaults[k] = _typed(f"{path}: [defaults]", k, v)
+            defaults[k] = _typed(f"{path}: [defaults]", k, v, typed=True)
         rows = data.get("sequence", [])
         if not isinstance(rows, list):
             raise ManifestError(f"{path}: 'sequence' must be an array of tables ([[sequence]])")
-        jobs = [_job(f"{path}: sequence {i + 1}", dict(r), base, methods, defaults) for i, r in enumerate(rows)]
+        jobs = [_job(f"{path}: sequence {i + 1}", dict(r), base, methods, defaults, typed=True)
+                for i, r in enumerate(rows)]
     elif path.suffix.lower() == ".csv":
         with open(path, newline="") as f:
             reader = csv.DictReader(f)

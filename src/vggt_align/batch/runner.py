@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import logging
 import os
+import socket
 import sys
 from pathlib import Path
 
@@ -25,7 +26,7 @@ from vggt_align.batch.task import finished_record, run_task
 
 log = logging.getLogger(__name__)
 
-__all__ = ["run_batch", "BatchResult"]
+__all__ = ["run_batch", "BatchResult", "check_address", "CONNECT_TIMEOUT"]
 
 _BLAS_ENV = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
 
@@ -51,9 +52,41 @@ def _import_ray():
     return ray
 
 
+#: seconds a cluster address has to accept a connection (``--connect-timeout``)
+CONNECT_TIMEOUT = 20.0
+
+
+def check_address(address: str, timeout: float = CONNECT_TIMEOUT) -> None:
+    """Fail fast on a Ray address nothing answers at: ``host:port`` or ``ray://host:port`` must
+    accept a TCP connection within ``timeout`` seconds (``ray.init`` itself retries for minutes
+    with only warnings).  ``auto`` and an address without a port are left to Ray.
+
+    :raises RuntimeError: naming the address and what the connection said.
+    """
+    from urllib.parse import urlsplit
+
+    rest = address.split("://", 1)[1] if "://" in address else address
+    try:
+        where = urlsplit("//" + rest)
+        host, port = where.hostname, where.port
+    except ValueError as exc:
+        raise RuntimeError(f"--address {address}: not a Ray address (host:port, ray://host:port or auto): "
+                           f"{exc}") from None
+    if not host or port is None:
+        return
+    try:
+        with socket.create_connection((host, port), timeout=timeout):
+            pass
+    except OSError as exc:
+        why = "no answer" if isinstance(exc, socket.timeout) else (exc.strerror or type(exc).__name__)
+        raise RuntimeError(f"--address {address}: no Ray cluster reachable at {host}:{port} ({why} within "
+                           f"{timeout:g} s); start one there with 'ray start --head --port={port}', or check the "
+                           f"host and port") from None
+
+
 def run_batch(manifest: Manifest | str | os.PathLike, out: str | os.PathLike, address: str | None = None,
               num_cpus: int | None = None, cpus_per_task: float = 1.0, plots: bool = True,
-              force: bool = False) -> BatchResult:
+              force: bool = False, connect_timeout: float = CONNECT_TIMEOUT) -> BatchResult:
     """Run every (sequence, method) of ``manifest`` as a Ray task; write the tables into ``out``.
 
     :param address: an existing Ray cluster (``ray://host:10001`` or ``host:6379``); None
@@ -62,6 +95,7 @@ def run_batch(manifest: Manifest | str | os.PathLike, out: str | os.PathLike, ad
     :param cpus_per_task: Ray CPUs each task takes (realign itself uses one core and a
         read-ahead thread).
     :param force: rerun tasks that finished before.
+    :param connect_timeout: seconds ``address`` has to accept a connection (:func:`check_address`).
     :raises ManifestError: a bad manifest.  :raises RuntimeError: Ray is not installed.
     """
     manifest = manifest if isinstance(manifest, Manifest) else read_manifest(manifest)
@@ -83,6 +117,8 @@ def run_batch(manifest: Manifest | str | os.PathLike, out: str | os.PathLike, ad
         for var in _BLAS_ENV:  # local workers inherit it: one BLAS thread per task, no oversubscription
             os.environ.setdefault(var, "1")
         started = not ray.is_initialized()
+        if started and address:
+            check_address(address, connect_timeout)
         if started:
             kw = {"address": address} if address else {"num_cpus": num_cpus}
             ray.init(include_dashboard=False, log_to_driver=False, configure_logging=False, **kw)

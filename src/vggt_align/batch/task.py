@@ -16,15 +16,20 @@ import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
+from chunk_adapters.core.sim3 import Sim3
 from chunk_adapters.io.atomic import atomic_write_json
 from vggt_align.batch.manifest import METHODS, SequenceJob
 
 log = logging.getLogger(__name__)
 
-__all__ = ["run_task", "task_dir", "finished_record", "cloud_metrics", "CHAMFER_MISSING"]
+__all__ = ["run_task", "task_dir", "finished_record", "cloud_metrics", "CLOUD_FILES"]
 
-CHAMFER_MISSING = ("chamfer needs realign's point clouds (pcd/combined_pcd.ply) and the point-cloud evaluation of "
-                   "'vggt-align eval --cloud/--gt-cloud' (issue #19), which this build does not have")
+#: realign's dense cloud per host, in the order looked for (VGGT-Long and DA3-Streaming; SwiftVGGT)
+CLOUD_FILES = ("pcd/combined_pcd.ply", "points_3d.ply")
+#: the dense metrics a batch record keeps (``vggt-align eval --cloud``'s keys, GT units)
+DENSE_KEYS = ("accuracy", "completeness", "chamfer", "fscore", "n_est", "n_gt")
 
 
 def task_dir(out_root: str | Path, job: SequenceJob, method: str) -> Path:
@@ -41,29 +46,36 @@ def finished_record(out_root: str | Path, job: SequenceJob, method: str) -> dict
     return rec if isinstance(rec, dict) and rec.get("status") == "ok" else None
 
 
-def cloud_metrics(realign_dir: Path, gt_cloud: Path | None) -> tuple[float | None, str | None]:
-    """(chamfer distance of realign's dense cloud to ``gt_cloud``, None) or (None, why not).
+def cloud_metrics(realign_dir: Path, gt_cloud: Path | None, gt_poses: np.ndarray, est_to_gt: Sim3) -> dict | None:
+    """The dense metrics (:data:`DENSE_KEYS`) of realign's cloud in ``realign_dir`` against
+    ``gt_cloud``, as ``vggt-align eval --cloud --gt-cloud`` measures them with its defaults
+    (the ATE's Sim(3) ``est_to_gt``, no crop, no voxels); None without a GT cloud.
 
-    The call site of the point-cloud evaluation: it is used when the evaluation module has
-    ``chamfer_files(est_ply, gt_ply) -> {"chamfer": ...}`` and realign wrote
-    ``pcd/combined_pcd.ply`` (both come with issue #19)."""
+    :param gt_poses: (N,4,4) ground-truth camera-to-world poses (GT units).
+    :raises FileNotFoundError: realign wrote no cloud (``--no-pcd``?).  :raises CloudError:
+        the GT cloud is missing or unreadable (named).
+    """
     if gt_cloud is None:
-        return None, None
-    from vggt_align import evaluation
+        return None
+    from vggt_align.dense.evaluate import evaluate_cloud_files
 
-    chamfer = getattr(evaluation, "chamfer_files", None)
-    est = realign_dir / "pcd" / "combined_pcd.ply"
-    if chamfer is None or not est.is_file():
-        return None, CHAMFER_MISSING
-    return float(chamfer(est, gt_cloud)["chamfer"]), None
+    est = next((realign_dir / f for f in CLOUD_FILES if (realign_dir / f).is_file()), None)
+    if est is None:
+        raise FileNotFoundError(f"chamfer: realign wrote no point cloud in {realign_dir} (looked for "
+                                f"{', '.join(CLOUD_FILES)})")
+    res = evaluate_cloud_files(est, gt_cloud, gt_poses, est_to_gt)
+    return {k: res[k] for k in DENSE_KEYS}
 
 
-def _metrics(job: SequenceJob, realign_dir: Path, chunk_size: int, overlap: int) -> dict:
+def _metrics(job: SequenceJob, realign_dir: Path, chunk_size: int, overlap: int) -> tuple[dict, Sim3]:
+    """The record's trajectory metrics and the ATE's Sim(3) (estimate -> ground truth)."""
     from vggt_align.evaluation import evaluate_files
 
     m = evaluate_files(job.gt, realign_dir / "poses_kitti.txt", chunk_size=chunk_size, overlap=overlap)
-    return {k: m[k] for k in ("n_frames", "ate_rmse", "rpe_trans_pct", "rpe_rot_deg_per_100m", "scale_ratio_std",
-                              "gt_path_length")}
+    a = m["alignment"]
+    return ({k: m[k] for k in ("n_frames", "ate_rmse", "rpe_trans_pct", "rpe_rot_deg_per_100m", "scale_ratio_std",
+                               "gt_path_length")},
+            Sim3(a["s"], np.asarray(a["R"]), np.asarray(a["t"])))
 
 
 def _plots(job: SequenceJob, realign_dir: Path, out: Path, chunk_size: int, overlap: int, label: str) -> list[str]:
@@ -91,7 +103,7 @@ def run_task(job: SequenceJob, method: str, out_root: str | Path, plots: bool = 
     rec: dict[str, Any] = {"sequence": job.name, "method": method, "status": "failed", "error": None,
                            "chunks": str(job.chunks), "gt": str(job.gt),
                            "gt_cloud": None if job.gt_cloud is None else str(job.gt_cloud), "chamfer": None,
-                           "chamfer_note": None, "plots": [], "skipped": False}
+                           "dense": None, "plots": [], "skipped": False}
     t0 = time.perf_counter()
     try:
         from vggt_align.realign import realign
@@ -107,10 +119,15 @@ def run_task(job: SequenceJob, method: str, out_root: str | Path, plots: bool = 
                       host=o.get("host", "vggt-long"), host_options=options,
                       sgia_options={"mode": mode} if sgia else None, progress_every=10 ** 9)
         a, b = res.chunk_windows[0]
-        rec.update(_metrics(job, out / "realign", b - a, res.overlap))
+        metrics, est_to_gt = _metrics(job, out / "realign", b - a, res.overlap)
+        rec.update(metrics)
         rec.update(realign_seconds=res.seconds, n_pairs=len(res.pairs), host_fallbacks=len(res.host_fallbacks),
                    sgia_fallbacks=res.n_sgia_fallbacks if sgia else None)
-        rec["chamfer"], rec["chamfer_note"] = cloud_metrics(out / "realign", job.gt_cloud)
+        if job.gt_cloud is not None:
+            from chunk_adapters.io.pose_io import read_poses
+
+            rec["dense"] = cloud_metrics(out / "realign", job.gt_cloud, read_poses(job.gt), est_to_gt)
+            rec["chamfer"] = rec["dense"]["chamfer"]
         if plots:
             rec["plots"] = _plots(job, out / "realign", out / "plots", b - a, res.overlap, method)
         rec["status"] = "ok"

@@ -30,8 +30,8 @@ from vggt_align.dense.metrics import KD_ENGINES, KDIndex, dense_metrics
 
 log = logging.getLogger(__name__)
 
-__all__ = ["DenseEvalConfig", "DenseEvalError", "evaluate_clouds", "load_gt_cloud", "seams_in_metres",
-           "format_dense"]
+__all__ = ["DenseEvalConfig", "DenseEvalError", "evaluate_clouds", "evaluate_cloud_files", "load_gt_cloud",
+           "seams_in_metres", "format_dense"]
 
 
 class DenseEvalError(ValueError):
@@ -131,6 +131,28 @@ def evaluate_clouds(est: np.ndarray, gt: np.ndarray, est_to_gt: Sim3, config: De
     out.update(far_fraction=far, far_distance=cfg.far, n_est_input=n_in[0], n_gt_input=n_in[1],
                dense_alignment={"s": float(est_to_gt.s), "R": est_to_gt.R.tolist(), "t": est_to_gt.t.tolist()},
                dense_settings={k: v for k, v in asdict(cfg).items() if k != "batch"})
+    return out
+
+
+def evaluate_cloud_files(cloud: str | os.PathLike, gt_cloud: str | os.PathLike, gt_poses: np.ndarray,
+                         est_to_gt: Sim3, config: DenseEvalConfig | None = None, calib: str | os.PathLike | None = None,
+                         stride: int = 1) -> dict:
+    """:func:`evaluate_clouds` on files: the estimated cloud ``cloud`` (a PLY in the estimated
+    poses' frame and units, e.g. realign's ``pcd/combined_pcd.ply``) against ``gt_cloud`` (any
+    :func:`load_gt_cloud` input), what ``vggt-align eval --cloud --gt-cloud`` and
+    ``vggt-align batch`` measure.
+
+    :param gt_poses: (N,4,4) ground-truth camera-to-world poses (GT units): the crop's camera
+        centres and a velodyne folder's accumulation.
+    :param est_to_gt: the ATE's alignment, estimate -> ground truth.
+    :raises CloudError: a missing or unreadable cloud (named).  :raises DenseEvalError: see
+        :func:`evaluate_clouds`.
+    """
+    cfg = config or DenseEvalConfig()
+    gt_poses = np.asarray(gt_poses, dtype=np.float64)
+    gt = load_gt_cloud(gt_cloud, gt_poses, calib, voxel=cfg.voxel, stride=stride, max_range=cfg.max_range)
+    out = evaluate_clouds(read_cloud(cloud), gt, est_to_gt, cfg, gt_centres=gt_poses[:, :3, 3])
+    out.update(cloud_path=str(cloud), gt_cloud_path=str(gt_cloud))
     return out
 
 
