@@ -14,8 +14,8 @@ medians reported with each row's ratio to the read floor of the same run:
 * **realign host, one IRLS core**: the host row with ``VGGT_ALIGN_IRLS_THREADS=1`` (the
   float32 IRLS on the calling thread only: what the second core adds, side by side);
 * **realign writing PLYs**: ``--no-sgia`` with the host's point clouds (``pcd/{i}_pcd.ply``,
-  ``combined_pcd.ply``); only when realign can write them (``--no-pcd`` in its options,
-  issue #19), else the row is skipped with the reason;
+  ``combined_pcd.ply``); only when the realign run can write them (``--no-pcd`` in its
+  options; a ``--baseline`` checkout may lack it), else the row is skipped with the reason;
 * with ``--baseline CHECKOUT``: the host and SGIA rows run by another checkout of the project
   (the code before a change, put first on ``PYTHONPATH``), in the same shuffled order;
 * with ``--long DIR`` once each: the read floor and ``realign --no-sgia`` of a long cache
@@ -260,8 +260,8 @@ def measure(cache: Path, repeats: int, seed: int, work: Path, baseline: Path | N
            for name, r in runs.items()}
     if not pcd:
         out["realign writing PLYs (--no-sgia, point clouds)"] = {
-            "skipped": "this realign writes no point clouds (no --no-pcd option): needs issue #19 (dense "
-                       "reconstruction); rerun this benchmark once it is merged"}
+            "skipped": "this realign writes no point clouds (no --no-pcd option): it has no dense "
+                       "reconstruction"}
     return {"order": plan, "warm_up": warm, "rows": out}
 
 

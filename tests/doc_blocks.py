@@ -22,8 +22,8 @@ Every document runs in its own folder (:func:`doc_folder`) holding small inputs 
 session (:func:`doc_inputs`), under the names the docs use:
 
 * ``EXP/_tmp_results_unaligned``: a VGGT-Long chunk cache (the in-tree VGGT-Long loop with loop
-  closure on every second frame of the shipped KITTI 07, simulated VGGT at 14x46 px, chunks 60 /
-  overlap 30), with ``EXP/_tmp_results_loop`` and ``EXP/loop_closures.txt``;
+  closure on every fourth frame of the shipped KITTI 07, 276 frames, simulated VGGT at 14x46 px,
+  chunks 60 / overlap 30), with ``EXP/_tmp_results_loop`` and ``EXP/loop_closures.txt``;
 * ``DA3EXP/_tmp_results_unaligned``: a simulated DA3-Streaming cache (150 frames of 07);
 * ``KITTI/poses/07.txt``: the ground truth of ``EXP`` (KITTI layout, metres);
 * ``runs/07``, ``runs/00``, ``kitti/poses/07.txt``, ``kitti/poses/00.txt``,
@@ -105,8 +105,8 @@ def check_csv(example) -> str | None:
 
 
 SYBIL = Sybil(
-    parsers=[SkipParser(), PythonCodeBlockParser(), CodeBlockParser("bash", run_bash), CodeBlockParser("toml", check_toml),
-             CodeBlockParser("csv", check_csv)],
+    parsers=[SkipParser(), PythonCodeBlockParser(), CodeBlockParser("bash", run_bash),
+             CodeBlockParser("toml", check_toml), CodeBlockParser("csv", check_csv)],
     patterns=["*.md"],
     path=str(ROOT),
     fixtures=["doc_folder"],
@@ -133,7 +133,7 @@ def _cli(*argv: str) -> None:
 
 
 def _loop_cache(exp: Path, gt_path: Path) -> None:
-    """A VGGT-Long run with loop closure (in-tree loop, simulated VGGT) on every second frame
+    """A VGGT-Long run with loop closure (in-tree loop, simulated VGGT) on every fourth frame
     of KITTI 07, which ends where it started: its chunk cache, loop chunks and loop file."""
     import numpy as np
 
@@ -143,7 +143,7 @@ def _loop_cache(exp: Path, gt_path: Path) -> None:
     from chunk_adapters.sim.loop_model import LoopSimulatedModel
     from chunk_adapters.sim.model import SimConfig, SimulatedModel, load_trajectory
 
-    gt = load_trajectory()[::2]
+    gt = load_trajectory()[::4]
     base = SimulatedModel(gt, SimConfig(height=14, width=46))
     model = LoopSimulatedModel(base)
     p = VGGT_Long(None, exp, default_config(60, 30, loop_enable=True), model=model, img_list=base.image_paths())

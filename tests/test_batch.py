@@ -98,7 +98,7 @@ def test_batch_without_ray_says_how_to_install_it(sequences, tmp_path, monkeypat
         return real(name, *args, **kwargs)
 
     monkeypatch.setattr(builtins, "__import__", no_ray)
-    with pytest.raises(RuntimeError, match=r"pip install 'vggt-align-plugins\[batch\]'"):
+    with pytest.raises(RuntimeError, match=r"pip install '\.\[batch\]' \(from a checkout of this repository\)"):
         run_batch(sequences / "m.toml", tmp_path / "o", num_cpus=1)
 
 

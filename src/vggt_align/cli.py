@@ -94,8 +94,10 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Re-run VGGT-Long's (default), SwiftVGGT's or DA3-Streaming's alignment on cached "
                        "chunk files "
                        "(chunk_0.npy, ...; chunk size from chunk_0, overlap from the cached images), with or without "
-                       "SGIA. Writes camera_poses.txt (the host's layout), poses_kitti.txt, intrinsic.txt and "
-                       "diagnostics.json to --out; never writes into CHUNK_DIR.")
+                       "SGIA. Writes camera_poses.txt (the host's layout), poses_kitti.txt, intrinsic.txt, "
+                       "diagnostics.json, seams.npz and the host's point clouds (VGGT-Long: pcd/{i}_pcd.ply, "
+                       "pcd/combined_pcd.ply, camera_poses.ply; SwiftVGGT: points_3d.ply; --no-pcd: none) to --out; "
+                       "never writes into CHUNK_DIR.")
     p.add_argument("chunk_dir", type=Path)
     p.add_argument("--overlap", type=_positive_int, default=None,
                    help="frames shared by neighbouring chunks; default: read from the cached images (a given value "
@@ -142,8 +144,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="largest depth disagreement of an overlap pixel, chunk units (0.2)")
     g.add_argument("--conf-threshold", type=_nonneg_float, default=None,
                    help="depth confidence above this times the frame's mean (0.5)")
-    p.add_argument("--alpha", type=_unit_float, default=None, help="SGIA blend weight of the pairwise rule (needs --sgia-mode sequential; "
-                   "the global and online solves weigh the scales themselves), 1 = invariant scale only")
+    p.add_argument("--alpha", type=_unit_float, default=None,
+                   help="SGIA blend weight of the pairwise rule (needs --sgia-mode sequential; the global and online "
+                   "solves weigh the scales themselves), 1 = invariant scale only")
     p.add_argument("--camera-height", type=_positive_float, default=None,
                    help="known camera height in metres (KITTI 1.65): output in metres")
     p.add_argument("--attitude", action="store_true",

@@ -255,7 +255,8 @@ def _scale_ransac(depth1, depth2, conf1, conf2, rng: np.random.RandomState, max_
         from sklearn.linear_model import LinearRegression, RANSACRegressor
     except ImportError:
         raise RuntimeError("scale_compute_method 'ransac' / 'auto' runs scikit-learn's RANSACRegressor, as "
-                           "DA3-Streaming does: pip install scikit-learn (or vggt-align-plugins[da3]), or use "
+                           "DA3-Streaming does: pip install scikit-learn (or '.[da3]' from a checkout of this "
+                           "repository), or use "
                            "scale_compute_method 'weighted'") from None
     ransac = RANSACRegressor(estimator=LinearRegression(fit_intercept=False), max_trials=1000,
                              min_samples=max(10, len(v2) // 100), residual_threshold=0.1, random_state=42)

@@ -86,7 +86,8 @@ def read_poses(path: str | os.PathLike, fmt: str | None = None, with_timestamps:
     for lineno, s in _data_lines(path):
         words = s.split()
         if len(words) != ncol:
-            raise PoseFileError(f"{path}:{lineno}: {len(words)} number{'' if len(words) == 1 else 's'} on the line, expected {layout} (the first "
+            numbers = f"{len(words)} number{'' if len(words) == 1 else 's'}"
+            raise PoseFileError(f"{path}:{lineno}: {numbers} on the line, expected {layout} (the first "
                                 f"pose line sets it; the accepted layouts are {LAYOUTS})")
         try:
             vals = [float(x) for x in words]

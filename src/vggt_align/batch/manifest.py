@@ -140,7 +140,8 @@ def _toml(path: Path) -> dict:
             import tomli as tomllib
         except ImportError:
             raise ManifestError(f"{path}: TOML manifests need Python 3.11 or the 'tomli' package (pip install "
-                                f"'vggt-align-plugins[batch]'); or write the manifest as CSV") from None
+                                f"'.[batch]' from a checkout of this repository); or write the manifest as "
+                                f"CSV") from None
     try:
         return tomllib.loads(path.read_text())
     except tomllib.TOMLDecodeError as exc:

@@ -48,7 +48,7 @@ def _import_ray():
         import ray
     except ImportError:
         raise RuntimeError("vggt-align batch runs its tasks on Ray, which is not installed: "
-                           "pip install 'vggt-align-plugins[batch]'") from None
+                           "pip install '.[batch]' (from a checkout of this repository)") from None
     return ray
 
 

@@ -130,7 +130,8 @@ def _read_las(p: Path) -> np.ndarray:
     try:
         import laspy
     except ImportError:  # pragma: no cover - depends on the environment
-        raise CloudError(f"{p}: LAS/LAZ needs laspy (pip install 'vggt-align-plugins[dense]')") from None
+        raise CloudError(f"{p}: LAS/LAZ needs laspy (pip install laspy lazrs, or '.[dense]' from a checkout of "
+                         f"this repository)") from None
     las = laspy.read(p)
     return np.stack([np.asarray(las.x), np.asarray(las.y), np.asarray(las.z)], axis=1)
 
