@@ -214,7 +214,9 @@ def realign(chunk_dir: str | os.PathLike, out_dir: str | os.PathLike, overlap: i
         if camera_height is not None:
             sgia_kwargs["camera_height"] = camera_height
         sgia_kwargs.setdefault("seed", seed)
+    created = not out_dir.exists()
     out_dir.mkdir(parents=True, exist_ok=True)
+    finished = False
     t0 = time.perf_counter()
     # the host loop writes its own files as the host does; they go to a private folder, so
     # out_dir only ever gets realign's files (taken from the pipeline, not from those files)
@@ -227,11 +229,15 @@ def realign(chunk_dir: str | os.PathLike, out_dir: str | os.PathLike, overlap: i
                                 sgia_options=sgia_kwargs, progress_every=progress_every)
         host_run = run_host(host, run, work_dir, options, session, seed=seed)
         run.raise_deferred()   # a streamed chunk that failed its checks refuses the run, as the scan would have
-        return _write_outputs(run, out_dir, host, options, session, host_run, camera_height, t0, dense)
+        result = _write_outputs(run, out_dir, host, options, session, host_run, camera_height, t0, dense)
+        finished = True
+        return result
     finally:
         if dense is not None:
             dense.recorder.finish()    # a run that failed leaves no seam thread behind
         shutil.rmtree(work_dir, ignore_errors=True)
+        if created and not finished:
+            _remove_if_empty(out_dir)  # a refused run leaves no (empty) output folder it made
         # The chunks held in memory (up to max_cache_bytes) go now: the host objects that
         # referred to them form reference cycles (patched lists point back to the pipeline),
         # which Python would free only at some later garbage collection; a caller running
@@ -239,6 +245,13 @@ def realign(chunk_dir: str | os.PathLike, out_dir: str | os.PathLike, overlap: i
         run.release()
         release_workspace()            # the alignment's reused buffers (~75 MB at 154x518)
         gc.collect()
+
+
+def _remove_if_empty(folder: Path) -> None:
+    try:
+        folder.rmdir()
+    except OSError:
+        pass
 
 
 def _write_outputs(run: ChunkRun, out_dir: Path, host: str, options: HostOptions, session: PluginSession,

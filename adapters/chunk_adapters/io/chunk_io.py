@@ -4,22 +4,16 @@ from __future__ import annotations
 
 import os
 import re
-import zipfile
 from collections import OrderedDict
 from pathlib import Path
 from typing import Callable, Mapping, Sequence
 
-import numpy as np
-
 from chunk_adapters.core.prediction import ChunkPrediction, ChunkValidationError
+from chunk_adapters.io.safe_pickle import ChunkFileError, PlainArrayError, RefusedGlobalError, load_pickled_npy
 
 __all__ = ["chunk_path", "load_chunk_file", "list_chunk_files", "ChunkStore", "MemoryChunkStore", "ChunkFileError"]
 
 _CHUNK_RE = re.compile(r"^chunk_(\d+)\.npy$")
-
-
-class ChunkFileError(ChunkValidationError):
-    """A chunk file is missing, truncated or not a VGGT-Long chunk dict."""
 
 
 def chunk_path(folder: str | os.PathLike, index: int) -> Path:
@@ -27,28 +21,27 @@ def chunk_path(folder: str | os.PathLike, index: int) -> Path:
 
 
 def load_chunk_file(path: str | os.PathLike) -> dict:
-    """Load one VGGT-Long chunk dict.
+    """Load one VGGT-Long chunk dict (also SwiftVGGT's, Pi3's, MapAnything's and a loop
+    chunk's), unpickled through the allow-list of :mod:`chunk_adapters.io.safe_pickle`.
 
-    :raises ChunkFileError: missing, truncated or malformed file (the message names it).
+    :raises ChunkFileError: missing, truncated or malformed file, or one that names a global
+        outside the allow-list (:class:`~chunk_adapters.io.safe_pickle.RefusedGlobalError`,
+        refused before anything in it ran); the message names the file.
     """
     path = Path(path)
     if not path.is_file():
         raise ChunkFileError(f"chunk file not found: {path}")
     try:
-        obj = np.load(path, allow_pickle=True)
-    except (EOFError, ValueError, OSError, zipfile.BadZipFile) as exc:
-        raise ChunkFileError(f"chunk file {path} is truncated or not a .npy file ({type(exc).__name__}: {exc})") from None
-    except Exception as exc:  # unpickling errors of a cut file
-        if isinstance(exc, ModuleNotFoundError) and str(exc.name or "").startswith("depth_anything_3"):
+        obj = load_pickled_npy(path)
+    except PlainArrayError:
+        raise ChunkFileError(f"chunk file {path} does not hold a VGGT-Long chunk dict (got ndarray)") from None
+    except RefusedGlobalError as exc:
+        if exc.module == "depth_anything_3.specs":
             raise ChunkFileError(f"chunk file {path} holds a DA3-Streaming Prediction (a pickled depth_anything_3 "
                                  f"object), not a VGGT-Long chunk dict: use --host da3-streaming") from None
-        raise ChunkFileError(f"chunk file {path} cannot be read ({type(exc).__name__}: {exc})") from None
-    if isinstance(obj, np.ndarray) and obj.dtype == object and obj.shape == ():
-        obj = obj.item()
+        raise
     if not isinstance(obj, dict):
-        hint = ": use --host da3-streaming" if type(obj).__name__ == "Prediction" else ""
-        raise ChunkFileError(f"chunk file {path} does not hold a VGGT-Long chunk dict (got {type(obj).__name__})"
-                             f"{hint}")
+        raise ChunkFileError(f"chunk file {path} does not hold a VGGT-Long chunk dict (got {type(obj).__name__})")
     for key in ("world_points", "world_points_conf", "extrinsic"):
         if key not in obj:
             raise ChunkFileError(f"chunk file {path}: missing key '{key}'")

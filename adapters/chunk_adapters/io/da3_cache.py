@@ -9,16 +9,18 @@ them (``da3_streaming.py``, ``process_single_chunk``):
 * ``extrinsics`` (N,3,4) float32 **world-to-camera** (chunk frame to camera);
 * ``intrinsics`` (N,3,3) float32, pixels of the H x W maps;
 * ``processed_images`` (N,H,W,3) uint8, the model's input frames;
-* ``is_metric``, ``sky``, ``gaussians``, ``aux``, ``scale_factor`` (not used for alignment).
+* ``is_metric``, ``sky``, ``gaussians``, ``aux``, ``scale_factor`` (not used for alignment;
+  the host's ``aux`` is an ``addict.Dict``, DA3's ``OutputProcessor._extract_aux``).
 
 No world points are stored: the host unprojects the depth itself
 (:func:`chunk_adapters.align.da3.depth_to_points`).
 
-Reading goes through an unpickler that maps the package's classes to :class:`Da3Prediction`
-(and ``Gaussians`` to :class:`Da3Gaussians`) and allows numpy's array globals only, so
-``depth_anything_3`` is never imported (nor needed).  Writing produces the host's byte layout
-naming ``depth_anything_3.specs.Prediction``, so the real host (and ``np.load`` with the
-package installed) reads our files as its own.
+Reading goes through the allow-list unpickler of :mod:`chunk_adapters.io.safe_pickle`, with
+the package's classes mapped to :class:`Da3Prediction` (``Gaussians`` to :class:`Da3Gaussians`,
+``addict.addict.Dict`` to :class:`Da3Aux`) and numpy's array globals admitted, nothing else;
+so neither ``depth_anything_3`` nor ``addict`` is ever imported (nor needed).  Writing
+produces the host's byte layout naming ``depth_anything_3.specs.Prediction``, so the real
+host (and ``np.load`` with the package installed) reads our files as its own.
 """
 
 from __future__ import annotations
@@ -33,13 +35,15 @@ from typing import Any
 import numpy as np
 
 from chunk_adapters.io.atomic import atomic_write
-from chunk_adapters.io.chunk_io import ChunkFileError
+from chunk_adapters.io.safe_pickle import ChunkFileError, PlainArrayError, load_pickled_npy
 
-__all__ = ["Da3Prediction", "Da3Gaussians", "load_da3_chunk_file", "save_da3_chunk_file", "dumps_da3_prediction",
-           "DA3_MODULE"]
+__all__ = ["Da3Prediction", "Da3Gaussians", "Da3Aux", "load_da3_chunk_file", "save_da3_chunk_file",
+           "dumps_da3_prediction", "DA3_MODULE", "ADDICT_MODULE"]
 
 #: The module of DA3's classes, as named inside its pickles.
 DA3_MODULE = "depth_anything_3.specs"
+#: The module of ``addict.Dict`` (the class of the host's ``Prediction.aux``), as its pickles name it.
+ADDICT_MODULE = "addict.addict"
 
 
 @dataclass
@@ -88,48 +92,37 @@ class Da3Gaussians:
         self.__dict__.update(state)
 
 
-_CLASSES = {(DA3_MODULE, "Prediction"): Da3Prediction, (DA3_MODULE, "Gaussians"): Da3Gaussians}
-_NUMPY = {("numpy.core.multiarray", "_reconstruct"), ("numpy._core.multiarray", "_reconstruct"),
-          ("numpy.core.multiarray", "scalar"), ("numpy._core.multiarray", "scalar"), ("numpy", "ndarray"),
-          ("numpy", "dtype"), ("copyreg", "_reconstructor"), ("builtins", "object")}
+class Da3Aux(dict):
+    """Stand-in for ``addict.Dict`` (a dict subclass; the host's ``Prediction.aux``): a dict.
+
+    addict pickles a ``Dict`` as the class, its items and itself as the state (its
+    ``__setstate__`` updates the dict with it); this class reads that back."""
+
+    def __setstate__(self, state: dict) -> None:
+        self.update(state)
 
 
-class _Da3Unpickler(pickle.Unpickler):
-    """Maps DA3's classes to the stand-ins; refuses every other global (naming it)."""
-
-    def find_class(self, module: str, name: str) -> Any:
-        if (module, name) in _CLASSES:
-            return _CLASSES[(module, name)]
-        if (module, name) in _NUMPY:
-            return super().find_class(module, name)
-        raise pickle.UnpicklingError(f"unexpected class {module}.{name} in a DA3-Streaming chunk file (a torch "
-                                     f"tensor or another object: only numpy arrays are read)")
+#: what DA3's pickles name -> the stand-ins (the names are :data:`~chunk_adapters.io.safe_pickle.STAND_IN_NAMES`)
+_STAND_INS = {(DA3_MODULE, "Prediction"): Da3Prediction, (DA3_MODULE, "Gaussians"): Da3Gaussians,
+              (ADDICT_MODULE, "Dict"): Da3Aux}
 
 
 def load_da3_chunk_file(path: str | os.PathLike) -> Da3Prediction:
     """One DA3-Streaming chunk file as a :class:`Da3Prediction` (arrays as stored).
 
     :raises ChunkFileError: missing, truncated, not a pickled ``Prediction`` (a VGGT-Long chunk
-        dict is named as such), or missing ``depth``/``conf``/``extrinsics``/``intrinsics``.
+        dict is named as such), missing ``depth``/``conf``/``extrinsics``/``intrinsics``, or
+        naming a global outside the allow-list (a torch tensor, or code: refused before anything
+        in the file ran, :class:`~chunk_adapters.io.safe_pickle.RefusedGlobalError`).
     """
     path = Path(path)
     if not path.is_file():
         raise ChunkFileError(f"chunk file not found: {path}")
     try:
-        with open(path, "rb") as fp:
-            version = np.lib.format.read_magic(fp)
-            read_header = np.lib.format.read_array_header_1_0 if version == (1, 0) else \
-                np.lib.format.read_array_header_2_0
-            _, _, dtype = read_header(fp, max_header_size=1 << 20)
-            if not dtype.hasobject:
-                raise ChunkFileError(f"chunk file {path} holds a plain {dtype} array, not a DA3-Streaming Prediction")
-            arr = _Da3Unpickler(fp).load()
-    except ChunkFileError:
-        raise
-    except Exception as exc:  # noqa: BLE001 - truncated files and foreign pickles alike
-        raise ChunkFileError(f"chunk file {path} cannot be read as a DA3-Streaming chunk "
-                             f"({type(exc).__name__}: {exc})") from None
-    obj = arr.item() if isinstance(arr, np.ndarray) and arr.dtype == object and arr.shape == () else arr
+        obj = load_pickled_npy(path, stand_ins=_STAND_INS, layout=" as a DA3-Streaming chunk")
+    except PlainArrayError as exc:
+        raise ChunkFileError(f"chunk file {path} holds a plain {exc.dtype} array, not a DA3-Streaming "
+                             f"Prediction") from None
     if isinstance(obj, dict):
         raise ChunkFileError(f"chunk file {path} holds a VGGT-Long chunk dict, not a DA3-Streaming Prediction "
                              f"(use --host vggt-long or swiftvggt)")
@@ -143,13 +136,15 @@ def load_da3_chunk_file(path: str | os.PathLike) -> Da3Prediction:
 
 
 class _Da3Pickler(pickle._Pickler):  # noqa: SLF001 - the pure-Python pickler lets save_global be overridden
-    """Pickles :class:`Da3Prediction` / :class:`Da3Gaussians` under DA3's own class names."""
+    """Pickles :class:`Da3Prediction` / :class:`Da3Gaussians` / :class:`Da3Aux` under the
+    host's own class names."""
 
-    _NAMES = {Da3Prediction: "Prediction", Da3Gaussians: "Gaussians"}
+    _NAMES = {cls: key for key, cls in _STAND_INS.items()}
 
     def save_global(self, obj: Any, name: str | None = None) -> None:
         if obj in self._NAMES:
-            self.write(pickle.GLOBAL + f"{DA3_MODULE}\n{self._NAMES[obj]}\n".encode("ascii"))
+            module, qualname = self._NAMES[obj]
+            self.write(pickle.GLOBAL + f"{module}\n{qualname}\n".encode("ascii"))
             self.memoize(obj)
             return
         super().save_global(obj, name)

@@ -5,13 +5,18 @@ then a pickle of it, in which every numpy array of the dict is stored as its raw
 Fortran order) after a short description (shape, dtype).  :func:`index_chunk_file` walks that
 pickle with the standard library's own (pure-Python) unpickler, but seeks past every large
 byte string instead of reading it, and records where it lies: an :class:`ArrayRef`.  Small
-arrays and other values are read as usual.  A reader can then read exactly the arrays (and
-the frames) it needs, straight into aligned memory (:meth:`ArrayRef.read`), or map one
-lazily (:meth:`ArrayRef.memmap`), and read every byte of a file at most once.
+arrays and other values are read as usual.  Every global the pickle names is looked up in
+the allow-list of :mod:`chunk_adapters.io.safe_pickle` (numpy's array rebuilder is replaced
+by a stub that records the array); any other name refuses the file before the unpickler
+calls anything (:class:`~chunk_adapters.io.safe_pickle.RefusedGlobalError`).  A reader can
+then read exactly the arrays (and the frames) it needs, straight into aligned memory
+(:meth:`ArrayRef.read`), or map one lazily (:meth:`ArrayRef.memmap`), and read every byte of
+a file at most once.
 
-Anything the walk does not expect (another pickle layout, a truncated file, a payload past
-the end of the file) makes :func:`index_chunk_file` return None: the caller then loads the
-file with ``np.load`` as before, which raises the usual error for a broken file.
+Anything else the walk does not expect (another pickle layout, a truncated file, a payload
+past the end of the file) makes :func:`index_chunk_file` return None: the caller then loads
+the file whole (:func:`~chunk_adapters.io.chunk_io.load_chunk_file`, through the same
+allow-list), which raises the usual error for a broken file.
 """
 
 from __future__ import annotations
@@ -24,13 +29,15 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import numpy.lib.format as npy_format
+
+from chunk_adapters.io.safe_pickle import AllowListUnpickler, RefusedGlobalError, allowed_globals, read_npy_header
 
 __all__ = ["ArrayRef", "index_chunk_file", "SMALL_BYTES"]
 
 #: Byte strings up to this size are read during the walk; longer ones are indexed.
 SMALL_BYTES = 1 << 16
 _RECONSTRUCT = {("numpy.core.multiarray", "_reconstruct"), ("numpy._core.multiarray", "_reconstruct")}
+_GLOBALS = allowed_globals()
 
 
 @dataclass(frozen=True)
@@ -112,22 +119,22 @@ class _ArrayStub:
         self.state = state
 
 
-class _IndexUnpickler(pickle._Unpickler):  # the pure-Python unpickler: its loaders can be overridden
-    dispatch = dict(pickle._Unpickler.dispatch)
+class _IndexUnpickler(AllowListUnpickler):
+    """The allow-list unpickler (pure Python: its loaders can be overridden) with numpy's
+    array rebuilder replaced by :class:`_ArrayStub` and large byte strings left in the file."""
 
-    def __init__(self, file, size: int):
-        super().__init__(file)
+    dispatch = dict(AllowListUnpickler.dispatch)
+
+    def __init__(self, file, size: int, path: Path):
+        super().__init__(file, path, _GLOBALS)
         self._raw = file
         self._size = size
+        self._build_types = (*self._build_types, _ArrayStub)
 
     def find_class(self, module: str, name: str) -> Any:
         if (module, name) in _RECONSTRUCT:
             return lambda cls, shape, dtype: _ArrayStub()
-        if module == "numpy" and name == "dtype":
-            return np.dtype
-        if module in ("numpy", "builtins", "copyreg", "collections") or module.startswith(("numpy.", "numpy._")):
-            return super().find_class(module, name)
-        raise pickle.UnpicklingError(f"{module}.{name} is not part of a chunk dict")
+        return super().find_class(module, name)
 
     def _bytes(self, n: int) -> Any:
         frame = self._unframer.current_frame
@@ -172,21 +179,23 @@ def _resolve(value: Any, path: Path) -> Any:
 
 def index_chunk_file(path: str | os.PathLike) -> dict[str, Any] | None:
     """The chunk dict of ``path`` with every large array as an :class:`ArrayRef`, or None
-    when the file is not a pickled dict this walk understands (load it with ``np.load``).
+    when the file is not a pickled dict this walk understands (load it whole).
 
     Reads the ``.npy`` header, the pickle's opcodes and the small values (a few kB for a
     VGGT-Long chunk); nothing of the point maps.
+
+    :raises RefusedGlobalError: the pickle names a global outside the allow-list (nothing ran).
     """
     path = Path(path)
     try:
         size = path.stat().st_size
         with open(path, "rb") as f:
-            version = npy_format.read_magic(f)
-            header = npy_format.read_array_header_1_0 if version == (1, 0) else npy_format.read_array_header_2_0
-            shape, _, dtype = header(f)
+            shape, _, dtype = read_npy_header(f)
             if dtype != np.dtype(object) or shape != ():
                 return None
-            outer = _IndexUnpickler(f, size).load()
+            outer = _IndexUnpickler(f, size, path).load()
+    except RefusedGlobalError:
+        raise
     except Exception:  # noqa: BLE001 - any surprise: the caller loads the file the ordinary way
         return None
     if not isinstance(outer, _ArrayStub):
