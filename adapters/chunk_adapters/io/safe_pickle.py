@@ -158,6 +158,29 @@ def _plain_dtype_state(dtype: np.dtype, state: Any) -> bool:
             and all(x is None for x in state[2:5]) and type(state[7]) is int and state[7] == dtype.flags)
 
 
+class _Exact:
+    """A binary file whose ``read(n)`` gives ``n`` bytes or raises "truncated" (the pure-Python
+    unpickler takes a short read as it comes, then fails later with a bare ``EOFError``)."""
+
+    __slots__ = ("_file", "readline")
+
+    def __init__(self, file: Any):
+        self._file = file
+        self.readline = file.readline
+
+    def read(self, n: int = -1) -> bytes:
+        data = self._file.read(n)
+        if 0 <= n != len(data):
+            raise pickle.UnpicklingError("pickle data was truncated")
+        return data
+
+    def readinto(self, buf: Any) -> int:
+        n = self._file.readinto(buf)
+        if n != len(memoryview(buf).cast("B")):
+            raise pickle.UnpicklingError("pickle data was truncated")
+        return n
+
+
 class AllowListUnpickler(pickle._Unpickler):  # noqa: SLF001 - the pure-Python unpickler, see below
     """The standard library's pure-Python unpickler with every global looked up in an
     allow-list (nothing is imported because a file names it) and ``BUILD`` (which sets an
@@ -177,7 +200,7 @@ class AllowListUnpickler(pickle._Unpickler):  # noqa: SLF001 - the pure-Python u
     dispatch = dict(pickle._Unpickler.dispatch)  # noqa: SLF001
 
     def __init__(self, file: Any, path: str | os.PathLike, table: Mapping[tuple[str, str], Any]):
-        super().__init__(file)
+        super().__init__(_Exact(file))
         self.path = Path(path)
         self._table = table
         self._build_types = (np.ndarray, np.dtype, *(v for k, v in table.items() if k in STAND_IN_NAMES))
