@@ -156,9 +156,6 @@ def _loop_cache(exp: Path, gt_path: Path) -> None:
 @pytest.fixture(scope="session")
 def doc_inputs(tmp_path_factory) -> Path:
     """The small inputs every document's folder links to (see the module docstring)."""
-    base = tmp_path_factory.getbasetemp()
-    if SHARED.is_dir() and not (base / "shared").exists():
-        (base / "shared").symlink_to(SHARED)
     root = tmp_path_factory.mktemp("doc_inputs")
     _loop_cache(root / "EXP", root / "KITTI" / "poses" / "07.txt")
     _cli("simulate", "--out", str(root / "DA3EXP" / "_tmp_results_unaligned"), "--format", "da3", "--max-frames",
@@ -185,7 +182,13 @@ def doc_folder(doc_inputs, tmp_path_factory, request):
     """The current folder while one document's blocks run (Sybil's module scope is the
     document): links to :func:`doc_inputs` and to the repository's benchmarks, examples and
     scripts; blocks write here."""
-    folder = tmp_path_factory.mktemp(Path(str(request.node.path)).stem)
+    # the document's folder sits one level down, beside its own ``shared`` link, so that ``../shared``
+    # works without a link in pytest's base folder (where it would break ``mktemp("shared")``)
+    outer = tmp_path_factory.mktemp(Path(str(request.node.path)).stem)
+    if SHARED.is_dir():
+        (outer / "shared").symlink_to(SHARED, target_is_directory=True)
+    folder = outer / "page"
+    folder.mkdir()
     for entry in doc_inputs.iterdir():
         (folder / entry.name).symlink_to(entry, target_is_directory=entry.is_dir())
         if entry.name == "manifest.toml":     # a copy: a document may write its own manifest
