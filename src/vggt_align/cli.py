@@ -1,4 +1,4 @@
-"""``vggt-align``: simulate, realign, eval, demo and batch."""
+"""``vggt-align``: simulate, realign, eval, demo, batch, export and view."""
 
 from __future__ import annotations
 
@@ -203,7 +203,53 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--cpus-per-task", type=_positive_float, default=1.0)
     p.add_argument("--no-plots", action="store_true")
     p.add_argument("--force", action="store_true", help="rerun tasks that finished before")
+    _add_export_parsers(sub)
     return ap
+
+
+def _add_export_parsers(sub) -> None:
+    """The ``export`` and ``view`` subcommands."""
+    p = sub.add_parser("export", help="a run to COLMAP (3DGS), nerfstudio or GLB",
+                       description="Export a run folder (realign's output, or a host's output folder with its chunk "
+                       "cache _tmp_results_unaligned/) to COLMAP (sparse/0/ as pycolmap writes it, plus images/; "
+                       "points with multi-view tracks), nerfstudio (transforms.json, sparse_pc.ply, images/) or a GLB "
+                       "scene (points, frustums per chunk, trajectory). Cameras are mapped to the original images by "
+                       "the host's preprocessing rule. See docs/export.md.")
+    p.add_argument("run", type=Path, help="realign's output folder or the host's output folder")
+    p.add_argument("--to", choices=("colmap", "nerfstudio", "glb"), required=True)
+    p.add_argument("--images", type=Path, default=None, help="the host's image folder (the originals, read in the "
+                   "host's order); default: the cached images, written as PNGs at the prediction size")
+    p.add_argument("--out", type=Path, default=None, help="output folder (default: RUN/<format>)")
+    p.add_argument("--chunks", type=Path, default=None, help="the chunk cache (default: the one realign's "
+                   "diagnostics.json names, or RUN/_tmp_results_unaligned)")
+    p.add_argument("--host", choices=HOSTS, default=None, help="whose cache, image order and preprocessing "
+                   "(default: realign's record, else vggt-long)")
+    p.add_argument("--preprocess", choices=("crop", "resize"), default=None,
+                   help="the host's preprocessing: crop = VGGT's load_and_preprocess_images (width 518; VGGT-Long, "
+                   "SwiftVGGT), resize = a plain resize (DA3-Streaming); default: the host's")
+    p.add_argument("--text", action="store_true", help="COLMAP: text files instead of binary")
+    p.add_argument("--max-points", type=_positive_int, default=1_000_000, help="most points exported (1,000,000)")
+    p.add_argument("--depth-tolerance", type=_positive_float, default=0.05,
+                   help="tracks: largest relative depth difference to a frame's point map (0.05)")
+    p.add_argument("--frustum-every", type=_positive_int, default=1, help="glb: a frustum for every n-th frame")
+    p.add_argument("--seed", type=_seed, default=0)
+    p.add_argument("--force", action="store_true", help="replace an existing --out")
+
+    p = sub.add_parser("view", help="runs in a browser (viser): points, cameras, trajectories, seams",
+                       description="Serve a web viewer of one or more run folders (the first one's points): a "
+                       "confidence-percentile slider and a point budget, camera frustums per chunk with thumbnails "
+                       "(click one to fly there), every run's trajectory, the ground truth, the seams by their "
+                       "distance, and ATE / scale ratio of the selected chunk. See docs/export.md.")
+    p.add_argument("runs", type=Path, nargs="+", help="run folders (e.g. the host's and SGIA's realign outputs)")
+    p.add_argument("--gt", type=Path, default=None, help="ground-truth poses (KITTI, VGGT-Long or TUM)")
+    p.add_argument("--labels", nargs="+", default=None)
+    p.add_argument("--port", type=_checked(_int, "a port number", lambda v: 0 <= v < 65536, "in [0, 65535]"),
+                   default=8080)
+    p.add_argument("--bind", default="127.0.0.1", help="address to serve on (0.0.0.0: every interface)")
+    p.add_argument("--budget", type=_positive_int, default=1_000_000, help="most points shown at once")
+    p.add_argument("--pool", type=_positive_int, default=4_000_000, help="most points loaded (the sliders choose "
+                   "among them)")
+    p.add_argument("--seed", type=_seed, default=0)
 
 
 def _add_pcd_options(p: argparse.ArgumentParser) -> None:
@@ -451,11 +497,38 @@ def cmd_batch(args) -> int:
     return 1 if res.failed else 0
 
 
+def cmd_export(args) -> int:
+    from vggt_align.export import PointConfig, export_run
+
+    res = export_run(args.run, args.to, out=args.out, images=args.images, chunks=args.chunks, host=args.host,
+                     preprocess=args.preprocess, text=args.text, force=args.force,
+                     config=PointConfig(max_points=args.max_points, depth_tolerance=args.depth_tolerance,
+                                        seed=args.seed), frustum_every=args.frustum_every)
+    i = res.info
+    tracks = (f", mean track {i['mean_track_length']:.1f} frames, every image observes >= "
+              f"{i['min_observations_per_image']} points" if "observations" in i else "")
+    print(f"{i['format']}: {i['frames']} images ({i['cameras']} camera{'s' if i['cameras'] != 1 else ''}), "
+          f"{i['points']} points{tracks}; unit: {i['unit']}; {i['seconds']:.1f} s; wrote {res.out_dir}")
+    return 0
+
+
+def cmd_view(args) -> int:
+    from vggt_align.view.app import ViewerApp, serve
+    from vggt_align.view.data import load_view_runs
+
+    runs, gt = load_view_runs(args.runs, gt=args.gt, labels=args.labels, pool=args.pool, seed=args.seed)
+    app = ViewerApp(runs, gt, host=args.bind, port=args.port, budget=args.budget)
+    print(f"viewer: http://{args.bind}:{app.port} ({len(runs)} run{'s' if len(runs) != 1 else ''}, "
+          f"{0 if runs[0].points is None else len(runs[0].points)} points); Ctrl-C stops it")
+    serve(app)
+    return 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     _setup_logging(args.verbose, args.quiet)
     handler = {"simulate": cmd_simulate, "realign": cmd_realign, "eval": cmd_eval, "seams": cmd_seams,
-               "demo": cmd_demo, "batch": cmd_batch}[args.command]
+               "demo": cmd_demo, "batch": cmd_batch, "export": cmd_export, "view": cmd_view}[args.command]
     try:
         return handler(args)
     except (ValueError, OSError, RuntimeError) as exc:
