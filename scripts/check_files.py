@@ -17,6 +17,7 @@ ALLOWED = (
     "benchmarks/results/",
     "adapters/chunk_adapters/sim/data/",
     "src/tta_plugin/testing/",
+    "docs/images/",
 )
 
 

@@ -479,6 +479,9 @@ def cmd_demo(args) -> int:
     print(f"SGIA reduces ATE by {100 * res['ate_reduction']:.1f} %; total {res['total_seconds']:.1f} s")
     for name, path in res.get("plots", {}).items():
         print(f"{name} plot: {path}")
+    if res.get("glb"):
+        print(f"scene: {res['glb']} (points, camera frustums per chunk, trajectory)")
+        print(f"look at it in a browser: {res['view_command']}")
     print(f"results: {Path(args.out) / 'demo_results.json'}")
     return 0
 

@@ -1,5 +1,5 @@
 """The main job on a built-in default: a simulated drive on a real KITTI trajectory,
-aligned with and without SGIA, with the ATE table and the two plots."""
+aligned with and without SGIA, with the ATE table, the two plots and a GLB scene."""
 
 from __future__ import annotations
 
@@ -33,8 +33,9 @@ def format_table(rows: Sequence[dict]) -> str:
 
 def run_demo(out_dir: str | os.PathLike = "demo_out", gt_path: str | os.PathLike | None = None,
              max_frames: int | None = None, chunk_size: int = DEFAULT_CHUNK_SIZE, overlap: int = DEFAULT_OVERLAP, seed: int = 0,
-             height: int | None = None, width: int | None = None, plots: bool = True) -> dict:
-    """Simulate, align twice (IRLS only; IRLS + SGIA), evaluate, plot.
+             height: int | None = None, width: int | None = None, plots: bool = True, glb: bool = True) -> dict:
+    """Simulate, align twice (IRLS only; IRLS + SGIA), evaluate, plot, and write the SGIA run's
+    ``scene.glb`` (points, frustums per chunk, trajectory; :mod:`vggt_align.export.glb`).
 
     :param gt_path: KITTI pose file (default: the shipped sequence 07, 1,101 frames).
     :return: the results dict also written to ``out_dir/demo_results.json``.
@@ -71,6 +72,13 @@ def run_demo(out_dir: str | os.PathLike = "demo_out", gt_path: str | os.PathLike
                                                          title=f"Simulated drive on {truth['gt_path']}")),
             "scale_ratio": str(plotting.plot_scale_ratios(ratios, out / "scale_ratios.png")),
         }
+    if glb:
+        from vggt_align.export.exporter import write_run_glb
+
+        result["glb"] = str(write_run_glb(out / "sgia", out / "scene.glb", max_points=300_000, frustum_every=5,
+                                          seed=seed))
+        result["view_command"] = (f"vggt-align view {out / 'sgia'} {out / 'irls'} --labels SGIA host --gt "
+                                  f"{out / 'chunks' / 'gt_poses_kitti.txt'}")
     result["total_seconds"] = time.perf_counter() - t0
     atomic_write_json(out / "demo_results.json", result)
     return result

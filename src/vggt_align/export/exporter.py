@@ -42,7 +42,7 @@ from vggt_align.export.staging import check_output, staged_folder
 
 log = logging.getLogger(__name__)
 
-__all__ = ["ExportFormat", "ExportResult", "export_run", "build_points", "EXPORT_INFO_FILE"]
+__all__ = ["ExportFormat", "ExportResult", "export_run", "build_points", "write_run_glb", "EXPORT_INFO_FILE"]
 
 EXPORT_INFO_FILE = "export.json"
 
@@ -126,6 +126,26 @@ def build_points(run: RunFolder, config: PointConfig, poses: np.ndarray, K_expor
     return concatenate(parts)
 
 
+def _glb(run: RunFolder, points: ExportPoints, K: np.ndarray, sizes: np.ndarray, every: int):
+    return build_scene(points.xyz, points.rgb, run.trajectory.poses, K, sizes, run.owner, run.n_chunks, every=every)
+
+
+def write_run_glb(run_dir: str | os.PathLike, path: str | os.PathLike, max_points: int = 1_000_000,
+                  frustum_every: int = 1, seed: int = 0) -> Path:
+    """One run's ``scene.glb`` at ``path`` (the cached images' cameras; written atomically)."""
+    run = read_run_folder(run_dir)
+    try:
+        H, W = run.pred_size
+        sizes = np.tile([W, H], (run.n_frames, 1))
+        maps = [PixelMap.identity(W, H)] * run.n_frames
+        K = export_intrinsics(run.intrinsics, run.pixel_centre, maps)
+        points = build_points(run, PointConfig(max_points=max_points, seed=seed).check(), run.trajectory.poses, K,
+                              sizes, maps, tracks=False)
+        return write_glb(path, _glb(run, points, K, sizes, frustum_every))
+    finally:
+        run.release()
+
+
 def _summary(points: ExportPoints, n_frames: int, tracks: bool) -> dict:
     out = {"points": len(points), "candidates_drawn": points.candidates}
     if tracks:
@@ -204,8 +224,7 @@ def export_run(run_dir: str | os.PathLike, to: ExportFormat | str, out: str | os
             elif fmt is ExportFormat.NERFSTUDIO:
                 write_transforms(tmp, scene)
             else:
-                write_glb(tmp / GLB_FILE, build_scene(points.xyz, points.rgb, poses, K_export, sizes, run.owner,
-                                                       run.n_chunks, every=frustum_every))
+                write_glb(tmp / GLB_FILE, _glb(run, points, K_export, sizes, frustum_every))
             if fmt is not ExportFormat.GLB and sources is not None:
                 copy_images(sources, image_dir)
             info = {"format": fmt.value, "unit": run.unit.value,
