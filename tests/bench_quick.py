@@ -18,6 +18,7 @@ CI_FLAG = {"run_suite.py": "--tiny"}
 EXPECTED = {
     "bench_attitude.py": ("attitude.json", {"benchmark", "rows", "summary", "drift_model", "quick"}),
     "bench_dense_eval.py": ("dense_eval.json", {"n", "repeats", "runs", "table", "quick"}),
+    "bench_export.py": ("export.json", {"cache", "rows", "viewer", "markdown", "quick"}),
     "bench_false_loops.py": ("false_loops.json", {"benchmark", "sequence", "frames", "rows", "quick"}),
     "bench_irls.py": ("irls.json", {"correspondences", "median_s", "speedup_numpy", "scale_error", "quick"}),
     "bench_loop_closure.py": ("loop_closure.json", {"rows", "summary", "sim", "quick"}),

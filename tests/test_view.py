@@ -117,6 +117,9 @@ def render_in_chromium(app, screenshot: Path | None = None, timeout: float = 60.
             seconds = time.perf_counter() - t0
             time.sleep(1.0)
             if screenshot is not None:
+                for button in page.query_selector_all("[class*=Notification] button"):   # viser's notices
+                    button.click()
+                time.sleep(0.5)
                 page.screenshot(path=str(screenshot))
         finally:
             browser.close()

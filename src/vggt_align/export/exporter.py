@@ -196,18 +196,20 @@ def export_run(run_dir: str | os.PathLike, to: ExportFormat | str, out: str | os
         with staged_folder(out, force) as tmp, ThreadPoolExecutor(max_workers=2) as pool:
             image_dir = tmp / "images"
             pngs: list = []
-            on_chunk = None
-            if fmt is not ExportFormat.GLB and sources is None:
+
+            def write_images(k, chunk):     # encoded on two threads while the next chunks are read
+                first = run.windows[k][0]
+                pngs.extend(pool.submit(write_png, image_dir / names[f], chunk.images[f - first])
+                            for f in run.owned_frames(k))
+
+            cached = fmt is not ExportFormat.GLB and sources is None
+            if cached:
                 if run.chunks.storage["chunk_0"].get("images") is None:
                     raise ValueError(f"the chunk cache {run.chunks.folder} holds no images: pass the originals with "
                                      f"--images")
                 image_dir.mkdir()
-
-                def on_chunk(k, chunk):     # encoded on two threads while the next chunks are read
-                    first = run.windows[k][0]
-                    pngs.extend(pool.submit(write_png, image_dir / names[f], chunk.images[f - first])
-                                for f in run.owned_frames(k))
-            points = build_points(run, config, poses, K_export, sizes, maps, tracks, on_chunk=on_chunk)
+            points = build_points(run, config, poses, K_export, sizes, maps, tracks,
+                                  on_chunk=write_images if cached else None)
             for fut in pngs:
                 fut.result()
             scene = ExportScene(names=names, sources=sources, cam_to_world=poses, cameras=cameras, camera_of=camera_of,
