@@ -136,17 +136,17 @@ def viewer_first_render(run_dir: Path, points: int, timeout: float = 300.0) -> d
             page = browser.new_page(viewport={"width": 960, "height": 600})
             t = time.perf_counter()
             page.goto(f"http://127.0.0.1:{app.port}")
-            canvas = page.wait_for_selector("canvas", timeout=timeout * 1000)
+            page.wait_for_selector("canvas", timeout=timeout * 1000)
             while not app.server.get_clients() and time.perf_counter() - t < timeout:
                 time.sleep(0.05)
             out["client_s"] = time.perf_counter() - t
+            import io
+
+            from PIL import Image
+
             while time.perf_counter() - t < timeout:
-                import io
-
-                from PIL import Image
-
-                img = np.asarray(Image.open(io.BytesIO(canvas.screenshot())).convert("L"), dtype=np.float64)
-                if img.var() > 100.0:
+                png = page.screenshot(timeout=timeout * 1000)      # the page (an element's waits for it to be still)
+                if np.asarray(Image.open(io.BytesIO(png)).convert("L"), dtype=np.float64).var() > 100.0:
                     break
             out["first_canvas_s"] = time.perf_counter() - t
             client = next(iter(app.server.get_clients().values()))
@@ -178,7 +178,11 @@ def main(argv=None) -> int:
         info["cache"] = {"path": str(chunks), "files": len(files), "bytes": sum(p.stat().st_size for p in files)}
         table, run_dir = timing_rows(chunks, work, args.repeats, args.max_points, args.seed)
         info["rows"] = table
-        info["viewer"] = viewer_first_render(run_dir, args.max_points)
+        write_json(out, "export.json", {**info, "viewer": {"skipped": "not run yet"}})   # the rows, should the viewer fail
+        try:
+            info["viewer"] = viewer_first_render(run_dir, args.max_points)
+        except Exception as exc:  # noqa: BLE001 - a browser that fails loses the viewer row, not the table
+            info["viewer"] = {"skipped": f"the browser failed: {type(exc).__name__}: {str(exc).splitlines()[0]}"}
     finally:
         shutil.rmtree(work, ignore_errors=True)
     info["seconds"] = time.perf_counter() - t_all

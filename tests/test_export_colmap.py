@@ -155,7 +155,9 @@ def test_the_export_is_deterministic_and_numba_free_paths_agree(small_run, tmp_p
     import vggt_align.export.points as points
 
     monkeypatch.setattr(points, "_KERNELS", None)
+    monkeypatch.setattr(colmap_io, "_KERNEL", None)
     b = export_run(small_run.run, "colmap", out=tmp_path / "b", config=cfg)
     for name in colmap_io.COLMAP_FILES:
         assert filecmp.cmp(a.out_dir / "sparse/0" / name, b.out_dir / "sparse/0" / name, shallow=False), name
     assert a.info["unit"] == "chunk units" and a.info["points"] > 1000
+    assert points._kernels() is None and colmap_io._kernel() is None      # b really took the numpy paths

@@ -72,3 +72,35 @@ def test_swiftvggt_and_da3_streaming_runs(tmp_path):
     cam = pycolmap.Reconstruction(str(tmp_path / "da3_colmap" / "sparse" / "0")).cameras[1]
     W, H = SimConfig().width, SimConfig().height
     assert cam.params[2] == pytest.approx(W / 2, abs=1e-4) and cam.params[3] == pytest.approx(H / 2, abs=1e-4)
+
+
+def test_a_chunk_whose_cameras_stand_still_takes_its_scale_from_the_shared_depths(tmp_path, caplog):
+    """A drive that stops for longer than a chunk: that chunk's poses cannot show its scale; the
+    shared frames' depths give it, and its points still land on the host's cloud (to 1 %)."""
+    import logging
+
+    import trimesh
+    from pykdtree.kdtree import KDTree
+
+    from chunk_adapters.io.pose_io import write_poses
+    from chunk_adapters.sim.model import load_trajectory
+
+    T = load_trajectory(max_frames=80)
+    stop = np.concatenate([T[:40], np.repeat(T[40:41], 30, axis=0), T[40:]])   # 30 frames standing at frame 40
+    write_poses(tmp_path / "gt.txt", stop, fmt="kitti")
+    simulate_chunks(tmp_path / "chunks", tmp_path / "gt.txt", 16, 6, SimConfig(seed=7).noiseless())
+    realign(tmp_path / "chunks", tmp_path / "run", pcd_sample_ratio=1.0, pcd_every_chunk=True)
+    with caplog.at_level(logging.WARNING):
+        res = export_run(tmp_path / "run", "glb", out=tmp_path / "g", config=PointConfig(max_points=20000))
+    assert "cameras do not move: its scale comes from chunk" in caplog.text
+    run = read_run_folder(tmp_path / "run")
+    still = [k for k, (a, b) in enumerate(run.windows) if np.ptp(run.trajectory.poses[a:b, :3, 3], axis=0).max() < 1e-6]
+    run.release()
+    assert still
+    pts = res.scene.points
+    mine = np.isin(pts.chunk, still)
+    cloud = np.asarray(trimesh.load(tmp_path / "run" / "pcd" / "combined_pcd.ply").vertices)
+    d, _ = KDTree(cloud).query(pts.xyz[mine], k=1)
+    centre = res.scene.cam_to_world[pts.frame[mine], :3, 3]
+    rel = d / np.linalg.norm(pts.xyz[mine] - centre, axis=1)
+    assert mine.sum() > 500 and np.median(rel) < 0.01

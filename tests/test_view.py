@@ -79,6 +79,19 @@ def test_the_viewer_builds_its_scene(two_runs):
         assert "| sgia |" in app.numbers.content and "| host |" in app.numbers.content
         hidden = sum(not h.visible for k, hs in app._frustums.items() for h in hs)
         assert hidden == sum(len(hs) for k, hs in app._frustums.items() if k != 2)
+
+        class Camera:
+            position = look_at = up_direction = None
+
+        class Client:
+            camera = Camera()
+
+        client = Client()
+        app.fly_to(client, 12)                       # what a click on frame 12's frustum does
+        T = runs[0].cam_to_world[12]
+        assert np.allclose(client.camera.position, T[:3, 3])
+        ahead = np.asarray(client.camera.look_at) - T[:3, 3]
+        assert np.allclose(ahead / np.linalg.norm(ahead), T[:3, 2])      # looking where the camera looks
     finally:
         app.stop()
 

@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-__all__ = ["write_binary", "write_text", "to_pycolmap", "quaternions", "COLMAP_FILES", "PINHOLE_MODEL_ID"]
+__all__ = ["write_binary", "write_text", "to_pycolmap", "layout", "quaternions", "COLMAP_FILES", "PINHOLE_MODEL_ID"]
 
 #: COLMAP's model id of PINHOLE (fx, fy, cx, cy)
 PINHOLE_MODEL_ID = 1
@@ -45,31 +45,57 @@ def quaternions(cam_to_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def _point_order(track_start: np.ndarray) -> np.ndarray:
     """Points by track length (stable): their position in this order is their id - 1."""
-    return np.argsort(np.diff(track_start), kind="stable")
+    lengths = np.diff(track_start)
+    key = lengths.astype(np.uint16) if lengths.size and lengths.max() < 1 << 16 else lengths
+    return np.argsort(key, kind="stable")                         # a radix sort for uint16 keys
 
 
-def _layout(scene):
-    """(point order, point id of each point (P,), observation rows by image then point id, each
-    image's first row in that order (N+1,), point2D index of each observation (M,)) shared by the
-    writer and :func:`to_pycolmap`."""
+_KERNEL = None
+
+
+def _kernel():
+    global _KERNEL
+    if _KERNEL is None:
+        from chunk_adapters.core.compiled import import_compiled
+
+        _KERNEL = import_compiled("vggt_align.export.colmap_numba", "numpy lays out the COLMAP model") or False
+    return _KERNEL or None
+
+
+def layout(scene):
+    """How the points and observations go into the files:
+
+    * ``order`` (P,): the points in id order (id = position + 1, points grouped by track length);
+    * ``starts`` (N+1,): image i's observations are ``starts[i]:starts[i+1]`` of
+    * ``img_x``, ``img_y``, ``img_pid`` (M,): each image's points2D, by point id;
+    * ``el_img``, ``el_idx`` (M,) uint32: the tracks one after another in id order (image id,
+      point2D index).
+    """
     pts = scene.points
-    start = pts.track_start
+    start = np.asarray(pts.track_start, dtype=np.int64)
     order = _point_order(start)
-    pid = np.empty(len(order), dtype=np.int64)
-    pid[order] = np.arange(1, len(order) + 1)
-    lengths = np.diff(start)
-    # the observations in point-id order: the points' tracks one after another in `order`
-    L = lengths[order]
-    by_id = np.repeat(start[order] - np.concatenate([[0], np.cumsum(L)[:-1]]), L) + np.arange(int(L.sum()))
-    frames = pts.obs_frame[by_id]
-    key = frames.astype(np.uint16) if len(scene.names) < 1 << 16 else frames
-    by_frame = by_id[np.argsort(key, kind="stable")]             # image order, then point id (radix sort)
-    frame_sorted = pts.obs_frame[by_frame]
-    starts = np.searchsorted(frame_sorted, np.arange(len(scene.names) + 1))
-    idx2d = np.empty(len(by_frame), dtype=np.int64)
-    idx2d[by_frame] = np.arange(len(by_frame)) - starts[frame_sorted]
-    obs_point = np.repeat(np.arange(len(lengths)), lengths)
-    return order, pid, obs_point, by_frame, starts, idx2d
+    frame = np.asarray(pts.obs_frame, dtype=np.int64)
+    starts = np.zeros(len(scene.names) + 1, dtype=np.int64)
+    np.cumsum(np.bincount(frame, minlength=len(scene.names)), out=starts[1:])
+    kern = _kernel()
+    if kern is not None:
+        img_x, img_y, img_pid, el_img, el_idx = kern.layout(start, order.astype(np.int64), frame,
+                                                            np.ascontiguousarray(pts.obs_xy, dtype=np.float64), starts)
+    else:
+        L = np.diff(start)[order]
+        by_id = np.repeat(start[order] - np.concatenate([[0], np.cumsum(L)[:-1]]), L) + np.arange(int(L.sum()))
+        f = frame[by_id]
+        key = f.astype(np.uint16) if len(scene.names) < 1 << 16 else f
+        rank = np.argsort(key, kind="stable")                    # image order, then point id (radix sort)
+        by_frame = by_id[rank]
+        img_x, img_y = pts.obs_xy[by_frame, 0].astype(np.float64), pts.obs_xy[by_frame, 1].astype(np.float64)
+        img_pid = np.repeat(np.arange(1, len(order) + 1), L)[rank]
+        pos = np.empty(len(by_id), dtype=np.int64)
+        pos[rank] = np.arange(len(by_id))
+        el_img = (f + 1).astype(np.uint32)
+        el_idx = (pos - starts[f]).astype(np.uint32)
+    return {"order": order, "starts": starts, "img_x": img_x, "img_y": img_y, "img_pid": img_pid, "el_img": el_img,
+            "el_idx": el_idx}
 
 
 def _write(path: Path, *blocks) -> int:
@@ -113,12 +139,11 @@ def write_binary(folder: str | os.PathLike, scene) -> dict:
     sizes["frames.bin"] = _write(folder / "frames.bin", np.uint64(n_img).tobytes(), fr)
 
     pts = scene.points
-    order, pid, obs_point, by_frame, starts, idx2d = _layout(scene)
+    lay = layout(scene)
+    order, starts = lay["order"], lay["starts"]
     head_dt = np.dtype([("id", "<u4"), ("q", "<f8", 4), ("t", "<f8", 3), ("cam", "<u4")])
-    p2_dt = np.dtype([("x", "<f8"), ("y", "<f8"), ("p", "<i8")])
-    p2 = np.zeros(len(by_frame), p2_dt)
-    p2["x"], p2["y"] = pts.obs_xy[by_frame, 0], pts.obs_xy[by_frame, 1]
-    p2["p"] = pid[obs_point[by_frame]]
+    p2 = np.empty(len(lay["img_x"]), np.dtype([("x", "<f8"), ("y", "<f8"), ("p", "<i8")]))
+    p2["x"], p2["y"], p2["p"] = lay["img_x"], lay["img_y"], lay["img_pid"]
     blocks = [np.uint64(n_img).tobytes()]
     for i, name in enumerate(scene.names):
         h = np.zeros(1, head_dt)
@@ -126,29 +151,29 @@ def write_binary(folder: str | os.PathLike, scene) -> dict:
         blocks += [h, name.encode("utf-8") + b"\0", np.uint64(starts[i + 1] - starts[i]).tobytes(),
                    p2[starts[i]:starts[i + 1]]]
     sizes["images.bin"] = _write(folder / "images.bin", *blocks)
+    del p2, blocks
 
-    lengths = np.diff(pts.track_start)
-    el_dt = np.dtype([("img", "<u4"), ("idx", "<u4")])
+    lengths = np.diff(pts.track_start)[order]
+    el = np.empty(len(lay["el_img"]), np.dtype([("img", "<u4"), ("idx", "<u4")]))
+    el["img"], el["idx"] = lay["el_img"], lay["el_idx"]
     blocks = [np.uint64(len(order)).tobytes()]
-    sorted_len = lengths[order]
-    bounds = np.flatnonzero(np.diff(sorted_len)) + 1
-    for grp in np.split(np.arange(len(order)), bounds):
-        if grp.size == 0:
+    bounds = np.concatenate([[0], np.flatnonzero(np.diff(lengths)) + 1, [len(order)]])
+    e0 = 0
+    for a, b in zip(bounds[:-1], bounds[1:]):                     # the points of one track length at a time
+        if b == a:
             continue
-        L = int(sorted_len[grp[0]])
-        rec_dt = np.dtype([("id", "<u8"), ("xyz", "<f8", 3), ("rgb", "u1", 3), ("err", "<f8"), ("n", "<u8"),
-                           ("el", el_dt, (L,))])
-        rec = np.zeros(grp.size, rec_dt)
-        members = order[grp]
-        rec["id"] = grp + 1
+        L = int(lengths[a])
+        rec = np.zeros(b - a, np.dtype([("id", "<u8"), ("xyz", "<f8", 3), ("rgb", "u1", 3), ("err", "<f8"),
+                                        ("n", "<u8"), ("el", el.dtype, (L,))]))
+        members = order[a:b]
+        rec["id"] = np.arange(a + 1, b + 1)
         rec["xyz"] = pts.xyz[members]
         rec["rgb"] = pts.rgb[members]
         rec["err"] = pts.error[members]
         rec["n"] = L
         if L:
-            rows = pts.track_start[members][:, None] + np.arange(L)[None, :]
-            rec["el"]["img"] = pts.obs_frame[rows] + 1
-            rec["el"]["idx"] = idx2d[rows]
+            rec["el"] = el[e0:e0 + (b - a) * L].reshape(b - a, L)
+        e0 += (b - a) * L
         blocks.append(rec)
     sizes["points3D.bin"] = _write(folder / "points3D.bin", *blocks)
     return sizes
@@ -163,25 +188,28 @@ def to_pycolmap(scene):
         rec.add_camera_with_trivial_rig(pycolmap.Camera(model="PINHOLE", width=int(cam.width), height=int(cam.height),
                                                         params=list(cam.params), camera_id=i + 1))
     pts = scene.points
-    order, pid, obs_point, by_frame, starts, idx2d = _layout(scene)
+    lay = layout(scene)
+    starts = lay["starts"]
     q, t = quaternions(scene.cam_to_world)
     for i, name in enumerate(scene.names):
-        rows = by_frame[starts[i]:starts[i + 1]]
-        p2 = pycolmap.Point2DList([pycolmap.Point2D(pts.obs_xy[r]) for r in rows])
+        a, b = starts[i], starts[i + 1]
+        p2 = pycolmap.Point2DList([pycolmap.Point2D(np.array([x, y])) for x, y in zip(lay["img_x"][a:b],
+                                                                                      lay["img_y"][a:b])])
         image = pycolmap.Image(name=name, points2D=p2, camera_id=int(scene.camera_of[i]) + 1, image_id=i + 1)
         pose = pycolmap.Rigid3d(pycolmap.Rotation3d(np.r_[q[i, 1:], q[i, :1]]), t[i])
         rec.add_image_with_trivial_frame(image, pose)
-    for p in order:
-        a, b = pts.track_start[p], pts.track_start[p + 1]
+    e = 0
+    for rank, p in enumerate(lay["order"]):
         track = pycolmap.Track()
-        for r in range(a, b):
-            track.add_element(int(pts.obs_frame[r]) + 1, int(idx2d[r]))
+        for _ in range(int(pts.track_start[p + 1] - pts.track_start[p])):
+            track.add_element(int(lay["el_img"][e]), int(lay["el_idx"][e]))
+            e += 1
         point = pycolmap.Point3D()
         point.xyz = pts.xyz[p]
         point.color = pts.rgb[p]
         point.error = float(pts.error[p])
         point.track = track
-        rec.add_point3D_with_id(int(pid[p]), point)
+        rec.add_point3D_with_id(rank + 1, point)
     return rec
 
 

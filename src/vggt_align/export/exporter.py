@@ -27,9 +27,9 @@ from pathlib import Path
 
 import numpy as np
 
+import vggt_align.export.colmap as colmap_io
 from chunk_adapters.io.atomic import atomic_write_json
 from vggt_align.dense.host_rules import point_rule
-from vggt_align.export import colmap as colmap_io
 from vggt_align.export.glb import GLB_FILE, build_scene, write_glb
 from vggt_align.export.images import (cached_name, check_order, copy_images, host_image_files, image_sizes,
                                       pixel_maps, write_png)

@@ -147,44 +147,75 @@ def _kernels():
     return _KERNELS or None
 
 
-def visibility(points: np.ndarray, src: np.ndarray, cam_to_world: np.ndarray, K: np.ndarray, maps: np.ndarray,
-               pixel_centre: tuple[float, float], tol: float) -> np.ndarray:
-    """(n,F) bool: point i lands inside frame g's image, in front of it, on a pixel whose own
-    point is at a depth within ``tol`` (relative) of point i's; False at the point's own frame.
+def _rot_apply(T: np.ndarray, P: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(x, y, z) of (n,3) points in the camera of the (4,4) camera-to-world ``T``, summed in the
+    compiled kernel's order: ``(r0j dx + r1j dy) + r2j dz``."""
+    dx, dy, dz = P[:, 0] - T[0, 3], P[:, 1] - T[1, 3], P[:, 2] - T[2, 3]
+    return tuple((T[0, j] * dx + T[1, j] * dy) + T[2, j] * dz for j in range(3))
 
-    :param points: (n,3) float64 points, the chunk's frame; ``src`` (n,) their own local frame.
-    :param cam_to_world: (F,4,4) the chunk's cameras; ``K`` (F,3,3) their intrinsics (no skew),
-        prediction pixels, pixel (0,0)'s centre at ``pixel_centre``.
-    :param maps: (F,H,W,3) the chunk's point maps.
-    """
-    P = np.ascontiguousarray(points, dtype=np.float64)
-    src = np.ascontiguousarray(src, dtype=np.int64)
-    T = np.ascontiguousarray(cam_to_world, dtype=np.float64)
-    K = np.ascontiguousarray(K, dtype=np.float64)
-    kern = _kernels()
-    if kern is not None:
-        return kern.visibility(P, src, T, K, maps, float(pixel_centre[0]), float(pixel_centre[1]), float(tol))
-    F, H, W = maps.shape[:3]
-    out = np.zeros((P.shape[0], F), dtype=bool)
+
+def _find_tracks_numpy(P, Q, src, src_xy, c2w, K, maps, pc, tol, e2w, Ke, sizes):
+    """The numpy path of :func:`find_tracks`, frame by frame (the same numbers)."""
+    n, F = P.shape[0], maps.shape[0]
+    H, W = maps.shape[1:3]
+    seen = np.zeros((n, F), dtype=bool)
+    xy_all = {}
     for g in range(F):
-        R, c = T[g, :3, :3], T[g, :3, 3]
-        dx, dy, dz = P[:, 0] - c[0], P[:, 1] - c[1], P[:, 2] - c[2]
-        z = (R[0, 2] * dx + R[1, 2] * dy) + R[2, 2] * dz
+        x, y, z = _rot_apply(c2w[g], P)
         with np.errstate(invalid="ignore", divide="ignore"):
-            ok = (z > 0.0) & (src != g)
-            i = np.flatnonzero(ok)
-            zi = z[i]
-            x = (R[0, 0] * dx[i] + R[1, 0] * dy[i]) + R[2, 0] * dz[i]
-            y = (R[0, 1] * dx[i] + R[1, 1] * dy[i]) + R[2, 1] * dz[i]
-            col = np.rint((K[g, 0, 0] * (x / zi) + K[g, 0, 2]) - pixel_centre[0])
-            row = np.rint((K[g, 1, 1] * (y / zi) + K[g, 1, 2]) - pixel_centre[1])
+            i = np.flatnonzero((z > 0.0) & (src != g))
+            col = np.rint((K[g, 0, 0] * (x[i] / z[i]) + K[g, 0, 2]) - pc[0])
+            row = np.rint((K[g, 1, 1] * (y[i] / z[i]) + K[g, 1, 2]) - pc[1])
             inside = (col >= 0.0) & (col < W) & (row >= 0.0) & (row < H)
-        i, zi = i[inside], zi[inside]
-        seen = np.asarray(maps[g][row[inside].astype(np.int64), col[inside].astype(np.int64)], dtype=np.float64)
-        zm = (R[0, 2] * (seen[:, 0] - c[0]) + R[1, 2] * (seen[:, 1] - c[1])) + R[2, 2] * (seen[:, 2] - c[2])
+        i, zi = i[inside], z[i][inside]
+        seen_pts = np.asarray(maps[g][row[inside].astype(np.int64), col[inside].astype(np.int64)], dtype=np.float64)
+        zm = _rot_apply(c2w[g], seen_pts)[2]
         with np.errstate(invalid="ignore"):
-            out[i, g] = np.abs(zi - zm) <= tol * zi
-    return out
+            i = i[np.abs(zi - zm) <= tol * zi]
+        qx, qy, qz = _rot_apply(e2w[g], Q[i])
+        with np.errstate(invalid="ignore", divide="ignore"):
+            u = Ke[g, 0, 0] * (qx / qz) + Ke[g, 0, 2]
+            v = Ke[g, 1, 1] * (qy / qz) + Ke[g, 1, 2]
+            ok = (qz > 0.0) & (u >= 0.0) & (u < sizes[g, 0]) & (v >= 0.0) & (v < sizes[g, 1])
+        seen[i[ok], g] = True
+        xy_all[g] = (i[ok], np.stack([u[ok], v[ok]], axis=1))
+    seen[np.arange(n), src] = True
+    pos = np.cumsum(seen.reshape(-1), dtype=np.int64).reshape(n, F) - 1
+    xy = np.empty((int(seen.sum()), 2))
+    xy[pos[np.arange(n), src]] = src_xy
+    for g, (i, v) in xy_all.items():
+        xy[pos[i, g]] = v
+    return np.count_nonzero(seen, axis=1), np.nonzero(seen)[1].astype(np.int32), xy
+
+
+def find_tracks(points: np.ndarray, points_run: np.ndarray, src: np.ndarray, src_xy: np.ndarray,
+                cam_to_world: np.ndarray, K: np.ndarray, maps: np.ndarray, pixel_centre: tuple[float, float],
+                tol: float, export_poses: np.ndarray, K_export: np.ndarray, sizes: np.ndarray):
+    """Every point's observations in the frames of its chunk (module docstring).
+
+    :param points: (n,3) float64 points, the chunk's frame; ``points_run`` the same in the run's frame.
+    :param src: (n,) each point's own local frame; ``src_xy`` (n,2) its pixel's centre, original pixels.
+    :param cam_to_world: (F,4,4) the chunk's cameras; ``K`` (F,3,3) their intrinsics (no skew),
+        prediction pixels, pixel (0,0)'s centre at ``pixel_centre``; ``maps`` (F,H,W,3) the chunk's
+        point maps; ``tol`` the relative depth tolerance.
+    :param export_poses: (F,4,4) the exported cameras of the chunk's frames (run frame); ``K_export``
+        (F,3,3) and ``sizes`` (F,2) their intrinsics and image sizes (original pixels).
+    :return: ((n,) observations per point, (M,) int32 local frame of each, (M,2) xy), point by point,
+        frames in order; the own frame always observes, at ``src_xy``.
+    """
+    f64 = lambda a: np.ascontiguousarray(a, dtype=np.float64)  # noqa: E731
+    args = (f64(points), f64(points_run), np.ascontiguousarray(src, dtype=np.int64), f64(src_xy), f64(cam_to_world),
+            f64(K), maps)
+    rest = (f64(export_poses), f64(K_export), f64(sizes))
+    kern = _kernels()
+    if kern is None:
+        return _find_tracks_numpy(*args, tuple(map(float, pixel_centre)), float(tol), *rest)
+    from chunk_adapters.core.two_cores import halves, threads
+
+    n = args[0].shape[0]
+    parts = halves(lambda lo, hi: kern.find_tracks(*args, float(pixel_centre[0]), float(pixel_centre[1]), float(tol),
+                                                   *rest, lo, hi), n, split=threads() > 1 and n > 4096)
+    return tuple(np.concatenate([p[j] for p in parts]) for j in range(3))
 
 
 def _select(chunk: ChunkPrediction, own: np.ndarray, quotas: np.ndarray, threshold, seed: int) -> np.ndarray:
@@ -242,30 +273,11 @@ def chunk_points(chunk: ChunkPrediction, k: int, own: np.ndarray, transform, pos
     for j in np.unique(src_local):
         sel = src_local == j
         src_xy[sel] = to_original(int(frames[j]), np.stack([cols[sel] + 0.5, rows[sel] + 0.5], axis=1))
-    seen = visibility(pts_chunk, src_local, chunk.cam_to_world, K_host, chunk.world_points, pixel_centre,
-                      float(config.depth_tolerance))
-    found = []
-    for g in range(F):
-        idx = np.flatnonzero(seen[:, g])
-        if idx.size == 0:
-            continue
-        fg = int(frames[g])
-        xy, zg = project(xyz[idx], poses[fg], K_export[fg])
-        w, h = sizes[fg]
-        inside = (zg > 0) & (xy[:, 0] >= 0) & (xy[:, 0] < w) & (xy[:, 1] >= 0) & (xy[:, 1] < h)
-        seen[idx[~inside], g] = False
-        found.append((g, idx[inside], xy[inside]))
-    seen[np.arange(n), src_local] = True
-    # observations in (point, frame) order: the set entries of `seen`, row by row
-    pos = np.cumsum(seen.reshape(-1), dtype=np.int64).reshape(n, F) - 1
-    counts = np.count_nonzero(seen, axis=1)
-    xy = np.empty((int(counts.sum()), 2))
-    xy[pos[np.arange(n), src_local]] = src_xy
-    for g, idx, v in found:
-        xy[pos[idx, g]] = v
-    p, f_local = np.nonzero(seen)
-    f = frames[f_local]
-    del seen, pos
+    counts, g_local, xy = find_tracks(pts_chunk, xyz, src_local, src_xy, chunk.cam_to_world, K_host,
+                                      chunk.world_points, pixel_centre, float(config.depth_tolerance),
+                                      poses[frames], K_export[frames], sizes[frames])
+    p = np.repeat(np.arange(n), counts)
+    f = frames[g_local]
     # the source observation's reprojection error with the exported camera (the others are projections)
     err = np.zeros(n)
     for fr in np.unique(src_frame):

@@ -215,17 +215,41 @@ def _transforms(chunks: ChunkRun, poses: np.ndarray, owner: np.ndarray, poses_pa
             raise RunFolderError(f"{poses_path} does not come from the chunk cache {chunks.folder}: chunk {k}'s cached "
                                  f"cameras map onto frames {a}..{b - 1} of it with a residual of {err:.2e} of the "
                                  f"chunk's extent (limit {POSE_MATCH_TOL:g}); another run's poses or cache?")
-    for k in notes:                                     # a standing car: the scale of a neighbour
-        ref = next((out[j] for j in (k - 1, k + 1) if 0 <= j < len(out) and j not in notes), None)
-        if ref is not None:
-            a, b = chunks.windows[k]
-            own = np.flatnonzero(owner[a:b] == k)
-            c2w, _ = _chunk_poses(chunks, k)
-            T = out[k]
-            t = poses[a + own, :3, 3].mean(axis=0) - ref.s * T.R @ c2w[own, :3, 3].mean(axis=0)
-            out[k] = Sim3(ref.s, T.R, t)
-        log.warning("chunk %d's cameras do not move: its scale is taken from a neighbouring chunk", k)
+    for k in notes:                                     # a standing car: the scale from a neighbour's points
+        j = next((j for j in (k - 1, k + 1) if 0 <= j < len(out) and j not in notes), None)
+        if j is None:
+            log.warning("chunk %d's cameras do not move and neither do its neighbours': its scale stays 1", k)
+            continue
+        ratio = _depth_ratio(chunks, j, k)
+        a, b = chunks.windows[k]
+        own = np.flatnonzero(owner[a:b] == k)
+        c2w, _ = _chunk_poses(chunks, k)
+        T = out[k]
+        s = out[j].s * ratio
+        out[k] = Sim3(s, T.R, poses[a + own, :3, 3].mean(axis=0) - s * T.R @ c2w[own, :3, 3].mean(axis=0))
+        log.warning("chunk %d's cameras do not move: its scale comes from chunk %d's and the depths of their shared "
+                    "frames (ratio %.4f)", k, j, ratio)
     return out
+
+
+def _depth_ratio(chunks: ChunkRun, j: int, k: int) -> float:
+    """Chunk-j units per chunk-k unit: the median over the shared frames' pixels (finite in both,
+    positive) of the ratio of their depths in the two chunks."""
+    (aj, bj), (ak, bk) = chunks.windows[j], chunks.windows[k]
+    shared = range(max(aj, ak), min(bj, bk))
+    ratios = []
+    for name, a, frames in ((j, aj, shared), (k, ak, shared)):
+        ch = ChunkPrediction.from_vggt_long(chunks.storage[f"chunk_{name}"], validate=False)
+        z = []
+        for f in frames:
+            T = np.asarray(ch.cam_to_world[f - a], dtype=np.float64)
+            P = np.asarray(ch.world_points[f - a], dtype=np.float64).reshape(-1, 3)[::7]
+            z.append((P - T[:3, 3]) @ T[:3, 2])
+        ratios.append(np.concatenate(z))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        r = ratios[0] / ratios[1]
+        r = r[np.isfinite(r) & (ratios[0] > 0) & (ratios[1] > 0)]
+    return float(np.median(r)) if r.size else 1.0
 
 
 def _pixel_centre(chunk: ChunkPrediction, K: np.ndarray, max_pixels: int = 20000) -> tuple[float, float]:
