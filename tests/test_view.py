@@ -59,7 +59,7 @@ def test_view_runs_are_in_the_ground_truths_frame_with_their_numbers(two_runs, s
     # the points lie along the drive (GT frame): each is within 30 m of a true camera centre
     d = np.linalg.norm(sgia.points.xyz[::50, None, :] - gt[None, ::5, :3, 3], axis=2).min(axis=1)
     assert np.percentile(d, 99) < 30
-    assert len(sgia.thumbnails) == 12 and sgia.thumbnails[0].dtype == np.uint8
+    assert sorted(sgia.thumbnails) == list(range(60)) and sgia.thumbnails[0].dtype == np.uint8   # one per frustum
 
 
 def test_the_viewer_builds_its_scene(two_runs):

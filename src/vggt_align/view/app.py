@@ -9,7 +9,8 @@
   truth in black when given.
 * **Seams**: a marker between neighbouring chunks, green to red by the seam's median distance
   (realign's ``diagnostics.json``).
-* **Numbers**: each run's ATE and the selected chunk's scale ratio, ATE and seam distance.
+* **Numbers**: each run's ATE and the selected chunk's scale ratio, ATE, seam distance and own
+  scale (run units per chunk unit).
 
 The data are computed by :mod:`vggt_align.view.data`; this module only draws them.
 """
@@ -24,7 +25,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from vggt_align.export.glb import chunk_colours, frustum_depth
-from vggt_align.view.data import GT_COLOUR, RUN_COLOURS, ViewRun, visible_points
+from vggt_align.view.data import GT_COLOUR, RUN_COLOURS, ViewRun, frame_step, visible_points
 
 log = logging.getLogger(__name__)
 
@@ -54,7 +55,8 @@ class ViewerApp:
     """The viewer of ``runs`` (the first one's points) and the ground truth ``gt`` (reference frame).
 
     :param budget: the most points shown at once (a GUI number changes it).
-    :param frustum_every: a frustum for every n-th frame (None: about 300 in all).
+    :param frustum_every: a frustum for every n-th frame (None: :func:`~vggt_align.view.data.frame_step`, at most
+        300 in all, where the thumbnails are).
     """
 
     def __init__(self, runs: Sequence[ViewRun], gt: np.ndarray | None = None, host: str = "127.0.0.1",
@@ -70,7 +72,7 @@ class ViewerApp:
         self.port = self.server.get_port()
         main = self.runs[0]
         n = len(main.centres)
-        self.frustum_every = frustum_every or max(1, int(np.ceil(n / 300)))
+        self.frustum_every = frustum_every or frame_step(n)
         steps = np.linalg.norm(np.diff(main.centres, axis=0), axis=1)
         self.scale = frustum_depth(main.centres)
         self.point_size = max(float(np.median(steps)) * 0.05 if steps.size else 0.01, 1e-4)
@@ -170,19 +172,19 @@ class ViewerApp:
         client.camera.up_direction = -T[:3, 1]
 
     def _numbers_text(self, k: int | None) -> str:
-        lines = ["| run | ATE | chunk scale ratio | chunk ATE | seam |", "|---|---|---|---|---|"]
+        lines = ["| run | ATE | chunk scale ratio | chunk ATE | seam | chunk scale |", "|---|---|---|---|---|---|"]
         for run in self.runs:
             unit = run.unit
             ate = "n/a" if run.ate is None else f"{run.ate:.3f} {unit}"
             if k is None or k >= run.n_chunks:
-                lines.append(f"| {run.label} | {ate} | | | |")
+                lines.append(f"| {run.label} | {ate} | | | | |")
                 continue
             num = run.numbers[k]
             ratio = "n/a" if num.scale_ratio is None else f"{num.scale_ratio:.4f}"
             cate = "n/a" if num.ate is None else f"{num.ate:.3f} {unit}"
             seam = run.seams[k][1] if k < len(run.seams) else None
             lines.append(f"| {run.label} | {ate} | {ratio} | {cate} | "
-                         f"{'n/a' if seam is None else f'{seam:.3f} {unit}'} |")
+                         f"{'n/a' if seam is None else f'{seam:.3f} {unit}'} | {num.chunk_scale:.4g} |")
         return "\n".join(lines)
 
     def stop(self) -> None:

@@ -31,7 +31,16 @@ from vggt_align.export.scene import export_intrinsics
 
 log = logging.getLogger(__name__)
 
-__all__ = ["ViewRun", "PointPool", "ChunkNumbers", "load_view_runs", "visible_points", "RUN_COLOURS"]
+__all__ = ["ViewRun", "PointPool", "ChunkNumbers", "load_view_runs", "visible_points", "frame_step", "RUN_COLOURS"]
+
+#: the most camera frustums (and thumbnails) drawn
+MAX_FRUSTUMS = 300
+
+
+def frame_step(n_frames: int) -> int:
+    """Every how many frames a frustum (with its thumbnail) is drawn: at most :data:`MAX_FRUSTUMS`."""
+    return max(1, -(-int(n_frames) // MAX_FRUSTUMS))
+
 
 #: trajectory colours of the runs (first: the run whose points are shown) and of the ground truth
 RUN_COLOURS = [(230, 80, 40), (40, 120, 230), (40, 170, 90), (170, 60, 200), (200, 170, 30)]
@@ -190,12 +199,13 @@ def _view_run(run: RunFolder, label: str, to_ref: Sim3, gt: np.ndarray | None, p
 
 
 def load_view_runs(folders: Sequence[str | os.PathLike], gt: str | os.PathLike | np.ndarray | None = None,
-                   labels: Sequence[str] | None = None, pool: int = 4_000_000, thumb_every: int = 5,
+                   labels: Sequence[str] | None = None, pool: int = 4_000_000, thumb_every: int | None = None,
                    thumb_width: int = 160, seed: int = 0) -> tuple[list[ViewRun], np.ndarray | None]:
     """The runs to show (points of the first one) and the ground-truth poses (reference frame) or None.
 
     :param gt: ground-truth poses (a pose file or (N,4,4)), camera-to-world.
     :param pool: the most points kept for the viewer (its sliders choose among them).
+    :param thumb_every: a thumbnail every n-th frame (default :func:`frame_step`, where frustums are drawn).
     :raises RunFolderError: a run folder that cannot be read; ValueError: runs of different lengths.
     """
     from chunk_adapters.io.pose_io import read_poses
@@ -215,7 +225,8 @@ def load_view_runs(folders: Sequence[str | os.PathLike], gt: str | os.PathLike |
                 raise ValueError(f"{folder} has {len(c)} frames, but {'--gt' if G is not None else folders[0]} has "
                                  f"{len(ref_centres)}")
             to_ref = Sim3.identity() if ref_centres is None else evaluation.align_trajectory(ref_centres, c)
-            out.append(_view_run(run, labels[i], to_ref, G, pool, thumb_every, thumb_width, seed, with_points=i == 0))
+            step = thumb_every or frame_step(run.n_frames)
+            out.append(_view_run(run, labels[i], to_ref, G, pool, step, thumb_width, seed, with_points=i == 0))
             if ref_centres is None:
                 ref_centres = c
         finally:
