@@ -41,3 +41,16 @@ def test_export_prints_what_it_wrote(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "colmap: 40 images (1 camera)" in out and "unit: m" in out and str(sim.run / "colmap") in out
     assert (sim.run / "colmap" / "sparse" / "0" / "points3D.bin").is_file()
+
+
+def test_the_cli_choices_are_the_enums():
+    """The CLI spells the formats and rules once more (to start without importing the exporter): the same."""
+    from vggt_align.export import ExportFormat
+    from vggt_align.export.preprocess import HOST_RULES, PreprocessRule
+
+    ap = cli.build_parser()
+    sub = next(a for a in ap._actions if a.dest == "command").choices["export"]
+    opts = {a.dest: a for a in sub._actions}
+    assert list(opts["to"].choices) == [f.value for f in ExportFormat]
+    assert list(opts["preprocess"].choices) == [r.value for r in PreprocessRule]
+    assert set(HOST_RULES) == set(opts["host"].choices)
