@@ -154,8 +154,10 @@ def test_the_export_is_deterministic_and_numba_free_paths_agree(small_run, tmp_p
     monkeypatch.setenv("VGGT_ALIGN_NO_NUMBA", "1")
     import vggt_align.export.points as points
 
-    monkeypatch.setattr(points, "_KERNELS", None)
-    monkeypatch.setattr(colmap_io, "_KERNEL", None)
+    from vggt_align.export.compiled import LazyKernels
+
+    monkeypatch.setattr(points, "_kernels", LazyKernels(points._kernels.module, "numpy"))
+    monkeypatch.setattr(colmap_io, "_kernel", LazyKernels(colmap_io._kernel.module, "numpy"))
     b = export_run(small_run.run, "colmap", out=tmp_path / "b", config=cfg)
     for name in colmap_io.COLMAP_FILES:
         assert filecmp.cmp(a.out_dir / "sparse/0" / name, b.out_dir / "sparse/0" / name, shallow=False), name

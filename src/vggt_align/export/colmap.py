@@ -23,6 +23,8 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from vggt_align.export.compiled import LazyKernels
+
 __all__ = ["write_binary", "write_text", "to_pycolmap", "layout", "quaternions", "COLMAP_FILES", "PINHOLE_MODEL_ID"]
 
 #: COLMAP's model id of PINHOLE (fx, fy, cx, cy)
@@ -50,16 +52,7 @@ def _point_order(track_start: np.ndarray) -> np.ndarray:
     return np.argsort(key, kind="stable")                         # a radix sort for uint16 keys
 
 
-_KERNEL = None
-
-
-def _kernel():
-    global _KERNEL
-    if _KERNEL is None:
-        from chunk_adapters.core.compiled import import_compiled
-
-        _KERNEL = import_compiled("vggt_align.export.colmap_numba", "numpy lays out the COLMAP model") or False
-    return _KERNEL or None
+_kernel = LazyKernels("vggt_align.export.colmap_numba", "numpy lays out the COLMAP model")
 
 
 def layout(scene):

@@ -31,6 +31,7 @@ import numpy as np
 
 from chunk_adapters.core.prediction import ChunkPrediction
 from vggt_align.dense.host_rules import confidence_threshold, confident_pixels, host_colours
+from vggt_align.export.compiled import LazyKernels
 
 log = logging.getLogger(__name__)
 
@@ -135,16 +136,7 @@ def project(points: np.ndarray, cam_to_world: np.ndarray, K: np.ndarray) -> tupl
     return uv, z
 
 
-_KERNELS = None
-
-
-def _kernels():
-    global _KERNELS
-    if _KERNELS is None:
-        from chunk_adapters.core.compiled import import_compiled
-
-        _KERNELS = import_compiled("vggt_align.export.tracks_numba", "the numpy path finds the tracks") or False
-    return _KERNELS or None
+_kernels = LazyKernels("vggt_align.export.tracks_numba", "the numpy path finds the tracks")
 
 
 def _rot_apply(T: np.ndarray, P: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
