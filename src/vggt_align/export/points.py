@@ -19,6 +19,10 @@ original image size.  The point's own pixel is observed at that pixel's centre. 
 in fewer than ``min_track_length`` frames are left out (COLMAP's tools and gsplat's depth loss
 read tracks; a one-image track constrains nothing).
 
+The tracks are found in one compiled pass per chunk where numba is installed (two threads,
+:mod:`vggt_align.export.tracks_numba`), else frame by frame with numpy: the same observations at
+the same coordinates, bit for bit (``VGGT_ALIGN_NO_NUMBA=1`` takes the numpy path).
+
 Shapes: P points, M observations; observations grouped by point, in frame order.
 """
 
