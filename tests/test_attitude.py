@@ -121,115 +121,178 @@ def test_vertical_error_of_a_hand_built_case():
     assert "vertical rmse" in evaluation.format_metrics(res)
 
 
-# ----------------------------------------------------------------------------- the solve
-def _synthetic_chain(n: int, rng: np.random.Generator, bias_deg=(0.15, -0.1), step_std_deg=0.05,
-                     normal_noise=1e-3):
-    """(host pair rotations, chunk normals, true world attitude errors) of a chain with yaw turns."""
-    yaw = np.concatenate([[0.0], np.cumsum(rng.normal(0.0, 0.2, n - 1))])
-    truth = [Rotation.from_rotvec([0.0, y, 0.0]).as_matrix() for y in yaw]
-    err = [np.eye(3)]
-    for k in range(1, n):
-        local = np.radians([bias_deg[0] + rng.normal(0, step_std_deg), 0.0, bias_deg[1] + rng.normal(0, step_std_deg)])
-        err.append(Rotation.from_rotvec(truth[k - 1] @ local).as_matrix() @ err[-1])
-    est = [err[k] @ truth[k] for k in range(n)]
-    pairs = [est[i].T @ est[i + 1] for i in range(n - 1)]
-    normals = [truth[k].T @ np.array([0.0, -1.0, 0.0]) + rng.normal(0.0, normal_noise, 3) for k in range(n)]
-    return pairs, normals, err
+# ----------------------------------------------------------------------------- the chunk's own turn
+def _turning_chunk(turn_deg: float, F: int = 60, step: float = 0.8, height: float = 1.65, offset_deg: float = 0.0,
+                   noise: float = 0.0, seed: int = 0, grade: float = 0.0):
+    """One chunk (chunk frame = its first camera's; KITTI axes, y down) on a road of constant
+    ``grade`` whose frames turn in pitch linearly by ``turn_deg`` over the chunk: frame j's
+    pose and its road rotated together about the origin.  Returns (road normals (F,3) up,
+    camera centres (F,3), camera x axes (F,3), height, true pitch per frame in radians)."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(F) * step
+    climb = Rotation.from_rotvec([math.atan(grade), 0.0, 0.0]).as_matrix()
+    c0 = (climb @ np.stack([np.zeros(F), np.zeros(F), t], 1).T).T
+    up0 = climb @ np.array([0.0, -1.0, 0.0])
+    up0 = Rotation.from_rotvec([math.radians(offset_deg), 0, 0]).as_matrix() @ up0   # road tilted against the path
+    phi = np.radians(turn_deg) * np.arange(F) / (F - 1)
+    R = Rotation.from_rotvec(np.stack([phi, np.zeros(F), np.zeros(F)], 1)).as_matrix()
+    c = np.einsum("fij,fj->fi", R, c0) + noise * rng.standard_normal((F, 3))
+    m = np.einsum("fij,j->fi", R, up0)
+    x = np.einsum("fij,j->fi", R, np.array([1.0, 0.0, 0.0]))
+    return m, c, x, height, phi
 
 
-def test_solve_recovers_known_pitch_and_roll_and_ignores_outlier_normals():
+def _profile(m, c, x, g, **kw):
+    from sgia_plugin.geometry.tilt_profile import pitch_profile
+
+    a = AttitudeSettings()
+    args = dict(neighbours=a.profile_neighbours, reach=a.profile_reach, knot_frames=a.profile_knot_frames,
+                min_path=a.min_path_heights, prior_deg=a.profile_prior_deg)
+    args.update(kw)
+    return pitch_profile(m, np.ones(len(c), bool), c, x, g, **args)
+
+
+@pytest.mark.parametrize("grade", [0.0, 0.06])
+def test_a_chunks_turn_is_measured_from_its_path_over_its_own_road(grade):
+    """A chunk that turns 0.6 deg in pitch from its first to its last frame: the mean of its last
+    30 frames against its first 30 is about 0.3 deg; on a steady 6 % climb too (a slope is not
+    a turn); a chunk that does not turn measures about 0, whatever the grade."""
+    for turn in (0.6, 0.0):
+        m, c, x, g, phi = _turning_chunk(turn, noise=0.005, grade=grade, seed=3)
+        prof = _profile(m, c, x, g)
+        value, se = prof.change(30, 30, offset=0.0)
+        truth = phi[30:].mean() - phi[:30].mean()
+        assert 0 < se < math.radians(0.05)
+        assert abs(value - truth) < 4 * se + math.radians(0.01), (turn, math.degrees(value), math.degrees(truth))
+
+
+def test_a_constant_road_against_path_tilt_is_pooled_and_taken_out():
+    """Every frame's road 0.4 deg off its path (a model whose points sit a little off its poses):
+    read at the run's pooled tilt, a chunk that does not turn measures no turn."""
+    from sgia_plugin.geometry.tilt_profile import pooled_offset
+
+    profs = [_profile(*_turning_chunk(0.0, noise=0.005, offset_deg=0.4, seed=s)[:4]) for s in range(8)]
+    a, var = pooled_offset(profs)
+    assert abs(math.degrees(a)) == pytest.approx(0.4, abs=0.05) and var > 0
+    for p in profs:
+        value, se = p.change(30, 30, offset=a)
+        assert abs(value) < 4 * se + math.radians(0.01)
+        biased, _ = p.change(30, 30, offset=0.0)                       # without the pooled tilt: a false turn
+        assert abs(biased) > 3 * abs(value)
+
+
+def test_no_profile_without_a_lever():
+    m, c, x, g, _ = _turning_chunk(0.5, step=0.01)                   # a car standing still
+    assert _profile(m, c, x, g) is None
+    m, c, x, g, _ = _turning_chunk(0.5)
+    assert _profile(m, c, x, g, min_path=1e6) is None
+
+
+# ----------------------------------------------------------------------------- the solve over the chunks
+def test_solve_corrects_nothing_when_the_chunks_do_not_turn():
     rng = np.random.default_rng(0)
-    pairs, normals, err = _synthetic_chain(40, rng)
-    for bad, deg in ((7, 10.0), (25, 8.0)):                             # two wrong ground planes
-        normals[bad] = Rotation.from_rotvec([math.radians(deg), 0, 0]).as_matrix() @ normals[bad]
-    # a loose bias prior (this chain's road is level: every change of the normal is drift)
-    sol = solve_attitude(pairs, normals, [1.0] * 40, AttitudeSettings(enabled=True, bias_prior_deg=1.0))
-    before = max(_angle_deg(e) for e in err)
-    after = [_angle_deg(sol.corrections[k] @ err[k]) for k in range(40)]
-    assert before > 5.0
-    assert max(after) < 1.0                                            # 6.5 deg of drift -> < 1 deg left
-    # the defaults' tight bias prior (real grades look like a bias over short stretches) still removes most
-    default = solve_attitude(pairs, normals, [1.0] * 40, AttitudeSettings(enabled=True))
-    assert max(_angle_deg(default.corrections[k] @ err[k]) for k in range(40)) < 0.5 * before
-    assert sol.ground_weights[7] < 0.05 and sol.ground_weights[25] < 0.05
-    assert np.median(sol.ground_weights[np.isfinite(sol.ground_weights)]) > 0.5
-    assert sol.bias_deg == pytest.approx([0.15, -0.1], abs=0.05)
+    se = np.radians(rng.uniform(0.03, 0.1, 80))
+    turns = [(float(rng.normal(0.0, s)), float(s)) for s in se]
+    sol = solve_attitude(turns, AttitudeSettings(enabled=True))
+    assert sol.p_value > 0.01 and sol.mu_applied == 0.0
+    assert np.degrees(np.abs(sol.corrections)).max() < 0.03          # measurement noise is shrunk away
+    assert abs(np.degrees(np.sum(sol.corrections))) < 0.3
 
 
-def test_a_steady_climb_is_grade_not_drift():
-    """A constant grade in every chunk's own axes, with the heading turning: nothing to correct."""
-    rng = np.random.default_rng(4)
-    n, grade = 36, math.radians(1.7)
-    yaw = np.concatenate([[0.0], np.cumsum(rng.normal(0.0, 0.3, n - 1))])
-    W = [Rotation.from_rotvec([0.0, y, 0.0]).as_matrix() @ Rotation.from_rotvec([-grade, 0.0, 0.0]).as_matrix()
-         for y in yaw]
-    W = [W[0].T @ w for w in W]                                        # world = chunk 0's frame
-    pairs = [W[i].T @ W[i + 1] for i in range(n - 1)]
-    normals = [np.array([0.0, -1.0, 0.0])] * n                         # the camera is pitched with the road
-    sol = solve_attitude(pairs, normals, [1.0] * n, AttitudeSettings(enabled=True))
-    assert np.abs(sol.errors_deg).max() < 0.05
-    assert np.allclose(np.abs(sol.grade_deg[:, 0]), 1.7, atol=0.05) and np.abs(sol.grade_deg[:, 1]).max() < 0.05
-
-
-def test_apply_keeps_the_pivots_and_corrects_the_chain():
+def test_solve_recovers_a_systematic_turn_and_leaves_out_a_wrong_chunk():
     rng = np.random.default_rng(1)
-    pairs, normals, err = _synthetic_chain(12, rng)
-    T = [Sim3(0.9, R, rng.normal(0, 1, 3)) for R in pairs]
+    se = np.radians(rng.uniform(0.03, 0.1, 40))
+    true = math.radians(0.15) + rng.normal(0.0, math.radians(0.05), 40)
+    turns = [(float(t + rng.normal(0.0, s)), float(s)) for t, s in zip(true, se)]
+    turns[7] = (math.radians(5.0), math.radians(0.05))                # a chunk whose road was not the road
+    sol = solve_attitude(turns, AttitudeSettings(enabled=True))
+    assert sol.p_value < 1e-10 and not sol.used[7] and sol.n_used == 39
+    assert math.degrees(sol.mu) == pytest.approx(0.15, abs=0.03)
+    assert math.degrees(sol.tau) == pytest.approx(0.05, abs=0.04)
+    err_before = np.abs(np.cumsum(true))
+    err_after = np.abs(np.cumsum(true - sol.corrections))
+    assert err_after.max() < 0.15 * err_before.max()
+    assert math.degrees(sol.corrections[7]) == pytest.approx(math.degrees(sol.mu_applied))
+    assert sol.chunk_records()[7]["used"] is False and sol.summary()["n_used"] == 39
+
+
+def test_solve_needs_enough_measured_chunks():
+    with pytest.raises(ValueError, match="min_chunks"):
+        solve_attitude([None, (0.01, 0.001), (0.02, 0.001), None], AttitudeSettings())
+    sol = solve_attitude([(0.0, 0.001)] * 4 + [None], AttitudeSettings())
+    assert sol.n_measured == 4 and np.all(sol.corrections == 0.0)
+
+
+def test_apply_keeps_the_pivots_and_turns_each_pair_about_its_pitch_axis():
+    rng = np.random.default_rng(1)
+    T = [Sim3(0.9, Rotation.from_rotvec(rng.normal(0, 0.2, 3)).as_matrix(), rng.normal(0, 1, 3)) for _ in range(6)]
     pivots = [rng.normal(0, 5, 3) for _ in T]
-    sol = solve_attitude([t.R for t in T], normals, [1.0] * 12, AttitudeSettings(enabled=True, bias_prior_deg=1.0))
-    out = apply_attitude(T, sol.corrections, pivots)
-    for a, b, p in zip(T, out, pivots):
+    axes = [np.array([1.0, 0.0, 0.0])] * 6
+    c = np.radians([0.3, -0.2, 0.0, 0.1, 0.5, 0.2, 0.0])
+    out = apply_attitude(T, c, axes, pivots)
+    for k, (a, b, p) in enumerate(zip(T, out, pivots)):
         assert np.allclose(a.apply(p[None])[0], b.apply(p[None])[0], atol=1e-9)   # the pivot's image is kept
         assert b.s == a.s
-    Rc, Rc_new = np.eye(3), np.eye(3)
-    for k, (a, b) in enumerate(zip(T, out), start=1):
-        Rc, Rc_new = Rc @ a.R, Rc_new @ b.R
-        assert np.allclose(Rc_new, sol.corrections[k] @ Rc, atol=1e-9)
+        turn = Rotation.from_matrix(b.R @ a.R.T).as_rotvec()
+        assert np.allclose(turn, [-c[k], 0.0, 0.0], atol=1e-12)
+    assert out[2] is T[2]                                              # no correction: the same transform
 
 
-def test_solve_rejects_bad_input():
-    with pytest.raises(ValueError, match="usable ground normal"):
-        solve_attitude([np.eye(3)], [None, np.array([0, -1.0, 0])], [1, 1], AttitudeSettings())
-    with pytest.raises(ValueError, match="normals and confidences"):
-        solve_attitude([np.eye(3)], [None], [1], AttitudeSettings())
+class _Inv:
+    ok, conf_g, normal = True, 1.0, None
+
+    def __init__(self, profile):
+        self.tilt_profile = profile
 
 
 def test_failures_degrade_to_the_scale_solve_with_a_warning(caplog):
-    rng = np.random.default_rng(2)
-    pairs, normals, _ = _synthetic_chain(6, rng)
-    T = [Sim3(1.0, R, np.zeros(3)) for R in pairs]
-
-    class Inv:
-        ok, conf_g = True, 1.0
-
-        def __init__(self, n):
-            self.normal = n
+    profs = [_profile(*_turning_chunk(1.0, noise=0.002, seed=s)[:4]) for s in range(6)]
+    T = [Sim3(1.0, np.eye(3), np.zeros(3))] * 5
 
     def no_pivot(i):
         raise ValueError("no pivot here")
 
     with caplog.at_level(logging.WARNING, logger="sgia_plugin.attitude_mode"):
-        out, diag, sol = correct_attitude(T, [Inv(n) for n in normals], no_pivot, AttitudeSettings(enabled=True))
+        out, diag, sol = correct_attitude(T, [_Inv(p) for p in profs], no_pivot, lambda i: 30,
+                                          AttitudeSettings(enabled=True))
     assert out == T and sol is None and diag["status"] == "fallback" and "no pivot here" in diag["reason"]
     assert "keeping the scale solve's rotations" in caplog.text
     tiny = AttitudeSettings(enabled=True, max_correction_deg=1e-6)
-    out, diag, _ = correct_attitude(T, [Inv(n) for n in normals], lambda i: np.zeros(3), tiny)
+    out, diag, _ = correct_attitude(T, [_Inv(p) for p in profs], lambda i: np.zeros(3), lambda i: 30, tiny)
     assert out == T and "max_correction_deg" in diag["reason"]
+    # auto: the same chunks turn (0.5 deg each), so it is on; chunks that do not turn: off, unchanged
+    out, diag, _ = correct_attitude(T, [_Inv(p) for p in profs], lambda i: np.zeros(3), lambda i: 30,
+                                    AttitudeSettings())
+    assert diag["chosen"] == "on" and diag["evidence"]["p_value"] < 1e-3
+    assert all(not np.allclose(a.R, b.R) for a, b in zip(out, T))
+    still = [_profile(*_turning_chunk(0.0, noise=0.002, seed=s)[:4]) for s in range(6)]
+    out, diag, _ = correct_attitude(T, [_Inv(p) for p in still], lambda i: np.zeros(3), lambda i: 30,
+                                    AttitudeSettings())
+    assert diag["chosen"] == "off" and diag["status"] == "measured" and all(a is b for a, b in zip(out, T))
+    assert "no evidence" in diag["reason"]
 
 
 # ----------------------------------------------------------------------------- config
 def test_config_attitude_settings():
-    assert SGIAConfig().attitude == AttitudeSettings() and not SGIAConfig().attitude.enabled
+    assert SGIAConfig().attitude == AttitudeSettings() and SGIAConfig().attitude.enabled == "auto"
+    assert SGIAConfig().loop_lock == "auto"
     c = SGIAConfig(attitude={"enabled": True})
-    assert isinstance(c.attitude, AttitudeSettings) and c.attitude.enabled
-    assert c.with_(attitude={"loss": "huber"}).attitude == AttitudeSettings(enabled=True, loss="huber")
+    assert isinstance(c.attitude, AttitudeSettings) and c.attitude.enabled is True
+    assert SGIAConfig(attitude=False).attitude.enabled is False and SGIAConfig(attitude="auto").attitude.measures
+    assert c.with_(attitude={"auto_p": 0.01}).attitude == AttitudeSettings(enabled=True, auto_p=0.01)
+    assert c.with_(attitude=False).attitude.enabled is False
     assert json.loads(json.dumps(c.to_dict()))["attitude"]["enabled"] is True
     with pytest.raises(TypeError, match="unknown field"):
         SGIAConfig(attitude={"enable": True})
-    with pytest.raises(ValueError, match="grade_step_deg"):
-        SGIAConfig(attitude={"grade_step_deg": 0})
+    with pytest.raises(ValueError, match="profile_reach"):
+        SGIAConfig(attitude={"profile_reach": 0})
+    with pytest.raises(ValueError, match="enabled"):
+        SGIAConfig(attitude={"enabled": "yes"})
+    with pytest.raises(ValueError, match="loop_lock"):
+        SGIAConfig(loop_lock="sometimes")
     with pytest.raises(ValueError, match="mode='global'"):
         SGIAConfig(mode="sequential", attitude={"enabled": True})
+    assert SGIAConfig(mode="sequential").attitude.enabled == "auto"   # auto outside global mode: off
 
 
 # ----------------------------------------------------------------------------- through the hooks
@@ -246,32 +309,61 @@ def drift_chunks(tmp_path_factory):
     return d
 
 
-def test_realign_attitude_through_the_hooks(drift_chunks, tmp_path):
+@pytest.fixture(scope="module")
+def still_chunks(tmp_path_factory):
+    d = tmp_path_factory.mktemp("att_still") / "chunks"
+    assert main(["-q", "simulate", "--out", str(d), *SIM_ARGS]) == 0
+    return d
+
+
+def _realign_runs(chunks, tmp_path, flags):
     from chunk_adapters.io.pose_io import read_poses
 
     runs = {}
-    for name, extra in (("global", []), ("attitude", ["--attitude"]), ("off", [])):
+    for name, extra in flags.items():
         out = tmp_path / name
-        assert main(["-q", "realign", str(drift_chunks), "--overlap", "15", "--out", str(out), "--sgia", *extra]) == 0
+        assert main(["-q", "realign", str(chunks), "--overlap", "15", "--out", str(out), "--sgia", *extra]) == 0
         runs[name] = (read_poses(out / "camera_poses.txt"), json.loads((out / "diagnostics.json").read_text()))
-    att = runs["attitude"][1]["sgia_global"]["attitude"]
-    assert att["status"] == "solved" and att["summary"]["n_normals"] >= 10
-    assert "attitude" not in runs["global"][1]["sgia_global"]
-    assert np.array_equal(runs["global"][0], runs["off"][0])            # attitude off: bit-identical
+    return runs
+
+
+def test_realign_attitude_through_the_hooks(drift_chunks, tmp_path, capsys):
+    from chunk_adapters.io.pose_io import read_poses
+
+    runs = _realign_runs(drift_chunks, tmp_path, {"auto": [], "on": ["--attitude"], "off": ["--no-attitude"]})
+    auto, on = runs["auto"][1]["sgia_global"]["attitude"], runs["on"][1]["sgia_global"]["attitude"]
+    assert on["status"] == "solved" and on["chosen"] == "on" and on["setting"] is True
+    assert auto["setting"] == "auto" and auto["chosen"] == "on" and auto["evidence"]["p_value"] < 1e-3
+    assert "auto: on" in auto["reason"] and on["evidence"]["n_measured"] >= 10
+    # the bend is 0.8 deg per chunk of 30 frames: 0.41 deg between its halves
+    assert auto["evidence"]["mu_deg"] == pytest.approx(0.8 * 15 / 29, abs=0.1)
+    assert np.array_equal(runs["auto"][0], runs["on"][0])
+    assert "attitude" not in runs["off"][1]["sgia_global"]
     gt = read_poses(drift_chunks / "gt_poses_kitti.txt")
-    v = {k: evaluation.evaluate_trajectory(gt, runs[k][0]) for k in ("global", "attitude")}
-    assert v["attitude"]["vertical_rmse"] < 0.9 * v["global"]["vertical_rmse"]
-    assert v["attitude"]["ate_rmse"] < v["global"]["ate_rmse"]
+    v = {k: evaluation.evaluate_trajectory(gt, runs[k][0]) for k in ("off", "auto")}
+    assert v["auto"]["vertical_rmse"] < 0.7 * v["off"]["vertical_rmse"]
+    assert v["auto"]["ate_rmse"] < v["off"]["ate_rmse"]
+    assert "attitude: on (auto: on" in capsys.readouterr().out          # the choice is printed
     assert main(["realign", str(drift_chunks), "--overlap", "15", "--out", str(tmp_path / "x"), "--attitude"]) == 2
+    assert main(["realign", str(drift_chunks), "--overlap", "15", "--out", str(tmp_path / "x2"), "--no-attitude"]) == 2
     assert main(["realign", str(drift_chunks), "--overlap", "15", "--out", str(tmp_path / "y"), "--sgia",
                  "--sgia-mode", "sequential", "--attitude"]) == 2
+
+
+def test_auto_attitude_changes_nothing_without_drift(still_chunks, tmp_path):
+    runs = _realign_runs(still_chunks, tmp_path, {"auto": [], "off": ["--no-attitude"]})
+    auto = runs["auto"][1]["sgia_global"]["attitude"]
+    assert auto["chosen"] == "off" and auto["status"] == "measured" and auto["evidence"]["p_value"] >= 1e-3
+    assert "no evidence" in auto["reason"]
+    assert np.array_equal(runs["auto"][0], runs["off"][0])             # bit-identical to no attitude at all
 
 
 def test_attitude_failure_in_the_hook_keeps_the_scale_solve(drift_chunks, tmp_path, monkeypatch, caplog):
     import sgia_plugin.attitude_mode as mode
     from vggt_align.realign import realign
 
-    base = realign(drift_chunks, tmp_path / "g", overlap=15, sgia=True, progress_every=10 ** 9)
+    base = realign(drift_chunks, tmp_path / "g", overlap=15, sgia=True, progress_every=10 ** 9,
+                   sgia_options={"attitude": False})
 
     def broken(*a, **k):
         raise FloatingPointError("solver exploded")
@@ -299,7 +391,7 @@ def test_real_host_mimic_gets_the_attitude_through_install(tmp_path, kitti07_gt)
         pitch_bend_deg=1.0, roll_bend_deg=-0.6)))
     img = hm.make_image_dir(tmp_path / "images", n)
     written, diags = {}, {}
-    for name, opts in (("global", {}), ("attitude", {"attitude": {"enabled": True}}), ("again", {})):
+    for name, opts in (("global", {"attitude": False}), ("attitude", {}), ("again", {"attitude": False})):
         p = hm.VGGT_Long(str(img), str(tmp_path / name), hm.vggt_long_config(sim, chunk, overlap, [], "disk"))
         sgia = sgia_plugin.install(p, **opts)
         p.run()

@@ -238,12 +238,18 @@ def test_realign_loops_reuses_the_cached_loop_chunks(tmp_path, kitti07_gt):
     import json
     diag = json.loads((tmp_path / "looped" / "diagnostics.json").read_text())
     assert len(diag["loops"]) == len(p.loop_sim3_list) and all("s_host" in r for r in diag["loops"])
-    assert diag["loop_graph"]["optimizer"] == "host" and looped.loop_graph == diag["loop_graph"]   # loop_lock off
+    assert looped.loop_graph == diag["loop_graph"]
+    # the default loop_lock='auto': sequential mode, every pair SGIA's, no scale check: held
+    assert diag["sgia_loop_lock"]["setting"] == "auto" and diag["sgia_loop_lock"]["chosen"] == "scale"
+    assert diag["loop_graph"]["optimizer"] == "locked" and "auto" in diag["loop_graph"]["reason"]
+    unlocked = realign(chunk_dir, tmp_path / "unlocked", sgia=True,
+                       sgia_options={"mode": "sequential", "loop_lock": False}, host_options={"loops": str(loops_file)})
+    assert unlocked.loop_graph["optimizer"] == "host"
     locked = realign(chunk_dir, tmp_path / "locked", sgia=True, sgia_options={"mode": "sequential", "loop_lock": True},
                      host_options={"loops": str(loops_file)})
     assert locked.loop_graph["optimizer"] == "locked" and locked.loop_graph["by"] == "sgia"   # every pair SGIA's
     assert locked.loop_graph["loop_translation_after"] < locked.loop_graph["loop_translation_before"]
-    assert np.max(np.abs(locked.poses[:, :3, 3] - looped.poses[:, :3, 3])) > 1e-6      # another graph ran
+    assert np.max(np.abs(locked.poses[:, :3, 3] - unlocked.poses[:, :3, 3])) > 1e-6    # another graph ran
     assert diag["host_options"]["loops"] == str(loops_file) and json.loads(
         (tmp_path / "plain" / "diagnostics.json").read_text())["loops"] == []
     # the CLI flag, and the errors

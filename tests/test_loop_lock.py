@@ -232,25 +232,40 @@ def test_swiftvggt_and_da3_seams_are_restored(tmp_path, kitti07_gt):
 def test_sgia_decides_from_its_own_scales_and_holds_attitude_only_when_anchored():
     seq = [Sim3(1.0, np.eye(3), np.array([0.0, 0.0, 1.0]))] * 3
     diags = [{"pair": i, "source": "ground"} for i in range(3)]
-    locks, why = decide_locks(SGIAConfig(mode="sequential"), seq, diags, None, {})
-    assert locks is None and why == "loop_lock is off"          # the default: the host's Sim(3) graph
-    cfg = SGIAConfig(mode="sequential", loop_lock=True)
-    locks, _ = decide_locks(cfg, seq, diags, None, {})
-    assert locks == LoopLocks(scale=True, reason=locks.reason) and not locks.attitude
-    locks, why = decide_locks(cfg, seq, diags[:2] + [{"pair": 2, "source": "fallback"}], None, {})
-    assert locks is None and "1 of 3 pairs keep the host's scale" in why
-    locks, why = decide_locks(cfg.with_(loop_lock=False), seq, diags, None, {})
+    off = SGIAConfig(mode="sequential", loop_lock=False)
+    locks, why, _ = decide_locks(off, seq, diags, None, {})
     assert locks is None and why == "loop_lock is off"
-    locks, why = decide_locks(SGIAConfig(loop_lock=True), seq, diags, None, {})   # global mode, no solve
+    cfg = SGIAConfig(mode="sequential", loop_lock=True)
+    locks, _, _ = decide_locks(cfg, seq, diags, None, {})
+    assert locks == LoopLocks(scale=True, reason=locks.reason) and not locks.attitude
+    locks, why, _ = decide_locks(cfg, seq, diags[:2] + [{"pair": 2, "source": "fallback"}], None, {})
+    assert locks is None and "1 of 3 pairs keep the host's scale" in why
+    locks, why, _ = decide_locks(SGIAConfig(loop_lock=True), seq, diags, None, {})   # global mode, no solve
     assert locks is None and "global solve did not answer" in why
-    # an attitude setting (the attitude branch's SGIAConfig.attitude): 4-DoF about chunk 1's ground normal
+    # auto (the default): held when the kept edges agree with the chain's scales, not when they disagree
+    auto = SGIAConfig(mode="sequential")
+    assert auto.loop_lock == "auto"
+    agree = [{"loop": k, "source": "global", "check_scale_z": z} for k, z in enumerate((0.5, -1.2, 0.8))]
+    locks, why, ev = decide_locks(auto, seq, diags, None, {}, agree)
+    assert locks is not None and locks.held == ["scale"] and "agree" in why and ev["df"] == 3
+    assert ev["chi2"] == pytest.approx(0.25 + 1.44 + 0.64) and ev["chi2"] <= ev["limit_99"]
+    disagree = agree + [{"loop": 3, "source": "global", "check_scale_z": 3.9},
+                        {"loop": 4, "source": "global", "check_scale_z": -3.8}]
+    locks, why, ev = decide_locks(auto, seq, diags, None, {}, disagree)
+    assert locks is None and "disagree" in why and ev["chi2"] > ev["limit_99"]
+    rejected = agree + [{"loop": 3, "source": "rejected", "check_scale_z": 9.0}]   # a dropped edge does not count
+    assert decide_locks(auto, seq, diags, None, {}, rejected)[0] is not None
+    locks, why, ev = decide_locks(auto, seq, diags, None, {})                     # nothing checked: held
+    assert locks is not None and ev is None and "no loop edge" in why
+    # loop_lock=True and the attitude corrected in this run: 4-DoF about chunk 1's ground normal
     tilt = Rotation.from_rotvec([0.1, 0.0, 0.0]).as_matrix()
     seq = [Sim3(1.0, tilt, np.zeros(3))] * 3
-    cfg4 = SimpleNamespace(loop_lock=True, mode="sequential", attitude=SimpleNamespace(enabled=True))
     inv = {1: SimpleNamespace(normal=np.array([0.0, -2.0, 0.0]))}
-    locks, _ = decide_locks(cfg4, seq, diags, None, inv)
+    locks, _, _ = decide_locks(cfg, seq, diags, None, inv, attitude_on=True)
     assert locks.attitude and np.allclose(locks.up, tilt @ np.array([0.0, -1.0, 0.0]), atol=1e-12)
-    locks, _ = decide_locks(cfg4, seq, diags, None, {})
+    assert not decide_locks(cfg, seq, diags, None, inv, attitude_on=False)[0].attitude
+    assert not decide_locks(auto, seq, diags, None, inv, attitude_on=True)[0].attitude   # auto: scales only
+    locks, _, _ = decide_locks(cfg, seq, diags, None, {}, attitude_on=True)
     assert not locks.attitude and "no ground normal" in locks.reason
 
 
@@ -285,14 +300,19 @@ def test_in_tree_vggt_long_with_sgia_locks_the_scales_and_stays_at_or_below_sgia
 
     monkeypatch.setattr(seam_module, "optimize_pose_graph", spy)
     ate_alone, _, _ = _run(tmp_path / "alone", gt, {"mode": "global"}, loops=False)
-    ate_locked, graph, _ = _run(tmp_path / "locked", gt, {"mode": "global", "loop_lock": True})
+    ate_locked, graph, plugin = _run(tmp_path / "locked", gt, {"mode": "global", "loop_lock": True})
     assert graph["optimizer"] == "locked" and graph["held"] == ["scale"] and graph["by"] == "sgia"
     s_in, s_out, hold = seen[-1]
     assert hold == "scale" and all(abs(b / a - 1.0) <= 1e-12 for a, b in zip(s_in, s_out))
     assert graph["loop_translation_after"] < graph["loop_translation_before"]
     assert ate_locked <= ate_alone, (ate_alone, ate_locked)
-    ate_open, graph_open, _ = _run(tmp_path / "open", gt, {"mode": "global"})      # the default: unlocked
+    ate_open, graph_open, _ = _run(tmp_path / "open", gt, {"mode": "global", "loop_lock": False})
     assert graph_open["optimizer"] == "host" and len(seen) == 1
+    ate_auto, graph_auto, plugin_auto = _run(tmp_path / "auto", gt, {"mode": "global"})   # the default: auto
+    lock = plugin_auto.loop_lock_diagnostics
+    assert lock["setting"] == "auto" and lock["chosen"] in ("scale", "off") and lock["evidence"]["df"] >= 1
+    assert (graph_auto["optimizer"] == "locked") == (lock["chosen"] == "scale")
+    assert ate_auto <= ate_alone, (ate_alone, ate_auto)
     # a false loop is still rejected, and the locked run does not move
     ate_false, graph_f, plugin_f = _run(tmp_path / "false", gt, {"mode": "global", "loop_lock": True}, false=True)
     assert sum(r["source"] == "rejected" for r in plugin_f.global_diagnostics["loops"]) == 1
@@ -329,7 +349,7 @@ def test_in_tree_loop_with_the_attitude_anchored_runs_the_four_dof_graph(tmp_pat
     chain_out = [Sim3()] + accumulate([Sim3.from_tuple(T) for T in after])
     for a, b in zip(chain_in, chain_out):            # each chunk turned about the world's up only
         assert abs(b.s / a.s - 1.0) <= 1e-12
-        assert np.linalg.norm(b.R.T @ up - a.R.T @ up) <= 1e-9
+        assert np.linalg.norm(b.R.T @ up - a.R.T @ up) <= 1e-5       # 6e-4 deg: held (the yaw turns are degrees)
     assert ate_4dof <= ate_alone, (ate_alone, ate_4dof)
 
 

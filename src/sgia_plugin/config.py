@@ -127,11 +127,13 @@ class SGIAConfig:
             level) to the global and online solves.
         online_window: chunks per window solve in ``mode = 'online'``.
 
-    Attitude (pitch and roll anchoring, ``mode = 'global'`` only)
-        attitude: an :class:`~sgia_plugin.solve.attitude_settings.AttitudeSettings` (or a
-            mapping of its fields, ``attitude={"enabled": True}``): with ``enabled`` the global
-            answer also corrects every chunk's pitch and roll from the ground normals and the
-            host's seam rotations (docs/sgia.md, "Attitude anchoring").  Off by default.
+    Attitude (pitch anchoring, ``mode = 'global'`` only)
+        attitude: an :class:`~sgia_plugin.solve.attitude_settings.AttitudeSettings`, a mapping
+            of its fields (``attitude={"enabled": True}``) or a bare choice (``attitude=True``,
+            ``False``, ``'auto'``): the global answer also takes out the pitch each chunk turns
+            by inside itself, measured from its cameras' path over its own road (docs/sgia.md,
+            "Attitude anchoring").  'auto' (default): only when the run's own evidence says
+            the chunks turn; True: always; False: never.
 
     Loop closure (``post_loop_alignment`` and the loop edges of ``post_sequential_alignment``)
         loop_edges: answer the hosts' loop edges (True); False leaves them to the host.
@@ -139,14 +141,20 @@ class SGIAConfig:
             SGIA-fixed chain by more than the bounds below; a rejected edge is dropped from
             the host's pose graph (``REJECT_LOOP``).
         loop_lock: once SGIA has fixed the chunk scales (every pair answered, or the global
-            solve ran), the host's loop pose graph runs with the scales held (SE(3); 4-DoF, roll
-            and pitch held too, when ``attitude.enabled``) instead of its Sim(3) graph, which
-            re-opens them (hook ``loop_optimizer_locks``).  Off by default: on the loop benchmark
-            it helps the one-loop sequence but costs on sequences with many loops, where the
-            Sim(3) graph still corrects scale (benchmarks/results/loop_closure.md).
+            solve ran), the host's loop pose graph runs with the scales held (SE(3)) instead of
+            its Sim(3) graph, which re-opens them (hook ``loop_optimizer_locks``).  'auto'
+            (default): hold them when the run's loop edges agree with SGIA's chain in scale
+            (the edges' scale residuals within their uncertainty, a chi-square test), keep
+            the host's graph when they disagree (the loops see a scale error the chain has);
+            True: always hold; False: never (docs/sgia.md, "Loop closure").
         loop_max_rotation_deg: largest rotation between a loop edge and the chain.
         loop_max_translation_ratio: largest distance between the pivot mapped by the loop
             edge and by the chain, as a fraction of the path length between the two chunks.
+        loop_check_z: in the global solve, a loop edge whose scale or tilt (roll and pitch)
+            differs from the chain's by more than this many standard deviations is dropped
+            (the standard deviations from this run: the host pairs' and loops' noise levels,
+            the chunks' measured pitch turns); needs ``loop_gate``.
+        loop_tilt_floor_deg: the smallest tilt standard deviation of that check (degrees).
 
     SE(3) runs (the host's fit has unit scale: VGGT-Long ``using_sim3: False`` as for MapAnything,
     DA3-Streaming ``align_method: 'se3'``; the adapter says so in ``PairRecord.host_fit``)
@@ -220,14 +228,16 @@ class SGIAConfig:
     solve: GlobalSettings = field(default_factory=GlobalSettings)
     global_use_width: bool = False
     online_window: int = 20
-    # attitude (pitch / roll) anchoring, off by default
+    # attitude (pitch) anchoring: 'auto' by default (on where the run's evidence says the chunks turn)
     attitude: AttitudeSettings = field(default_factory=AttitudeSettings)
     # loop closure
     loop_edges: bool = True
     loop_gate: bool = True
-    loop_lock: bool = False
+    loop_lock: bool | str = "auto"
     loop_max_rotation_deg: float = 10.0
     loop_max_translation_ratio: float = 0.05
+    loop_check_z: float = 4.0
+    loop_tilt_floor_deg: float = 0.5
     # SE(3) runs
     se3_runs: str = "correct"
     # metric
@@ -241,12 +251,7 @@ class SGIAConfig:
             object.__setattr__(self, "solve", GlobalSettings.from_mapping(self.solve, owner="SGIAConfig.solve"))
         if not isinstance(self.solve, GlobalSettings):
             raise TypeError(f"SGIAConfig.solve={self.solve!r}: must be a GlobalSettings or a mapping of its fields")
-        if isinstance(self.attitude, Mapping):
-            object.__setattr__(self, "attitude", AttitudeSettings.from_mapping(self.attitude,
-                                                                               owner="SGIAConfig.attitude"))
-        if not isinstance(self.attitude, AttitudeSettings):
-            raise TypeError(f"SGIAConfig.attitude={self.attitude!r}: must be an AttitudeSettings or a mapping of its "
-                            f"fields")
+        object.__setattr__(self, "attitude", AttitudeSettings.coerce(self.attitude, owner="SGIAConfig.attitude"))
         check = field_checker(self, "SGIAConfig")
         check(is_number(self.rho) and 0.0 < self.rho <= 1.0, "rho", "in (0, 1]")
         check(is_number(self.tau) and 0.0 <= self.tau < 100.0, "tau", "in [0, 100)")
@@ -306,17 +311,21 @@ class SGIAConfig:
         check(self.max_host_deviation is None or (is_number(self.max_host_deviation) and self.max_host_deviation > 0),
               "max_host_deviation", "None or > 0")
         check(self.mode in ("sequential", "global", "online"), "mode", "'sequential', 'global' or 'online'")
-        if self.attitude.enabled and self.mode != "global":
+        if self.attitude.enabled is True and self.mode != "global":
             raise ValueError(f"SGIAConfig.attitude: attitude anchoring runs in the global solve; it needs "
                              f"mode='global', got mode={self.mode!r}")
         check(self.se3_runs in ("correct", "report"), "se3_runs", "'correct' or 'report'")
         check(isinstance(self.global_use_width, bool), "global_use_width", "True or False")
-        for name in ("loop_edges", "loop_gate", "loop_lock"):
+        for name in ("loop_edges", "loop_gate"):
             check(isinstance(getattr(self, name), bool), name, "True or False")
+        check(self.loop_lock is True or self.loop_lock is False or self.loop_lock == "auto", "loop_lock",
+              "True, False or 'auto'")
         check(is_number(self.loop_max_rotation_deg) and 0 < self.loop_max_rotation_deg <= 180, "loop_max_rotation_deg",
               "in (0, 180]")
         check(is_number(self.loop_max_translation_ratio) and self.loop_max_translation_ratio > 0,
               "loop_max_translation_ratio", "> 0")
+        for name in ("loop_check_z", "loop_tilt_floor_deg"):
+            check(is_number(getattr(self, name)) and getattr(self, name) > 0, name, "> 0")
         check(isinstance(self.online_window, int) and not isinstance(self.online_window, bool)
               and self.online_window >= 2, "online_window", "an integer >= 2")
         check(self.camera_height is None or (is_number(self.camera_height) and self.camera_height > 0),
@@ -340,6 +349,8 @@ class SGIAConfig:
         if isinstance(overrides.get("solve"), Mapping):
             overrides["solve"] = GlobalSettings.from_mapping({**asdict(self.solve), **overrides["solve"]},
                                                              owner="SGIAConfig.solve")
+        if overrides.get("attitude") is True or overrides.get("attitude") is False or overrides.get("attitude") == "auto":
+            overrides["attitude"] = {"enabled": overrides["attitude"]}
         if isinstance(overrides.get("attitude"), Mapping):
             overrides["attitude"] = AttitudeSettings.from_mapping({**asdict(self.attitude), **overrides["attitude"]},
                                                                   owner="SGIAConfig.attitude")

@@ -22,10 +22,20 @@ from sgia_plugin.pivots import pivot_from_chunk_store
 from sgia_plugin.run_state import RunState
 from sgia_plugin.solve.chain import solve_chain
 from sgia_plugin.solve.pairwise import inject_scale
+from sgia_plugin.solve.loop_gate import EdgeUncertainty
 from sgia_plugin.solve.solution import GlobalSolution, num_or_none
 from sgia_plugin.solve.with_loops import LoopFit, solve_with_loops
 
 __all__ = ["GlobalAnswer", "GlobalMode"]
+
+
+def _up(inv: Invariants | None) -> np.ndarray | None:
+    """A chunk's ground normal (its frame, up), None without one."""
+    n = getattr(inv, "normal", None) if inv is not None and inv.ok else None
+    if n is None:
+        return None
+    n = np.asarray(n, dtype=np.float64).reshape(3)
+    return n if np.all(np.isfinite(n)) and np.linalg.norm(n) > 0.5 else None
 
 
 @dataclass(frozen=True)
@@ -81,10 +91,14 @@ class GlobalMode:
         exact = sol.status.host_chain
         pairs = host if exact else [self._pair_transform(i, T, sol, state, chunk_store) for i, T in enumerate(host)]
         attitude = None
-        if self.config.attitude.enabled:
+        if self.config.attitude.measures and not exact:
             pairs, attitude, _ = correct_attitude(pairs, invs, lambda i: self._pivot(i, state, chunk_store),
+                                                  lambda i: self._overlap(i, state, chunk_store, invs),
                                                   self.config.attitude)
-        loop_out, loop_recs = global_loop_answers(loops, fit, pairs, exact, state, chunk_store, self.config)
+            state.attitude_on = attitude.get("chosen") == "on"
+        unc = self._edge_uncertainty(sol, fit, attitude)
+        loop_out, loop_recs = global_loop_answers(loops, fit, pairs, exact, state, chunk_store, self.config, unc,
+                                                  lambda k: _up(invs[k]) if k < len(invs) else None)
         kinds = invariant_kinds(self.config.global_use_width)
         chunks = sol.chunk_records(kinds)
         for rec, inv in zip(chunks, invs):
@@ -119,6 +133,40 @@ class GlobalMode:
                 raise ValueError(f"pair {i}: no pivot (not seen by post_irls_alignment, no chunk_store)")
             pivot = state.pivots[i] = pivot_from_chunk_store(i, chunk_store, self.config.pivot)
         return pivot
+
+    def _edge_uncertainty(self, sol: GlobalSolution, fit: LoopFit | None, attitude: dict | None
+                          ) -> EdgeUncertainty | None:
+        """What a loop edge and the solved chain may disagree by in this run: in log scale the
+        loops' noise level, at least the host pairs' noise and per-step bias together (a loop
+        chunk is the same model at another time); in tilt the chunks' measured turns per seam
+        (None without the attitude measurement: no tilt check)."""
+        if fit is None:
+            return None
+        c = self.config
+        host = math.hypot(float(sol.sigma_host or 0.0), float(sol.bias or 0.0))
+        scale_sigma = max(float(fit.sigma_loop), host, 1e-6)
+        tilt = None
+        ev = (attitude or {}).get("evidence") or {}
+        if ev.get("tau_deg") is not None and ev.get("mu_deg") is not None:
+            tilt = math.radians(math.hypot(float(ev["tau_deg"]), float(ev["mu_deg"])))
+        return EdgeUncertainty(scale_sigma=scale_sigma, tilt_per_seam=tilt,
+                               tilt_floor=math.radians(c.loop_tilt_floor_deg), z_max=c.loop_check_z)
+
+    def _overlap(self, i: int, state: RunState, chunk_store: Any, invs: Sequence[Invariants | None]) -> int:
+        """The number of frames pair i's chunks share: measured this run, else the chunk
+        store's overlap, else half of chunk i+1's frames."""
+        n = state.overlaps.get(i)
+        if n is None and chunk_store is not None:
+            try:
+                n = int(chunk_store.overlap(i).num_frames)
+            except Exception:  # noqa: BLE001 - a chunk store without overlaps: half a chunk
+                n = None
+        if n is None:
+            inv = invs[i + 1] if i + 1 < len(invs) else None
+            prof = getattr(inv, "tilt_profile", None)
+            n = max(1, prof.n_frames // 2) if prof is not None else 1
+        state.overlaps[i] = int(n)
+        return int(n)
 
     def _pair_transform(self, i: int, T: Sim3, sol: GlobalSolution, state: RunState, chunk_store: Any) -> Sim3:
         """Pair i with the solved scale, the host's rotation and its pivot kept in place."""

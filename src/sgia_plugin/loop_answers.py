@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import logging
 import math
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 
@@ -18,7 +18,7 @@ from chunk_adapters.core.sim3 import Sim3
 from sgia_plugin.config import SGIAConfig
 from sgia_plugin.geometry.invariants import Invariants
 from sgia_plugin.run_state import RunState
-from sgia_plugin.solve.loop_gate import GateResult, gate_loop
+from sgia_plugin.solve.loop_gate import EdgeUncertainty, GateResult, edge_check, edge_tilt, gate_loop
 from sgia_plugin.solve.pairwise import decide_scale, inject_scale
 from sgia_plugin.solve.solution import num_or_none
 from sgia_plugin.solve.with_loops import LoopFit
@@ -76,13 +76,18 @@ class LoopEdgeAnswerer:
 
 
 def global_loop_answers(loops: Sequence[Any], fit: LoopFit | None, pairs: Sequence[Sim3], exact: bool,
-                        state: RunState, chunk_store: Any, config: SGIAConfig) -> tuple[list[Any], list[dict]]:
+                        state: RunState, chunk_store: Any, config: SGIAConfig,
+                        uncertainty: EdgeUncertainty | None = None,
+                        up: Callable[[int], np.ndarray | None] | None = None) -> tuple[list[Any], list[dict]]:
     """``(answers, records)`` of the global solve's loop edges (``LoopEdge`` s, b into a).
 
     An edge keeps the host's rotation, gets the solved scale ``exp(y_a - y_b)`` and keeps its
     pivot (measured in ``post_loop_alignment``, else chunk b's mean camera centre); it is
-    rejected when the solve down-weighted it below 0.5 or the gate fails against ``pairs``
-    (the solved chain).  With ``exact`` (the solve kept the host's chain) the host's edge is kept.
+    rejected when the solve down-weighted it below 0.5, the gate fails against ``pairs``
+    (the solved chain), or (with ``uncertainty`` and ``config.loop_gate``) its scale or its
+    tilt against chunk a's up (``up(a)``) disagrees with the chain beyond
+    ``uncertainty.z_max`` standard deviations (:func:`~sgia_plugin.solve.loop_gate.edge_check`).
+    With ``exact`` (the solve kept the host's chain) the host's edge is kept.
     """
     answers: list[Any] = []
     records: list[dict] = []
@@ -97,12 +102,31 @@ def global_loop_answers(loops: Sequence[Any], fit: LoopFit | None, pairs: Sequen
         verdict = None
         if config.loop_gate and not exact:
             verdict = _gate(fixed, pairs, e.chunk_a, e.chunk_b, pivot, config, rec)
+        disagree = None
+        if config.loop_gate and not exact and uncertainty is not None and fit is not None:
+            disagree = _check(e, fixed, fit, l, pairs, uncertainty, up, rec)
         if w < 0.5:
             answers.append(_reject(rec, f"scale overruled by the solve (weight {w:.3f})"))
         elif verdict is not None and not verdict.ok:
             answers.append(_reject(rec, verdict.reason))
+        elif disagree is not None:
+            answers.append(_reject(rec, disagree))
         else:
             rec.update(source=Decision.GLOBAL, reason=None, s_final=fixed.s)
             answers.append(fixed)
         records.append(rec)
     return answers, records
+
+
+def _check(e: Any, fixed: Sim3, fit: LoopFit, l: int, pairs: Sequence[Sim3], unc: EdgeUncertainty,
+           up: Callable[[int], np.ndarray | None] | None, rec: dict[str, Any]) -> str | None:
+    """Edge ``e``'s scale and tilt against the chain, in standard deviations (into ``rec``);
+    why it disagrees, or None."""
+    u = up(e.chunk_a) if up is not None else None
+    tilt = None
+    if u is not None and len(pairs) >= max(e.chunk_a, e.chunk_b):
+        tilt = edge_tilt(fixed, chain_between(list(pairs), e.chunk_a, e.chunk_b), u)
+    z_s, z_t, why = edge_check(float(fit.residuals[l]), float(fit.leverage[l]), tilt, e.chunk_a, e.chunk_b, unc)
+    rec.update(check_scale_z=num_or_none(z_s), check_tilt_deg=None if tilt is None else math.degrees(tilt),
+               check_tilt_z=num_or_none(z_t) if z_t is not None else None)
+    return why

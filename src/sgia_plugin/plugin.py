@@ -141,8 +141,8 @@ class SGIAPlugin:
         self.global_diagnostics: dict[str, Any] | None = None
         #: SGIA's answer to ``loop_optimizer_locks`` this run: ``{"locks", "reason"}``, None before
         self.loop_lock_diagnostics: dict[str, Any] | None = None
-        if self.config.mode in ("global", "online") or self.config.attitude.enabled:
-            preload_solver_modules(self.config.attitude.enabled)   # imported while the host aligns
+        if self.config.mode in ("global", "online"):
+            preload_solver_modules(self.config.mode == "global" and self.config.attitude.measures)
 
     # ------------------------------------------------------------------ invariants
     def invariants_for(self, chunk: Any, index: int) -> Invariants:
@@ -254,6 +254,9 @@ class SGIAPlugin:
             return None
         if np.all(np.isfinite(c2)):
             self.run_state.pivots[i] = c2
+        n = getattr(overlap, "num_frames", None)
+        if isinstance(n, (int, np.integer)) and n > 0:
+            self.run_state.overlaps[i] = int(n)
         return c2
 
     def _inject(self, host: Sim3, s: float, chunk_b: Any, overlap: Any, c2: np.ndarray | None) -> Sim3:
@@ -355,15 +358,21 @@ class SGIAPlugin:
 
     @hookimpl
     def loop_optimizer_locks(self, pipeline: Any, sequential: Any, loop_edges: Any, ledger: Any) -> Any:
-        """Hold the chunk scales in the host's loop pose graph once SGIA has fixed them (and
-        roll / pitch with ``attitude.enabled``); None keeps the host's Sim(3) graph
-        (``loop_lock`` off, or a pair whose scale SGIA did not fix).  See
+        """Hold the chunk scales in the host's loop pose graph once SGIA has fixed them (with
+        ``loop_lock='auto'`` only when the loop edges agree with them; roll and pitch too with
+        ``loop_lock=True`` and the attitude corrected); None keeps the host's Sim(3) graph
+        (``loop_lock`` off, a pair whose scale SGIA did not fix, edges that disagree).  See
         :mod:`sgia_plugin.loop_lock`; the verdict is in :attr:`loop_lock_diagnostics`."""
-        locks, why = decide_locks(self.config, sequential, self.diagnostics, self.global_solution,
-                                  self.chunk_invariants)
-        self.loop_lock_diagnostics = {"locks": None if locks is None else locks.held, "reason": why}
+        locks, why, evidence = decide_locks(self.config, sequential, self.diagnostics, self.global_solution,
+                                            self.chunk_invariants, self.loop_diagnostics, self.run_state.attitude_on)
+        self.loop_lock_diagnostics = {"setting": self.config.loop_lock,
+                                      "chosen": "off" if locks is None else "+".join(locks.held),
+                                      "locks": None if locks is None else locks.held, "reason": why,
+                                      "evidence": evidence}
         if locks is None:
             log.info("SGIA: the host's loop optimiser keeps its Sim(3) graph (%s)", why)
+        else:
+            log.info("SGIA: the loop pose graph holds %s (%s)", "+".join(locks.held), why)
         return locks
 
     def _bridge(self, host: Sim3, inv_b: Invariants, pair_index: int) -> ScaleDecision | None:

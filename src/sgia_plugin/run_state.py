@@ -19,8 +19,13 @@ class RunState:
         pivots: pair i -> (3,) its pivot, a point of chunk i+1 (``config.pivot``), for the
             global and online solves.
         loop_pivots: loop index -> (3,) the loop edge's pivot, a point of its chunk b.
+        overlaps: pair i -> the number of frames its two chunks share (the attitude solve's
+            leading and trailing frames of each chunk).
+        attitude_on: whether the global answer of this run corrected the attitude.
     """
 
     scales: dict[int, float] = field(default_factory=dict)
     pivots: dict[int, np.ndarray] = field(default_factory=dict)
     loop_pivots: dict[int, np.ndarray] = field(default_factory=dict)
+    overlaps: dict[int, int] = field(default_factory=dict)
+    attitude_on: bool = False

@@ -126,10 +126,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="cached loop chunks (default: _tmp_results_loop beside the chunk folder, else inside it)")
     lk = g.add_mutually_exclusive_group()
     lk.add_argument("--loop-lock", dest="loop_lock", action="store_true", default=None,
-                    help="with --sgia and --loops: once SGIA has fixed the chunk scales, the loop pose graph holds "
-                         "them (SE(3)) instead of the host's Sim(3) graph")
+                    help="with --sgia and --loops: once SGIA has fixed the chunk scales, the loop pose graph always "
+                         "holds them (SE(3)) instead of the host's Sim(3) graph (default: auto, held when the loop "
+                         "edges agree with SGIA's scales)")
     lk.add_argument("--no-loop-lock", dest="loop_lock", action="store_false",
-                    help="with --sgia: keep the host's Sim(3) loop pose graph (the default)")
+                    help="with --sgia: always keep the host's Sim(3) loop pose graph")
     g = p.add_argument_group("DA3-Streaming options (config['Model']; also --align-method, --se3, --irls-*)")
     g.add_argument("--align-lib", choices=("numba", "numpy", "torch", "triton"), default=None,
                    help="DA3-Streaming's align_lib (default triton; torch and triton run numba's float32 rule here, "
@@ -145,8 +146,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--alpha", type=_unit_float, default=None, help="SGIA blend weight, 1 = invariant scale only")
     p.add_argument("--camera-height", type=_positive_float, default=None,
                    help="known camera height in metres (KITTI 1.65): output in metres")
-    p.add_argument("--attitude", action="store_true",
-                   help="SGIA also anchors every chunk's pitch and roll on its ground plane (global mode; needs --sgia)")
+    at = p.add_mutually_exclusive_group()
+    at.add_argument("--attitude", dest="attitude", action="store_true", default=None,
+                    help="with --sgia (global mode): always take out the pitch each chunk turns by inside itself "
+                         "(measured from its cameras' path over its own road); default: auto, only where the run's "
+                         "evidence says the chunks turn")
+    at.add_argument("--no-attitude", dest="attitude", action="store_false",
+                    help="with --sgia: never correct the attitude")
     p.add_argument("--sgia-mode", choices=("global", "sequential", "online"), default=None,
                    help="SGIA scale rule: one robust solve over all chunks (default), the paper's pairwise "
                    "ratio, or the fixed-lag streaming solve")
@@ -328,6 +334,25 @@ def _loop_graph_text(graph: dict) -> str:
     return f"the host's Sim(3) pose graph, {n} edges"
 
 
+def _sgia_choices(diagnostics: Path) -> list[str]:
+    """SGIA's attitude and loop-lock choices of a realign run, one line each, from its
+    ``diagnostics.json`` (what was chosen and on what evidence)."""
+    import json
+
+    try:
+        d = json.loads(Path(diagnostics).read_text())
+    except (OSError, ValueError):
+        return []
+    out = []
+    att = (d.get("sgia_global") or {}).get("attitude")
+    if att:
+        out.append(f"attitude: {att.get('chosen')} ({att.get('reason')})")
+    lock = d.get("sgia_loop_lock")
+    if lock:
+        out.append(f"loop lock: {lock.get('chosen')} ({lock.get('reason')})")
+    return out
+
+
 def cmd_realign(args) -> int:
     from vggt_align.realign import realign
     from vggt_align.realign_hosts import HostOptions
@@ -337,13 +362,14 @@ def cmd_realign(args) -> int:
     if args.loop_lock is not None and not args.sgia:
         flag = "--loop-lock" if args.loop_lock else "--no-loop-lock"
         raise ValueError(f"{flag} needs --sgia (without SGIA the host's own loop optimiser always runs)")
-    if args.attitude and not args.sgia:
-        raise ValueError("--attitude needs --sgia (the attitude is anchored on SGIA's ground planes)")
+    if args.attitude is not None and not args.sgia:
+        flag = "--attitude" if args.attitude else "--no-attitude"
+        raise ValueError(f"{flag} needs --sgia (the attitude is anchored on SGIA's ground planes)")
     sgia_options = {"mode": args.sgia_mode} if args.sgia_mode else {}
     if args.loop_lock is not None:
         sgia_options["loop_lock"] = bool(args.loop_lock)
-    if args.attitude:
-        sgia_options["attitude"] = {"enabled": True}
+    if args.attitude is not None:
+        sgia_options["attitude"] = {"enabled": bool(args.attitude)}
     options = HostOptions(using_sim3=args.using_sim3, align_method=args.align_method, align_lib=args.align_lib,
                           scale_compute_method=args.scale_compute_method, irls_delta=args.irls_delta,
                           irls_max_iters=args.irls_iters, depth_diff_threshold=args.depth_diff_threshold,
@@ -368,6 +394,9 @@ def cmd_realign(args) -> int:
     graph = res.loop_graph
     if graph is not None:
         print(f"loop closure: {_loop_graph_text(graph)}")
+    if args.sgia:
+        for line in _sgia_choices(res.out_dir / "diagnostics.json"):
+            print(line)
     pcd, seams = res.dense.get("pcd"), res.dense.get("seams") or {}
     if pcd:
         print(f"point cloud: {pcd['points']} points in {', '.join(pcd['files'][-2:])} ({pcd['unit']})")

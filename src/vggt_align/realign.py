@@ -281,7 +281,7 @@ def _write_outputs(run: ChunkRun, out_dir: Path, host: str, options: HostOptions
         "se3": not options.using_sim3, "alpha": (session.sgia_options or {}).get("alpha"),
         "camera_height": camera_height, "metric_scale": metric, "seconds": seconds, "hook_stats": stats,
         "host_fallbacks": result.host_fallbacks, "sgia_global": session.sgia_global, "pairs": pairs, "loops": loops,
-        "loop_graph": result.loop_graph, **dense_info,
+        "loop_graph": result.loop_graph, "sgia_loop_lock": session.sgia_loop_lock, **dense_info,
     })
     result.dense = dense_info
     return result

@@ -202,6 +202,7 @@ class PluginSession:
     ledger: Ledger | None = None
     sgia: Any = None
     sgia_global: Any = None
+    sgia_loop_lock: Any = None
     metric_scale: float | None = None
 
     @contextlib.contextmanager
@@ -219,6 +220,7 @@ class PluginSession:
             yield self
             if self.sgia is not None:
                 self.sgia_global = getattr(self.sgia, "global_diagnostics", None)
+                self.sgia_loop_lock = getattr(self.sgia, "loop_lock_diagnostics", None)
                 if "camera_height" in self.sgia_options:
                     self.metric_scale = self.sgia.metric_scale()
         finally:

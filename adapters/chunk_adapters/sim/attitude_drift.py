@@ -1,10 +1,13 @@
-"""Pitch and roll drift of the simulated VGGT: a bend inside each chunk and a rotation error at each seam.
+"""Attitude drift of the simulated VGGT: a bend inside each chunk, a random walk frame by frame, a seam error.
 
-A real chunk model's attitude (pitch about the camera's x axis, roll about its z axis) is
-not exact: it bends slowly across a chunk's frames, and the host's overlap fit between two
-chunks carries a rotation error of its own.  Both accumulate along a chained trajectory like
-the scale error does.  :class:`AttitudeDrift` (``SimConfig.attitude_drift``) describes both;
-:func:`attitude_errors` draws one chunk's per-frame rotations.
+A real chunk model's attitude (pitch about the camera's x axis, roll about its z axis, yaw
+about its y axis) is not exact.  :class:`AttitudeDrift` (``SimConfig.attitude_drift``)
+describes four error forms, any mix of them: a bend that grows steadily across a chunk's
+frames (a systematic part per chunk), a random walk that accumulates frame by frame inside
+each chunk (pitch, roll and yaw steps of their own sizes), and a rotation error of the
+chunk's leading frames against the rest (what the host's overlap fit then carries into the
+chain: a seam-only error).  All of them accumulate along a chained trajectory like the
+scale error does.  :func:`attitude_errors` draws one chunk's per-frame rotations.
 
 Frames: the rotations act in the chunk's own frame (its first camera's: x right, y down,
 z forward) about the chunk origin, on the frame's camera pose *and* on its point map, so a
@@ -14,7 +17,9 @@ prediction does.  Angles in degrees.
 Seeding: a chunk's draws come from their own generator (the simulator's seed, the chunk's
 first frame and length, and a constant), never from the chunk's main stream, so turning the
 drift on changes only the attitude and turning it off (the default) leaves every chunk
-bit-identical to a simulator without this module.
+bit-identical to a simulator without this module.  A loop chunk (frames of two places, not
+consecutive) is the same model run at another time: its generator also takes its last frame,
+so its errors are drawn independently of every sequential chunk's and of other loop chunks'.
 """
 
 from __future__ import annotations
@@ -29,6 +34,8 @@ from scipy.spatial.transform import Rotation
 __all__ = ["AttitudeDrift", "attitude_errors"]
 
 _STREAM = 52361          # separates the attitude draws from the chunk's main generator
+_WALK_STREAM = 61463     # the random walk's own generator (the other draws stay as they were)
+_WALKS = ("walk_pitch_std_deg", "walk_roll_std_deg", "walk_yaw_std_deg")
 
 
 @dataclass(frozen=True)
@@ -50,6 +57,13 @@ class AttitudeDrift:
         seam_roll_std_deg: the same for roll.
         seam_frames: how many leading frames carry the seam error; None: half the chunk
             (the overlap of VGGT-Long's defaults, 60 / 30).
+        walk_pitch_std_deg: a random walk inside each chunk: frame j is pitched by the sum of j
+            independent steps ``N(0, walk_pitch_std_deg)`` (frame 0, the chunk's reference
+            camera, by none), degrees per frame; the chunk's last frames are then off by about
+            ``walk_pitch_std_deg * sqrt(F)`` against its first, in a different direction in
+            every chunk (no systematic part).
+        walk_roll_std_deg: the same for roll.
+        walk_yaw_std_deg: the same for yaw (about the chunk's y axis: the ground does not see it).
     """
 
     pitch_bend_deg: float = 0.0
@@ -58,12 +72,15 @@ class AttitudeDrift:
     seam_pitch_std_deg: float = 0.0
     seam_roll_std_deg: float = 0.0
     seam_frames: int | None = None
+    walk_pitch_std_deg: float = 0.0
+    walk_roll_std_deg: float = 0.0
+    walk_yaw_std_deg: float = 0.0
 
     @property
     def active(self) -> bool:
-        """Whether any pitch or roll error is drawn."""
+        """Whether any attitude error is drawn."""
         return any(getattr(self, n) != 0 for n in ("pitch_bend_deg", "roll_bend_deg", "bend_std_deg",
-                                                      "seam_pitch_std_deg", "seam_roll_std_deg"))
+                                                      "seam_pitch_std_deg", "seam_roll_std_deg") + _WALKS)
 
     def validate(self) -> "AttitudeDrift":
         """Check every field; return ``self``.
@@ -71,13 +88,14 @@ class AttitudeDrift:
         Raises:
             ValueError: ``AttitudeDrift.<field> must be ..., got ...``.
         """
-        for name in ("pitch_bend_deg", "roll_bend_deg", "bend_std_deg", "seam_pitch_std_deg", "seam_roll_std_deg"):
+        for name in ("pitch_bend_deg", "roll_bend_deg", "bend_std_deg", "seam_pitch_std_deg", "seam_roll_std_deg")\
+                + _WALKS:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) or not math.isfinite(v):
                 raise ValueError(f"AttitudeDrift.{name} must be a finite number of degrees, got {v!r}")
             if abs(float(v)) > 20.0:
                 raise ValueError(f"AttitudeDrift.{name} must be within +-20 degrees, got {v}")
-        for name in ("bend_std_deg", "seam_pitch_std_deg", "seam_roll_std_deg"):
+        for name in ("bend_std_deg", "seam_pitch_std_deg", "seam_roll_std_deg") + _WALKS:
             if getattr(self, name) < 0:
                 raise ValueError(f"AttitudeDrift.{name} must be >= 0, got {getattr(self, name)}")
         if self.seam_frames is not None and (isinstance(self.seam_frames, bool) or not isinstance(
@@ -86,7 +104,13 @@ class AttitudeDrift:
         return self
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        """The fields, JSON-ready; the random-walk fields only when one is on (so a drift
+        without them records what it recorded before they existed)."""
+        d = asdict(self)
+        if not any(getattr(self, n) for n in _WALKS):
+            for n in _WALKS:
+                d.pop(n)
+        return d
 
 
 def attitude_errors(drift: AttitudeDrift, frames: Sequence[int], seed: int) -> tuple[np.ndarray, dict]:
@@ -97,7 +121,10 @@ def attitude_errors(drift: AttitudeDrift, frames: Sequence[int], seed: int) -> t
     :param seed: the simulator's seed.
     """
     F = len(frames)
-    rng = np.random.default_rng([int(seed), int(frames[0]), int(F), _STREAM])
+    key = [int(seed), int(frames[0]), int(F)]
+    if F > 1 and int(frames[-1]) - int(frames[0]) != F - 1:     # a loop chunk: its own draws
+        key += [int(frames[-1]), 104729]
+    rng = np.random.default_rng(key + [_STREAM])
     spread = drift.bend_std_deg
     pitch_bend = float(rng.normal(drift.pitch_bend_deg, spread)) if spread > 0 else float(drift.pitch_bend_deg)
     roll_bend = float(rng.normal(drift.roll_bend_deg, spread)) if spread > 0 else float(drift.roll_bend_deg)
@@ -108,7 +135,17 @@ def attitude_errors(drift: AttitudeDrift, frames: Sequence[int], seed: int) -> t
     leading = np.arange(F) < lead
     pitch = pitch_bend * u + np.where(leading, seam_pitch, 0.0)
     roll = roll_bend * u + np.where(leading, seam_roll, 0.0)
-    rotvec = np.radians(np.stack([pitch, np.zeros(F), roll], axis=1))
+    yaw = np.zeros(F)
+    drawn = {"pitch_bend_deg": pitch_bend, "roll_bend_deg": roll_bend, "seam_pitch_deg": seam_pitch,
+             "seam_roll_deg": seam_roll, "seam_frames": int(lead)}
+    stds = np.array([getattr(drift, n) for n in _WALKS], dtype=np.float64)
+    if np.any(stds > 0):
+        walk_rng = np.random.default_rng(key + [_WALK_STREAM])
+        steps = walk_rng.standard_normal((F, 3)) * stds
+        steps[0] = 0.0                                  # the chunk's reference frame
+        walk = np.cumsum(steps, axis=0)                 # (F,3) pitch, roll, yaw in degrees
+        pitch, roll, yaw = pitch + walk[:, 0], roll + walk[:, 1], walk[:, 2]
+        drawn.update(walk_end_deg=[float(v) for v in walk[-1]])
+    rotvec = np.radians(np.stack([pitch, yaw, roll], axis=1))
     R = Rotation.from_rotvec(rotvec).as_matrix()
-    return R, {"pitch_bend_deg": pitch_bend, "roll_bend_deg": roll_bend, "seam_pitch_deg": seam_pitch,
-               "seam_roll_deg": seam_roll, "seam_frames": int(lead)}
+    return R, drawn

@@ -442,4 +442,6 @@ class SimulatedModel:
         d = {"num_frames": self.num_frames, **asdict(self.config)}
         if not self.attitude_active:
             d.pop("attitude_drift")
+        else:
+            d["attitude_drift"] = self.config.attitude_drift.to_dict()
         return d

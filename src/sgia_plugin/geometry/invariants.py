@@ -35,6 +35,7 @@ from sgia_plugin.geometry.candidates import Candidates, as_conf_map, select_cand
 from sgia_plugin.geometry.local import fit_local_planes
 from sgia_plugin.geometry.order_stats import median, robust_spread
 from sgia_plugin.geometry.plane import PlaneFit, fit_ground_plane
+from sgia_plugin.geometry.tilt_profile import TiltProfile, pitch_profile
 
 log = logging.getLogger(__name__)
 
@@ -66,6 +67,9 @@ class Invariants:
         height_model: 'local planes' or 'chunk plane': which camera heights g is the
             median of (``SGIAConfig.local_refine``).
         ms: extraction time in milliseconds.
+        tilt_profile: the chunk's internal pitch profile (:mod:`sgia_plugin.geometry.tilt_profile`:
+            its cameras' path over its frames' own road planes), or None (attitude anchoring
+            off, no local planes, a path too short to tell).
     """
 
     g: float | None = None
@@ -87,6 +91,7 @@ class Invariants:
     angle_deg: float | None = None
     height_model: str | None = None
     ms: float = 0.0
+    tilt_profile: TiltProfile | None = field(default=None, repr=False)
 
     @property
     def ok(self) -> bool:
@@ -370,8 +375,19 @@ def _estimate(world_points: np.ndarray, conf: np.ndarray, cam_to_world: np.ndarr
                                                             config)
     else:
         w, conf_w, w_spread, w_ratio, w_reason = None, 0.0, None, 0.0, "width disabled"
+    profile = _tilt_profile(normals, sees, poses, g, config) if config.local_refine else None
     return Invariants(g=g, conf_g=conf_g, w=w, conf_w=conf_w, width_reason=w_reason, width_spread=w_spread,
-                      width_frame_ratio=w_ratio, **base)
+                      width_frame_ratio=w_ratio, tilt_profile=profile, **base)
+
+
+def _tilt_profile(normals: np.ndarray, sees: np.ndarray, poses: np.ndarray, g: float,
+                  config: SGIAConfig) -> TiltProfile | None:
+    """The chunk's pitch profile for the attitude anchoring (None when that is off)."""
+    a = config.attitude
+    if not a.measures or config.mode != "global":
+        return None
+    return pitch_profile(normals, sees, poses[:, :3, 3], poses[:, :3, 0], g, a.profile_neighbours,
+                         a.profile_reach, a.profile_knot_frames, a.min_path_heights, a.profile_prior_deg)
 
 
 def estimate_invariants(world_points: np.ndarray, conf: np.ndarray, cam_to_world: np.ndarray,

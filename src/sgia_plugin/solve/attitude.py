@@ -1,308 +1,270 @@
-"""The attitude solve: every chunk's pitch and roll error from the ground normals and the host's seam rotations.
+"""The attitude solve: how much pitch each seam chains into the trajectory, from every chunk's own turn.
 
-World frame: chunk 0's, through the host's chained rotations ``Rc_k = R_0 R_1 ... R_{k-1}``
-(pair i maps chunk i+1 into chunk i).  Chunk k's ground normal ``n_k`` (its own frame, up,
-``Invariants.normal``) seen in the world is ``u_k = Rc_k n_k``; its *tilt* ``tau_k`` is the
-2-vector of its angles (radians) toward the axes ``e1, e2`` of the plane perpendicular to the
-reference up ``z0`` (chunk 0's normal).  Unknowns, each a tilt 2-vector:
+Each chunk k measures, inside itself, how far its last frames are pitched against its first
+(:meth:`sgia_plugin.geometry.tilt_profile.TiltProfile.change`: the frames it shares with
+the next chunk against those it shares with the previous one): ``d_k`` with standard error
+``s_k``, radians.  The host's overlap fits chain these turns: chunk k+1 inherits chunk k's
+``d_k`` (a chunk whose trailing frames are pitched by ``d`` hands that pitch to the next
+chunk through their shared frames), so the trajectory's pitch drifts by ``sum d_k``.
 
-* ``theta_k``: chunk k's attitude error (``theta_0 = 0``: chunk 0 defines the world),
-* ``p_k``: the road's grade and bank at chunk k, in the chunk's own axes (a rotation of the
-  true up about the chunk's x axis, then its z axis), mapped into a world tilt by ``M_k``
-  (the chained rotation's x and z axes); a steady climb is a constant ``p``, whatever the
-  heading,
-* ``gamma``: the tilt of the true up (gravity) against chunk 0's ground normal,
-* ``beta``: a systematic pitch / roll change per seam, in each chunk's own axes, mapped
-  into the world by ``M_i`` too.
+Model of the run's turns (empirical Bayes): ``d_k ~ N(mu + u_k + beta_k e, s_k^2)`` with
+``u_k ~ N(0, tau^2)`` (a systematic turn ``mu`` per chunk, a random part of spread ``tau``)
+and ``e ~ N(0, v)`` the error of the run's pooled road-against-path tilt, which moves every
+turn together (``beta_k`` each chunk's sensitivity to it); ``mu`` and ``tau`` by maximum
+likelihood over the chunks, chunks more than ``outlier_z`` standard deviations from the fit
+left out (iterated).  Every chunk's measurement enters with its own standard error, so a
+chunk that cannot tell counts for little and a wrong one is left out.
 
-Observations (robust, each group with its own re-estimated noise level, as in the global
-scale solve :mod:`sgia_plugin.solve.chain`):
+The correction of every chunk is the systematic turn, applied shrunk by its own
+significance: ``mu' = mu (1 - (bias_shrink / z_mu)^2)`` (0 for ``|z_mu| <= bias_shrink``,
+``z_mu = mu / mu_se``), so a run whose chunks do not turn systematically corrects nothing.
+A systematic turn accumulates along the chain with the path (the trajectory climbs or sinks
+away); a random one is a random walk of the chunks' pitch and roll together, and taking out
+its pitch alone (roll has no lever on a straight road, so it is not measured) leaves the
+trajectory as wrong or worse on some drives (benchmarks/bench_attitude.py): with
+``correct_random`` each chunk's posterior random part ``E[u_k | d]`` (about ``tau^2 / (tau^2 +
+s_k^2) (d_k - mu)``, shrunk by its significance) is taken out too.
 
-* ground: ``tau_k = theta_k + gamma + M_k p_k`` (confidence: the chunk's ground confidence),
-* seam: ``theta_{i+1} - theta_i = M_i beta`` (the host's seam rotation is right up to its error).
+Evidence: ``p_systematic``, the two-sided p-value of ``z_mu`` (``enabled = 'auto'`` is on when
+it is below ``auto_p``); and, reported, the likelihood ratio ``LR = 2 [l(mu, tau) - l(0, 0)]``
+of the turns against "the chunks do not turn" with its p-value from the 50:50 mixture of
+chi-square 1 and 2 (``tau = 0`` lies on the boundary).
 
-Fixed priors: the grade varies slowly along the road (``p_{k+1} - p_k ~ N(0, grade_step)``),
-stays within a few degrees of its mean over the sequence (``p_k - mean(p) ~ N(0, grade_limit)``;
-a steady climb is free), the bias is small and gravity is
-near chunk 0's normal.  An attitude error accumulates along the chain and turns with the
-path; a grade stays bounded and belongs to the chunk where it is: that is what tells them apart.  The relative normal of two
-neighbouring chunks in their own frames against the host's seam rotation is what separates
-attitude error from grade: the solve is invariant to the host's rotations in the sense that
-it only uses their tilt disagreement with the ground.  Linear least squares (dense; a few
-hundred chunks), made robust by :func:`~sgia_plugin.solve.robust_irls.two_phase_irls`.
-
-:func:`apply_attitude` turns the solved errors into corrected pair transforms: chunk k's world
-rotation becomes ``C_k Rc_k`` (``C_k`` removes ``theta_k``), so pair i's rotation becomes
-``Rc_i^T C_i^T C_{i+1} Rc_i R_i``, applied about the pair's pivot (the pivot's image is kept).
+:func:`apply_attitude` turns pair i's rotation back by the correction of chunk i about its
+pitch axis (``R_i <- Rot(-c_i axis_i) R_i``, chunk i's frame) and keeps the pair's pivot.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Sequence
 
 import numpy as np
 
 from chunk_adapters.core.sim3 import Sim3
 from sgia_plugin.solve.attitude_settings import AttitudeSettings
-from sgia_plugin.solve.robust_irls import ObservationGroup, two_phase_irls
-from sgia_plugin.solve.settings import GlobalSettings
 
-#: standard deviation of the prior on gravity's tilt against chunk 0's ground normal (degrees)
-GRAVITY_PRIOR_DEG = 10.0
+__all__ = ["AttitudeSolution", "solve_attitude", "apply_attitude", "rotate_about_pivot", "turn_evidence",
+           "fit_turns"]
 
-__all__ = ["AttitudeSolution", "solve_attitude", "apply_attitude", "tilt_basis", "rotate_about_pivot"]
+#: the largest spread of the chunks' random turn the fit considers (radians)
+MAX_TAU = math.radians(20.0)
+ROBUST_PASSES = 5
+
+
+@dataclass(frozen=True)
+class TurnFit:
+    """The run's distribution of chunk turns (radians): ``mu`` systematic, ``tau`` random
+    spread, ``mu_se``; ``used`` (n,) bool chunks in the fit; ``loglik`` and ``loglik0`` at the
+    fit and at (0, 0) over the used chunks; ``random`` (n,) the posterior mean of each used
+    chunk's random part (0 elsewhere)."""
+
+    mu: float
+    tau: float
+    mu_se: float
+    used: np.ndarray
+    loglik: float
+    loglik0: float
+    random: np.ndarray
+
+
+class _Turns:
+    """The used chunks' turns ``d`` (m,), standard errors ``s`` and offset sensitivities
+    ``beta``, with ``v`` the pooled offset's variance: ``d ~ N(mu 1, diag(tau^2 + s^2) + v
+    beta beta^T)`` (an error of the pooled offset moves every chunk's turn together)."""
+
+    def __init__(self, d: np.ndarray, s: np.ndarray, beta: np.ndarray, v: float) -> None:
+        self.d, self.s, self.beta, self.v = d, s, beta, float(max(v, 0.0))
+
+    def _inv_apply(self, tau2: float, x: np.ndarray) -> tuple[np.ndarray, float]:
+        """``Sigma^-1 x`` (Sherman-Morrison) and ``log det Sigma``."""
+        Dinv = 1.0 / (tau2 + self.s ** 2)
+        b = self.beta * Dinv
+        denom = 1.0 + self.v * float(self.beta @ b)
+        y = Dinv * x - b * (self.v * float(b @ x) / denom)
+        return y, float(np.sum(np.log(tau2 + self.s ** 2)) + math.log(denom))
+
+    def mu_hat(self, tau2: float) -> tuple[float, float]:
+        """(GLS mean, its standard error) at ``tau2``."""
+        one = np.ones_like(self.d)
+        si1, _ = self._inv_apply(tau2, one)
+        sid, _ = self._inv_apply(tau2, self.d)
+        info = float(one @ si1)
+        return float(one @ sid) / info, 1.0 / math.sqrt(info)
+
+    def loglik(self, mu: float, tau2: float) -> float:
+        r = self.d - mu
+        y, logdet = self._inv_apply(tau2, r)
+        return float(-0.5 * (r @ y + logdet + r.size * math.log(2.0 * math.pi)))
+
+    def random_part(self, mu: float, tau2: float) -> np.ndarray:
+        """Posterior mean of each chunk's random turn: ``tau^2 Sigma^-1 (d - mu)``."""
+        y, _ = self._inv_apply(tau2, self.d - mu)
+        return tau2 * y
+
+
+def _fit_tau(t: _Turns) -> tuple[float, float]:
+    """(mu, tau^2) maximising the likelihood: ``mu`` profiled out, ``log tau`` by a bounded
+    scalar search, ``tau = 0`` kept when it is better."""
+    from scipy.optimize import minimize_scalar
+
+    def neg(lt: float) -> float:
+        t2 = math.exp(2.0 * lt)
+        return -t.loglik(t.mu_hat(t2)[0], t2)
+
+    floor = float(np.min(t.s)) * 1e-3 if t.s.size else 1e-9
+    lo, hi = math.log(max(floor, 1e-12)), math.log(MAX_TAU)
+    r = minimize_scalar(neg, bounds=(lo, hi), method="bounded", options={"xatol": 1e-6})
+    t2 = math.exp(2.0 * float(r.x))
+    mu0 = t.mu_hat(0.0)[0]
+    if t.loglik(mu0, 0.0) >= t.loglik(t.mu_hat(t2)[0], t2):
+        return mu0, 0.0
+    return t.mu_hat(t2)[0], t2
+
+
+def fit_turns(d: np.ndarray, s: np.ndarray, outlier_z: float, beta: np.ndarray | None = None,
+              offset_var: float = 0.0) -> TurnFit:
+    """The robust maximum-likelihood fit of the module docstring over the finite ``d``
+    (``beta``: each chunk's sensitivity to the pooled offset, whose variance is ``offset_var``).
+
+    Raises:
+        ValueError: fewer than two usable chunks.
+    """
+    d = np.asarray(d, dtype=np.float64)
+    s = np.asarray(s, dtype=np.float64)
+    beta = np.zeros_like(d) if beta is None else np.nan_to_num(np.asarray(beta, dtype=np.float64))
+    base = np.isfinite(d) & np.isfinite(s) & (s > 0)
+    used = base.copy()
+    if used.sum() < 2:
+        raise ValueError(f"{int(used.sum())} chunk(s) with a measured turn (need 2)")
+    mu = tau2 = 0.0
+    for _ in range(ROBUST_PASSES):
+        t = _Turns(d[used], s[used], beta[used], offset_var)
+        mu, tau2 = _fit_tau(t)
+        z = np.abs(d - mu) / np.sqrt(tau2 + s ** 2 + offset_var * beta ** 2)
+        new = base & (z <= outlier_z)
+        if new.sum() < 2 or np.array_equal(new, used):
+            break
+        used = new
+    t = _Turns(d[used], s[used], beta[used], offset_var)
+    mu_se = t.mu_hat(tau2)[1]
+    random = np.zeros_like(d)
+    random[used] = t.random_part(mu, tau2)
+    t0 = _Turns(d[used], s[used], beta[used], offset_var)
+    return TurnFit(mu=mu, tau=math.sqrt(tau2), mu_se=mu_se, used=used, loglik=t.loglik(mu, tau2),
+                   loglik0=t0.loglik(0.0, 0.0), random=random)
+
+
+def turn_evidence(fit: TurnFit) -> tuple[float, float]:
+    """``(LR, p)``: the likelihood ratio of the fit against "no turn" and its p-value (the
+    50:50 mixture of chi-square with 1 and 2 degrees of freedom)."""
+    lr = max(0.0, 2.0 * (fit.loglik - fit.loglik0))
+    # chi-square survival functions: 1 degree of freedom erfc(sqrt(x/2)), 2 degrees exp(-x/2)
+    return lr, float(0.5 * math.erfc(math.sqrt(lr / 2.0)) + 0.5 * math.exp(-lr / 2.0))
 
 
 @dataclass(frozen=True)
 class AttitudeSolution:
-    """The solved attitude (angles in degrees, tilts toward ``basis`` axes e1, e2; world = chunk 0's frame).
+    """The solved attitude (radians inside, degrees in the records).
 
     Attributes:
-        corrections: (n,3,3) world rotations ``C_k`` that remove chunk k's attitude error.
-        errors_deg: (n,2) each chunk's attitude error ``theta_k``.
-        grade_deg: (n,2) the road's grade and bank ``p_k`` (chunk axes x, z).
-        bias_deg: (2,) the per-seam pitch and roll bias (chunk axes x, z).
-        sigmas_deg: {'ground', 'seam'} final noise levels.
-        ground_weights: (n,) robust weight of each chunk's normal, the smaller of its two
-            components' (NaN: not used).
-        seam_weights: (n-1,) robust weight of each seam.
-        ground_residual_deg: (n,) norm of each chunk's ground residual (NaN: not used).
-        basis: (3,3) rows z0, e1, e2 (world).
-        iterations, converged: of the robust fit.
-        n_normals: chunks whose ground normal was used.
+        corrections: (n,) the pitch each chunk's correction turns back (radians; chunk n-1's
+            is never applied: no pair follows it).
+        measured: (n,) each chunk's measured turn (NaN: not measured).
+        measured_se: (n,) its standard error (NaN: not measured).
+        used: (n,) bool, in the run's fit (measured and not an outlier).
+        mu, tau, mu_se, mu_applied: the run's turn distribution and the systematic part applied.
+        lr, p_value: the evidence against "the chunks do not turn" (systematic or random).
+        p_systematic: the two-sided p-value of the systematic turn (``mu / mu_se``), the
+            evidence ``enabled = 'auto'`` decides on.
+        random: (n,) each chunk's posterior random turn (applied with ``correct_random``).
     """
 
     corrections: np.ndarray
-    errors_deg: np.ndarray
-    grade_deg: np.ndarray
-    bias_deg: np.ndarray
-    sigmas_deg: dict
-    ground_weights: np.ndarray
-    seam_weights: np.ndarray
-    ground_residual_deg: np.ndarray
-    basis: np.ndarray
-    iterations: int
-    converged: bool
-    n_normals: int
-    notes: list = field(default_factory=list)
+    measured: np.ndarray
+    measured_se: np.ndarray
+    used: np.ndarray
+    mu: float
+    tau: float
+    mu_se: float
+    mu_applied: float
+    lr: float
+    p_value: float
+    p_systematic: float = 1.0
+    random: np.ndarray | None = None
+
+    @property
+    def n_measured(self) -> int:
+        return int(np.count_nonzero(np.isfinite(self.measured)))
+
+    @property
+    def n_used(self) -> int:
+        return int(np.count_nonzero(self.used))
 
     def max_correction_deg(self) -> float:
-        """The largest correction angle over the chunks."""
-        from scipy.spatial.transform import Rotation  # on first use (sgia_plugin.solve.preload)
-
-        ang = np.linalg.norm(Rotation.from_matrix(self.corrections).as_rotvec(), axis=1)
-        return float(np.degrees(ang.max())) if ang.size else 0.0
+        """The largest correction of one chunk (degrees)."""
+        return float(np.degrees(np.abs(self.corrections).max())) if self.corrections.size else 0.0
 
     def summary(self) -> dict:
         """JSON-ready numbers of the solve."""
-        def fl(a):
-            return [None if not math.isfinite(float(v)) else float(v) for v in np.asarray(a).reshape(-1)]
-
-        return {"n_chunks": int(self.errors_deg.shape[0]), "n_normals": self.n_normals,
-                "bias_deg": fl(self.bias_deg), "sigma_ground_deg": float(self.sigmas_deg["ground"]),
-                "sigma_seam_deg": float(self.sigmas_deg["seam"]), "iterations": self.iterations,
-                "converged": bool(self.converged), "max_correction_deg": self.max_correction_deg(),
-                "final_error_deg": fl(self.errors_deg[-1]), "notes": list(self.notes)}
+        return {"n_chunks": int(self.corrections.size), "n_measured": self.n_measured, "n_used": self.n_used,
+                "mu_deg": math.degrees(self.mu), "mu_se_deg": math.degrees(self.mu_se),
+                "mu_applied_deg": math.degrees(self.mu_applied), "tau_deg": math.degrees(self.tau),
+                "lr": self.lr, "p_value": self.p_value, "p_systematic": self.p_systematic,
+                "max_correction_deg": self.max_correction_deg(),
+                "total_correction_deg": float(np.degrees(np.sum(self.corrections[:-1])))}
 
     def chunk_records(self) -> list[dict]:
-        """Per chunk: its solved error, the grade, the ground weight and residual (degrees)."""
-        out = []
-        for k in range(self.errors_deg.shape[0]):
-            w, r = float(self.ground_weights[k]), float(self.ground_residual_deg[k])
-            out.append({"chunk": k, "attitude_error_deg": [float(v) for v in self.errors_deg[k]],
-                        "grade_bank_deg": [float(v) for v in self.grade_deg[k]],
-                        "normal_weight": w if math.isfinite(w) else None,
-                        "normal_residual_deg": r if math.isfinite(r) else None})
-        return out
+        """Per chunk: its measured turn and standard error, whether it was used, its correction (degrees)."""
+        def num(v: float) -> float | None:
+            return float(math.degrees(v)) if math.isfinite(float(v)) else None
+
+        return [{"chunk": k, "turn_deg": num(self.measured[k]), "turn_se_deg": num(self.measured_se[k]),
+                 "used": bool(self.used[k]), "correction_deg": num(self.corrections[k])}
+                for k in range(self.corrections.size)]
 
 
-def tilt_basis(z0: np.ndarray) -> np.ndarray:
-    """(3,3) rows ``z0, e1, e2``: ``z0`` normalised, ``e1`` the world axis least aligned with
-    it made perpendicular, ``e2 = z0 x e1``."""
-    z = np.asarray(z0, dtype=np.float64) / np.linalg.norm(z0)
-    axis = np.eye(3)[int(np.argmin(np.abs(z)))]
-    e1 = axis - (axis @ z) * z
-    e1 /= np.linalg.norm(e1)
-    return np.stack([z, e1, np.cross(z, e1)])
-
-
-def _tilt(u: np.ndarray, basis: np.ndarray) -> np.ndarray:
-    """(2,) angles (radians) of unit vector ``u`` toward e1 and e2, seen from z0."""
-    zc = float(u @ basis[0])
-    return np.array([math.atan2(float(u @ basis[1]), zc), math.atan2(float(u @ basis[2]), zc)])
-
-
-def _tilt_rotation(tilt: np.ndarray, basis: np.ndarray) -> np.ndarray:
-    """(3,3) the rotation about an axis perpendicular to z0 that tilts z0 by ``tilt`` (radians)."""
-    d = tilt[0] * basis[1] + tilt[1] * basis[2]
-    from scipy.spatial.transform import Rotation
-
-    return Rotation.from_rotvec(np.cross(basis[0], d)).as_matrix()
-
-
-class _Problem:
-    """The linear model of the module docstring, for :func:`two_phase_irls`."""
-
-    def __init__(self, A: np.ndarray, y: np.ndarray, prior: np.ndarray, groups: list[ObservationGroup]):
-        self.A, self.y, self.prior, self.groups = A, y, prior, groups
-
-    def solve(self, weights: np.ndarray):
-        A = self.A
-        M = A.T @ (weights[:, None] * A) + self.prior
-        from scipy.linalg import cho_factor, cho_solve
-
-        c = cho_factor(M, lower=False, check_finite=True)
-        x = cho_solve(c, A.T @ (weights * self.y))
-        res = self.y - A @ x
-        return _Fit(x=x, residuals=res, _A=A, _w=weights, _c=c)
-
-
-@dataclass
-class _Fit:
-    x: np.ndarray
-    residuals: np.ndarray
-    _A: np.ndarray
-    _w: np.ndarray
-    _c: tuple
-
-    def leverages(self) -> np.ndarray:
-        from scipy.linalg import cho_solve
-
-        MiAt = cho_solve(self._c, self._A.T)
-        return self._w * np.einsum("ij,ji->i", self._A, MiAt)
-
-
-def solve_attitude(pair_rotations: Sequence[np.ndarray], normals: Sequence[np.ndarray | None],
-                   conf: Sequence[float], settings: AttitudeSettings) -> AttitudeSolution:
-    """Solve every chunk's pitch and roll error (see the module docstring).
+def solve_attitude(turns: Sequence[tuple[float, float] | None], settings: AttitudeSettings,
+                   sensitivity: Sequence[float] | None = None, offset_var: float = 0.0) -> AttitudeSolution:
+    """Every chunk's correction from the chunks' measured turns (see the module docstring).
 
     Args:
-        pair_rotations: (n-1) rotations R_i of the pair transforms (chunk i+1 -> chunk i).
-        normals: n ground normals (3,), each in its chunk's frame, pointing up; None where a
-            chunk has no usable ground.
-        conf: n confidences in (0, 1] of those normals.
+        turns: n entries ``(d_k, s_k)`` (radians: chunk k's trailing frames against its
+            leading ones, and its standard error) or None where chunk k was not measured.
         settings: the :class:`AttitudeSettings`.
+        sensitivity: n values ``d d_k / d a`` (how an error of the pooled road-against-path
+            tilt ``a`` moves each turn; None: 0).
+        offset_var: that pooled tilt's variance (radians squared): a common error of all turns.
 
     Raises:
-        ValueError: wrong lengths, fewer than two usable normals, non-finite input.
-        numpy.linalg.LinAlgError: a singular system (should not happen: the priors regularise it).
+        ValueError: fewer than ``settings.min_chunks`` measured chunks, non-finite output.
     """
-    R = [np.asarray(r, dtype=np.float64).reshape(3, 3) for r in pair_rotations]
-    n = len(R) + 1
-    if len(normals) != n or len(conf) != n:
-        raise ValueError(f"solve_attitude: {len(R)} pairs need {n} normals and confidences, got "
-                         f"{len(normals)} and {len(conf)}")
-    if not all(np.all(np.isfinite(r)) for r in R):
-        raise ValueError("solve_attitude: non-finite pair rotation")
-    Rc = [np.eye(3)]
-    for r in R:
-        Rc.append(Rc[-1] @ r)
-    have = [k for k in range(n) if normals[k] is not None and np.all(np.isfinite(normals[k]))
-            and float(np.linalg.norm(normals[k])) > 0.5]
-    if len(have) < 2:
-        raise ValueError(f"solve_attitude: {len(have)} chunk(s) with a usable ground normal (need 2)")
-    u = {k: Rc[k] @ (np.asarray(normals[k], dtype=np.float64) / np.linalg.norm(normals[k])) for k in have}
-    z0 = u[0] if 0 in u else np.mean([u[k] for k in have], axis=0)
-    basis = tilt_basis(z0)
-    tau = {k: _tilt(u[k], basis) for k in have}
-
-    def axes_tilt(Rk: np.ndarray) -> np.ndarray:
-        """(2,2) world tilt (columns) of a unit rotation about chunk axes x and z, chained by ``Rk``."""
-        Mk = np.zeros((2, 2))
-        for col, axis in enumerate((np.array([1.0, 0, 0]), np.array([0, 0, 1.0]))):
-            d = np.cross(Rk @ axis, basis[0])
-            Mk[:, col] = [d @ basis[1], d @ basis[2]]
-        return Mk
-
-    M = [axes_tilt(r) for r in Rc]
-    n_theta, n_p = 2 * (n - 1), 2 * n
-    o_gamma = n_theta + n_p
-    o_beta = o_gamma + 2
-    nb = 2 if settings.estimate_bias else 0
-    nx = o_beta + nb
-
-    def th(k: int, c: int) -> int | None:
-        return None if k == 0 else 2 * (k - 1) + c
-
-    def pp(k: int, c: int) -> int:
-        return n_theta + 2 * k + c
-
-    rows, y = [], []
-    for k in have:                                       # ground: tau_k = theta_k + gamma + M_k p_k
-        for c in range(2):
-            a = np.zeros(nx)
-            if th(k, c) is not None:
-                a[th(k, c)] = 1.0
-            a[o_gamma + c] = 1.0
-            a[pp(k, 0)], a[pp(k, 1)] = M[k][c]
-            rows.append(a)
-            y.append(tau[k][c])
-    n_ground = len(rows)
-    for i in range(n - 1):                               # seam: theta_{i+1} - theta_i = M_i beta
-        for c in range(2):
-            a = np.zeros(nx)
-            a[th(i + 1, c)] = 1.0
-            if th(i, c) is not None:
-                a[th(i, c)] = -1.0
-            if nb:
-                a[o_beta:] = -M[i][c]
-            rows.append(a)
-            y.append(0.0)
-    A, y = np.array(rows), np.array(y)
-    if not (np.all(np.isfinite(A)) and np.all(np.isfinite(y))):
-        raise ValueError("solve_attitude: non-finite normals")
-    prior = np.zeros((nx, nx))
-    w_step = 1.0 / math.radians(settings.grade_step_deg) ** 2
-    for k in range(n - 1):                               # the grade varies slowly along the road
-        for c in range(2):
-            i, j = pp(k, c), pp(k + 1, c)
-            prior[i, i] += w_step
-            prior[j, j] += w_step
-            prior[i, j] -= w_step
-            prior[j, i] -= w_step
-    if settings.grade_limit_deg is not None:             # and stays within a few degrees of its mean
-        w_lim = 1.0 / math.radians(settings.grade_limit_deg) ** 2
-        centre = np.eye(n) - 1.0 / n                     # (p - mean p): a steady climb costs nothing
-        for c in range(2):
-            idx = np.array([pp(k, c) for k in range(n)])
-            prior[np.ix_(idx, idx)] += w_lim * centre
-    for c in range(2):                                   # gravity is near chunk 0's normal
-        prior[o_gamma + c, o_gamma + c] += 1.0 / math.radians(GRAVITY_PRIOR_DEG) ** 2
-    if nb:
-        for c in range(2):
-            prior[o_beta + c, o_beta + c] += 1.0 / math.radians(settings.bias_prior_deg) ** 2
-    cg = np.repeat(np.clip([float(conf[k]) for k in have], 1e-3, 1.0), 2)
-    # the ground's noise level starts at the grade step's: a wrong plane then shows as a large
-    # residual in the first fit (not absorbed into a one-chunk grade spike) and is down-weighted
-    start = math.radians(max(settings.normal_sigma0_deg, settings.grade_step_deg))
-    groups = [ObservationGroup(index=np.arange(n_ground), conf=cg, sigma0=math.radians(settings.normal_sigma0_deg),
-                               start=start),
-              ObservationGroup(index=np.arange(n_ground, len(y)), conf=np.ones(len(y) - n_ground),
-                               sigma0=math.radians(settings.seam_sigma0_deg))]
-    irls = two_phase_irls(_Problem(A, y, prior, groups),
-                          GlobalSettings(loss=settings.loss, iterations=settings.iterations, min_sigma=1e-6,
-                                         sigma_prior_obs=settings.sigma_prior_obs, tol=settings.tol))
-    x = irls.fit.x
-    if not np.all(np.isfinite(x)):
-        raise FloatingPointError("solve_attitude: non-finite solution")
-    theta = np.zeros((n, 2))
-    theta[1:] = x[:n_theta].reshape(n - 1, 2)
-    grade = x[n_theta:n_theta + n_p].reshape(n, 2)
-    bias = x[o_beta:] if nb else np.zeros(2)
-    gw, gr = np.full(n, np.nan), np.full(n, np.nan)
-    res = irls.fit.residuals
-    for idx, k in enumerate(have):
-        gw[k] = float(np.min(irls.weights[2 * idx:2 * idx + 2]))
-        gr[k] = math.degrees(float(np.hypot(res[2 * idx], res[2 * idx + 1])))
-    sw = irls.weights[n_ground:].reshape(n - 1, 2).mean(axis=1) if n > 1 else np.zeros(0)
-    corrections = np.stack([_tilt_rotation(-theta[k], basis) for k in range(n)])
-    return AttitudeSolution(corrections=corrections, errors_deg=np.degrees(theta), grade_deg=np.degrees(grade),
-                            bias_deg=np.degrees(bias),
-                            sigmas_deg={"ground": math.degrees(irls.sigmas[0]), "seam": math.degrees(irls.sigmas[1])},
-                            ground_weights=gw, seam_weights=sw, ground_residual_deg=gr, basis=basis,
-                            iterations=irls.iterations, converged=irls.converged, n_normals=len(have))
+    n = len(turns)
+    d = np.full(n, np.nan)
+    s = np.full(n, np.nan)
+    for k, t in enumerate(turns):
+        if t is not None and math.isfinite(float(t[0])) and math.isfinite(float(t[1])) and float(t[1]) > 0:
+            d[k], s[k] = float(t[0]), float(t[1])
+    measured = int(np.count_nonzero(np.isfinite(d)))
+    if measured < settings.min_chunks:
+        raise ValueError(f"{measured} chunk(s) with a measured turn (min_chunks={settings.min_chunks})")
+    beta = None if sensitivity is None else np.array([float(b) if b is not None else 0.0 for b in sensitivity])
+    fit = fit_turns(d, s, settings.outlier_z, beta, offset_var)
+    lr, p = turn_evidence(fit)
+    z_mu = fit.mu / fit.mu_se if fit.mu_se > 0 else 0.0
+    k = settings.bias_shrink
+    mu_applied = fit.mu * max(0.0, 1.0 - (k / z_mu) ** 2) if abs(z_mu) > k else 0.0
+    corr = np.full(n, mu_applied)
+    u = fit.used
+    if settings.correct_random:
+        corr[u] = mu_applied + fit.random[u]
+    if not np.all(np.isfinite(corr)):
+        raise FloatingPointError("solve_attitude: non-finite correction")
+    p_sys = math.erfc(abs(z_mu) / math.sqrt(2.0))
+    return AttitudeSolution(corrections=corr, measured=d, measured_se=s, used=u.copy(), mu=fit.mu, tau=fit.tau,
+                            mu_se=fit.mu_se, mu_applied=mu_applied, lr=lr, p_value=p, p_systematic=p_sys,
+                            random=fit.random.copy())
 
 
 def rotate_about_pivot(T: Sim3, R_new: np.ndarray, pivot_b: np.ndarray) -> Sim3:
@@ -313,19 +275,24 @@ def rotate_about_pivot(T: Sim3, R_new: np.ndarray, pivot_b: np.ndarray) -> Sim3:
     return Sim3(T.s, R_new, t)
 
 
-def apply_attitude(pairs: Sequence[Sim3], corrections: np.ndarray, pivots: Sequence[np.ndarray]) -> list[Sim3]:
-    """The pair transforms with the solved attitude: pair i's rotation becomes
-    ``Rc_i^T C_i^T C_{i+1} Rc_i R_i`` (``Rc_i`` the chained rotation of chunk i), applied about
-    ``pivots[i]`` (a point of chunk i+1, its units)."""
-    if len(pivots) != len(pairs) or corrections.shape[0] != len(pairs) + 1:
-        raise ValueError(f"apply_attitude: {len(pairs)} pairs, {len(pivots)} pivots, "
-                         f"{corrections.shape[0]} corrections")
-    out, Rc = [], np.eye(3)
+def apply_attitude(pairs: Sequence[Sim3], corrections: np.ndarray, axes: Sequence[np.ndarray],
+                   pivots: Sequence[np.ndarray]) -> list[Sim3]:
+    """The pair transforms with the pitch turned back: pair i (chunk i+1 into chunk i) becomes
+    ``Rot(-corrections[i] axes[i]) R_i`` (``axes[i]`` chunk i's pitch axis, its frame), applied
+    about ``pivots[i]`` (a point of chunk i+1, its units)."""
+    from scipy.spatial.transform import Rotation  # on first use (sgia_plugin.solve.preload)
+
+    if len(pivots) != len(pairs) or len(axes) < len(pairs) or np.asarray(corrections).shape[0] < len(pairs):
+        raise ValueError(f"apply_attitude: {len(pairs)} pairs, {len(pivots)} pivots, {len(axes)} axes, "
+                         f"{np.asarray(corrections).shape[0]} corrections")
+    out = []
     for i, T in enumerate(pairs):
-        D = Rc.T @ corrections[i].T @ corrections[i + 1] @ Rc
-        # re-orthonormalise (products of many rotations drift by rounding)
-        U, _, Vt = np.linalg.svd(D @ T.R)
-        R_new = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
-        out.append(rotate_about_pivot(T, R_new, pivots[i]))
-        Rc = Rc @ T.R
+        c = float(corrections[i])
+        if c == 0.0:
+            out.append(T)
+            continue
+        a = np.asarray(axes[i], dtype=np.float64).reshape(3)
+        a = a / np.linalg.norm(a)
+        turn = Rotation.from_rotvec(-c * a).as_matrix()
+        out.append(rotate_about_pivot(T, turn @ T.R, pivots[i]))
     return out

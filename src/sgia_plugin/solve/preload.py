@@ -18,7 +18,7 @@ __all__ = ["preload_solver_modules", "SOLVER_MODULES", "ATTITUDE_MODULES"]
 #: What the global / online solves import on first use.
 SOLVER_MODULES = ("scipy.linalg",)
 #: What the attitude solve adds.
-ATTITUDE_MODULES = ("scipy.spatial.transform",)
+ATTITUDE_MODULES = ("scipy.spatial.transform", "scipy.optimize")
 
 _STARTED: set[str] = set()
 _LOCK = threading.Lock()
