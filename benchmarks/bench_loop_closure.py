@@ -1,15 +1,18 @@
 """Loop closure with SGIA on KITTI 00, 05, 07 and 00's first 1600 frames (one loop edge, end to
-start, as KITTI 09), both in-tree loops, several seeds (docs/benchmarks.md).
+start, as KITTI 09), both in-tree loops and the real VGGT-Long, several seeds (docs/benchmarks.md).
 
-Every variant (host, host + loop closure, SGIA with the host's or its own loop edges, the
-global solve, each with the scale-locked loop pose graph (SGIA's default) and with the host's
-Sim(3) graph ('unlocked', ``loop_lock=False``), an injected false loop) runs on the same
-simulated predictions; ATE over seeds, the worst per-seed change of SGIA with loop closure
-against SGIA alone, and the loop-closure time per edge.  Writes ``loop_closure.json`` and
-``loop_closure.md``.  A sequence ``NN:F`` is KITTI NN's first F frames.
+Every variant (host, host + loop closure, SGIA with its defaults alone and with loop closure, the
+same with the scale-locked loop pose graph forced on ('locked', ``loop_lock=True``) and off
+('unlocked', ``loop_lock=False``), an injected false loop) runs on the same simulated predictions;
+loop chunks are predicted by the same simulated model at another time (their own independent
+draws of every error).  ATE over seeds, every seed's change of SGIA with loop closure against SGIA
+alone, and the loop-closure time per edge.  With ``--vggt-long CHECKOUT`` the unmodified real
+VGGT-Long (``benchmarks/real_hosts/vggt_long.py``, its pypose Sim(3) graph) runs the rows of
+:data:`REAL_VARIANTS` on :data:`REAL_SEQS`.  Writes ``loop_closure.json`` and ``loop_closure.md``.
+A sequence ``NN:F`` is KITTI NN's first F frames.
 
-    python benchmarks/bench_loop_closure.py [--out DIR]        # roughly 12 CPU minutes (an estimate from the previous run)
-    python benchmarks/bench_loop_closure.py --quick --out /tmp/q   # 07, seed 0, five variants
+    python benchmarks/bench_loop_closure.py [--vggt-long CHECKOUT] [--out DIR]
+    python benchmarks/bench_loop_closure.py --quick --out /tmp/q   # 07, seed 0, the loop-closure variants
 """
 
 from __future__ import annotations
@@ -41,25 +44,23 @@ CHUNK, OVERLAP = 60, 30
 VARIANTS = {                         # name -> (loop closure, SGIA options or None, false loop)
     "host": (False, None, False),
     "host+LC": (True, None, False),
-    "SGIA": (False, {"mode": "sequential"}, False),
-    "SGIA+LC host edges": (True, {"mode": "sequential", "loop_edges": False, "loop_lock": True}, False),
-    "SGIA+LC SGIA edges": (True, {"mode": "sequential", "loop_lock": True}, False),
-    "SGIA+LC unlocked": (True, {"mode": "sequential", "loop_lock": False}, False),
-    "global": (False, {"mode": "global"}, False),
-    "global+LC": (True, {"mode": "global", "loop_lock": True}, False),
-    "global+LC unlocked": (True, {"mode": "global", "loop_lock": False}, False),
+    "SGIA": (False, {}, False),
+    "SGIA+LC": (True, {}, False),
+    "SGIA+LC locked": (True, {"loop_lock": True}, False),
+    "SGIA+LC unlocked": (True, {"loop_lock": False}, False),
     "host+LC false loop": (True, None, True),
-    "SGIA+LC false loop": (True, {"mode": "sequential", "loop_lock": True}, True),
+    "SGIA+LC false loop": (True, {}, True),
 }
-TABLE = ["host", "host+LC", "SGIA", "SGIA+LC host edges", "SGIA+LC SGIA edges", "SGIA+LC unlocked", "global",
-         "global+LC", "global+LC unlocked"]
+TABLE = ["host", "host+LC", "SGIA", "SGIA+LC", "SGIA+LC locked", "SGIA+LC unlocked", "SGIA+LC false loop"]
 #: (with loop closure, alone): the per-seed comparisons of the "never costs" table
-AGAINST_ALONE = [("SGIA+LC SGIA edges", "SGIA"), ("SGIA+LC unlocked", "SGIA"), ("global+LC", "global"),
-                 ("global+LC unlocked", "global")]
+AGAINST_ALONE = [("SGIA+LC", "SGIA"), ("SGIA+LC false loop", "SGIA"), ("SGIA+LC locked", "SGIA"),
+                 ("SGIA+LC unlocked", "SGIA")]
+#: the real VGGT-Long's rows (the harness of benchmarks/real_hosts)
+REAL_SEQS = ["00:1600", "07"]
+REAL_VARIANTS = ["host+LC", "SGIA", "SGIA+LC", "SGIA+LC false loop"]
 #: --quick: KITTI 07 (the loop at its end), seed 0, both hosts, the loop-closure variants
 QUICK = {"seqs": ["07"], "seeds": [0],
-         "variants": ["host+LC", "host+LC false loop", "SGIA", "SGIA+LC SGIA edges", "SGIA+LC false loop", "global",
-                      "global+LC", "global+LC unlocked"]}
+         "variants": ["host+LC", "host+LC false loop", "SGIA", "SGIA+LC", "SGIA+LC false loop", "SGIA+LC locked"]}
 
 log = logging.getLogger("bench_loop_closure")
 
@@ -98,6 +99,32 @@ def _timed(obj, name, sink: list):
             sink.append((time.perf_counter() - t0) * 1e3)
 
     setattr(obj, name, wrapper)
+
+
+def run_real(checkout: str, gt: np.ndarray, models: dict, loops: bool, sgia: dict | None, false: bool,
+             workdir: str) -> dict:
+    """One run of the unmodified real VGGT-Long (benchmarks/real_hosts) on the same predictions."""
+    from real_hosts.vggt_long import run_vggt_long
+
+    model = models["false" if false else "true"]
+    plugins: list = []
+
+    def install(p):
+        plugins.append(sgia_plugin.install(p, **sgia))
+        return plugins[-1]
+
+    t0 = time.perf_counter()
+    run = run_vggt_long(checkout, model, workdir, loop=loops, install=install if sgia is not None else None,
+                        config={"Model": {"chunk_size": CHUNK, "overlap": OVERLAP, "align_method": "numba",
+                                          "Pointcloud_Save": {"sample_ratio": 0.001}}}, merge_plys=False)
+    plugin = plugins[0] if plugins else None
+    recs = plugin.loop_diagnostics if plugin is not None else []
+    return {"ate": float(evaluation.evaluate_trajectory(gt, run.poses)["ate_rmse"]), "wall_s": time.perf_counter() - t0,
+            "loop_items": len(model.loop_pairs()) if loops else 0, "loop_edges_kept":
+                sum(1 for r in recs if r.get("source") != "rejected") if plugin is not None else None,
+            "rejected": sum(1 for r in recs if r.get("source") == "rejected"), "host_loop_align_ms_per_edge": None,
+            "sgia_loop_ms_per_edge": None, "pose_graph_ms_per_edge": None, "loop_graph": run.loop_graph,
+            "loop_lock": plugin.loop_lock_diagnostics if plugin is not None else None, "restored": run.restored}
 
 
 def run_variant(host: str, gt: np.ndarray, models: dict, loops: bool, sgia: dict | None, false: bool,
@@ -149,6 +176,7 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     ap.add_argument("--hosts", nargs="+", default=["vggt-long", "swiftvggt"], choices=["vggt-long", "swiftvggt"])
     ap.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
+    ap.add_argument("--vggt-long", default=None, help="a VGGT-Long checkout: add the real host's rows")
     ap.add_argument("--resummarise", type=Path, default=None, help="only rebuild the tables from a JSON file")
     args, out_dir = parse_run_args(ap, argv, QUICK)
     if args.resummarise is not None:
@@ -173,11 +201,17 @@ def main(argv=None) -> int:
             fp = far_pair(gt, seed=seed)
             models = {"true": LoopSimulatedModel(base, loop_pairs=pairs),
                       "false": LoopSimulatedModel(base, loop_pairs=pairs, false_loops=[fp])}
-            for host in args.hosts:
+            hosts = list(args.hosts) + (["real VGGT-Long"] if args.vggt_long and seq in REAL_SEQS else [])
+            for host in hosts:
                 for name in args.variants:
+                    if host == "real VGGT-Long" and name not in REAL_VARIANTS:
+                        continue
                     loops, sgia, false = VARIANTS[name]
                     with tempfile.TemporaryDirectory() as d:
-                        rec = run_variant(host, gt, models, loops, sgia, false, d)
+                        if host == "real VGGT-Long":
+                            rec = run_real(args.vggt_long, gt, models, loops, sgia, false, str(Path(d) / "run"))
+                        else:
+                            rec = run_variant(host, gt, models, loops, sgia, false, d)
                     rec.update(host=host, seq=seq, seed=seed, variant=name, n_frames=len(gt), loop_pairs=len(pairs),
                                false_pair=list(fp) if false else None)
                     rows.append(rec)
@@ -215,7 +249,7 @@ def summarise(rows: list[dict]) -> dict:
             v = [r["ate"] for r in sub if r["variant"] == name]
             if v:
                 cell[name] = {"mean": float(np.mean(v)), "std": float(np.std(v)), "n": len(v)}
-        for clean, false in (("host+LC", "host+LC false loop"), ("SGIA+LC SGIA edges", "SGIA+LC false loop")):
+        for clean, false in (("host+LC", "host+LC false loop"), ("SGIA+LC", "SGIA+LC false loop")):
             ch = _per_seed_change(sub, false, clean)
             if ch:
                 cell[f"false loop change {clean}"] = {"mean": float(np.mean(ch)), "max_abs": float(np.max(np.abs(ch)))}
@@ -230,40 +264,46 @@ def summarise(rows: list[dict]) -> dict:
         cell["locked_runs"] = len(locked)
         cell["loop_items"] = max(r["loop_items"] for r in sub if r["variant"] == "host+LC") \
             if any(r["variant"] == "host+LC" for r in sub) else None
+        auto = [r for r in sub if r["variant"] == "SGIA+LC" and r.get("loop_lock")]
+        cell["auto_lock_chose"] = sorted({str(r["loop_lock"].get("chosen")) for r in auto})
+        cell["rejected_false"] = [r.get("rejected") for r in sub if r["variant"] == "SGIA+LC false loop"]
         out[f"{host} {seq}"] = cell
     return out
 
 
 def markdown(summary: dict, args) -> str:
     lines = ["ATE RMSE (m) after Sim(3) alignment, mean ± σ over seeds " + ", ".join(map(str, args.seeds)) +
-             f"; simulated VGGT on the KITTI trajectories (12x40 point maps, chunks {CHUNK}/{OVERLAP}; "
-             "scale bias N(4 %, 1 %) across each chunk). `python benchmarks/bench_loop_closure.py`", "",
-             "| host | seq | loops | " + " | ".join(TABLE) + " |", "|" + "---|" * (3 + len(TABLE))]
+             f"; simulated VGGT on the KITTI trajectories (12x40 point maps, chunks {CHUNK}/{OVERLAP}; the "
+             "simulator's default errors: scale bias N(4 %, 1 %) across each chunk, yaw bend, noise; loop chunks "
+             "drawn independently, as the same model at another time). SGIA: its defaults (global solve, "
+             "attitude and loop_lock 'auto'). `python benchmarks/bench_loop_closure.py`", "",
+             "| host | seq | loops | " + " | ".join(TABLE) + " | auto lock chose |", "|" + "---|" * (4 + len(TABLE))]
     for key, cell in summary.items():
-        host, seq = key.split()
+        host, seq = key.rsplit(" ", 1)
         vals = [f"{cell[n]['mean']:.2f} ± {cell[n]['std']:.2f}" if n in cell else "–" for n in TABLE]
-        lines.append(f"| {host} | {seq} | {cell['loop_items']} | " + " | ".join(vals) + " |")
+        lines.append(f"| {host} | {seq} | {cell['loop_items']} | " + " | ".join(vals) + " | "
+                     + (", ".join(cell.get("auto_lock_chose") or []) or "–") + " |")
     lines += ["", "Injected false loop: relative ATE change (mean over seeds; largest |change| in brackets)", "",
-              "| host | seq | host+LC | SGIA+LC (SGIA edges) |", "|---|---|---|---|"]
+              "| host | seq | host+LC | SGIA+LC |", "|---|---|---|---|"]
     for key, cell in summary.items():
-        host, seq = key.split()
+        host, seq = key.rsplit(" ", 1)
         f = lambda k: (f"{100 * cell[k]['mean']:+.1f} % ({100 * cell[k]['max_abs']:.1f} %)"  # noqa: E731
                        if k in cell else "–")
         lines.append(f"| {host} | {seq} | {f('false loop change host+LC')} | "
-                     f"{f('false loop change SGIA+LC SGIA edges')} |")
+                     f"{f('false loop change SGIA+LC')} |")
     lines += ["", "Loop closure against no loop closure, per seed: ATE(with LC) / ATE(alone) - 1, mean over seeds "
               "[worst seed] (at or below 0: loop closure never costs)", "",
               "| host | seq | " + " | ".join(f"{a} vs {b}" for a, b in AGAINST_ALONE) + " |",
               "|" + "---|" * (2 + len(AGAINST_ALONE))]
     for key, cell in summary.items():
-        host, seq = key.split()
+        host, seq = key.rsplit(" ", 1)
         v = lambda k: (f"{100 * cell[k]['mean']:+.1f} % [{100 * cell[k]['worst']:+.1f} %]"  # noqa: E731
                        if k in cell else "–")
         lines.append(f"| {host} | {seq} | " + " | ".join(v(f"vs alone {a}") for a, _ in AGAINST_ALONE) + " |")
     lines += ["", "Loop closure run time per loop edge (ms, median over runs; this machine's CPU)", "",
               "| host | seq | host loop alignment | SGIA post_loop_alignment | pose graph |", "|---|---|---|---|---|"]
     for key, cell in summary.items():
-        host, seq = key.split()
+        host, seq = key.rsplit(" ", 1)
         g = lambda k: f"{cell[k]:.1f}" if cell.get(k) is not None else "–"  # noqa: E731
         lines.append(f"| {host} | {seq} | {g('host_loop_align_ms_per_edge')} | {g('sgia_loop_ms_per_edge')} | "
                      f"{g('pose_graph_ms_per_edge')} |")

@@ -79,6 +79,47 @@ def test_drift_amounts_are_the_configured_ones():
     assert np.degrees(step[0]) == pytest.approx(drawn["seam_pitch_deg"], abs=1e-9)
 
 
+def test_random_walk_drift_accumulates_frame_by_frame_and_is_seeded():
+    walk = AttitudeDrift(walk_pitch_std_deg=0.05, walk_roll_std_deg=0.025)
+    F = list(range(60))
+    R, drawn = attitude_errors(walk, F, seed=0)
+    rv = np.degrees(Rotation.from_matrix(R).as_rotvec())
+    assert np.allclose(rv[0], 0.0)                                      # the reference frame is not turned
+    steps = np.diff(rv, axis=0)
+    assert abs(np.degrees(np.linalg.norm(Rotation.from_matrix(R[-1]).as_rotvec())) - np.linalg.norm(
+        drawn["walk_end_deg"])) < 1e-9
+    assert np.abs(steps[:, 1]).max() < 1e-9                             # no yaw in this walk
+    ends = np.array([attitude_errors(walk, list(range(f, f + 60)), seed=0)[1]["walk_end_deg"] for f in range(300)])
+    assert np.std(ends[:, 0]) == pytest.approx(0.05 * np.sqrt(59), rel=0.15)     # a random walk of 59 steps
+    assert np.std(ends[:, 1]) == pytest.approx(0.025 * np.sqrt(59), rel=0.15)    # roll: half
+    assert abs(np.mean(ends[:, 0])) < 0.1
+    R2, _ = attitude_errors(walk, F, seed=0)
+    assert np.array_equal(R, R2)                                        # seeded
+    yaw = attitude_errors(AttitudeDrift(walk_yaw_std_deg=0.1), F, seed=0)[0]
+    rv = Rotation.from_matrix(yaw).as_rotvec()
+    assert np.abs(rv[:, [0, 2]]).max() < 1e-12 and np.abs(rv[:, 1]).max() > 1e-3
+    assert "walk_pitch_std_deg" not in AttitudeDrift(pitch_bend_deg=0.3).to_dict()   # records as before
+    assert AttitudeDrift(walk_yaw_std_deg=0.1).to_dict()["walk_yaw_std_deg"] == 0.1
+    with pytest.raises(ValueError, match="walk_roll_std_deg"):
+        AttitudeDrift(walk_roll_std_deg=-0.1).validate()
+
+
+def test_a_loop_chunk_draws_its_attitude_errors_independently():
+    """The same model at another time: a loop chunk (two places) shares no draw with the sequential
+    chunk that starts at the same frame, nor with another loop chunk."""
+    drift = AttitudeDrift(pitch_bend_deg=0.0, bend_std_deg=0.3, walk_pitch_std_deg=0.05)
+    seq_chunk = list(range(100, 120))
+    loop_a = list(range(100, 110)) + list(range(500, 510))
+    loop_b = list(range(100, 110)) + list(range(600, 610))
+    draws = [attitude_errors(drift, f, seed=0)[1] for f in (seq_chunk, loop_a, loop_b)]
+    bends = [d["pitch_bend_deg"] for d in draws]
+    assert len(set(bends)) == 3
+    assert len({tuple(d["walk_end_deg"]) for d in draws}) == 3
+    # a sequential chunk's draws are what they were before loop chunks had their own
+    rng = np.random.default_rng([0, 100, 20, 52361])
+    assert draws[0]["pitch_bend_deg"] == pytest.approx(float(rng.normal(0.0, 0.3)))
+
+
 def test_drift_validation():
     with pytest.raises(ValueError, match="AttitudeDrift.bend_std_deg"):
         replace(SIM, attitude_drift=AttitudeDrift(bend_std_deg=-1.0)).validate()

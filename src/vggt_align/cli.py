@@ -7,7 +7,7 @@ import logging
 import math
 import sys
 from pathlib import Path
-from typing import Sequence
+from typing import Any, Sequence
 
 from chunk_adapters.core.chunking import DEFAULT_CHUNK_SIZE, DEFAULT_OVERLAP
 from vggt_align import __version__
@@ -82,6 +82,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="per-chunk spread (std) of the pitch and roll bends, degrees")
     p.add_argument("--seam-rotation-std", type=_nonneg_float, default=0.0, metavar="DEG",
                    help="pitch and roll error at each seam, standard deviation in degrees (default 0: off)")
+    p.add_argument("--pitch-walk", type=_nonneg_float, default=0.0, metavar="DEG",
+                   help="pitch drift as a random walk inside each chunk: the std of each frame's step, degrees "
+                   "(default 0: off)")
+    p.add_argument("--roll-walk", type=_nonneg_float, default=0.0, metavar="DEG",
+                   help="the same for roll (default 0: off)")
+    p.add_argument("--yaw-walk", type=_nonneg_float, default=0.0, metavar="DEG",
+                   help="the same for yaw (default 0: off)")
     p.add_argument("--format", choices=("vggt", "pi3", "mapanything", "da3"), default="vggt",
                    help="the cache layout: VGGT-Long with VGGT (default), Pi3 or MapAnything (metric: scale 1 with "
                    "3 %% per-chunk error), or DA3-Streaming's pickled Prediction")
@@ -126,13 +133,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "(loop_{a0}_{a1}_{b0}_{b1}.npy) come from --loop-dir")
     g.add_argument("--loop-dir", type=Path, default=None,
                    help="cached loop chunks (default: _tmp_results_loop beside the chunk folder, else inside it)")
-    lk = g.add_mutually_exclusive_group()
-    lk.add_argument("--loop-lock", dest="loop_lock", action="store_true", default=None,
-                    help="with --sgia and --loops: once SGIA has fixed the chunk scales, the loop pose graph always "
-                         "holds them (SE(3)) instead of the host's Sim(3) graph (default: auto, held when the loop "
-                         "edges agree with SGIA's scales)")
-    lk.add_argument("--no-loop-lock", dest="loop_lock", action="store_false",
-                    help="with --sgia: always keep the host's Sim(3) loop pose graph")
+    _add_forcing_flags(g, "loop-lock", "with --sgia and --loops: once SGIA has fixed the chunk scales, the loop pose "
+                       "graph always holds them (SE(3)) instead of the host's Sim(3) graph (default: auto, held when "
+                       "the loop edges agree with SGIA's scales)",
+                       "with --sgia: always keep the host's Sim(3) loop pose graph")
     g = p.add_argument_group("DA3-Streaming options (config['Model']; also --align-method, --se3, --irls-*)")
     g.add_argument("--align-lib", choices=("numba", "numpy", "torch", "triton"), default=None,
                    help="DA3-Streaming's align_lib (default triton; torch and triton run numba's float32 rule here, "
@@ -150,13 +154,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "solves weigh the scales themselves), 1 = invariant scale only")
     p.add_argument("--camera-height", type=_positive_float, default=None,
                    help="known camera height in metres (KITTI 1.65): output in metres")
-    at = p.add_mutually_exclusive_group()
-    at.add_argument("--attitude", dest="attitude", action="store_true", default=None,
-                    help="with --sgia (global mode): always take out the pitch each chunk turns by inside itself "
-                         "(measured from its cameras' path over its own road); default: auto, only where the run's "
-                         "evidence says the chunks turn")
-    at.add_argument("--no-attitude", dest="attitude", action="store_false",
-                    help="with --sgia: never correct the attitude")
+    _add_forcing_flags(p, "attitude", "with --sgia (global mode): always take out the pitch each chunk turns by "
+                       "inside itself (measured from its cameras' path over its own road); default: auto, only where "
+                       "the run's evidence says the chunks turn", "with --sgia: never correct the attitude")
     p.add_argument("--sgia-mode", choices=("global", "sequential", "online"), default=None,
                    help="SGIA scale rule: one robust solve over all chunks (default), the paper's pairwise "
                    "ratio, or the fixed-lag streaming solve")
@@ -305,11 +305,13 @@ def cmd_simulate(args) -> int:
     if args.occlusion_ratio:
         n = len(load_trajectory(args.gt, max_frames=args.max_frames))
         kw["occluded_frames"] = occlusion_windows(n, args.chunk_size, args.overlap, args.occlusion_ratio, args.seed)
-    if args.pitch_bend or args.roll_bend or args.bend_std or args.seam_rotation_std:
+    walks = (args.pitch_walk, args.roll_walk, args.yaw_walk)
+    if args.pitch_bend or args.roll_bend or args.bend_std or args.seam_rotation_std or any(walks):
         from chunk_adapters.sim.attitude_drift import AttitudeDrift
         kw["attitude_drift"] = AttitudeDrift(pitch_bend_deg=args.pitch_bend, roll_bend_deg=args.roll_bend,
                                              bend_std_deg=args.bend_std, seam_pitch_std_deg=args.seam_rotation_std,
-                                             seam_roll_std_deg=args.seam_rotation_std)
+                                             seam_roll_std_deg=args.seam_rotation_std, walk_pitch_std_deg=walks[0],
+                                             walk_roll_std_deg=walks[1], walk_yaw_std_deg=walks[2])
     from dataclasses import replace
     cfg = replace(cfg, **kw).validate()
     if args.noiseless:
@@ -342,6 +344,15 @@ def _loop_graph_text(graph: dict) -> str:
     return f"the host's Sim(3) pose graph, {edges}"
 
 
+def _add_forcing_flags(parser: Any, name: str, on_help: str, off_help: str) -> None:
+    """``--NAME`` / ``--no-NAME`` (mutually exclusive) forcing an SGIA setting whose default is
+    'auto': dest ``NAME`` with dashes as underscores, None when neither is given."""
+    dest = name.replace("-", "_")
+    group = parser.add_mutually_exclusive_group()
+    group.add_argument(f"--{name}", dest=dest, action="store_true", default=None, help=on_help)
+    group.add_argument(f"--no-{name}", dest=dest, action="store_false", help=off_help)
+
+
 def _sgia_choices(diagnostics: Path) -> list[str]:
     """SGIA's attitude and loop-lock choices of a realign run, one line each, from its
     ``diagnostics.json`` (what was chosen and on what evidence)."""
@@ -367,12 +378,11 @@ def cmd_realign(args) -> int:
 
     if args.sgia_mode and not args.sgia:
         raise ValueError("--sgia-mode needs --sgia")
-    if args.loop_lock is not None and not args.sgia:
-        flag = "--loop-lock" if args.loop_lock else "--no-loop-lock"
-        raise ValueError(f"{flag} needs --sgia (without SGIA the host's own loop optimiser always runs)")
-    if args.attitude is not None and not args.sgia:
-        flag = "--attitude" if args.attitude else "--no-attitude"
-        raise ValueError(f"{flag} needs --sgia (the attitude is anchored on SGIA's ground planes)")
+    for name, why in (("loop_lock", "without SGIA the host's own loop optimiser always runs"),
+                      ("attitude", "the attitude is anchored on SGIA's ground planes")):
+        if getattr(args, name) is not None and not args.sgia:
+            flag = "--" + ("" if getattr(args, name) else "no-") + name.replace("_", "-")
+            raise ValueError(f"{flag} needs --sgia ({why})")
     sgia_options = {"mode": args.sgia_mode} if args.sgia_mode else {}
     if args.loop_lock is not None:
         sgia_options["loop_lock"] = bool(args.loop_lock)

@@ -22,8 +22,10 @@ independent per chunk, plus an optional slow wave ``A sin(2 pi first_frame / per
 default is a constant +4 % bias, zero-mean and slowly varying host errors are options), bent by a small yaw drift across the
 chunk, with multiplicative depth noise, pose noise and a fraction of gross outliers.  On request
 (``SimConfig.attitude_drift``, :mod:`chunk_adapters.sim.attitude_drift`; off by default) the
-chunk also bends in pitch and roll and carries a rotation error at its seam; those rotations
-turn each frame's pose and its point map together, so the chunk's ground turns with them.
+chunk also bends in pitch and roll, turns frame by frame as a random walk, and carries a
+rotation error at its seam; those rotations turn each frame's pose and its point map together,
+so the chunk's ground turns with them.  A loop chunk (two places) draws all of its errors
+independently of every other chunk: the same model at another time.
 
 Everything is seeded: the prediction of a chunk depends only on the configuration, the
 seed and the chunk's frames, so the same chunk predicted twice is bit-identical.
