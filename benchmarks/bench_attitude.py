@@ -16,6 +16,7 @@ best fixed setting's.  Writes ``attitude.json`` and ``attitude.md``.
 
     python benchmarks/bench_attitude.py [--vggt-long /path/to/VGGT-Long]   # about an hour on 2 shared cores
     python benchmarks/bench_attitude.py --quick --out /tmp/q                 # seconds: 200 frames of 07
+    python benchmarks/bench_attitude.py --with-random --models walk-0.05 --seqs 05 07 --hosts vggt-long --out /tmp/r
 """
 
 from __future__ import annotations
@@ -71,6 +72,8 @@ MODELS = {
             "yaw-only drift: a per-frame random walk of yaw inside each chunk, steps N(0, 0.05) deg"),
 }
 SETTINGS = {"off": False, "on": True, "auto": "auto"}
+#: --with-random: also each chunk's own random turn taken out (AttitudeSettings.correct_random)
+RANDOM = {"on+random": {"enabled": True, "correct_random": True}}
 HOSTS = ("vggt-long", "swiftvggt")
 CHUNK, OVERLAP, HEIGHT, WIDTH = 60, 30, 42, 136
 #: the real VGGT-Long's rows (its runs are slower): sequences and models
@@ -89,7 +92,7 @@ def _attitude_record(diag: dict | None) -> dict:
 
 
 def run_cell(model: str, seq: str, hosts: tuple, max_frames: int | None, chunk: int, overlap: int,
-             vggt_long: str | None, seed: int = 0) -> list[dict]:
+             vggt_long: str | None, with_random: bool = False, seed: int = 0) -> list[dict]:
     """Simulate one (model, sequence) and align it with every host and setting; one record each."""
     drift, _, _ = MODELS[model]
     gt = trajectory(seq, max_frames=max_frames)
@@ -103,8 +106,9 @@ def run_cell(model: str, seq: str, hosts: tuple, max_frames: int | None, chunk: 
         t0 = time.perf_counter()
         info = simulate_chunks(d / "chunks", gt_txt, chunk, overlap, cfg)
         sim_s = time.perf_counter() - t0
+        settings = {**SETTINGS, **(RANDOM if with_random else {})}
         for host in hosts:
-            for name, att in SETTINGS.items():
+            for name, att in settings.items():
                 res = realign(d / "chunks", d / f"out_{host}_{name}", overlap=overlap, seed=seed, host=host,
                               progress_every=10 ** 9, sgia=True, sgia_options={"attitude": att})
                 ev = evaluation.evaluate_trajectory(gt, res.poses)
@@ -161,12 +165,13 @@ def _job(args):
 
 def table(records: list[dict]) -> str:
     """One line per (model, sequence, host): off / on / auto ATE and vertical RMSE, auto's choice."""
-    head = ["model", "seq", "host", "ATE off", "ATE on", "ATE auto", "vert off", "vert on", "vert auto", "auto chose",
-            "p (systematic)"]
+    names = list(SETTINGS) + [n for n in RANDOM if any(r["setting"] == n for r in records)]
+    head = (["model", "seq", "host"] + [f"ATE {n}" for n in names] + [f"vert {n}" for n in names]
+            + ["auto chose", "p (systematic)"])
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     idx = {(r["model"], r["sequence"], r["host"], r["setting"]): r for r in records}
     for key in _keys(records):
-        cell = [idx.get(key + (s,)) for s in SETTINGS]
+        cell = [idx.get(key + (s,)) for s in names]
         if any(c is None for c in cell):
             continue
         p = cell[2]["attitude_p_systematic"]
@@ -227,10 +232,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--chunk", type=int, default=CHUNK)
     ap.add_argument("--overlap", type=int, default=OVERLAP)
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--with-random", action="store_true",
+                    help="also a column with each chunk's random turn taken out (correct_random=True)")
     args, out = parse_run_args(ap, argv, QUICK)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     t0 = time.perf_counter()
-    jobs = [(m, s, tuple(args.hosts), args.max_frames, args.chunk, args.overlap, args.vggt_long)
+    jobs = [(m, s, tuple(args.hosts), args.max_frames, args.chunk, args.overlap, args.vggt_long, args.with_random)
             for m in args.models for s in args.seqs]
     jobs.sort(key=lambda j: -len(trajectory(j[1], max_frames=j[3])))        # longest first
     if args.workers > 1:

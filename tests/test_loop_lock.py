@@ -5,6 +5,7 @@ and the in-tree loops end to end (docs/sgia.md, "Loop closure")."""
 from __future__ import annotations
 
 import logging
+import math
 import sys
 from pathlib import Path
 from types import SimpleNamespace
@@ -403,3 +404,63 @@ def test_in_tree_locked_loop_closure_matches_the_real_vggt_long_with_sgia(tmp_pa
     assert np.max(np.abs(ours[:, :, :3] - locked[:, :, :3])) < 1e-4
     # the lock moved the real host's answer by 5.7e-4 of the path: 50 times the bound above
     assert np.max(np.abs(unlocked[:, :, 3] - locked[:, :, 3])) > 2e-4 * path_length
+
+
+# --------------------------------------------------------------------------- the edge against the chain
+def test_edge_check_compares_scale_and_tilt_with_their_uncertainty():
+    from sgia_plugin.solve.loop_gate import EdgeUncertainty, chi2_quantile, edge_check, edge_tilt
+
+    unc = EdgeUncertainty(scale_sigma=0.02, tilt_per_seam=math.radians(0.1), tilt_floor=math.radians(0.5), z_max=4.0)
+    # the tilt sd grows with the seams between the chunks: floor^2 + 2 (|b - a| + 1) per-seam^2
+    assert math.degrees(unc.tilt_sigma(3, 13)) == pytest.approx(math.sqrt(0.25 + 2 * 11 * 0.01), rel=1e-12)
+    assert EdgeUncertainty(0.02, None, 0.01, 4.0).tilt_sigma(0, 5) is None
+    z_s, z_t, why = edge_check(0.03, 0.0, math.radians(0.6), 3, 13, unc)
+    assert z_s == pytest.approx(1.5) and z_t == pytest.approx(0.6 / math.degrees(unc.tilt_sigma(3, 13)))
+    assert why is None
+    z_s, _, why = edge_check(0.1, 0.75, None, 3, 13, unc)              # 10 % off, leverage 0.75: 10 sd
+    assert z_s == pytest.approx(10.0) and "scale +10.5 %" in why
+    _, z_t, why = edge_check(0.0, 0.0, math.radians(5.0), 3, 13, unc)
+    assert z_t > 4 and why.startswith("tilt 5.00 deg")
+    # the tilt is the rotation between edge and chain about axes across chunk a's up
+    up = np.array([0.0, -1.0, 0.0])
+    yaw = Rotation.from_rotvec([0.0, 0.3, 0.0]).as_matrix()
+    pitch = Rotation.from_rotvec([0.02, 0.0, 0.0]).as_matrix()
+    chain = Sim3(1.0, np.eye(3), np.zeros(3))
+    assert edge_tilt(Sim3(1.0, yaw, np.zeros(3)), chain, up) == pytest.approx(0.0, abs=1e-12)
+    assert edge_tilt(Sim3(1.0, pitch @ yaw, np.zeros(3)), chain, up) == pytest.approx(0.02, rel=1e-2)
+    # Wilson-Hilferty against scipy's quantiles
+    from scipy.stats import chi2
+    for df in (1, 3, 13, 40):
+        assert chi2_quantile(0.99, df) == pytest.approx(chi2.ppf(0.99, df), rel=0.03)
+
+
+def test_global_loop_answers_drop_an_edge_whose_scale_or_tilt_disagrees():
+    """Three edges on a straight chain that agrees with them: one agrees, one is 30 % off in scale,
+    one is tilted 5 deg; only the first is kept, and the records say why."""
+    from chunk_adapters.core.loop_edges import REJECT_LOOP, LoopEdge
+    from sgia_plugin.loop_answers import global_loop_answers
+    from sgia_plugin.run_state import RunState
+    from sgia_plugin.solve.loop_gate import EdgeUncertainty
+    from sgia_plugin.solve.with_loops import LoopFit
+
+    pairs = [Sim3(1.0, np.eye(3), np.array([0.0, 0.0, 1.0]))] * 12
+    chain = Sim3()
+    for T in pairs[2:10]:
+        chain = chain.compose(T)                                   # chunk 10 into chunk 2
+    tilt = Rotation.from_rotvec([math.radians(5.0), 0.0, 0.0]).as_matrix()
+    edges = [LoopEdge(index=k, chunk_a=2, chunk_b=10, host=h, alignment=h)
+             for k, h in enumerate((chain, chain, Sim3(1.0, tilt @ chain.R, chain.t)))]
+    fit = LoopFit(residuals=np.array([0.0, math.log(1.3), 0.0]), weights=np.ones(3), leverage=np.zeros(3),
+                  sigma_loop=0.02, log_scales=np.zeros(3))
+    state = RunState(loop_pivots={k: np.zeros(3) for k in range(3)})
+    unc = EdgeUncertainty(scale_sigma=0.02, tilt_per_seam=math.radians(0.05), tilt_floor=math.radians(0.5), z_max=4.0)
+    answers, recs = global_loop_answers(edges, fit, pairs, False, state, None, SGIAConfig(), unc,
+                                        lambda k: np.array([0.0, -1.0, 0.0]))
+    assert isinstance(answers[0], Sim3) and answers[1] is REJECT_LOOP and answers[2] is REJECT_LOOP
+    assert recs[0]["source"] == "global" and abs(recs[0]["check_scale_z"]) < 1e-9 and recs[0]["check_tilt_z"] < 1
+    assert "scale +30.0 %" in recs[1]["reason"] and recs[1]["check_scale_z"] > 10
+    assert recs[2]["reason"].startswith("tilt 5.00 deg") and recs[2]["check_tilt_deg"] == pytest.approx(5.0)
+    # without the uncertainty (or with the gate off) nothing is checked: the tilted edge passes
+    # the 10 deg rotation gate, the scale is only the solve's weight's business
+    answers, recs = global_loop_answers(edges, fit, pairs, False, state, None, SGIAConfig())
+    assert all(isinstance(a, Sim3) for a in answers) and "check_scale_z" not in recs[0]

@@ -21,8 +21,8 @@ from sgia_plugin.loop_answers import global_loop_answers
 from sgia_plugin.pivots import pivot_from_chunk_store
 from sgia_plugin.run_state import RunState
 from sgia_plugin.solve.chain import solve_chain
-from sgia_plugin.solve.pairwise import inject_scale
 from sgia_plugin.solve.loop_gate import EdgeUncertainty
+from sgia_plugin.solve.pairwise import inject_scale
 from sgia_plugin.solve.solution import GlobalSolution, num_or_none
 from sgia_plugin.solve.with_loops import LoopFit, solve_with_loops
 
