@@ -124,9 +124,10 @@ def format_markdown(result: dict) -> str:
         "has no IRLS), *ground* = + SGIA from the ground height only, *g+w* = + SGIA ground + road width, "
         "*adaptive* = g+w with confidence-adaptive blending (these three: the paper's pairwise rule), "
         "*global* = SGIA's default, one robust solve of all chunk scales from the ground heights and the "
-        "host's relative scales, *+att* = global with the attitude solve (`SGIAConfig.attitude`: every chunk's "
-        "pitch and roll anchored on its ground plane; off by default). \"failed\": the run raised an exception (the message "
-        "is in suite.json).",
+        "host's relative scales, with the attitude 'auto' (the chunks' systematic pitch turn, measured from "
+        "their cameras' path over their own road, taken out where the run shows one: docs/sgia.md), *+att* = "
+        "global with the attitude forced on (`SGIAConfig(attitude=True)`). \"failed\": the run raised an "
+        "exception (the message is in suite.json).",
         "",
         ERROR_MODEL,
         "",
