@@ -5,6 +5,7 @@ and the in-tree loops end to end (docs/sgia.md, "Loop closure")."""
 from __future__ import annotations
 
 import logging
+import math
 import sys
 from pathlib import Path
 from types import SimpleNamespace
@@ -232,25 +233,40 @@ def test_swiftvggt_and_da3_seams_are_restored(tmp_path, kitti07_gt):
 def test_sgia_decides_from_its_own_scales_and_holds_attitude_only_when_anchored():
     seq = [Sim3(1.0, np.eye(3), np.array([0.0, 0.0, 1.0]))] * 3
     diags = [{"pair": i, "source": "ground"} for i in range(3)]
-    locks, why = decide_locks(SGIAConfig(mode="sequential"), seq, diags, None, {})
-    assert locks is None and why == "loop_lock is off"          # the default: the host's Sim(3) graph
-    cfg = SGIAConfig(mode="sequential", loop_lock=True)
-    locks, _ = decide_locks(cfg, seq, diags, None, {})
-    assert locks == LoopLocks(scale=True, reason=locks.reason) and not locks.attitude
-    locks, why = decide_locks(cfg, seq, diags[:2] + [{"pair": 2, "source": "fallback"}], None, {})
-    assert locks is None and "1 of 3 pairs keep the host's scale" in why
-    locks, why = decide_locks(cfg.with_(loop_lock=False), seq, diags, None, {})
+    off = SGIAConfig(mode="sequential", loop_lock=False)
+    locks, why, _ = decide_locks(off, seq, diags, None, {})
     assert locks is None and why == "loop_lock is off"
-    locks, why = decide_locks(SGIAConfig(loop_lock=True), seq, diags, None, {})   # global mode, no solve
+    cfg = SGIAConfig(mode="sequential", loop_lock=True)
+    locks, _, _ = decide_locks(cfg, seq, diags, None, {})
+    assert locks == LoopLocks(scale=True, reason=locks.reason) and not locks.attitude
+    locks, why, _ = decide_locks(cfg, seq, diags[:2] + [{"pair": 2, "source": "fallback"}], None, {})
+    assert locks is None and "1 of 3 pairs keep the host's scale" in why
+    locks, why, _ = decide_locks(SGIAConfig(loop_lock=True), seq, diags, None, {})   # global mode, no solve
     assert locks is None and "global solve did not answer" in why
-    # an attitude setting (the attitude branch's SGIAConfig.attitude): 4-DoF about chunk 1's ground normal
+    # auto (the default): held when the kept edges agree with the chain's scales, not when they disagree
+    auto = SGIAConfig(mode="sequential")
+    assert auto.loop_lock == "auto"
+    agree = [{"loop": k, "source": "global", "check_scale_z": z} for k, z in enumerate((0.5, -1.2, 0.8))]
+    locks, why, ev = decide_locks(auto, seq, diags, None, {}, agree)
+    assert locks is not None and locks.held == ["scale"] and "agree" in why and ev["df"] == 3
+    assert ev["chi2"] == pytest.approx(0.25 + 1.44 + 0.64) and ev["chi2"] <= ev["limit_99"]
+    disagree = agree + [{"loop": 3, "source": "global", "check_scale_z": 3.9},
+                        {"loop": 4, "source": "global", "check_scale_z": -3.8}]
+    locks, why, ev = decide_locks(auto, seq, diags, None, {}, disagree)
+    assert locks is None and "disagree" in why and ev["chi2"] > ev["limit_99"]
+    rejected = agree + [{"loop": 3, "source": "rejected", "check_scale_z": 9.0}]   # a dropped edge does not count
+    assert decide_locks(auto, seq, diags, None, {}, rejected)[0] is not None
+    locks, why, ev = decide_locks(auto, seq, diags, None, {})                     # nothing checked: held
+    assert locks is not None and ev is None and "no loop edge" in why
+    # loop_lock=True and the attitude corrected in this run: 4-DoF about chunk 1's ground normal
     tilt = Rotation.from_rotvec([0.1, 0.0, 0.0]).as_matrix()
     seq = [Sim3(1.0, tilt, np.zeros(3))] * 3
-    cfg4 = SimpleNamespace(loop_lock=True, mode="sequential", attitude=SimpleNamespace(enabled=True))
     inv = {1: SimpleNamespace(normal=np.array([0.0, -2.0, 0.0]))}
-    locks, _ = decide_locks(cfg4, seq, diags, None, inv)
+    locks, _, _ = decide_locks(cfg, seq, diags, None, inv, attitude_on=True)
     assert locks.attitude and np.allclose(locks.up, tilt @ np.array([0.0, -1.0, 0.0]), atol=1e-12)
-    locks, _ = decide_locks(cfg4, seq, diags, None, {})
+    assert not decide_locks(cfg, seq, diags, None, inv, attitude_on=False)[0].attitude
+    assert not decide_locks(auto, seq, diags, None, inv, attitude_on=True)[0].attitude   # auto: scales only
+    locks, _, _ = decide_locks(cfg, seq, diags, None, {}, attitude_on=True)
     assert not locks.attitude and "no ground normal" in locks.reason
 
 
@@ -285,14 +301,19 @@ def test_in_tree_vggt_long_with_sgia_locks_the_scales_and_stays_at_or_below_sgia
 
     monkeypatch.setattr(seam_module, "optimize_pose_graph", spy)
     ate_alone, _, _ = _run(tmp_path / "alone", gt, {"mode": "global"}, loops=False)
-    ate_locked, graph, _ = _run(tmp_path / "locked", gt, {"mode": "global", "loop_lock": True})
+    ate_locked, graph, plugin = _run(tmp_path / "locked", gt, {"mode": "global", "loop_lock": True})
     assert graph["optimizer"] == "locked" and graph["held"] == ["scale"] and graph["by"] == "sgia"
     s_in, s_out, hold = seen[-1]
     assert hold == "scale" and all(abs(b / a - 1.0) <= 1e-12 for a, b in zip(s_in, s_out))
     assert graph["loop_translation_after"] < graph["loop_translation_before"]
     assert ate_locked <= ate_alone, (ate_alone, ate_locked)
-    ate_open, graph_open, _ = _run(tmp_path / "open", gt, {"mode": "global"})      # the default: unlocked
+    ate_open, graph_open, _ = _run(tmp_path / "open", gt, {"mode": "global", "loop_lock": False})
     assert graph_open["optimizer"] == "host" and len(seen) == 1
+    ate_auto, graph_auto, plugin_auto = _run(tmp_path / "auto", gt, {"mode": "global"})   # the default: auto
+    lock = plugin_auto.loop_lock_diagnostics
+    assert lock["setting"] == "auto" and lock["chosen"] in ("scale", "off") and lock["evidence"]["df"] >= 1
+    assert (graph_auto["optimizer"] == "locked") == (lock["chosen"] == "scale")
+    assert ate_auto <= ate_alone, (ate_alone, ate_auto)
     # a false loop is still rejected, and the locked run does not move
     ate_false, graph_f, plugin_f = _run(tmp_path / "false", gt, {"mode": "global", "loop_lock": True}, false=True)
     assert sum(r["source"] == "rejected" for r in plugin_f.global_diagnostics["loops"]) == 1
@@ -329,7 +350,7 @@ def test_in_tree_loop_with_the_attitude_anchored_runs_the_four_dof_graph(tmp_pat
     chain_out = [Sim3()] + accumulate([Sim3.from_tuple(T) for T in after])
     for a, b in zip(chain_in, chain_out):            # each chunk turned about the world's up only
         assert abs(b.s / a.s - 1.0) <= 1e-12
-        assert np.linalg.norm(b.R.T @ up - a.R.T @ up) <= 1e-9
+        assert np.linalg.norm(b.R.T @ up - a.R.T @ up) <= 1e-5       # 6e-4 deg: held (the yaw turns are degrees)
     assert ate_4dof <= ate_alone, (ate_alone, ate_4dof)
 
 
@@ -383,3 +404,63 @@ def test_in_tree_locked_loop_closure_matches_the_real_vggt_long_with_sgia(tmp_pa
     assert np.max(np.abs(ours[:, :, :3] - locked[:, :, :3])) < 1e-4
     # the lock moved the real host's answer by 5.7e-4 of the path: 50 times the bound above
     assert np.max(np.abs(unlocked[:, :, 3] - locked[:, :, 3])) > 2e-4 * path_length
+
+
+# --------------------------------------------------------------------------- the edge against the chain
+def test_edge_check_compares_scale_and_tilt_with_their_uncertainty():
+    from sgia_plugin.solve.loop_gate import EdgeUncertainty, chi2_quantile, edge_check, edge_tilt
+
+    unc = EdgeUncertainty(scale_sigma=0.02, tilt_per_seam=math.radians(0.1), tilt_floor=math.radians(0.5), z_max=4.0)
+    # the tilt sd grows with the seams between the chunks: floor^2 + 2 (|b - a| + 1) per-seam^2
+    assert math.degrees(unc.tilt_sigma(3, 13)) == pytest.approx(math.sqrt(0.25 + 2 * 11 * 0.01), rel=1e-12)
+    assert EdgeUncertainty(0.02, None, 0.01, 4.0).tilt_sigma(0, 5) is None
+    z_s, z_t, why = edge_check(0.03, 0.0, math.radians(0.6), 3, 13, unc)
+    assert z_s == pytest.approx(1.5) and z_t == pytest.approx(0.6 / math.degrees(unc.tilt_sigma(3, 13)))
+    assert why is None
+    z_s, _, why = edge_check(0.1, 0.75, None, 3, 13, unc)              # 10 % off, leverage 0.75: 10 sd
+    assert z_s == pytest.approx(10.0) and "scale +10.5 %" in why
+    _, z_t, why = edge_check(0.0, 0.0, math.radians(5.0), 3, 13, unc)
+    assert z_t > 4 and why.startswith("tilt 5.00 deg")
+    # the tilt is the rotation between edge and chain about axes across chunk a's up
+    up = np.array([0.0, -1.0, 0.0])
+    yaw = Rotation.from_rotvec([0.0, 0.3, 0.0]).as_matrix()
+    pitch = Rotation.from_rotvec([0.02, 0.0, 0.0]).as_matrix()
+    chain = Sim3(1.0, np.eye(3), np.zeros(3))
+    assert edge_tilt(Sim3(1.0, yaw, np.zeros(3)), chain, up) == pytest.approx(0.0, abs=1e-12)
+    assert edge_tilt(Sim3(1.0, pitch @ yaw, np.zeros(3)), chain, up) == pytest.approx(0.02, rel=1e-2)
+    # Wilson-Hilferty against scipy's quantiles
+    from scipy.stats import chi2
+    for df in (1, 3, 13, 40):
+        assert chi2_quantile(0.99, df) == pytest.approx(chi2.ppf(0.99, df), rel=0.03)
+
+
+def test_global_loop_answers_drop_an_edge_whose_scale_or_tilt_disagrees():
+    """Three edges on a straight chain that agrees with them: one agrees, one is 30 % off in scale,
+    one is tilted 5 deg; only the first is kept, and the records say why."""
+    from chunk_adapters.core.loop_edges import REJECT_LOOP, LoopEdge
+    from sgia_plugin.loop_answers import global_loop_answers
+    from sgia_plugin.run_state import RunState
+    from sgia_plugin.solve.loop_gate import EdgeUncertainty
+    from sgia_plugin.solve.with_loops import LoopFit
+
+    pairs = [Sim3(1.0, np.eye(3), np.array([0.0, 0.0, 1.0]))] * 12
+    chain = Sim3()
+    for T in pairs[2:10]:
+        chain = chain.compose(T)                                   # chunk 10 into chunk 2
+    tilt = Rotation.from_rotvec([math.radians(5.0), 0.0, 0.0]).as_matrix()
+    edges = [LoopEdge(index=k, chunk_a=2, chunk_b=10, host=h, alignment=h)
+             for k, h in enumerate((chain, chain, Sim3(1.0, tilt @ chain.R, chain.t)))]
+    fit = LoopFit(residuals=np.array([0.0, math.log(1.3), 0.0]), weights=np.ones(3), leverage=np.zeros(3),
+                  sigma_loop=0.02, log_scales=np.zeros(3))
+    state = RunState(loop_pivots={k: np.zeros(3) for k in range(3)})
+    unc = EdgeUncertainty(scale_sigma=0.02, tilt_per_seam=math.radians(0.05), tilt_floor=math.radians(0.5), z_max=4.0)
+    answers, recs = global_loop_answers(edges, fit, pairs, False, state, None, SGIAConfig(), unc,
+                                        lambda k: np.array([0.0, -1.0, 0.0]))
+    assert isinstance(answers[0], Sim3) and answers[1] is REJECT_LOOP and answers[2] is REJECT_LOOP
+    assert recs[0]["source"] == "global" and abs(recs[0]["check_scale_z"]) < 1e-9 and recs[0]["check_tilt_z"] < 1
+    assert "scale +30.0 %" in recs[1]["reason"] and recs[1]["check_scale_z"] > 10
+    assert recs[2]["reason"].startswith("tilt 5.00 deg") and recs[2]["check_tilt_deg"] == pytest.approx(5.0)
+    # without the uncertainty (or with the gate off) nothing is checked: the tilted edge passes
+    # the 10 deg rotation gate, the scale is only the solve's weight's business
+    answers, recs = global_loop_answers(edges, fit, pairs, False, state, None, SGIAConfig())
+    assert all(isinstance(a, Sim3) for a in answers) and "check_scale_z" not in recs[0]
